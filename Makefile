@@ -1,0 +1,22 @@
+# Two entry points: `make demo` (set up, then train + evaluate on the built-in synthetic benchmark)
+# and `make test` (set up, then run the test suite). Both create .venv on first use.
+PY := .venv/bin/python
+STAMP := .venv/.installed
+
+$(STAMP): pyproject.toml
+	python3 -m venv .venv
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e ".[dev]"
+	touch $(STAMP)
+
+.PHONY: setup demo test bench
+setup: $(STAMP)
+
+demo: $(STAMP)
+	$(PY) -m h3o.fit --conf conf/synthetic.yaml
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) -m h3o.bench --conf conf/occ3d_nuscenes.yaml

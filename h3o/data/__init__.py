@@ -1,0 +1,1 @@
+"""Datasets: the prepared-dataset format, its reader, the synthetic benchmark and real-data converters."""

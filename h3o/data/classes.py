@@ -1,0 +1,20 @@
+"""Class sets of the supported benchmarks."""
+
+OCC3D_CLASSES: list[str] = [
+    "others", "barrier", "bicycle", "bus", "car", "construction_vehicle", "motorcycle",
+    "pedestrian", "traffic_cone", "trailer", "truck", "driveable_surface", "other_flat",
+    "sidewalk", "terrain", "manmade", "vegetation", "free",
+]
+"""Occ3D-nuScenes: 18 ids, 17 = free."""
+OCC3D_FREE = 17
+
+SEMANTICKITTI_CLASSES: list[str] = [
+    "empty", "car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist",
+    "motorcyclist", "road", "parking", "sidewalk", "other-ground", "building", "fence",
+    "vegetation", "trunk", "terrain", "pole", "traffic-sign",
+]
+"""SemanticKITTI SSC: 20 ids, 0 = empty."""
+SEMANTICKITTI_FREE = 0
+
+IGNORE_INDEX = 255
+"""Label value meaning "no label" in every 2D and 3D label map."""

@@ -1,0 +1,297 @@
+"""The prepared-dataset format: one on-disk layout written by every converter, read by one reader.
+
+Layout (documented for users in ``docs/FORMAT.md``)::
+
+    ROOT/
+      meta.json                  dataset-wide facts (see ``DatasetMeta``)
+      splits/<split>.txt         one sample token per line
+      samples/<token>/
+        sample.json              cameras (image path, cam2img, cam2ego, image size) and label paths
+        labels.npz               3D labels, Occ3D layout (may live elsewhere: ``occ_path``)
+        labels2d.npz             2D labels of every camera: depth, semantics, normals, label_intrinsics
+        <images>                 one image per camera (may live elsewhere: absolute paths)
+
+Paths inside ``sample.json`` are relative to the sample folder unless absolute, so converters of real
+datasets can point at the user's own copies instead of duplicating them. A sample folder is complete
+once its ``sample.json`` exists: it is written last and atomically, which makes converters resumable.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from PIL import Image
+
+from h3o.data.classes import IGNORE_INDEX
+from h3o.data.io import atomic_write_json, atomic_write_text, load_npz, save_npz_atomic
+from h3o.geometry import grid_shape
+
+FORMAT_VERSION = 1
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass
+class DatasetMeta:
+    """Dataset-wide facts stored in ``meta.json``."""
+
+    name: str
+    class_names: list[str]
+    free_id: int
+    range_min: list[float]
+    range_max: list[float]
+    voxel_size: float
+    camera_names: list[str]
+    ignore_id: int = IGNORE_INDEX
+    format_version: int = FORMAT_VERSION
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def grid_shape(self) -> tuple[int, int, int]:
+        return grid_shape(self.range_min, self.range_max, self.voxel_size)
+
+    @property
+    def num_classes(self) -> int:
+        return len(self.class_names)
+
+
+def write_meta(root: str | Path, meta: DatasetMeta) -> None:
+    atomic_write_json(Path(root) / "meta.json", asdict(meta))
+
+
+def read_meta(root: str | Path) -> DatasetMeta:
+    path = Path(root) / "meta.json"
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{root}: not a prepared dataset (no meta.json); run a converter or "
+            f"`python -m h3o.data.synthetic --out {root}` first"
+        )
+    try:
+        d = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: corrupt JSON ({e})") from e
+    if d.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path}: format_version {d.get('format_version')}, expected {FORMAT_VERSION}")
+    return DatasetMeta(**d)
+
+
+def write_split(root: str | Path, split: str, tokens: list[str]) -> None:
+    atomic_write_text(Path(root) / "splits" / f"{split}.txt", "".join(t + "\n" for t in tokens))
+
+
+def read_split(root: str | Path, split: str) -> list[str]:
+    path = Path(root) / "splits" / f"{split}.txt"
+    if not path.is_file():
+        have = sorted(p.stem for p in (Path(root) / "splits").glob("*.txt"))
+        raise FileNotFoundError(f"{path}: no split '{split}' (available: {have})")
+    return [t for t in path.read_text().split() if t]
+
+
+def sample_dir(root: str | Path, token: str) -> Path:
+    return Path(root) / "samples" / token
+
+
+def is_sample_complete(root: str | Path, token: str) -> bool:
+    return (sample_dir(root, token) / "sample.json").is_file()
+
+
+def write_labels2d(path: str | Path, depth, semantics, normals, label_intrinsics) -> None:
+    """Write 2D labels of N cameras.
+
+    Args:
+        depth: (N, h, w) float32 camera-z metres, 0 = no label.
+        semantics: (N, h, w) uint8 class ids, 255 = no label.
+        normals: (N, 3, h, w) unit normals in the camera frame (facing the camera), 0 = no label;
+            stored as float16.
+        label_intrinsics: (N, 3, 3) intrinsics at the label resolution.
+    """
+    save_npz_atomic(
+        path,
+        depth=np.asarray(depth, np.float32),
+        semantics=np.asarray(semantics, np.uint8),
+        normals=np.asarray(normals, np.float16),
+        label_intrinsics=np.asarray(label_intrinsics, np.float32),
+    )
+
+
+def write_occ_labels(path: str | Path, semantics, mask_lidar, mask_camera) -> None:
+    """Write 3D labels in the Occ3D layout: uint8 (X, Y, Z) arrays indexed [x, y, z]."""
+    save_npz_atomic(
+        path,
+        semantics=np.asarray(semantics, np.uint8),
+        mask_lidar=np.asarray(mask_lidar, np.uint8),
+        mask_camera=np.asarray(mask_camera, np.uint8),
+    )
+
+
+def write_sample_json(
+    root: str | Path,
+    token: str,
+    cameras: list[dict],
+    occ_path: str = "labels.npz",
+    labels2d_path: str | None = "labels2d.npz",
+    extra: dict | None = None,
+) -> None:
+    """Write ``sample.json`` last, atomically: its existence marks the sample complete.
+
+    Each camera dict: ``name``, ``image`` (path), ``image_size`` [H, W], ``cam2img`` 3x3 at that size,
+    ``cam2ego`` 4x4 (camera x right, y down, z forward -> ego frame of the 3D labels).
+    """
+    for c in cameras:
+        missing = {"name", "image", "image_size", "cam2img", "cam2ego"} - set(c)
+        if missing:
+            raise ValueError(f"sample {token}: camera entry lacks {sorted(missing)}")
+    d = {"token": token, "cameras": cameras, "occ": occ_path, "labels2d": labels2d_path}
+    if extra:
+        d["extra"] = extra
+    atomic_write_json(sample_dir(root, token) / "sample.json", d)
+
+
+def _resolve(base: Path, p: str) -> Path:
+    q = Path(p)
+    return q if q.is_absolute() else base / q
+
+
+def load_image(path: Path, token: str) -> np.ndarray:
+    """(H, W, 3) uint8 RGB; errors name the file and the sample."""
+    if not path.is_file():
+        raise FileNotFoundError(f"sample {token}: missing image {path}")
+    try:
+        with Image.open(path) as im:
+            return np.asarray(im.convert("RGB"))
+    except (OSError, ValueError) as e:
+        raise ValueError(f"sample {token}: corrupt image {path} ({e})") from e
+
+
+def load_raw_sample(root: str | Path, token: str, meta: DatasetMeta) -> dict:
+    """Read one sample as stored, before any resizing or normalisation.
+
+    Returns a dict with ``images`` uint8 (N, H, W, 3) numpy, ``intrinsics`` (N, 3, 3),
+    ``cam2ego`` (N, 4, 4), ``occ`` / ``mask_camera`` / ``mask_lidar`` (X, Y, Z), the 2D labels
+    (``depth``, ``semantics``, ``normals``, ``label_intrinsics``) and ``token``.
+    """
+    sdir = sample_dir(root, token)
+    jpath = sdir / "sample.json"
+    if not jpath.is_file():
+        raise FileNotFoundError(f"sample {token}: missing {jpath} (incomplete sample?)")
+    try:
+        sj = json.loads(jpath.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"sample {token}: corrupt {jpath} ({e})") from e
+    cams = sj["cameras"]
+    images = [load_image(_resolve(sdir, c["image"]), token) for c in cams]
+    for c, im in zip(cams, images):
+        if list(im.shape[:2]) != list(c["image_size"]):
+            raise ValueError(
+                f"sample {token}: image {c['image']} is {im.shape[1]}x{im.shape[0]}, sample.json "
+                f"says {c['image_size'][1]}x{c['image_size'][0]}"
+            )
+    if len({im.shape for im in images}) != 1:
+        raise ValueError(f"sample {token}: cameras have different image sizes {[im.shape for im in images]}")
+    occ = load_npz(_resolve(sdir, sj["occ"]), ["semantics", "mask_lidar", "mask_camera"], f"sample {token}: ")
+    shape = meta.grid_shape
+    for k, v in occ.items():
+        if v.shape != shape:
+            raise ValueError(f"sample {token}: 3D label '{k}' has shape {v.shape}, grid is {shape}")
+    out = {
+        "token": token,
+        "images": np.stack(images),
+        "intrinsics": np.asarray([c["cam2img"] for c in cams], np.float32),
+        "cam2ego": np.asarray([c["cam2ego"] for c in cams], np.float32),
+        "occ": occ["semantics"],
+        "mask_lidar": occ["mask_lidar"],
+        "mask_camera": occ["mask_camera"],
+    }
+    if sj.get("labels2d"):
+        l2 = load_npz(
+            _resolve(sdir, sj["labels2d"]),
+            ["depth", "semantics", "normals", "label_intrinsics"],
+            f"sample {token}: ",
+        )
+        n = len(cams)
+        if l2["depth"].shape[0] != n or l2["normals"].shape[:2] != (n, 3):
+            raise ValueError(
+                f"sample {token}: 2D labels for {l2['depth'].shape[0]} cameras, sample has {n}"
+            )
+        out.update(l2)
+    return out
+
+
+def to_contract(raw: dict) -> dict:
+    """Turn a raw sample (numpy) into the sample contract (torch, normalised images).
+
+    Returns ``images`` float32 (N, 3, H, W) ImageNet-normalised, ``intrinsics`` (N, 3, 3), ``cam2ego``
+    (N, 4, 4), ``occ`` int64 (X, Y, Z), ``mask_camera``/``mask_lidar`` bool (X, Y, Z), ``depth``
+    (N, h, w), ``semantics`` int64 (N, h, w), ``normals`` (N, 3, h, w), ``label_intrinsics`` (N, 3, 3),
+    ``token`` str.
+    """
+    img = torch.from_numpy(np.ascontiguousarray(raw["images"])).permute(0, 3, 1, 2).float() / 255.0
+    mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+    out = {
+        "token": raw["token"],
+        "images": (img - mean) / std,
+        "intrinsics": torch.as_tensor(np.asarray(raw["intrinsics"], np.float32)),
+        "cam2ego": torch.as_tensor(np.asarray(raw["cam2ego"], np.float32)),
+        "occ": torch.as_tensor(np.asarray(raw["occ"]).astype(np.int64)),
+        "mask_camera": torch.as_tensor(np.asarray(raw["mask_camera"]).astype(bool)),
+        "mask_lidar": torch.as_tensor(np.asarray(raw["mask_lidar"]).astype(bool)),
+    }
+    if "depth" in raw:
+        out["depth"] = torch.as_tensor(np.asarray(raw["depth"], np.float32))
+        out["semantics"] = torch.as_tensor(np.asarray(raw["semantics"]).astype(np.int64))
+        out["normals"] = torch.as_tensor(np.asarray(raw["normals"], np.float32))
+        out["label_intrinsics"] = torch.as_tensor(np.asarray(raw["label_intrinsics"], np.float32))
+    return out
+
+
+class PreparedDataset(torch.utils.data.Dataset):
+    """Reads a prepared dataset split and returns samples in the sample contract.
+
+    Args:
+        root: prepared-dataset folder.
+        split: split name (``splits/<split>.txt``).
+        transform: optional ``f(raw_sample, index) -> raw_sample`` applied before conversion to tensors
+            (resize, crop, flip, colour jitter: see ``h3o.data.transforms``); it must keep images,
+            intrinsics, extrinsics and labels consistent.
+        limit: keep only the first ``limit`` samples (0 = all).
+    """
+
+    def __init__(self, root: str | Path, split: str, transform: Callable | None = None, limit: int = 0):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"dataset folder {self.root} does not exist")
+        self.meta = read_meta(self.root)
+        self.split = split
+        self.tokens = read_split(self.root, split)
+        if limit:
+            self.tokens = self.tokens[:limit]
+        if not self.tokens:
+            raise ValueError(f"{self.root}: split '{split}' is empty")
+        self.transform = transform
+
+    def __len__(self) -> int:
+        return len(self.tokens)
+
+    def raw(self, index: int) -> dict:
+        return load_raw_sample(self.root, self.tokens[index], self.meta)
+
+    def __getitem__(self, index: int) -> dict:
+        raw = self.raw(index)
+        if self.transform is not None:
+            raw = self.transform(raw, index)
+        return to_contract(raw)
+
+
+def collate(samples: list[dict]) -> dict:
+    """Stack samples of the contract into a batch (leading B); ``token`` becomes a list."""
+    out = {}
+    for k in samples[0]:
+        vals = [s[k] for s in samples]
+        out[k] = torch.stack(vals) if torch.is_tensor(vals[0]) else vals
+    return out
