@@ -1,0 +1,177 @@
+"""Converter machinery shared by the dataset converters.
+
+``run_conversion`` drives a per-sample function over all sample tokens with a progress bar, skips
+samples already complete (resumable: a sample is complete once its ``sample.json`` exists, written
+last and atomically), optionally uses worker processes, and returns a ``Summary``. Without
+``skip_bad`` the first bad sample stops the run; everything already written stays valid.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing as mp
+import sys
+import traceback
+from collections import Counter
+from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from tqdm import tqdm
+
+from h3o.data.io import atomic_write_json
+from h3o.data.prepared import is_sample_complete
+
+log = logging.getLogger("h3o.data")
+
+
+class SampleError(Exception):
+    """A bad input for one sample; the message names the file and the sample token."""
+
+
+class ConversionError(RuntimeError):
+    """A conversion stopped on a bad sample (without ``--skip-bad``)."""
+
+    def __init__(self, message: str, summary: "Summary"):
+        super().__init__(message)
+        self.summary = summary
+
+
+@dataclass
+class Summary:
+    """What a conversion did."""
+
+    written: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    """Already complete from an earlier run."""
+    failed: dict[str, str] = field(default_factory=dict)
+    """Token -> reason."""
+    notes: Counter = field(default_factory=Counter)
+    """Counted remarks, e.g. ``"no lidarseg: semantics 255"``."""
+
+    def add_result(self, token: str, notes: list[str]) -> None:
+        self.written.append(token)
+        self.notes.update(notes)
+
+    def text(self) -> str:
+        lines = [
+            f"written: {len(self.written)}, skipped (already complete): {len(self.skipped)}, "
+            f"failed: {len(self.failed)}"
+        ]
+        for note, n in sorted(self.notes.items()):
+            lines.append(f"  note ({n} samples): {note}")
+        for tok, why in list(self.failed.items())[:50]:
+            lines.append(f"  FAILED {tok}: {why}")
+        if len(self.failed) > 50:
+            lines.append(f"  ... and {len(self.failed) - 50} more (see conversion_summary.json)")
+        return "\n".join(lines)
+
+    def to_json(self) -> dict:
+        return {
+            "written": len(self.written),
+            "skipped": len(self.skipped),
+            "failed": self.failed,
+            "notes": dict(self.notes),
+        }
+
+
+# Worker processes inherit the converter's context through fork; see ``run_conversion``.
+_WORKER_FN: Callable[[str], list[str]] | None = None
+
+
+def _call_worker(token: str):
+    try:
+        return token, _WORKER_FN(token), None  # type: ignore[misc]
+    except SampleError as e:
+        return token, None, str(e)
+    except Exception as e:  # unexpected: keep the traceback's last line and the token
+        tb = traceback.format_exc(limit=-2).strip().splitlines()[-3:]
+        return token, None, f"sample {token}: {type(e).__name__}: {e} [{' | '.join(tb)}]"
+
+
+def run_conversion(
+    tokens: list[str],
+    convert_one: Callable[[str], list[str]],
+    out_root: str | Path,
+    skip_bad: bool = False,
+    workers: int = 1,
+    desc: str = "converting",
+) -> Summary:
+    """Run ``convert_one(token) -> notes`` over ``tokens``.
+
+    ``convert_one`` writes the sample (its ``sample.json`` last) and returns a list of remarks for
+    the summary; it raises ``SampleError`` (or any exception) for a bad sample. The summary is
+    also written to ``out_root/conversion_summary.json``.
+    """
+    global _WORKER_FN
+    out_root = Path(out_root)
+    summary = Summary()
+    todo = []
+    for t in tokens:
+        (summary.skipped if is_sample_complete(out_root, t) else todo).append(t)
+    bar = tqdm(total=len(tokens), initial=len(summary.skipped), desc=desc, unit="sample",
+               file=sys.stderr, dynamic_ncols=True)
+    stop: str | None = None
+
+    def handle(token, notes, err):
+        nonlocal stop
+        bar.update(1)
+        if err is None:
+            summary.add_result(token, notes)
+            return
+        summary.failed[token] = err
+        log.warning("bad sample %s", err)
+        if not skip_bad and stop is None:
+            stop = err
+
+    _WORKER_FN = convert_one
+    try:
+        if workers <= 1 or len(todo) <= 1:
+            for t in todo:
+                handle(*_call_worker(t))
+                if stop:
+                    break
+        else:
+            ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
+            with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+                pending = {pool.submit(_call_worker, t) for t in todo}
+                while pending and not stop:
+                    done, pending = wait(pending, return_when=FIRST_EXCEPTION, timeout=1.0)
+                    for f in done:
+                        handle(*f.result())
+                for f in pending:
+                    f.cancel()
+                for f in pending:  # let already-running samples finish: nothing is half-written
+                    if not f.cancelled():
+                        handle(*f.result())
+    finally:
+        _WORKER_FN = None
+        bar.close()
+    atomic_write_json(out_root / "conversion_summary.json", summary.to_json())
+    log.info("conversion summary\n%s", summary.text())
+    if stop:
+        raise ConversionError(
+            f"stopped at a bad sample (rerun to resume, or pass --skip-bad): {stop}", summary
+        )
+    return summary
+
+
+def setup_logging(verbose: bool = False) -> None:
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
+    )
+
+
+def read_json_table(path: Path) -> list[dict]:
+    """A JSON table (list of records); errors name the file."""
+    if not path.is_file():
+        raise FileNotFoundError(f"missing table {path}")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: corrupt JSON ({e})") from e
+    if not isinstance(data, list):
+        raise ValueError(f"{path}: expected a list of records, got {type(data).__name__}")
+    return data

@@ -1,0 +1,457 @@
+"""Occ3D-nuScenes converter: nuScenes JSON tables + Occ3D ground truth -> the prepared format.
+
+    python -m h3o.data.nuscenes --nusc-root R --occ3d-gts G --version v1.0-trainval --out PREPARED \
+        [--label-size 225 400] [--normals-dir D] [--sweeps K] [--skip-bad] [--workers K] [--limit N]
+
+Reads nuScenes' own tables (``R/<version>/{scene,sample,sample_data,calibrated_sensor,ego_pose,
+sensor,category,lidarseg}.json``) without nuscenes-devkit. Images and the Occ3D ``labels.npz`` are
+referenced in place (absolute paths in ``sample.json``); only the 2D labels are written.
+
+Frames: the 3D grid of Occ3D lives in the ego frame at the keyframe's LiDAR timestamp, so each
+camera's ``cam2ego`` is ``inv(ego2global_lidar) @ ego2global_cam @ cam2ego_calib`` (the cameras fire
+up to ~40 ms apart from the LiDAR while the car moves). See docs/DATASETS.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from h3o.data.classes import IGNORE_INDEX, OCC3D_CLASSES, OCC3D_FREE
+from h3o.data.convert import (
+    ConversionError,
+    SampleError,
+    read_json_table,
+    run_conversion,
+    setup_logging,
+)
+from h3o.data.io import load_npz
+from h3o.data.lidar2d import (
+    estimate_normals,
+    label_intrinsics_for,
+    load_normal_map,
+    project_lidar_labels,
+)
+from h3o.data.nuscenes_splits import VERSION_SPLITS, split_of_scene
+from h3o.data.prepared import (
+    DatasetMeta,
+    is_sample_complete,
+    sample_dir,
+    write_labels2d,
+    write_meta,
+    write_sample_json,
+    write_split,
+)
+
+log = logging.getLogger("h3o.data.nuscenes")
+
+CAMERAS = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"]
+OCC3D_RANGE_MIN = [-40.0, -40.0, -1.0]
+OCC3D_RANGE_MAX = [40.0, 40.0, 5.4]
+OCC3D_VOXEL = 0.4
+OCC3D_SHAPE = (200, 200, 16)
+DEFAULT_LABEL_SIZE = (225, 400)
+
+_O = {name: i for i, name in enumerate(OCC3D_CLASSES)}
+LIDARSEG_TO_OCC3D: dict[str, int] = {
+    "noise": IGNORE_INDEX,
+    "animal": _O["others"],
+    "human.pedestrian.adult": _O["pedestrian"],
+    "human.pedestrian.child": _O["pedestrian"],
+    "human.pedestrian.construction_worker": _O["pedestrian"],
+    "human.pedestrian.personal_mobility": _O["others"],
+    "human.pedestrian.police_officer": _O["pedestrian"],
+    "human.pedestrian.stroller": _O["others"],
+    "human.pedestrian.wheelchair": _O["others"],
+    "movable_object.barrier": _O["barrier"],
+    "movable_object.debris": _O["others"],
+    "movable_object.pushable_pullable": _O["others"],
+    "movable_object.trafficcone": _O["traffic_cone"],
+    "static_object.bicycle_rack": _O["others"],
+    "vehicle.bicycle": _O["bicycle"],
+    "vehicle.bus.bendy": _O["bus"],
+    "vehicle.bus.rigid": _O["bus"],
+    "vehicle.car": _O["car"],
+    "vehicle.construction": _O["construction_vehicle"],
+    "vehicle.emergency.ambulance": _O["others"],
+    "vehicle.emergency.police": _O["others"],
+    "vehicle.motorcycle": _O["motorcycle"],
+    "vehicle.trailer": _O["trailer"],
+    "vehicle.truck": _O["truck"],
+    "flat.driveable_surface": _O["driveable_surface"],
+    "flat.other": _O["other_flat"],
+    "flat.sidewalk": _O["sidewalk"],
+    "flat.terrain": _O["terrain"],
+    "static.manmade": _O["manmade"],
+    "static.other": _O["others"],
+    "static.vegetation": _O["vegetation"],
+    "vehicle.ego": IGNORE_INDEX,
+}
+"""nuScenes-lidarseg category name (32) -> Occ3D class id (0..16), 255 = no label.
+
+Classes that the 16-class lidarseg benchmark ignores but that are objects (animals, debris,
+strollers, bicycle racks, emergency vehicles, static.other) go to Occ3D's ``others`` (general
+object); ``noise`` and ``vehicle.ego`` give no label, and ego points are dropped."""
+
+LIDARSEG_INDEX_ORDER = list(LIDARSEG_TO_OCC3D)
+"""The lidarseg index order of v1.0 (``category.json`` ``index``), used only when the table lacks it."""
+
+
+def quat_to_matrix(q) -> np.ndarray:
+    """Rotation matrix (3, 3) of a quaternion [w, x, y, z] (nuScenes order); normalised first."""
+    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def matrix_to_quat(R) -> list[float]:
+    """Quaternion [w, x, y, z] (w >= 0) of a rotation matrix (3, 3); re-orthonormalised via SVD."""
+    U, _, Vt = np.linalg.svd(np.asarray(R, np.float64)[:3, :3])
+    R = U @ Vt
+    t = np.trace(R)
+    if t > 0:
+        s = 2.0 * np.sqrt(1.0 + t)
+        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
+    else:
+        i = int(np.argmax(np.diag(R)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
+        v = [0.0, 0.0, 0.0]
+        v[i] = 0.25 * s
+        v[j] = (R[j, i] + R[i, j]) / s
+        v[k] = (R[k, i] + R[i, k]) / s
+        q = [(R[k, j] - R[j, k]) / s] + v
+    q = np.asarray(q)
+    return (q if q[0] >= 0 else -q).tolist()
+
+
+def pose_matrix(rec: dict) -> np.ndarray:
+    """4x4 transform of a nuScenes record with ``translation`` and ``rotation`` [w, x, y, z]."""
+    T = np.eye(4)
+    T[:3, :3] = quat_to_matrix(rec["rotation"])
+    T[:3, 3] = rec["translation"]
+    return T
+
+
+def inv_rigid(T: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+class NuScenesTables:
+    """The nuScenes tables this converter needs, indexed by token."""
+
+    def __init__(self, nusc_root: str | Path, version: str):
+        self.root = Path(nusc_root)
+        tdir = self.root / version
+        if not tdir.is_dir():
+            raise FileNotFoundError(f"no table folder {tdir} (expected --nusc-root/<version>/*.json)")
+        self.version = version
+
+        def load(name):
+            return read_json_table(tdir / f"{name}.json")
+
+        self.scenes = load("scene")
+        self.samples = {r["token"]: r for r in load("sample")}
+        self.sample_data = {r["token"]: r for r in load("sample_data")}
+        self.calib = {r["token"]: r for r in load("calibrated_sensor")}
+        self.ego_pose = {r["token"]: r for r in load("ego_pose")}
+        sensors = {r["token"]: r for r in load("sensor")}
+        self.channel_of_calib = {t: sensors[r["sensor_token"]]["channel"] for t, r in self.calib.items()}
+        self.keyframe_sd: dict[tuple[str, str], str] = {}
+        for t, sd in self.sample_data.items():
+            if sd.get("is_key_frame"):
+                ch = self.channel_of_calib[sd["calibrated_sensor_token"]]
+                self.keyframe_sd[(sd["sample_token"], ch)] = t
+        self.lidarseg: dict[str, str] = {}
+        self.lidarseg_lut: np.ndarray | None = None
+        self.lidarseg_ego_index = LIDARSEG_INDEX_ORDER.index("vehicle.ego")
+        lpath = tdir / "lidarseg.json"
+        if lpath.is_file():
+            self.lidarseg = {r["sample_data_token"]: r["filename"] for r in read_json_table(lpath)}
+            self.lidarseg_lut = self._lidarseg_lut(tdir / "category.json")
+
+    def _lidarseg_lut(self, path: Path) -> np.ndarray:
+        """(256,) uint8: lidarseg index -> Occ3D class, from ``category.json`` (name + index)."""
+        lut = np.full(256, IGNORE_INDEX, np.uint8)
+        cats = read_json_table(path) if path.is_file() else []
+        indexed = [c for c in cats if "index" in c]
+        pairs = [(c["index"], c["name"]) for c in indexed] or list(enumerate(LIDARSEG_INDEX_ORDER))
+        if not indexed:
+            log.warning("%s has no lidarseg 'index' field; assuming the v1.0 lidarseg order", path)
+        for idx, name in pairs:
+            if name not in LIDARSEG_TO_OCC3D:
+                raise ValueError(f"{path}: unknown lidarseg category {name!r} (index {idx})")
+            lut[idx] = LIDARSEG_TO_OCC3D[name]
+            if name == "vehicle.ego":
+                self.lidarseg_ego_index = idx
+        return lut
+
+    def scene_samples(self, scene: dict) -> list[str]:
+        """Sample tokens of a scene in time order (following ``next`` from ``first_sample_token``)."""
+        out, tok = [], scene["first_sample_token"]
+        while tok:
+            if tok not in self.samples:
+                raise ValueError(f"scene {scene['name']}: sample token {tok} not in sample.json")
+            out.append(tok)
+            tok = self.samples[tok]["next"]
+        return out
+
+    def sd_pose(self, sd_token: str) -> tuple[np.ndarray, np.ndarray]:
+        """(sensor2ego, ego2global) 4x4 of a sample_data record."""
+        sd = self.sample_data[sd_token]
+        return pose_matrix(self.calib[sd["calibrated_sensor_token"]]), pose_matrix(self.ego_pose[sd["ego_pose_token"]])
+
+
+def _load_points(path: Path, token: str) -> np.ndarray:
+    if not path.is_file():
+        raise SampleError(f"sample {token}: missing LiDAR file {path}")
+    raw = np.fromfile(path, dtype=np.float32)
+    if raw.size == 0 or raw.size % 5:
+        raise SampleError(f"sample {token}: LiDAR file {path} has {raw.size} floats, not a multiple of 5 "
+                          "(x, y, z, intensity, ring)")
+    return raw.reshape(-1, 5)
+
+
+def _transform(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
+@dataclass
+class NuScenesConverter:
+    """Converts one keyframe; ``__call__(token) -> notes`` for ``run_conversion``."""
+
+    tables: NuScenesTables
+    occ3d_gts: Path
+    out: Path
+    scene_of: dict
+    label_size: tuple[int, int] = DEFAULT_LABEL_SIZE
+    normals_dir: Path | None = None
+    sweeps: int = 0
+
+    def occ_path(self, token: str) -> Path:
+        return self.occ3d_gts / self.scene_of[token] / token / "labels.npz"
+
+    def check_occ(self, token: str) -> Path:
+        path = self.occ_path(token)
+        if not path.is_file():
+            raise SampleError(f"sample {token}: not in the Occ3D folder (no {path})")
+        try:
+            occ = load_npz(path, ["semantics", "mask_lidar", "mask_camera"], f"sample {token}: ")
+        except (KeyError, ValueError) as e:
+            raise SampleError(str(e)) from e
+        for k, v in occ.items():
+            if v.shape != OCC3D_SHAPE or v.dtype != np.uint8:
+                raise SampleError(f"sample {token}: {path} array '{k}' is {v.dtype} {v.shape}, "
+                                  f"expected uint8 {OCC3D_SHAPE}")
+        return path
+
+    def points(self, token: str, lidar_sd: str, notes: list[str]):
+        """Points in the keyframe ego frame, their Occ3D labels and whether they may set semantics."""
+        T = self.tables
+        sd = T.sample_data[lidar_sd]
+        pts = _load_points(T.root / sd["filename"], token)
+        l2e, e2g = T.sd_pose(lidar_sd)
+        labels = np.full(len(pts), IGNORE_INDEX, np.uint8)
+        if lidar_sd in T.lidarseg:
+            lpath = T.root / T.lidarseg[lidar_sd]
+            if not lpath.is_file():
+                raise SampleError(f"sample {token}: missing lidarseg file {lpath}")
+            raw = np.fromfile(lpath, dtype=np.uint8)
+            if raw.size != len(pts):
+                raise SampleError(f"sample {token}: lidarseg {lpath} has {raw.size} labels for "
+                                  f"{len(pts)} points")
+            labels = T.lidarseg_lut[raw]
+            keep = raw != T.lidarseg_ego_index
+            pts, labels = pts[keep], labels[keep]
+        else:
+            notes.append("no lidarseg: 2D semantics are 255 (depth only)")
+        xyz = [_transform(l2e, pts[:, :3])]
+        lab = [labels]
+        g2key = inv_rigid(e2g)
+        prev = sd["prev"]
+        for _ in range(self.sweeps):
+            if not prev:
+                notes.append("fewer sweeps than --sweeps before this keyframe")
+                break
+            s = T.sample_data[prev]
+            sp = _load_points(T.root / s["filename"], token)
+            sp = sp[np.hypot(sp[:, 0], sp[:, 1]) > 1.0]  # the car's own body
+            s_l2e, s_e2g = T.sd_pose(prev)
+            xyz.append(_transform(g2key @ s_e2g @ s_l2e, sp[:, :3]))
+            lab.append(np.full(len(sp), IGNORE_INDEX, np.uint8))
+            prev = s["prev"]
+        return np.concatenate(xyz), np.concatenate(lab)
+
+    def camera(self, token: str, ch: str, key_e2g: np.ndarray) -> dict:
+        T = self.tables
+        sd_tok = T.keyframe_sd.get((token, ch))
+        if sd_tok is None:
+            raise SampleError(f"sample {token}: no keyframe sample_data for {ch}")
+        sd = T.sample_data[sd_tok]
+        cs = T.calib[sd["calibrated_sensor_token"]]
+        K = np.asarray(cs.get("camera_intrinsic") or [], np.float64)
+        if K.shape != (3, 3):
+            raise SampleError(f"sample {token}: calibrated_sensor {cs['token']} ({ch}) camera_intrinsic "
+                              f"has shape {K.shape}, expected (3, 3)")
+        c2e, c_e2g = T.sd_pose(sd_tok)
+        cam2keyego = inv_rigid(key_e2g) @ c_e2g @ c2e
+        path = (T.root / sd["filename"]).resolve()
+        if not path.is_file():
+            raise SampleError(f"sample {token}: missing image {path}")
+        try:
+            with Image.open(path) as im:
+                im.load()
+                W, H = im.size
+        except (OSError, ValueError) as e:
+            raise SampleError(f"sample {token}: corrupt image {path} ({e})") from e
+        if sd.get("width") and (sd["width"], sd["height"]) != (W, H):
+            raise SampleError(f"sample {token}: image {path} is {W}x{H}, sample_data says "
+                              f"{sd['width']}x{sd['height']}")
+        return {
+            "name": ch, "image": str(path), "image_size": [H, W], "cam2img": K.tolist(),
+            "cam2ego": cam2keyego.tolist(), "sample_data_token": sd_tok, "timestamp": sd["timestamp"],
+            "_filename": sd["filename"],
+        }
+
+    def normals(self, token, cams, depth, label_K, notes) -> np.ndarray:
+        if self.normals_dir is None:
+            notes.append("normals estimated from densified LiDAR depth (weaker than foundation-model normals)")
+            return estimate_normals(depth, label_K)
+        maps = []
+        for c in cams:
+            stem = self.normals_dir / Path(c["_filename"]).with_suffix("")
+            cand = [stem.with_suffix(".npy"), stem.with_suffix(".png")]
+            path = next((p for p in cand if p.is_file()), cand[0])
+            try:
+                maps.append(load_normal_map(path, self.label_size, f"sample {token}: "))
+            except (FileNotFoundError, ValueError) as e:
+                raise SampleError(str(e)) from e
+        return np.stack(maps)
+
+    def __call__(self, token: str) -> list[str]:
+        T = self.tables
+        notes: list[str] = []
+        occ_path = self.check_occ(token)
+        lidar_sd = T.keyframe_sd.get((token, "LIDAR_TOP"))
+        if lidar_sd is None:
+            raise SampleError(f"sample {token}: no LIDAR_TOP keyframe in sample_data.json")
+        _, key_e2g = T.sd_pose(lidar_sd)
+        cams = [self.camera(token, ch, key_e2g) for ch in CAMERAS]
+        xyz, labels = self.points(token, lidar_sd, notes)
+        cam2ego = np.stack([np.asarray(c["cam2ego"]) for c in cams])
+        label_K = np.stack([label_intrinsics_for(c["cam2img"], c["image_size"], self.label_size) for c in cams])
+        depth, sem, counts = project_lidar_labels(xyz, labels, cam2ego, label_K, self.label_size)
+        normals = self.normals(token, cams, depth, label_K, notes)
+        write_labels2d(sample_dir(self.out, token) / "labels2d.npz", depth, sem, normals, label_K)
+        for c, n in zip(cams, counts):
+            c.pop("_filename")
+            c["lidar_points"] = int(n)
+        sample = T.samples[token]
+        write_sample_json(
+            self.out, token, cams, occ_path=str(occ_path.resolve()), labels2d_path="labels2d.npz",
+            extra={"scene": self.scene_of[token], "timestamp": sample["timestamp"],
+                   "lidar_sample_data_token": lidar_sd, "sweeps": self.sweeps,
+                   "lidarseg": lidar_sd in T.lidarseg,
+                   "normals": "precomputed" if self.normals_dir else "estimated_from_lidar"},
+        )
+        return notes
+
+
+def collect_samples(tables: NuScenesTables) -> tuple[dict[str, list[str]], dict[str, str]]:
+    """Prepared split -> sample tokens (scene order, then time order), and token -> scene name."""
+    splits: dict[str, list[str]] = {s: [] for s in VERSION_SPLITS[tables.version]}
+    scene_of: dict[str, str] = {}
+    outside = []
+    for scene in sorted(tables.scenes, key=lambda s: s["name"]):
+        split = split_of_scene(tables.version, scene["name"])
+        if split is None:
+            outside.append(scene["name"])
+            continue
+        for tok in tables.scene_samples(scene):
+            splits[split].append(tok)
+            scene_of[tok] = scene["name"]
+    if outside:
+        log.warning("%d scenes are in no official split of %s and are left out: %s",
+                    len(outside), tables.version, outside[:10])
+    return splits, scene_of
+
+
+def convert(nusc_root, occ3d_gts, version, out, label_size=DEFAULT_LABEL_SIZE, normals_dir=None,
+            sweeps=0, skip_bad=False, workers=1, limit=0):
+    """Prepare Occ3D-nuScenes; returns the ``Summary``. Raises ``ConversionError`` on a bad sample
+    unless ``skip_bad``."""
+    if version not in VERSION_SPLITS:
+        raise ValueError(f"unknown --version {version!r}; expected one of {sorted(VERSION_SPLITS)}")
+    occ3d_gts = Path(occ3d_gts)
+    if not occ3d_gts.is_dir():
+        raise FileNotFoundError(f"--occ3d-gts {occ3d_gts} is not a folder (expected G/scene-*/<token>/labels.npz)")
+    if normals_dir is not None and not Path(normals_dir).is_dir():
+        raise FileNotFoundError(f"--normals-dir {normals_dir} is not a folder")
+    out = Path(out)
+    tables = NuScenesTables(nusc_root, version)
+    splits, scene_of = collect_samples(tables)
+    if limit:
+        kept = set([t for s in splits.values() for t in s][:limit])
+        splits = {k: [t for t in v if t in kept] for k, v in splits.items()}
+    write_meta(out, DatasetMeta(
+        name="occ3d-nuscenes", class_names=list(OCC3D_CLASSES), free_id=OCC3D_FREE,
+        range_min=OCC3D_RANGE_MIN, range_max=OCC3D_RANGE_MAX, voxel_size=OCC3D_VOXEL,
+        camera_names=list(CAMERAS),
+        extra={"version": version, "label_size": list(label_size), "sweeps": sweeps,
+               "normals": "precomputed" if normals_dir else "estimated_from_lidar",
+               "nusc_root": str(Path(nusc_root).resolve()), "occ3d_gts": str(occ3d_gts.resolve())},
+    ))
+    conv = NuScenesConverter(tables, occ3d_gts, out, scene_of, tuple(label_size),
+                             Path(normals_dir) if normals_dir else None, sweeps)
+    tokens = [t for s in splits.values() for t in s]
+    if normals_dir is None:
+        log.warning("no --normals-dir: normals are estimated from densified LiDAR depth, a weaker "
+                    "substitute for foundation-model normals (e.g. Metric3D v2) used by the paper")
+    summary = run_conversion(tokens, conv, out, skip_bad=skip_bad, workers=workers, desc="nuScenes")
+    for split, toks in splits.items():
+        write_split(out, split, [t for t in toks if is_sample_complete(out, t)])
+    return summary
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m h3o.data.nuscenes", description=__doc__.split("\n")[0])
+    p.add_argument("--nusc-root", required=True, help="nuScenes folder with samples/, sweeps/, <version>/")
+    p.add_argument("--occ3d-gts", required=True, help="Occ3D-nuScenes gts/ folder: scene-*/<token>/labels.npz")
+    p.add_argument("--version", default="v1.0-trainval", choices=sorted(VERSION_SPLITS))
+    p.add_argument("--out", required=True, help="prepared-dataset folder to write")
+    p.add_argument("--label-size", type=int, nargs=2, default=list(DEFAULT_LABEL_SIZE), metavar=("H", "W"))
+    p.add_argument("--normals-dir", default=None, help="precomputed normal maps (see docs/DATASETS.md)")
+    p.add_argument("--sweeps", type=int, default=0, help="also project K previous LiDAR sweeps (depth only)")
+    p.add_argument("--skip-bad", action="store_true", help="record bad samples and go on")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--limit", type=int, default=0, help="convert only the first N samples")
+    p.add_argument("-v", "--verbose", action="store_true")
+    a = p.parse_args(argv)
+    setup_logging(a.verbose)
+    try:
+        s = convert(a.nusc_root, a.occ3d_gts, a.version, a.out, tuple(a.label_size), a.normals_dir,
+                    a.sweeps, a.skip_bad, a.workers, a.limit)
+    except ConversionError as e:
+        print(e.summary.text())
+        print(f"error: {e}")
+        return 1
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}")
+        return 2
+    print(s.text())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
