@@ -1,0 +1,126 @@
+"""The LightningModule: composes H3ONet (inference graph) with the training-only renderer."""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import lightning as L
+import torch
+
+from h3o.losses import occupancy_ce
+from h3o.model.net import H3ONet, ModelConfig, build_renderer
+
+
+@dataclass
+class OptimConfig:
+    """AdamW with cosine decay (paper: lr 2e-4)."""
+
+    lr: float = 2e-4
+    """Peak learning rate."""
+    weight_decay: float = 0.01
+    """AdamW weight decay."""
+    backbone_lr_mult: float = 1.0
+    """Learning-rate multiplier of the image backbone."""
+    warmup_steps: int = 0
+    """Linear warm-up steps."""
+    grad_clip: float = 35.0
+    """Gradient-norm clip (0 = off)."""
+    on_nonfinite: str = "raise"
+    """What a NaN/Inf loss does: 'raise' (stop, naming the term) or 'skip' (skip the step with a warning)."""
+
+
+class H3OModule(L.LightningModule):
+    """H3O training/evaluation. ``cfg`` is the full config (``h3o.config.Config``) as a plain dict or object."""
+
+    def __init__(self, model: ModelConfig, optim: OptimConfig, free_id: int, class_names: list[str]):
+        super().__init__()
+        from dataclasses import asdict
+
+        self.save_hyperparameters({"model": asdict(model), "optim": asdict(optim), "free_id": free_id, "class_names": list(class_names)})
+        if optim.on_nonfinite not in ("raise", "skip"):
+            raise ValueError(f"optim.on_nonfinite must be 'raise' or 'skip', got {optim.on_nonfinite!r}")
+        if model.occ_mask not in ("camera", "lidar", "none"):
+            raise ValueError(f"model.occ_mask must be 'camera', 'lidar' or 'none', got {model.occ_mask!r}")
+        self.model_cfg = model
+        self.optim_cfg = optim
+        self.free_id = free_id
+        self.class_names = list(class_names)
+        self.net = H3ONet(model)
+        self.renderer = build_renderer(model)
+        cw = torch.tensor(model.class_weights, dtype=torch.float32) if model.class_weights else None
+        self.register_buffer("class_weights", cw, persistent=False)
+        from h3o.metrics import Occ3DMIoU
+
+        self.val_miou = Occ3DMIoU(num_classes=model.num_classes, free_id=free_id)
+
+    # ------------------------------------------------------------------ steps
+    def forward(self, images, intrinsics, cam2ego):
+        return self.net(images, intrinsics, cam2ego)
+
+    def compute_losses(self, batch: dict, render: bool = True) -> dict[str, torch.Tensor]:
+        """Unweighted loss terms and the weighted total: {"occ": ..., head: ..., "total": ...}."""
+        feats, logits = self.net.features(batch["images"], batch["intrinsics"], batch["cam2ego"])
+        mask = {"camera": batch.get("mask_camera"), "lidar": batch.get("mask_lidar"), "none": None}[self.model_cfg.occ_mask]
+        terms = {"occ": occupancy_ce(logits, batch["occ"], mask, self.class_weights)}
+        total = terms["occ"]
+        if render and self.renderer is not None:
+            aux, info = self.renderer(feats, batch)
+            weights = self.renderer.loss_weights()
+            for name, value in aux.items():
+                terms[name] = value
+                total = total + weights[name] * value
+        terms["total"] = total
+        return terms
+
+    def training_step(self, batch, batch_idx):
+        terms = self.compute_losses(batch, render=True)
+        bad = [k for k, v in terms.items() if not torch.isfinite(v)]
+        if bad:
+            msg = f"non-finite loss term(s) {bad} at step {self.global_step} (samples {batch.get('token')})"
+            if self.optim_cfg.on_nonfinite == "raise":
+                raise FloatingPointError(msg + "; set optim.on_nonfinite=skip to skip such steps")
+            warnings.warn(msg + "; step skipped")
+            return None
+        bs = batch["images"].shape[0]
+        for k, v in terms.items():
+            self.log(f"train/{k}", v.detach(), batch_size=bs, prog_bar=k in ("total", "occ"))
+        return terms["total"]
+
+    def validation_step(self, batch, batch_idx):
+        logits = self.net(batch["images"], batch["intrinsics"], batch["cam2ego"])
+        self.val_miou.update(logits.argmax(1), batch["occ"], batch.get("mask_camera"))
+
+    def on_validation_epoch_end(self):
+        res = self.val_miou.compute()
+        self.log("val/miou", res["miou"] * 100.0, prog_bar=True, sync_dist=False)
+        self.val_miou.reset()
+
+    def on_save_checkpoint(self, checkpoint):
+        for name, p in self.named_parameters():
+            if not torch.isfinite(p).all():
+                raise FloatingPointError(f"refusing to write a checkpoint: parameter {name} is not finite")
+
+    # ------------------------------------------------------------------ optim
+    def configure_optimizers(self):
+        oc = self.optim_cfg
+        bb = [p for p in self.net.backbone.parameters() if p.requires_grad]
+        bb_ids = {id(p) for p in bb}
+        rest = [p for p in self.parameters() if p.requires_grad and id(p) not in bb_ids]
+        opt = torch.optim.AdamW(
+            [{"params": bb, "lr": oc.lr * oc.backbone_lr_mult}, {"params": rest, "lr": oc.lr}],
+            lr=oc.lr,
+            weight_decay=oc.weight_decay,
+        )
+        total = max(1, int(self.trainer.estimated_stepping_batches))
+        warm = oc.warmup_steps
+
+        def factor(step: int) -> float:
+            if warm and step < warm:
+                return (step + 1) / warm
+            p = min(1.0, (step - warm) / max(1, total - warm))
+            return 0.5 * (1.0 + math.cos(math.pi * p)) * 0.99 + 0.01
+
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}

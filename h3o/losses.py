@@ -1,0 +1,54 @@
+"""Loss functions of H3O, each a plain function on tensors."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from h3o.data.classes import IGNORE_INDEX
+
+
+def occupancy_ce(logits: Tensor, target: Tensor, mask: Tensor | None = None, class_weights: Tensor | None = None) -> Tensor:
+    """Voxel cross-entropy.
+
+    Args:
+        logits: (B, K, X, Y, Z); target: (B, X, Y, Z) int64 (255 = ignore);
+        mask: optional (B, X, Y, Z) bool, voxels that count (e.g. mask_camera);
+        class_weights: optional (K,).
+    Returns:
+        scalar mean over counted voxels (0 if none).
+    """
+    if mask is not None:
+        target = torch.where(mask, target, torch.full_like(target, IGNORE_INDEX))
+    if not (target != IGNORE_INDEX).any():
+        return logits.sum() * 0.0
+    return F.cross_entropy(logits, target, weight=class_weights, ignore_index=IGNORE_INDEX)
+
+
+def depth_l1(pred: Tensor, target: Tensor, valid: Tensor) -> Tensor:
+    """Mean absolute depth error over valid rays: pred, target (R,), valid (R,) bool."""
+    if not valid.any():
+        return pred.sum() * 0.0
+    return (pred[valid] - target[valid]).abs().mean()
+
+
+def semantic_ce(logits: Tensor, target: Tensor) -> Tensor:
+    """2D semantic cross-entropy over labelled rays: logits (R, K), target (R,) with 255 = no label."""
+    if not (target != IGNORE_INDEX).any():
+        return logits.sum() * 0.0
+    return F.cross_entropy(logits, target, ignore_index=IGNORE_INDEX)
+
+
+def normal_loss(pred: Tensor, target: Tensor, valid: Tensor, angular_weight: float = 1.0, l1_weight: float = 1.0) -> Tensor:
+    """MonoSDF-style normal loss: ``l1_weight * |n - n*|_1 + angular_weight * (1 - <n, n*>)``.
+
+    Args:
+        pred, target: (R, 3) unit normals; valid: (R,) bool.
+    """
+    if not valid.any():
+        return pred.sum() * 0.0
+    p, t = pred[valid], target[valid]
+    l1 = (p - t).abs().sum(dim=-1).mean()
+    ang = (1.0 - (p * t).sum(dim=-1)).mean()
+    return l1_weight * l1 + angular_weight * ang

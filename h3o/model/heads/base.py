@@ -1,0 +1,63 @@
+"""The interface every auxiliary renderer implements."""
+
+from __future__ import annotations
+
+from torch import Tensor, nn
+
+from h3o.model.render import RaySamples
+
+
+class RayFields:
+    """What a head may read while rendering one chunk of rays of one batch element.
+
+    Attributes:
+        samples: the rays' ``RaySamples``.
+        cam_rot: (R, 3, 3) camera-to-ego rotation of each ray's camera.
+        sample: ``sample(volume (1, C, X, Y, Z), points (R, S, 3)) -> (R, S, C)`` trilinear reader.
+    """
+
+    def __init__(self, samples: RaySamples, cam_rot: Tensor, sampler):
+        self.samples = samples
+        self.cam_rot = cam_rot
+        self._sampler = sampler
+
+    def sample(self, volume: Tensor, points: Tensor) -> Tensor:
+        R, S, _ = points.shape
+        return self._sampler(volume, points.reshape(1, R * S, 3)).view(R, S, -1)
+
+
+class AuxHead(nn.Module):
+    """An auxiliary renderer: renders one value per ray and scores it against a 2D label map.
+
+    Subclasses set ``label_key`` (the batch key of its (B, N, [D,] h, w) label map) and implement
+    ``render`` and ``loss``; ``prepare`` may build a per-voxel volume once per forward pass.
+    """
+
+    label_key: str = ""
+
+    def __init__(self, weight: float):
+        super().__init__()
+        self.weight = weight
+
+    def prepare(self, feats: Tensor) -> Tensor | None:
+        """Per-voxel volume (B, C, X, Y, Z) computed once from the occupancy features, or None."""
+        return None
+
+    def labelled(self, labels: Tensor) -> Tensor:
+        """(B, N, h, w) bool: pixels with a label (whose rays this head needs)."""
+        raise NotImplementedError
+
+    def render(self, fields: RayFields, volume: Tensor | None) -> Tensor:
+        """(R, D) rendered values for the chunk's rays; ``volume`` is this head's prepared
+        (1, C, X, Y, Z) volume of the current batch element (or None)."""
+        raise NotImplementedError
+
+    def loss(self, rendered: Tensor, target: Tensor) -> Tensor:
+        """Scalar loss of (R, D) rendered values against (R, ...) labels gathered at the rays."""
+        raise NotImplementedError
+
+
+def pixels_last(labels: Tensor) -> Tensor:
+    """(B, N, D, h, w) -> (B, N, h, w, D); (B, N, h, w) unchanged."""
+    return labels.permute(0, 1, 3, 4, 2) if labels.dim() == 5 else labels
+

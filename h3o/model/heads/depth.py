@@ -1,0 +1,48 @@
+"""Rendered depth: ``D = sum_i w_i t_i`` (t = camera-z depth), L1 against LiDAR depth."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from h3o.losses import depth_l1
+from h3o.model.heads.base import AuxHead, RayFields
+
+
+@dataclass
+class DepthHeadConfig:
+    """Depth renderer."""
+
+    enabled: bool = True
+    """Render depth and add its loss."""
+    weight: float = 0.05
+    """Loss weight lambda_d (paper: 0.05)."""
+    inside_grid_only: bool = True
+    """Supervise only labels whose point lies inside the grid (the volume cannot explain the rest)."""
+
+    def build(self, feat_channels: int, num_classes: int) -> "DepthHead":
+        return DepthHead(self)
+
+
+class DepthHead(AuxHead):
+    label_key = "depth"
+
+    def __init__(self, cfg: DepthHeadConfig):
+        super().__init__(cfg.weight)
+        self.cfg = cfg
+
+    def labelled(self, labels: Tensor) -> Tensor:
+        return labels > 0
+
+    def render(self, fields: RayFields, volume: Tensor | None) -> Tensor:
+        s = fields.samples
+        depth = (s.weights * s.t).sum(dim=-1)
+        return torch.stack([depth, s.t_far], dim=-1)
+
+    def loss(self, rendered: Tensor, target: Tensor) -> Tensor:
+        valid = target > 0
+        if self.cfg.inside_grid_only:
+            valid = valid & (target <= rendered[:, 1])
+        return depth_l1(rendered[:, 0], target, valid)

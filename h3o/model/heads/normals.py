@@ -1,0 +1,68 @@
+"""Rendered surface normals: an MLP maps features sampled at 3D points to unit vectors."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from h3o.losses import normal_loss
+from h3o.model.heads.base import AuxHead, RayFields
+
+
+@dataclass
+class NormalHeadConfig:
+    """Normal renderer."""
+
+    enabled: bool = True
+    """Render normals and add their loss."""
+    weight: float = 0.05
+    """Loss weight lambda_n (paper: 0.05)."""
+    hidden: int = 64
+    """Hidden width of the normal MLP."""
+    top_k: int = 8
+    """Evaluate the MLP only at the k samples of largest weight per ray (0 = all samples).
+    Because the result is normalised, dropping samples of negligible weight changes it little."""
+    angular_weight: float = 1.0
+    """Weight of the angular term (1 - cos)."""
+    l1_weight: float = 1.0
+    """Weight of the L1 term."""
+
+    def build(self, feat_channels: int, num_classes: int) -> "NormalHead":
+        return NormalHead(self, feat_channels)
+
+
+class NormalHead(AuxHead):
+    label_key = "normals"
+
+    def __init__(self, cfg: NormalHeadConfig, feat_channels: int):
+        super().__init__(cfg.weight)
+        self.cfg = cfg
+        self.mlp = nn.Sequential(
+            nn.Linear(feat_channels, cfg.hidden), nn.ReLU(inplace=True), nn.Linear(cfg.hidden, 3)
+        )
+
+    def prepare(self, feats: Tensor) -> Tensor:
+        return feats
+
+    def labelled(self, labels: Tensor) -> Tensor:
+        return (labels != 0).any(dim=2)
+
+    def render(self, fields: RayFields, volume: Tensor | None) -> Tensor:
+        s = fields.samples
+        w, pts = s.weights, s.points
+        k = self.cfg.top_k
+        if 0 < k < w.shape[1]:
+            idx = w.detach().topk(k, dim=-1).indices  # (R, k)
+            w = w.gather(1, idx)
+            pts = pts.gather(1, idx.unsqueeze(-1).expand(-1, -1, 3))
+        feats = fields.sample(volume, pts)  # (R, S, C)
+        n = F.normalize(self.mlp(feats), dim=-1)
+        n_ego = F.normalize(torch.einsum("rs,rsc->rc", w, n), dim=-1, eps=1e-6)
+        return torch.einsum("rji,rj->ri", fields.cam_rot, n_ego)  # R^T n: ego -> camera frame
+
+    def loss(self, rendered: Tensor, target: Tensor) -> Tensor:
+        valid = (target != 0).any(dim=-1)
+        return normal_loss(rendered, target, valid, self.cfg.angular_weight, self.cfg.l1_weight)

@@ -1,0 +1,53 @@
+"""Rendered 2D semantics from a separate per-voxel semantic head, composited over the first alpha*M samples."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from torch import Tensor, nn
+
+from h3o.losses import semantic_ce
+from h3o.model.heads.base import AuxHead, RayFields
+from h3o.model.render import composite
+
+
+@dataclass
+class SemanticHeadConfig:
+    """2D semantic renderer."""
+
+    enabled: bool = True
+    """Render semantics and add its loss."""
+    weight: float = 0.05
+    """Loss weight lambda_s (paper: 0.05)."""
+    alpha: float = 1.0
+    """Fraction of the M ray samples composited (paper: M_s = alpha * M, alpha in (0, 1])."""
+
+    def build(self, feat_channels: int, num_classes: int) -> "SemanticHead":
+        return SemanticHead(self, feat_channels, num_classes)
+
+
+class SemanticHead(AuxHead):
+    label_key = "semantics"
+
+    def __init__(self, cfg: SemanticHeadConfig, feat_channels: int, num_classes: int):
+        super().__init__(cfg.weight)
+        if not 0.0 < cfg.alpha <= 1.0:
+            raise ValueError(f"model.aux.semantics.alpha must be in (0, 1], got {cfg.alpha}")
+        self.cfg = cfg
+        self.head = nn.Conv3d(feat_channels, num_classes, 1)
+
+    def prepare(self, feats: Tensor) -> Tensor:
+        return self.head(feats)
+
+    def labelled(self, labels: Tensor) -> Tensor:
+        return labels != 255
+
+    def render(self, fields: RayFields, volume: Tensor | None) -> Tensor:
+        s = fields.samples
+        m = max(1, math.ceil(self.cfg.alpha * s.t.shape[1]))
+        values = fields.sample(volume, s.points[:, :m])
+        return composite(s.weights[:, :m], values)
+
+    def loss(self, rendered: Tensor, target: Tensor) -> Tensor:
+        return semantic_ce(rendered, target)

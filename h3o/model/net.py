@@ -1,0 +1,84 @@
+"""H3ONet: images + calibration -> occupancy logits (the inference graph; no rendering)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import torch
+from torch import Tensor, nn
+
+from h3o.geometry import GridConfig, scale_intrinsics
+from h3o.model.backbone import Backbone, BackboneConfig
+from h3o.model.heads import AuxConfig, build_heads
+from h3o.model.lifter import Lifter, LifterConfig
+from h3o.model.occ_head import OccHead, OccHeadConfig
+from h3o.model.renderer import RendererConfig, VolumeRenderer
+
+
+@dataclass
+class ModelConfig:
+    """The whole H3O model."""
+
+    num_classes: int = 18
+    """Classes of the occupancy output, free included (Occ3D: 18, SemanticKITTI: 20)."""
+    grid: GridConfig = field(default_factory=GridConfig)
+    """The voxel grid the model predicts; must equal the dataset's."""
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    lifter: LifterConfig = field(default_factory=LifterConfig)
+    occ_head: OccHeadConfig = field(default_factory=OccHeadConfig)
+    renderer: RendererConfig = field(default_factory=RendererConfig)
+    aux: AuxConfig = field(default_factory=AuxConfig)
+    occ_mask: str = "camera"
+    """Voxels the 3D loss counts: 'camera' (mask_camera, as Occ3D evaluates), 'lidar' or 'none'."""
+    class_weights: Optional[list[float]] = None
+    """Optional per-class weights of the occupancy cross-entropy."""
+
+
+def check_inputs(images: Tensor, intrinsics: Tensor, cam2ego: Tensor) -> None:
+    """Shape guard for the model's inputs."""
+    if images.dim() != 5 or images.shape[2] != 3:
+        raise ValueError(f"images: expected (B, N, 3, H, W), got {tuple(images.shape)}")
+    B, N = images.shape[:2]
+    if intrinsics.shape != (B, N, 3, 3):
+        raise ValueError(f"intrinsics: expected {(B, N, 3, 3)} for images {tuple(images.shape)}, got {tuple(intrinsics.shape)}")
+    if cam2ego.shape != (B, N, 4, 4):
+        raise ValueError(f"cam2ego: expected {(B, N, 4, 4)} for images {tuple(images.shape)}, got {tuple(cam2ego.shape)}")
+
+
+class H3ONet(nn.Module):
+    """Backbone + FPN -> lifter (projection + view average) -> 3D conv occupancy head."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        g = cfg.grid
+        self.grid_shape = g.shape
+        self.backbone = Backbone(cfg.backbone)
+        self.lifter = Lifter(cfg.lifter, g.range_min, g.voxel_size, self.grid_shape)
+        self.occ_head = OccHead(cfg.occ_head, cfg.backbone.channels + self.lifter.extra_channels, cfg.num_classes)
+
+    def features(self, images: Tensor, intrinsics: Tensor, cam2ego: Tensor):
+        """images (B, N, 3, H, W), intrinsics (B, N, 3, 3) at image scale, cam2ego (B, N, 4, 4)
+        -> (features (B, C, X, Y, Z), logits (B, K, X, Y, Z))."""
+        check_inputs(images, intrinsics, cam2ego)
+        B, N, _, H, W = images.shape
+        fmap = self.backbone(images.flatten(0, 1))
+        h, w = fmap.shape[-2:]
+        fmap = fmap.view(B, N, *fmap.shape[1:])
+        k_feat = scale_intrinsics(intrinsics, w / W, h / H)
+        volume = self.lifter(fmap, cam2ego, k_feat)
+        return self.occ_head(volume)
+
+    def forward(self, images: Tensor, intrinsics: Tensor, cam2ego: Tensor) -> Tensor:
+        """Inference: occupancy logits (B, K, X, Y, Z)."""
+        return self.features(images, intrinsics, cam2ego)[1]
+
+
+def build_renderer(cfg: ModelConfig) -> VolumeRenderer | None:
+    """The training-only renderer with the enabled heads, or None when no head is enabled."""
+    heads = build_heads(cfg.aux, cfg.occ_head.channels, cfg.num_classes)
+    if len(heads) == 0:
+        return None
+    g = cfg.grid
+    return VolumeRenderer(cfg.renderer, heads, cfg.occ_head.channels, g.range_min, g.range_max, g.voxel_size)

@@ -1,0 +1,52 @@
+"""Occupancy head: 3D convolutions on the voxel volume -> per-voxel class logits."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+
+@dataclass
+class OccHeadConfig:
+    """3D convolutional occupancy head."""
+
+    channels: int = 64
+    """Width of the 3D trunk."""
+    num_blocks: int = 2
+    """Residual blocks (each two 3x3x3 convolutions)."""
+    channels_last: bool = True
+    """Run the 3D convolutions in channels_last_3d (faster on CPU and on tensor cores)."""
+
+
+class ResBlock3d(nn.Module):
+    def __init__(self, c: int):
+        super().__init__()
+        self.conv1 = nn.Conv3d(c, c, 3, padding=1, bias=False)
+        self.bn1 = nn.BatchNorm3d(c)
+        self.conv2 = nn.Conv3d(c, c, 3, padding=1, bias=False)
+        self.bn2 = nn.BatchNorm3d(c)
+        self.act = nn.ReLU(inplace=True)
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = self.act(self.bn1(self.conv1(x)))
+        return self.act(x + self.bn2(self.conv2(y)))
+
+
+class OccHead(nn.Module):
+    """Volume (B, C_in, X, Y, Z) -> (features (B, C, X, Y, Z), logits (B, K, X, Y, Z))."""
+
+    def __init__(self, cfg: OccHeadConfig, in_channels: int, num_classes: int):
+        super().__init__()
+        self.cfg = cfg
+        c = cfg.channels
+        self.stem = nn.Sequential(nn.Conv3d(in_channels, c, 1, bias=False), nn.BatchNorm3d(c), nn.ReLU(inplace=True))
+        self.blocks = nn.Sequential(*[ResBlock3d(c) for _ in range(cfg.num_blocks)])
+        self.classifier = nn.Conv3d(c, num_classes, 1)
+
+    def forward(self, volume: Tensor):
+        if self.cfg.channels_last:
+            volume = volume.contiguous(memory_format=torch.channels_last_3d)
+        feats = self.blocks(self.stem(volume))
+        return feats, self.classifier(feats)

@@ -1,0 +1,142 @@
+"""Differentiable volume rendering along camera rays through a voxel grid (functional core).
+
+Rays are ``p(t) = o + t * d`` with ``d`` scaled so that ``t`` is the camera-z depth of ``p``
+(see ``h3o.geometry.pixel_rays``). Samples are taken at a fixed metric step ``ratio * voxel_size``
+from where the ray enters the grid's box to where it leaves it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+
+def ray_box_intersect(origins: Tensor, dirs: Tensor, box_min, box_max, near: float = 0.0):
+    """Slab test of rays against an axis-aligned box.
+
+    Args:
+        origins, dirs: (R, 3).
+        box_min, box_max: 3 floats.
+        near: smallest allowed t.
+    Returns:
+        t_near, t_far: (R,); a ray that misses the box has t_far <= t_near.
+    """
+    lo = origins.new_tensor(box_min)
+    hi = origins.new_tensor(box_max)
+    # Replace exact zeros so the division is finite; such rays are parallel to the slab.
+    safe = torch.where(dirs.abs() < 1e-12, torch.full_like(dirs, 1e-12), dirs)
+    t0 = (lo - origins) / safe
+    t1 = (hi - origins) / safe
+    t_near = torch.minimum(t0, t1).amax(dim=-1).clamp(min=near)
+    t_far = torch.maximum(t0, t1).amin(dim=-1)
+    return t_near, t_far
+
+
+def fixed_step_samples(t_near: Tensor, t_far: Tensor, step_t: Tensor, max_samples: int, jitter: Tensor | None = None):
+    """Sample positions at a fixed step along each ray.
+
+    Args:
+        t_near, t_far: (R,) ray extent inside the grid.
+        step_t: (R,) step in units of t (metric step / |d|).
+        max_samples: M, samples per ray (rays shorter than M steps get masked samples).
+        jitter: optional (R,) offsets in [0, 1) of a step (stratified sampling); 0.5 = step centres.
+    Returns:
+        t: (R, M) sample positions; delta: (R, M) interval lengths (step_t, 0 for masked samples);
+        valid: (R, M) bool, the sample lies inside [t_near, t_far).
+    """
+    i = torch.arange(max_samples, device=t_near.device, dtype=t_near.dtype)
+    off = jitter if jitter is not None else torch.full_like(t_near, 0.5)
+    t = t_near[:, None] + (i[None, :] + off[:, None]) * step_t[:, None]
+    valid = t < t_far[:, None]
+    delta = torch.where(valid, step_t[:, None].expand_as(t), torch.zeros_like(t))
+    return t, delta, valid
+
+
+def points_to_grid_coords(points: Tensor, range_min, range_max) -> Tensor:
+    """Ego-frame points (..., 3) -> grid_sample coordinates (..., 3) in (z, y, x) order.
+
+    For a volume laid out (B, C, X, Y, Z), grid_sample indexes W with the first coordinate, H with
+    the second and D with the third, so the order is reversed. ``align_corners=False``: voxel centres
+    map to cell centres.
+    """
+    lo = points.new_tensor(range_min)
+    hi = points.new_tensor(range_max)
+    g = (points - lo) / (hi - lo) * 2.0 - 1.0
+    return g.flip(-1)
+
+
+def sample_volume(volume: Tensor, points: Tensor, range_min, range_max) -> Tensor:
+    """Trilinear samples of a voxel volume at ego-frame points; zero outside the grid.
+
+    Args:
+        volume: (B, C, X, Y, Z).
+        points: (B, P, 3) ego-frame points.
+    Returns:
+        (B, P, C).
+    """
+    B, P, _ = points.shape
+    g = points_to_grid_coords(points, range_min, range_max).view(B, P, 1, 1, 3)
+    out = F.grid_sample(volume, g, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return out.view(B, volume.shape[1], P).transpose(1, 2)
+
+
+def render_weights(density: Tensor, delta: Tensor):
+    """Volume-rendering weights ``w_i = T_i (1 - exp(-tau_i delta_i))``, ``T_i = exp(-sum_{j<i} tau_j delta_j)``.
+
+    Args:
+        density: (R, M) tau >= 0; delta: (R, M) interval lengths (0 for masked samples).
+    Returns:
+        weights: (R, M); transmittance_end: (R,) light left after the last sample (sum w = 1 - T_end).
+    """
+    sigma_delta = density * delta
+    cum = torch.cumsum(sigma_delta, dim=-1)
+    excl = torch.cat([torch.zeros_like(cum[:, :1]), cum[:, :-1]], dim=-1)
+    T = torch.exp(-excl)
+    weights = T * (1.0 - torch.exp(-sigma_delta))
+    return weights, torch.exp(-cum[:, -1])
+
+
+def composite(weights: Tensor, values: Tensor) -> Tensor:
+    """Weighted sum over samples: (R, M) weights, (R, M, C) values -> (R, C)."""
+    return torch.einsum("rm,rmc->rc", weights, values)
+
+
+def distortion_loss(weights: Tensor, t: Tensor, delta: Tensor) -> Tensor:
+    """mip-NeRF 360 distortion loss per ray, O(M) form.
+
+    ``L = sum_ij w_i w_j |t_i - t_j| + 1/3 sum_i w_i^2 delta_i`` with t the interval midpoints.
+    Uses ``sum_ij w_i w_j |t_i - t_j| = 2 sum_i w_i (t_i W_{<i} - S_{<i})`` with exclusive prefix
+    sums ``W_{<i} = sum_{j<i} w_j`` and ``S_{<i} = sum_{j<i} w_j t_j`` (t increasing along the ray).
+
+    Args:
+        weights, t, delta: (R, M).
+    Returns:
+        (R,) loss per ray (metres, since t is metric depth).
+    """
+    w_cum = torch.cumsum(weights, dim=-1) - weights
+    wt_cum = torch.cumsum(weights * t, dim=-1) - weights * t
+    inter = 2.0 * (weights * (t * w_cum - wt_cum)).sum(dim=-1)
+    intra = (weights.square() * delta).sum(dim=-1) / 3.0
+    return inter + intra
+
+
+@dataclass
+class RaySamples:
+    """Samples of a bundle of R rays belonging to one batch element.
+
+    Attributes:
+        t: (R, M) camera-z depth of each sample; delta: (R, M) intervals in t units;
+        valid: (R, M); points: (R, M, 3) ego-frame positions; weights: (R, M) rendering weights;
+        transmittance_end: (R,); t_far: (R,) where each ray leaves the grid.
+    """
+
+    t: Tensor
+    delta: Tensor
+    valid: Tensor
+    points: Tensor
+    weights: Tensor
+    transmittance_end: Tensor
+    t_far: Tensor

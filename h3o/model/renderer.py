@@ -1,0 +1,172 @@
+"""Training-only volume renderer: casts one ray per labelled pixel and runs the auxiliary heads."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
+
+from h3o.geometry import pixel_rays
+from h3o.model.heads.base import RayFields, pixels_last
+from h3o.model.render import (
+    RaySamples,
+    distortion_loss,
+    fixed_step_samples,
+    ray_box_intersect,
+    render_weights,
+    sample_volume,
+)
+
+
+@dataclass
+class RendererConfig:
+    """Ray casting and compositing shared by all auxiliary heads."""
+
+    step_ratio: float = 0.5
+    """Sample step as a fraction of the voxel size (paper: 0.5; ablation 1.0, 2.0)."""
+    distortion_weight: float = 0.005
+    """Weight lambda_r of the distortion loss on the ray weights (paper: 0.005; 0 = off)."""
+    rays_per_sample: int = 0
+    """Random subset of labelled rays per sample and step (0 = every labelled pixel, as the paper)."""
+    ray_chunk: int = 8192
+    """Rays rendered together; with ``checkpoint`` this bounds training memory."""
+    checkpoint: bool = True
+    """Recompute each chunk in the backward pass instead of storing its samples."""
+    jitter: bool = True
+    """Random offset of the samples along each ray while training (stratified sampling)."""
+    near: float = 0.05
+    """Rays start at least this far (camera-z metres) from the camera."""
+
+
+def softplus_density(x: Tensor) -> Tensor:
+    return F.softplus(x)
+
+
+class VolumeRenderer(nn.Module):
+    """Owns the density head and the enabled auxiliary heads; renders and scores them."""
+
+    def __init__(self, cfg: RendererConfig, heads: nn.ModuleDict, feat_channels: int, range_min, range_max, voxel_size: float):
+        super().__init__()
+        if cfg.step_ratio <= 0:
+            raise ValueError(f"model.renderer.step_ratio must be > 0, got {cfg.step_ratio}")
+        self.cfg = cfg
+        self.heads = heads
+        self.range_min = [float(v) for v in range_min]
+        self.range_max = [float(v) for v in range_max]
+        self.step = cfg.step_ratio * voxel_size
+        self.density_head = nn.Conv3d(feat_channels, 1, 1)
+
+    def _sampler(self, volume: Tensor, points: Tensor) -> Tensor:
+        return sample_volume(volume, points, self.range_min, self.range_max)
+
+    def _render_chunk(self, origins, dirs, cam_rot, jitter, density, *volumes):
+        """Render one chunk of rays of one batch element.
+
+        origins, dirs: (R, 3); cam_rot: (R, 3, 3); jitter: (R,); density: (1, 1, X, Y, Z);
+        volumes: one (1, C, X, Y, Z) or empty tensor per head. Returns per-head (R, D) outputs and
+        the per-ray distortion loss (R,).
+        """
+        dnorm = dirs.norm(dim=-1)
+        step_t = self.step / dnorm
+        t_near, t_far = ray_box_intersect(origins, dirs, self.range_min, self.range_max, self.cfg.near)
+        span = ((t_far - t_near) / step_t).clamp(min=0)
+        M = max(1, int(math.ceil(float(span.max()))))
+        t, delta_t, valid = fixed_step_samples(t_near, t_far, step_t, M, jitter)
+        points = origins[:, None, :] + t[..., None] * dirs[:, None, :]
+        tau = self._sampler(density, points.reshape(1, -1, 3)).view(t.shape) * valid
+        weights, t_end = render_weights(tau, delta_t * dnorm[:, None])
+        rs = RaySamples(t=t, delta=delta_t, valid=valid, points=points, weights=weights, transmittance_end=t_end, t_far=t_far)
+        fields = RayFields(rs, cam_rot, self._sampler)
+        outs = [head.render(fields, vol if vol.numel() else None) for head, vol in zip(self.heads.values(), volumes)]
+        return (*outs, distortion_loss(weights, t, delta_t))
+
+    def forward(self, feats: Tensor, batch: dict, rays_per_sample: int | None = None):
+        """Render the labelled pixels of a batch and return the unweighted losses.
+
+        Args:
+            feats: (B, C, X, Y, Z) occupancy-head features.
+            batch: the sample contract: ``cam2ego`` (B, N, 4, 4), ``label_intrinsics`` (B, N, 3, 3) and
+                each head's label map (B, N, [D,] h, w).
+        Returns:
+            {head name: loss, "distortion": loss (if its weight > 0)}, {"num_rays": int}.
+        """
+        density = softplus_density(self.density_head(feats))
+        volumes = [head.prepare(feats) for head in self.heads.values()]
+        labels = {name: batch[head.label_key] for name, head in self.heads.items()}
+        B, N = batch["cam2ego"].shape[:2]
+        h, w = next(iter(labels.values())).shape[-2:]
+        for name, lab in labels.items():
+            if lab.shape[:2] != (B, N) or lab.shape[-2:] != (h, w):
+                raise ValueError(f"renderer: label '{self.heads[name].label_key}' has shape {tuple(lab.shape)}, expected (B={B}, N={N}, ..., {h}, {w})")
+        mask = torch.zeros(B, N, h, w, dtype=torch.bool, device=feats.device)
+        for name, head in self.heads.items():
+            mask |= head.labelled(labels[name])
+        k = self.cfg.rays_per_sample if rays_per_sample is None else rays_per_sample
+        outs = {name: [] for name in self.heads}
+        targets = {name: [] for name in self.heads}
+        dist = []
+        use_ckpt = self.cfg.checkpoint and torch.is_grad_enabled()
+        for b in range(B):
+            idx = mask[b].flatten().nonzero().squeeze(1)
+            if k and idx.numel() > k:
+                idx = idx[torch.randperm(idx.numel(), device=idx.device)[:k]]
+            if idx.numel() == 0:
+                continue
+            origins, dirs = pixel_rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w))
+            origins, dirs = origins.reshape(-1, 3)[idx], dirs.reshape(-1, 3)[idx]
+            cam_rot = batch["cam2ego"][b, idx // (h * w), :3, :3]
+            for name in self.heads:
+                lab = pixels_last(labels[name])[b]
+                targets[name].append(lab.reshape(N * h * w, *lab.shape[3:])[idx])
+            jitter = torch.rand_like(idx, dtype=dirs.dtype) if (self.cfg.jitter and self.training) else torch.full_like(idx, 0.5, dtype=dirs.dtype)
+            vols_b = [v[b : b + 1] if v is not None else feats.new_empty(0) for v in volumes]
+            for s in range(0, idx.numel(), self.cfg.ray_chunk):
+                sl = slice(s, s + self.cfg.ray_chunk)
+                args = (origins[sl], dirs[sl], cam_rot[sl], jitter[sl], density[b : b + 1], *vols_b)
+                res = checkpoint(self._render_chunk, *args, use_reentrant=False) if use_ckpt else self._render_chunk(*args)
+                for name, r in zip(self.heads, res[:-1]):
+                    outs[name].append(r)
+                dist.append(res[-1])
+        losses = {}
+        if not dist:
+            zero = feats.sum() * 0.0
+            return {name: zero for name in self.heads} | ({"distortion": zero} if self.cfg.distortion_weight > 0 else {}), {"num_rays": 0}
+        for name, head in self.heads.items():
+            losses[name] = head.loss(torch.cat(outs[name]), torch.cat(targets[name]))
+        if self.cfg.distortion_weight > 0:
+            losses["distortion"] = torch.cat(dist).mean()
+        return losses, {"num_rays": int(sum(d.numel() for d in dist))}
+
+    def loss_weights(self) -> dict[str, float]:
+        w = {name: float(head.weight) for name, head in self.heads.items()}
+        if self.cfg.distortion_weight > 0:
+            w["distortion"] = float(self.cfg.distortion_weight)
+        return w
+
+    @torch.no_grad()
+    def render_maps(self, feats: Tensor, cam2ego: Tensor, label_intrinsics: Tensor, size: tuple[int, int]) -> dict:
+        """Render full maps of every head (for visualisation): {name: (B, N, h, w, D)}."""
+        density = softplus_density(self.density_head(feats))
+        volumes = [head.prepare(feats) for head in self.heads.values()]
+        B, N = cam2ego.shape[:2]
+        h, w = size
+        out = {name: [] for name in self.heads}
+        for b in range(B):
+            origins, dirs = pixel_rays(cam2ego[b], label_intrinsics[b], (h, w))
+            origins, dirs = origins.reshape(-1, 3), dirs.reshape(-1, 3)
+            cam_rot = cam2ego[b].repeat_interleave(h * w, dim=0)[:, :3, :3]
+            jitter = torch.full((origins.shape[0],), 0.5, dtype=dirs.dtype, device=dirs.device)
+            vols_b = [v[b : b + 1] if v is not None else feats.new_empty(0) for v in volumes]
+            parts = {name: [] for name in self.heads}
+            for s in range(0, origins.shape[0], self.cfg.ray_chunk):
+                sl = slice(s, s + self.cfg.ray_chunk)
+                res = self._render_chunk(origins[sl], dirs[sl], cam_rot[sl], jitter[sl], density[b : b + 1], *vols_b)
+                for name, r in zip(self.heads, res[:-1]):
+                    parts[name].append(r)
+            for name in self.heads:
+                out[name].append(torch.cat(parts[name]).view(N, h, w, -1))
+        return {name: torch.stack(v) for name, v in out.items()}
