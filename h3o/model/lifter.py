@@ -56,7 +56,8 @@ def lift_features(
         pts = points[s : s + step]
         uv, valid = project_points(pts, cam2ego, intrinsics, (h, w))  # (B, N, p, 2), (B, N, p)
         grid = pixel_to_grid_sample(uv, (h, w)).reshape(B * N, 1, -1, 2)
-        samp = F.grid_sample(flat, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        # border padding: a point inside the valid half-pixel margin reads the edge pixel, not a blend with 0
+        samp = F.grid_sample(flat, grid, mode="bilinear", padding_mode="border", align_corners=False)
         mean, cnt = masked_view_mean(samp.view(B, N, C, -1), valid)
         outs.append(mean)
         counts.append(cnt)

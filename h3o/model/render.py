@@ -69,7 +69,10 @@ def points_to_grid_coords(points: Tensor, range_min, range_max) -> Tensor:
 
 
 def sample_volume(volume: Tensor, points: Tensor, range_min, range_max) -> Tensor:
-    """Trilinear samples of a voxel volume at ego-frame points; zero outside the grid.
+    """Trilinear samples of a voxel volume at ego-frame points.
+
+    Each voxel's value extends to the grid's faces (border padding), so a constant volume samples
+    constant everywhere inside the box; callers only sample inside the box.
 
     Args:
         volume: (B, C, X, Y, Z).
@@ -79,7 +82,7 @@ def sample_volume(volume: Tensor, points: Tensor, range_min, range_max) -> Tenso
     """
     B, P, _ = points.shape
     g = points_to_grid_coords(points, range_min, range_max).view(B, P, 1, 1, 3)
-    out = F.grid_sample(volume, g, mode="bilinear", padding_mode="zeros", align_corners=False)
+    out = F.grid_sample(volume, g, mode="bilinear", padding_mode="border", align_corners=False)
     return out.view(B, volume.shape[1], P).transpose(1, 2)
 
 

@@ -1,0 +1,93 @@
+import pytest
+import torch
+
+from h3o.geometry import project_points, scale_intrinsics
+from h3o.model.lifter import Lifter, LifterConfig, lift_features, masked_view_mean
+
+CAMS = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"]
+
+
+def rig(meta, n, h, w):
+    names = CAMS[:n]
+    K = torch.tensor([meta["cameras"][c]["cam2img"] for c in names])
+    T = torch.tensor([meta["cameras"][c]["cam2ego"] for c in names])
+    return T, scale_intrinsics(K, w / 1600, h / 900)
+
+
+@pytest.mark.parametrize("n", [1, 6])
+@pytest.mark.parametrize("b", [1, 2])
+def test_constant_features_give_mean_over_seeing_cameras(nusc_sample, n, b):
+    meta, _ = nusc_sample
+    h, w, C = 9, 16, 3
+    T, K = rig(meta, n, h, w)
+    # camera i of batch element j has the constant value 10*j + i + 1 in every channel
+    vals = torch.tensor([[10.0 * j + i + 1 for i in range(n)] for j in range(b)])
+    feats = vals.view(b, n, 1, 1, 1).expand(b, n, C, h, w).contiguous()
+    pts = torch.rand(3000, 3) * torch.tensor([80.0, 80.0, 6.4]) - torch.tensor([40.0, 40.0, 1.0])
+    vol, count = lift_features(feats, T.expand(b, n, 4, 4), K.expand(b, n, 3, 3), pts, chunk=1000)
+    assert vol.shape == (b, C, 3000) and count.shape == (b, 3000)
+    # reference: loop over cameras and points
+    for j in range(b):
+        for p in range(0, 3000, 97):
+            seen = []
+            for i in range(n):
+                _, v = project_points(pts[p : p + 1], T[i : i + 1], K[i : i + 1], (h, w))
+                if v.item():
+                    seen.append(vals[j, i].item())
+            assert count[j, p].item() == len(seen)
+            expect = sum(seen) / len(seen) if seen else 0.0
+            assert torch.allclose(vol[j, :, p], torch.full((C,), expect), atol=1e-4)
+    if n == 6:
+        assert (count >= 2).any() and (count == 0).any()
+
+
+def test_bilinear_sampling_known_value():
+    """A feature map equal to its column index u samples to exactly the projected u."""
+    h, w = 8, 12
+    T = torch.eye(4)
+    T[:3, :3] = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    K = torch.tensor([[6.0, 0.0, 5.5], [0.0, 6.0, 3.5], [0.0, 0.0, 1.0]])
+    u = torch.arange(w, dtype=torch.float32).view(1, 1, 1, 1, w).expand(1, 1, 1, h, w)
+    pts = torch.tensor([[10.0, 0.3, 0.1], [5.0, -2.0, 0.5], [8.0, 4.0, -1.0]])
+    uv, valid = project_points(pts, T[None], K[None], (h, w))
+    vol, count = lift_features(u.contiguous(), T.view(1, 1, 4, 4), K.view(1, 1, 3, 3), pts)
+    assert valid.all()
+    assert torch.allclose(vol[0, 0], uv[0, :, 0].clamp(0, w - 1), atol=1e-4)
+
+
+def test_chunking_is_exact(nusc_sample):
+    meta, _ = nusc_sample
+    T, K = rig(meta, 6, 9, 16)
+    feats = torch.randn(2, 6, 4, 9, 16)
+    pts = torch.rand(1000, 3) * 60 - 30
+    a = lift_features(feats, T.expand(2, 6, 4, 4), K.expand(2, 6, 3, 3), pts, chunk=0)
+    b = lift_features(feats, T.expand(2, 6, 4, 4), K.expand(2, 6, 3, 3), pts, chunk=333)
+    assert torch.allclose(a[0], b[0]) and torch.equal(a[1], b[1])
+
+
+def test_lifter_gradcheck(nusc_sample):
+    meta, _ = nusc_sample
+    T, K = rig(meta, 2, 5, 7)
+    feats = torch.randn(1, 2, 2, 5, 7, dtype=torch.float64, requires_grad=True)
+    # points in front of the two front cameras, away from the view borders
+    pts = torch.tensor([[8.0, 0.5, 0.5], [6.0, -3.0, 1.0], [10.0, -6.0, 0.0]], dtype=torch.float64)
+    f = lambda x: lift_features(x, T.double()[None], K.double()[None], pts)[0]
+    assert torch.autograd.gradcheck(f, (feats,))
+
+
+def test_masked_view_mean_by_hand():
+    samples = torch.tensor([[[[1.0, 2.0]], [[3.0, 5.0]]]])  # (B=1, N=2, C=1, P=2)
+    valid = torch.tensor([[[True, False], [True, True]]])
+    mean, count = masked_view_mean(samples, valid)
+    assert torch.allclose(mean, torch.tensor([[[2.0, 5.0]]])) and count.tolist() == [[2.0, 1.0]]
+
+
+def test_lifter_module_shapes_and_errors(nusc_sample):
+    meta, _ = nusc_sample
+    T, K = rig(meta, 6, 9, 16)
+    lifter = Lifter(LifterConfig(chunk=500, append_count=True), [-4.0, -4.0, -1.0], 0.8, (10, 10, 8))
+    assert sum(p.numel() for p in lifter.parameters()) == 0
+    vol = lifter(torch.randn(1, 6, 5, 9, 16), T[None], K[None])
+    assert vol.shape == (1, 6, 10, 10, 8)
+    with pytest.raises(ValueError, match="cam2ego"):
+        lifter(torch.randn(1, 6, 5, 9, 16), T[None, :5], K[None, :5])

@@ -1,0 +1,161 @@
+"""The assembled model: every head on and off, 1 and 6 cameras, batch 1 and 2."""
+
+import itertools
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from h3o.geometry import GridConfig, scale_intrinsics
+from h3o.lit import H3OModule, OptimConfig
+from h3o.model.net import H3ONet, ModelConfig
+
+CAMS = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"]
+HEADS = ["depth", "semantics", "normals"]
+
+
+def tiny_model_cfg(enabled=HEADS) -> ModelConfig:
+    cfg = OmegaConf.structured(ModelConfig)
+    cfg = OmegaConf.merge(
+        cfg,
+        {
+            "grid": {"range_min": [-12.8, -12.8, -1.0], "range_max": [12.8, 12.8, 5.4], "voxel_size": 1.6},
+            "backbone": {"name": "resnet18", "channels": 8, "out_indices": [2, 3], "stride": 8},
+            "occ_head": {"channels": 8, "num_blocks": 1},
+            "renderer": {"rays_per_sample": 64, "ray_chunk": 40},
+        },
+    )
+    for h in HEADS:
+        if h not in enabled:
+            cfg.aux[h] = None
+    return OmegaConf.to_object(cfg)
+
+
+def make_batch(meta, B, N, H=32, W=64, h=8, w=16, grid=(16, 16, 4)):
+    names = CAMS[:N]
+    K = torch.tensor([meta["cameras"][c]["cam2img"] for c in names])
+    T = torch.tensor([meta["cameras"][c]["cam2ego"] for c in names])
+    g = torch.Generator().manual_seed(0)
+    return {
+        "images": torch.randn(B, N, 3, H, W, generator=g),
+        "intrinsics": scale_intrinsics(K, W / 1600, H / 900).expand(B, N, 3, 3).clone(),
+        "cam2ego": T.expand(B, N, 4, 4).clone(),
+        "label_intrinsics": scale_intrinsics(K, w / 1600, h / 900).expand(B, N, 3, 3).clone(),
+        "depth": torch.rand(B, N, h, w, generator=g) * 10 * (torch.rand(B, N, h, w, generator=g) > 0.5),
+        "semantics": torch.randint(0, 18, (B, N, h, w), generator=g),
+        "normals": torch.nn.functional.normalize(torch.randn(B, N, 3, h, w, generator=g), dim=2),
+        "occ": torch.randint(0, 18, (B, *grid), generator=g),
+        "mask_camera": torch.rand(B, *grid, generator=g) > 0.3,
+        "mask_lidar": torch.ones(B, *grid, dtype=torch.bool),
+        "token": [f"t{i}" for i in range(B)],
+    }
+
+
+SUBSETS = [list(c) for r in range(4) for c in itertools.combinations(HEADS, r)]
+
+
+@pytest.mark.parametrize("enabled", SUBSETS, ids=lambda e: "+".join(e) or "3d_only")
+def test_heads_on_off_losses_and_parameters(nusc_sample, enabled):
+    meta, _ = nusc_sample
+    module = H3OModule(tiny_model_cfg(enabled), OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)])
+    if not enabled:
+        assert module.renderer is None
+    else:
+        assert list(module.renderer.heads) == enabled
+        # disabled heads build no parameters: the renderer holds the density head + the enabled heads only
+        own = {n.split(".")[1] for n, _ in module.renderer.named_parameters() if n.startswith("heads.")}
+        assert own <= set(enabled)
+        assert ("semantics" in own) == ("semantics" in enabled) and ("normals" in own) == ("normals" in enabled)
+    for B, N in [(1, 1), (2, 6)]:
+        batch = make_batch(meta, B, N)
+        terms = module.compute_losses(batch)
+        expected = {"occ", "total", *enabled} | ({"distortion"} if enabled else set())
+        assert set(terms) == expected
+        assert all(torch.isfinite(v) for v in terms.values())
+        w = module.renderer.loss_weights() if enabled else {}
+        recomposed = terms["occ"] + sum(w[k] * terms[k] for k in w)
+        assert torch.allclose(terms["total"], recomposed)
+        terms["total"].backward()
+        g = module.net.backbone.fpn.inner_blocks[0][0].weight.grad
+        assert g is not None and g.abs().sum() > 0
+        module.zero_grad()
+
+
+def test_aux_loss_alone_reaches_the_backbone(nusc_sample):
+    meta, _ = nusc_sample
+    module = H3OModule(tiny_model_cfg(["depth"]), OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)])
+    batch = make_batch(meta, 1, 6)
+    terms = module.compute_losses(batch)
+    terms["depth"].backward()
+    assert module.net.backbone.body.conv1.weight.grad.abs().sum() > 0
+
+
+def test_inference_path_calls_no_renderer(nusc_sample, monkeypatch):
+    meta, _ = nusc_sample
+    module = H3OModule(tiny_model_cfg(), OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)])
+
+    def boom(*a, **k):
+        raise AssertionError("renderer called at inference")
+
+    monkeypatch.setattr(module.renderer, "forward", boom)
+    monkeypatch.setattr(module.renderer, "render_maps", boom)
+    batch = make_batch(meta, 2, 6)
+    module.eval()
+    with torch.no_grad():
+        logits = module(batch["images"], batch["intrinsics"], batch["cam2ego"])
+        module.validation_step(batch, 0)
+    assert logits.shape == (2, 18, 16, 16, 4)
+    assert module.val_miou.compute()["miou"] >= 0
+
+
+def test_shape_errors_name_the_input(nusc_sample):
+    meta, _ = nusc_sample
+    net = H3ONet(tiny_model_cfg([]))
+    b = make_batch(meta, 1, 6)
+    with pytest.raises(ValueError, match="intrinsics: expected"):
+        net(b["images"], b["intrinsics"][:, :5], b["cam2ego"])
+    with pytest.raises(ValueError, match="cam2ego: expected"):
+        net(b["images"], b["intrinsics"], b["cam2ego"][:, :, :3])
+    with pytest.raises(ValueError, match="images: expected"):
+        net(b["images"][0], b["intrinsics"], b["cam2ego"])
+
+
+def test_nonfinite_loss_raises_naming_the_term_or_skips(nusc_sample):
+    meta, _ = nusc_sample
+    batch = make_batch(meta, 1, 1)
+    module = H3OModule(tiny_model_cfg(["depth"]), OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)])
+    with torch.no_grad():  # a diverged density head: only the rendered terms go non-finite
+        module.renderer.density_head.bias.fill_(float("nan"))
+    with pytest.raises(FloatingPointError, match=r"\['depth', 'distortion', 'total'\]"):
+        module.training_step(batch, 0)
+    module.optim_cfg.on_nonfinite = "skip"
+    with pytest.warns(UserWarning, match="skipped"):
+        assert module.training_step(batch, 0) is None
+    with pytest.raises(ValueError, match="on_nonfinite"):
+        H3OModule(tiny_model_cfg([]), OptimConfig(on_nonfinite="ignore"), free_id=17, class_names=["a"] * 18)
+
+
+def test_checkpoint_refuses_nan_weights():
+    module = H3OModule(tiny_model_cfg([]), OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)])
+    with torch.no_grad():
+        module.net.occ_head.classifier.weight[0, 0] = float("nan")
+    with pytest.raises(FloatingPointError, match="classifier"):
+        module.on_save_checkpoint({})
+
+
+def test_paper_preset_macs_budget():
+    """The paper-size model's conv+matmul MACs at 6 x 352x704, 200x200x16 stay within 0.77 TMACs."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(ModelConfig), OmegaConf.load("conf/model/paper.yaml")))
+    net = H3ONet(cfg).eval()
+    images = torch.zeros(1, 6, 3, 352, 704, device="meta")
+    with torch.device("meta"):
+        net_meta = H3ONet(cfg).eval()
+    K = torch.eye(3, device="meta").expand(1, 6, 3, 3)
+    T = torch.eye(4, device="meta").expand(1, 6, 4, 4)
+    del net
+    with FlopCounterMode(display=False) as fc, torch.no_grad():
+        net_meta.features(images, K, T)
+    macs = fc.get_total_flops() / 2
+    assert 0.3e12 < macs <= 0.77e12

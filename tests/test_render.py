@@ -1,0 +1,222 @@
+import math
+
+import pytest
+import torch
+
+from h3o.model.heads import AuxConfig, build_heads
+from h3o.model.heads.depth import DepthHeadConfig
+from h3o.model.heads.normals import NormalHeadConfig
+from h3o.model.render import (
+    composite,
+    distortion_loss,
+    fixed_step_samples,
+    ray_box_intersect,
+    render_weights,
+    sample_volume,
+)
+from h3o.model.renderer import RendererConfig, VolumeRenderer
+
+RMIN, RMAX, VOX = [-8.0, -8.0, -2.0], [8.0, 8.0, 2.0], 0.4  # 40 x 40 x 10 voxels
+
+
+def forward_camera(B=1, N=1):
+    """Camera at the origin looking along ego +x; 5x5 label image with the centre pixel on the axis."""
+    T = torch.eye(4)
+    T[:3, :3] = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    K = torch.tensor([[5.0, 0.0, 2.0], [0.0, 5.0, 2.0], [0.0, 0.0, 1.0]])
+    return T.expand(B, N, 4, 4).clone(), K.expand(B, N, 3, 3).clone()
+
+
+def test_wall_depth_within_half_step_discrete():
+    """A wall of huge density starting exactly at a sample boundary d renders depth d + step/2."""
+    step, M = 0.2, 100
+    t = (torch.arange(M) + 0.5) * step
+    d = 37 * step
+    tau = torch.where(t > d, 1e4, 0.0)[None]
+    w, t_end = render_weights(tau, torch.full((1, M), step))
+    depth = (w * t).sum()
+    assert abs(depth.item() - d) <= step / 2 + 1e-5
+    assert t_end.item() < 1e-6
+
+
+def test_constant_density_analytic_depth():
+    """Constant tau along [0, L]: discrete sum equals its closed form, and approaches the integral."""
+    tau, L = 0.3, 20.0
+    for step in (0.4, 0.01):
+        M = int(round(L / step))
+        t = (torch.arange(M, dtype=torch.float64) + 0.5) * step
+        w, t_end = render_weights(torch.full((1, M), tau, dtype=torch.float64), torch.full((1, M), step, dtype=torch.float64))
+        depth = (w * t).sum().item()
+        a = math.exp(-tau * step)
+        i = torch.arange(M, dtype=torch.float64)
+        closed = ((a**i) * (1 - a) * (i + 0.5) * step).sum().item()
+        assert abs(depth - closed) < 1e-9
+        integral = 1 / tau - math.exp(-tau * L) * (L + 1 / tau)
+        assert abs(depth - integral) < 0.06 * step + 1e-6
+        assert abs(t_end.item() - math.exp(-tau * L)) < 1e-9
+
+
+def test_weights_sum_to_one_minus_transmittance():
+    tau = torch.rand(7, 50) * 3
+    delta = torch.rand(7, 50) * 0.3
+    w, t_end = render_weights(tau, delta)
+    assert torch.allclose(w.sum(-1), 1 - t_end, atol=1e-6)
+    assert (w >= 0).all()
+
+
+def test_distortion_loss_matches_quadratic_definition():
+    w = torch.rand(4, 30, dtype=torch.float64)
+    t = torch.cumsum(torch.rand(4, 30, dtype=torch.float64), -1)
+    delta = torch.rand(4, 30, dtype=torch.float64) * 0.5
+    ref = (w[:, :, None] * w[:, None, :] * (t[:, :, None] - t[:, None, :]).abs()).sum((1, 2)) + (w**2 * delta).sum(-1) / 3
+    assert torch.allclose(distortion_loss(w, t, delta), ref)
+
+
+def test_rendering_gradcheck():
+    tau = torch.rand(3, 12, dtype=torch.float64, requires_grad=True)
+    delta = torch.rand(3, 12, dtype=torch.float64) * 0.5
+    vals = torch.randn(3, 12, 4, dtype=torch.float64, requires_grad=True)
+    t = torch.cumsum(torch.rand(3, 12, dtype=torch.float64), -1)
+
+    def f(tau, vals):
+        w, t_end = render_weights(tau, delta)
+        return composite(w, vals), distortion_loss(w, t, delta), t_end
+
+    assert torch.autograd.gradcheck(f, (tau, vals))
+
+
+def test_sample_volume_trilinear_and_gradcheck():
+    X, Y, Z = 40, 40, 10
+    ii = torch.arange(X, dtype=torch.float64).view(X, 1, 1).expand(X, Y, Z)
+    vol = (2.0 * ii + 1.0)[None, None]  # linear in x: value 2 i + 1 at voxel centre i
+    pts = torch.tensor([[[-8.0 + 0.4 * 10.5, 0.1, 0.3], [-8.0 + 0.4 * 20.25, -3.0, 1.1]]], dtype=torch.float64)  # centre-index 19.75
+    out = sample_volume(vol, pts, RMIN, RMAX)
+    assert torch.allclose(out[0, :, 0], torch.tensor([21.0, 40.5], dtype=torch.float64))
+    v = torch.randn(1, 2, 4, 4, 3, dtype=torch.float64, requires_grad=True)
+    p = (torch.rand(1, 5, 3, dtype=torch.float64) * 0.8 - 0.4).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda v, p: sample_volume(v, p, [-1, -1, -0.6], [1, 1, 0.6]), (v, p))
+
+
+def test_ray_box_intersect():
+    o = torch.tensor([[0.0, 0.0, 0.0], [-20.0, 0.0, 0.0], [-20.0, 30.0, 0.0]])
+    d = torch.tensor([[1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    tn, tf = ray_box_intersect(o, d, RMIN, RMAX)
+    assert torch.allclose(tn[:2], torch.tensor([0.0, 6.0])) and torch.allclose(tf[:2], torch.tensor([8.0, 14.0]))
+    assert tf[2] <= tn[2]  # misses
+    t, delta, valid = fixed_step_samples(tn[:1], tf[:1], torch.tensor([0.5]), 20)
+    assert valid.sum() == 16 and torch.allclose(t[0, :2], torch.tensor([0.25, 0.75]))
+
+
+def make_renderer(heads_cfg: AuxConfig, C=4, K=5, step_ratio=0.5):
+    heads = build_heads(heads_cfg, C, K)
+    r = VolumeRenderer(RendererConfig(step_ratio=step_ratio, jitter=False, checkpoint=False, near=0.0), heads, C, RMIN, RMAX, VOX)
+    return r.eval()
+
+
+def set_density(r: VolumeRenderer, field: torch.Tensor):
+    """Make the density head output softplus^-1(field) exactly (feature channel 0 carries it)."""
+    with torch.no_grad():
+        r.density_head.weight.zero_()
+        r.density_head.weight[0, 0] = 1.0
+        r.density_head.bias.zero_()
+    inv = torch.where(field > 20, field, torch.log(torch.expm1(field.clamp(min=1e-6))))
+    return inv
+
+
+def labels(B=1, N=1, depth=1.0):
+    return {
+        "depth": torch.full((B, N, 5, 5), depth),
+        "semantics": torch.zeros(B, N, 5, 5, dtype=torch.long),
+        "normals": torch.nn.functional.normalize(torch.ones(B, N, 3, 5, 5), dim=2),
+    }
+
+
+def test_renderer_wall_depth_known_answer():
+    """Voxels with x index >= 30 (x >= 4.0 m) are dense: the axis pixel renders depth ~4.0 - half a voxel."""
+    r = make_renderer(AuxConfig(semantics=None, normals=None))
+    X, Y, Z = 40, 40, 10
+    dens = torch.zeros(X, Y, Z)
+    dens[30:] = 1e4
+    feats = torch.zeros(1, 4, X, Y, Z)
+    feats[0, 0] = set_density(r, dens)
+    T, K = forward_camera()
+    maps = r.render_maps(feats, T, K, (5, 5))
+    depth = maps["depth"][0, 0, 2, 2, 0].item()
+    # the trilinear field becomes non-zero right after the last empty voxel centre (3.4 m): the surface
+    d = -8.0 + 0.4 * 29.5
+    assert abs(depth - d) <= 0.5 * 0.2 + 0.02
+
+
+def test_renderer_constant_density_expected_depth():
+    r = make_renderer(AuxConfig(semantics=None, normals=None))
+    tau = 0.25
+    feats = torch.zeros(1, 4, 40, 40, 10)
+    feats[0, 0] = set_density(r, torch.full((40, 40, 10), tau))
+    T, K = forward_camera()
+    depth = r.render_maps(feats, T, K, (5, 5))["depth"][0, 0, 2, 2, 0].item()
+    L = 8.0  # the axis ray leaves the grid at x = 8
+    step = 0.2
+    a = math.exp(-tau * step)
+    closed = sum(a**i * (1 - a) * (i + 0.5) * step for i in range(int(L / step)))
+    assert abs(depth - closed) < 1e-3
+
+
+def test_renderer_constant_normal_field():
+    r = make_renderer(AuxConfig(depth=None, semantics=None, normals=NormalHeadConfig(top_k=4)))
+    n_ego = torch.nn.functional.normalize(torch.tensor([-1.0, 0.5, 0.2]), dim=0)
+    mlp = r.heads["normals"].mlp
+    with torch.no_grad():
+        for m in mlp:
+            if isinstance(m, torch.nn.Linear):
+                m.weight.zero_()
+                m.bias.zero_()
+        mlp[0].bias.fill_(1.0)
+        mlp[2].bias.copy_(n_ego)
+    feats = torch.zeros(1, 4, 40, 40, 10)
+    feats[0, 0] = set_density(r, torch.full((40, 40, 10), 0.5))
+    T, K = forward_camera()
+    n = r.render_maps(feats, T, K, (5, 5))["normals"][0, 0].reshape(-1, 3)
+    n_cam = T[0, 0, :3, :3].T @ n_ego
+    assert torch.allclose(n, n_cam.expand_as(n), atol=1e-5)
+
+
+@pytest.mark.parametrize("ratio", [0.5, 1.0, 2.0])
+def test_renderer_losses_and_gradcheck(ratio):
+    r = make_renderer(AuxConfig(), step_ratio=ratio).double().train()
+    r.cfg.rays_per_sample = 0
+    feats = (torch.randn(1, 4, 40, 40, 10, dtype=torch.float64) * 0.1).requires_grad_(True)
+    T, K = forward_camera()
+    batch = {"cam2ego": T.double(), "label_intrinsics": K.double(), **labels(depth=3.0)}
+    batch["normals"] = batch["normals"].double()
+    batch["depth"] = batch["depth"].double()
+    losses, info = r(feats, batch)
+    assert set(losses) == {"depth", "semantics", "normals", "distortion"}
+    assert info["num_rays"] == 25
+    assert all(torch.isfinite(v) for v in losses.values())
+    # gradient of the rendered depth w.r.t. the volume, in float64 on a small crop of rays
+    batch_small = dict(batch)
+    for k in ("depth", "semantics", "normals"):
+        m = torch.zeros_like(batch[k]) if k != "semantics" else torch.full_like(batch[k], 255)
+        sl = (0, 0, slice(None), 2, 2) if k == "normals" else (0, 0, 2, 2)
+        m[sl] = batch[k][sl]
+        batch_small[k] = m
+    small = (torch.randn(1, 4, 40, 40, 10, dtype=torch.float64) * 0.1)
+    idx = (slice(None), slice(0, 2), slice(18, 28), slice(18, 22), slice(3, 7))
+    crop = small[idx].clone().requires_grad_(True)
+
+    def f(c):
+        full = small.clone()
+        full[idx] = c
+        lo, _ = r(full, batch_small)
+        return lo["depth"], lo["semantics"], lo["normals"], lo["distortion"]
+
+    assert torch.autograd.gradcheck(f, (crop,), eps=1e-6, atol=1e-4, nondet_tol=1e-7)
+
+
+def test_label_shape_mismatch_is_reported():
+    r = make_renderer(AuxConfig())
+    T, K = forward_camera()
+    batch = {"cam2ego": T, "label_intrinsics": K, **labels()}
+    batch["semantics"] = torch.zeros(1, 1, 4, 5, dtype=torch.long)
+    with pytest.raises(ValueError, match="semantics"):
+        r(torch.zeros(1, 4, 40, 40, 10), batch)
