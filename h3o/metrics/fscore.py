@@ -14,7 +14,11 @@ Edge cases (documented choices):
 Exactness: distances are computed between voxel *indices* (integers, so squared distances are exact)
 and compared with ``threshold / voxel_size``. Centres in metres differ by 0.4 only up to rounding
 (e.g. 0.39999999999999858), which would flip the strict test for face neighbours at the default
-threshold. Nearest neighbours come from ``scipy.spatial.cKDTree`` (exact; torch.cdist's mm mode is not).
+threshold, so at the default threshold only identical voxels match. (The Occ3D reference code builds
+the centres as ``i * 0.4 + 0.2 - 40`` in floating point, where about half (float32) to two thirds
+(float64) of the face-neighbour gaps come out just below 0.4 and so count: its F-scores can be higher
+than this exact definition.) Nearest neighbours come from ``scipy.spatial.cKDTree`` (exact;
+torch.cdist's mm mode is not).
 
 DDP: the per-sample P, R, F are accumulated as int64 fixed-point numbers (units of 2**-40), so the
 summed state and hence ``compute()`` are bit-identical whatever the number of processes or the order
