@@ -90,7 +90,8 @@ def test_edge_cases_and_averaging():
     other = one.copy()
     other[1, 1, 0] = 4
     assert run([other], [one], [None])["fscore"].item() == 1.0
-    assert np.isnan(ReconstructionFScore().compute()["fscore"].item())
+    with pytest.warns(UserWarning, match="before the ``update``"):
+        assert np.isnan(ReconstructionFScore().compute()["fscore"].item())
 
 
 def test_real_fixture_against_itself():
