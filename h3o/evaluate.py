@@ -96,16 +96,23 @@ def score_samples(
         n += 1
     if n == 0:
         raise EvaluationInputError("no samples to evaluate")
+    return results_from_metrics(miou, fscore, rayiou, base, class_names, free_id, baseline_layers, n)
+
+
+def results_from_metrics(miou, fscore, rayiou, base, class_names, free_id: int, baseline_layers, num_samples: int) -> dict:
+    """The results dict (percent) of ``score_samples`` from updated metric objects (any may be None
+    except ``miou``); shared with the model-based evaluation, whose metrics live in the LightningModule."""
+    num_classes = len(class_names)
     keep = [c for c in range(num_classes) if c != free_id]
-    m, f = miou.compute(), fscore.compute()
+    m = miou.compute()
     results = {
         "miou": _pct(m["miou"]),
         "per_class_iou": {class_names[c]: _pct(v) for c, v in zip(keep, m["per_class_iou"])},
-        "precision": _pct(f["precision"]),
-        "recall": _pct(f["recall"]),
-        "fscore": _pct(f["fscore"]),
-        "num_samples": n,
+        "num_samples": int(num_samples),
     }
+    if fscore is not None:
+        f = fscore.compute()
+        results.update(precision=_pct(f["precision"]), recall=_pct(f["recall"]), fscore=_pct(f["fscore"]))
     if rayiou is not None:
         r = rayiou.compute()
         results["rayiou"] = _pct(r["rayiou"])

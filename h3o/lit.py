@@ -9,7 +9,10 @@ from dataclasses import dataclass
 import lightning as L
 import torch
 
+from torch import nn
+
 from h3o.losses import occupancy_ce
+from h3o.metrics import Occ3DMIoU, RayIoU, ReconstructionFScore, expand_baseline
 from h3o.model.net import H3ONet, ModelConfig, build_renderer
 
 
@@ -51,9 +54,23 @@ class H3OModule(L.LightningModule):
         self.renderer = build_renderer(model)
         cw = torch.tensor(model.class_weights, dtype=torch.float32) if model.class_weights else None
         self.register_buffer("class_weights", cw, persistent=False)
-        from h3o.metrics import Occ3DMIoU
-
         self.val_miou = Occ3DMIoU(num_classes=model.num_classes, free_id=free_id)
+        self.eval_metrics: nn.ModuleDict | None = None
+        self.baseline_layers: torch.Tensor | None = None
+        self.eval_results: dict | None = None
+
+    def enable_full_eval(self, rayiou: bool = True, baseline_layers: torch.Tensor | None = None) -> None:
+        """Also compute F-score, RayIoU and the height baseline in the next validation run
+        (results in ``self.eval_results``, the format of ``h3o.evaluate.score_samples``)."""
+        g = self.model_cfg.grid
+        K = self.model_cfg.num_classes
+        metrics = nn.ModuleDict({"fscore": ReconstructionFScore(g.voxel_size, g.range_min, free_id=self.free_id)})
+        if rayiou:
+            metrics["rayiou"] = RayIoU(K, self.free_id, g.voxel_size, g.range_min)
+        if baseline_layers is not None:
+            metrics["baseline"] = Occ3DMIoU(num_classes=K, free_id=self.free_id)
+            self.baseline_layers = torch.as_tensor(baseline_layers).long()
+        self.eval_metrics = metrics.to(self.device)
 
     # ------------------------------------------------------------------ steps
     def forward(self, images, intrinsics, cam2ego):
@@ -90,9 +107,27 @@ class H3OModule(L.LightningModule):
 
     def validation_step(self, batch, batch_idx):
         logits = self.net(batch["images"], batch["intrinsics"], batch["cam2ego"])
-        self.val_miou.update(logits.argmax(1), batch["occ"], batch.get("mask_camera"))
+        pred, gt, mask = logits.argmax(1), batch["occ"], batch.get("mask_camera")
+        self.val_miou.update(pred, gt, mask)
+        if self.eval_metrics is not None:
+            self.eval_metrics["fscore"].update(pred, gt, mask)
+            if "rayiou" in self.eval_metrics:
+                self.eval_metrics["rayiou"].update(pred, gt)
+            if "baseline" in self.eval_metrics:
+                base = expand_baseline(self.baseline_layers, gt.shape[1:]).to(gt.device)
+                self.eval_metrics["baseline"].update(base.expand_as(gt), gt, mask)
 
     def on_validation_epoch_end(self):
+        if self.eval_metrics is not None:
+            from h3o.evaluate import results_from_metrics
+
+            m = self.eval_metrics
+            self.eval_results = results_from_metrics(
+                self.val_miou, m["fscore"], m["rayiou"] if "rayiou" in m else None, m["baseline"] if "baseline" in m else None,
+                self.class_names, self.free_id, self.baseline_layers, int(m["fscore"].compute()["num_samples"]),
+            )
+            for metric in m.values():
+                metric.reset()
         res = self.val_miou.compute()
         self.log("val/miou", res["miou"] * 100.0, prog_bar=True, sync_dist=False)
         self.val_miou.reset()

@@ -168,6 +168,28 @@ def load_image(path: Path, token: str) -> np.ndarray:
         raise ValueError(f"sample {token}: corrupt image {path} ({e})") from e
 
 
+def _sample_json(root: str | Path, token: str) -> tuple[Path, dict]:
+    sdir = sample_dir(root, token)
+    jpath = sdir / "sample.json"
+    if not jpath.is_file():
+        raise FileNotFoundError(f"sample {token}: missing {jpath} (incomplete sample?)")
+    try:
+        return sdir, json.loads(jpath.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"sample {token}: corrupt {jpath} ({e})") from e
+
+
+def load_occ_labels(root: str | Path, token: str, meta: DatasetMeta) -> dict[str, np.ndarray]:
+    """The 3D labels of one sample: ``semantics``, ``mask_lidar``, ``mask_camera`` uint8 (X, Y, Z)."""
+    sdir, sj = _sample_json(root, token)
+    occ = load_npz(_resolve(sdir, sj["occ"]), ["semantics", "mask_lidar", "mask_camera"], f"sample {token}: ")
+    shape = meta.grid_shape
+    for k, v in occ.items():
+        if v.shape != shape:
+            raise ValueError(f"sample {token}: 3D label '{k}' has shape {v.shape}, grid is {shape}")
+    return occ
+
+
 def load_raw_sample(root: str | Path, token: str, meta: DatasetMeta) -> dict:
     """Read one sample as stored, before any resizing or normalisation.
 
@@ -175,14 +197,7 @@ def load_raw_sample(root: str | Path, token: str, meta: DatasetMeta) -> dict:
     ``cam2ego`` (N, 4, 4), ``occ`` / ``mask_camera`` / ``mask_lidar`` (X, Y, Z), the 2D labels
     (``depth``, ``semantics``, ``normals``, ``label_intrinsics``) and ``token``.
     """
-    sdir = sample_dir(root, token)
-    jpath = sdir / "sample.json"
-    if not jpath.is_file():
-        raise FileNotFoundError(f"sample {token}: missing {jpath} (incomplete sample?)")
-    try:
-        sj = json.loads(jpath.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"sample {token}: corrupt {jpath} ({e})") from e
+    sdir, sj = _sample_json(root, token)
     cams = sj["cameras"]
     images = [load_image(_resolve(sdir, c["image"]), token) for c in cams]
     for c, im in zip(cams, images):
@@ -193,11 +208,7 @@ def load_raw_sample(root: str | Path, token: str, meta: DatasetMeta) -> dict:
             )
     if len({im.shape for im in images}) != 1:
         raise ValueError(f"sample {token}: cameras have different image sizes {[im.shape for im in images]}")
-    occ = load_npz(_resolve(sdir, sj["occ"]), ["semantics", "mask_lidar", "mask_camera"], f"sample {token}: ")
-    shape = meta.grid_shape
-    for k, v in occ.items():
-        if v.shape != shape:
-            raise ValueError(f"sample {token}: 3D label '{k}' has shape {v.shape}, grid is {shape}")
+    occ = load_occ_labels(root, token, meta)
     out = {
         "token": token,
         "images": np.stack(images),

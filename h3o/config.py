@@ -1,0 +1,132 @@
+"""Typed configuration: structured dataclasses merged from YAML files and key=value overrides."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from h3o.datamodule import DataConfig
+from h3o.lit import OptimConfig
+from h3o.model.net import ModelConfig
+
+
+@dataclass
+class TrainerConfig:
+    """Lightning Trainer settings."""
+
+    max_epochs: int = 24
+    """Training epochs (paper: 24)."""
+    max_steps: int = -1
+    """Stop after this many optimiser steps (-1 = by epochs)."""
+    accelerator: str = "auto"
+    """'cpu', 'gpu' or 'auto'."""
+    devices: Any = "auto"
+    """Devices per node (an int, a list, or 'auto'); >1 uses DDP."""
+    num_nodes: int = 1
+    """Nodes for multi-node DDP."""
+    strategy: str = "auto"
+    """Lightning strategy ('auto', 'ddp', ...)."""
+    precision: str = "32-true"
+    """'32-true', 'bf16-mixed' or '16-mixed'."""
+    check_val_every_n_epoch: int = 1
+    """Validate every N epochs."""
+    log_every_n_steps: int = 10
+    """Logging interval in steps."""
+    ckpt_every_n_steps: int = 0
+    """Also refresh last.ckpt every N steps (0 = at epoch ends only)."""
+    limit_train_batches: float = 1.0
+    """Fraction (or number, if > 1) of training batches per epoch."""
+    limit_val_batches: float = 1.0
+    """Fraction (or number, if > 1) of validation batches."""
+    accumulate_grad_batches: int = 1
+    """Gradient accumulation."""
+    deterministic: bool = False
+    """torch deterministic algorithms (slower)."""
+    progress_bar: bool = True
+    """Show the TQDM progress bar."""
+
+
+@dataclass
+class Config:
+    """Everything a run needs."""
+
+    name: str = "h3o"
+    """Run name; the run folder is ``out_dir/name``."""
+    out_dir: str = "runs"
+    """Parent folder of run folders."""
+    seed: int = 0
+    """Global seed (torch, numpy, python, dataloader workers)."""
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+
+
+class ConfigError(ValueError):
+    """A config file or override is invalid; the message names the key or file."""
+
+
+def load_config(conf_files: list[str] | None = None, overrides: list[str] | None = None) -> DictConfig:
+    """Merge the schema, YAML files (in order) and ``key=value`` overrides; validate types and keys.
+
+    Raises:
+        ConfigError naming the offending file, key or value.
+    """
+    cfg = OmegaConf.structured(Config)
+    for f in conf_files or []:
+        p = Path(f)
+        if not p.is_file():
+            raise ConfigError(f"config file {f} does not exist")
+        try:
+            loaded = OmegaConf.load(p)
+        except Exception as e:  # yaml errors
+            raise ConfigError(f"config file {f}: cannot parse ({e})") from e
+        try:
+            cfg = OmegaConf.merge(cfg, loaded)
+        except OmegaConfBaseException as e:
+            raise ConfigError(f"config file {f}: {_describe(e)}") from e
+    bad = [o for o in overrides or [] if "=" not in o]
+    if bad:
+        raise ConfigError(f"override(s) {bad} are not of the form key=value")
+    try:
+        cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides or [])))
+    except OmegaConfBaseException as e:
+        raise ConfigError(f"override: {_describe(e)}") from e
+    try:
+        OmegaConf.to_object(cfg)  # resolves interpolations and runs every type check
+    except OmegaConfBaseException as e:
+        raise ConfigError(_describe(e)) from e
+    return cfg
+
+
+def _describe(e: OmegaConfBaseException) -> str:
+    msg = str(e).strip().splitlines()[0]
+    key = getattr(e, "full_key", None)
+    return f"{msg} (key: {key})" if key and str(key) not in msg else msg
+
+
+def to_object(cfg: DictConfig) -> Config:
+    """The validated config as dataclass instances."""
+    return OmegaConf.to_object(cfg)  # type: ignore[return-value]
+
+
+def add_config_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--conf", action="append", default=[], metavar="FILE", help="YAML config (repeatable; later files win)")
+
+
+def parse_config_args(parser: argparse.ArgumentParser, argv=None):
+    """Parse ``--conf`` files plus free ``key=value`` overrides; returns (args, DictConfig)."""
+    args, rest = parser.parse_known_args(argv)
+    unknown_flags = [r for r in rest if r.startswith("-")]
+    if unknown_flags:
+        parser.error(f"unrecognised arguments: {' '.join(unknown_flags)}")
+    try:
+        cfg = load_config(args.conf, rest)
+    except ConfigError as e:
+        parser.exit(2, f"error: {e}\n")
+    return args, cfg

@@ -1,0 +1,100 @@
+"""LightningDataModule over prepared datasets (generating the synthetic benchmark when asked to)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import lightning as L
+import torch
+
+from h3o.data.prepared import PreparedDataset, collate, read_meta
+from h3o.data.synthetic import SyntheticConfig
+from h3o.data.transforms import Transform, TransformConfig
+
+
+@dataclass
+class DataConfig:
+    """Where the data comes from and how it is batched."""
+
+    root: str = "data/synthetic_cpu"
+    """Prepared-dataset folder (see docs/FORMAT.md)."""
+    train_split: str = "train"
+    """Split used for training."""
+    val_split: str = "val"
+    """Split used for validation and evaluation."""
+    synthetic: Optional[SyntheticConfig] = None
+    """If set, the synthetic benchmark with these settings is generated at ``root`` when missing."""
+    transform: TransformConfig = field(default_factory=TransformConfig)
+    """Image pipeline (resize, augmentation)."""
+    batch_size: int = 1
+    """Samples per training batch (per device)."""
+    val_batch_size: int = 1
+    """Samples per validation batch (per device)."""
+    num_workers: int = 0
+    """DataLoader worker processes."""
+    limit_train: int = 0
+    """Use only the first N training samples (0 = all)."""
+    limit_val: int = 0
+    """Use only the first N validation samples (0 = all)."""
+
+
+def prepare_data_root(cfg: DataConfig) -> Path:
+    """Make sure the dataset exists (generating the synthetic one if configured) and return its root."""
+    root = Path(cfg.root)
+    if cfg.synthetic is not None:
+        from h3o.data.synthetic import ensure_dataset
+
+        ensure_dataset(cfg.synthetic, root)
+    elif not (root / "meta.json").is_file():
+        raise FileNotFoundError(
+            f"data.root={cfg.root}: no prepared dataset there (missing meta.json). Prepare it with a "
+            f"converter (docs/DATASETS.md) or set data.synthetic to generate the synthetic benchmark."
+        )
+    return root
+
+
+class H3ODataModule(L.LightningDataModule):
+    def __init__(self, cfg: DataConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.meta = None
+
+    def prepare_data(self) -> None:
+        prepare_data_root(self.cfg)
+
+    def setup(self, stage: str | None = None) -> None:
+        self.meta = read_meta(self.cfg.root)
+        c = self.cfg
+        if stage in (None, "fit"):
+            self.train_set = PreparedDataset(c.root, c.train_split, Transform(c.transform, train=True), c.limit_train)
+        self.val_set = PreparedDataset(c.root, c.val_split, Transform(c.transform, train=False), c.limit_val)
+
+    def _loader(self, ds, batch_size: int, shuffle: bool, sampler=None):
+        return torch.utils.data.DataLoader(
+            ds,
+            batch_size=batch_size,
+            shuffle=shuffle,
+            sampler=sampler,
+            num_workers=self.cfg.num_workers,
+            collate_fn=collate,
+            persistent_workers=self.cfg.num_workers > 0,
+            drop_last=False,
+        )
+
+    def train_dataloader(self):
+        return self._loader(self.train_set, self.cfg.batch_size, True)
+
+    def val_dataloader(self):
+        # Lightning's default DistributedSampler pads the split with repeated samples, which would
+        # count them twice in the metrics; this sampler splits the samples without repeating any.
+        sampler = None
+        if torch.distributed.is_available() and torch.distributed.is_initialized() and torch.distributed.get_world_size() > 1:
+            from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
+
+            sampler = UnrepeatedDistributedSampler(self.val_set, shuffle=False)
+        return self._loader(self.val_set, self.cfg.val_batch_size, False, sampler)
+
+    def test_dataloader(self):
+        return self.val_dataloader()

@@ -1,0 +1,59 @@
+"""Model-based evaluation: a checkpoint (or a module) scored on a split with every metric.
+
+Runs through ``Trainer.validate``, so it is exact under DDP (metric states are summed over
+processes and the distributed sampler repeats no sample).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import lightning as L
+import torch
+
+from h3o.data.prepared import load_occ_labels, read_meta, read_split
+from h3o.metrics import height_baseline
+
+
+def train_baseline_layers(data_cfg, limit: int = 200) -> torch.Tensor:
+    """The height baseline (one class per z layer) fitted on up to ``limit`` training samples' GT."""
+    meta = read_meta(data_cfg.root)
+    tokens = read_split(data_cfg.root, data_cfg.train_split)[:limit]
+
+    def pairs():
+        for t in tokens:
+            occ = load_occ_labels(data_cfg.root, t, meta)
+            yield torch.from_numpy(occ["semantics"].astype("int64")), torch.from_numpy(occ["mask_camera"].astype(bool))
+
+    return height_baseline(pairs(), meta.num_classes, meta.free_id)
+
+
+def evaluate_module_on_split(cfg, ckpt_path: str | Path | None, trainer: L.Trainer | None = None, module=None, rayiou: bool = True, baseline: bool = True) -> dict:
+    """Score a checkpoint (or ``module``) on ``cfg.data.val_split``; returns the results dict (percent).
+
+    ``trainer``: an existing Trainer to reuse (e.g. the one that trained); otherwise one is built from
+    ``cfg.trainer`` without loggers or checkpoints.
+    """
+    from h3o.datamodule import H3ODataModule
+    from h3o.inference import load_module
+
+    if module is None:
+        module = load_module(ckpt_path)
+    layers = train_baseline_layers(cfg.data) if baseline else None
+    module.enable_full_eval(rayiou=rayiou, baseline_layers=layers)
+    if trainer is None:
+        tc = cfg.trainer
+        trainer = L.Trainer(
+            accelerator=tc.accelerator, devices=tc.devices, num_nodes=tc.num_nodes, strategy=tc.strategy,
+            precision=tc.precision, logger=False, enable_checkpointing=False, enable_progress_bar=tc.progress_bar,
+            enable_model_summary=False, limit_val_batches=tc.limit_val_batches,
+        )
+    trainer.validate(module, datamodule=H3ODataModule(cfg.data), verbose=False)
+    results = dict(module.eval_results)
+    results["split"] = cfg.data.val_split
+    results["checkpoint"] = str(ckpt_path) if ckpt_path else None
+    if trainer.is_global_zero:
+        from h3o.evaluate import print_report
+
+        print_report(results, module.class_names)
+    return results

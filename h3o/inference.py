@@ -1,0 +1,50 @@
+"""Loading trained models and running them over a split (shared by evaluate, predict, viz and notebooks)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterator
+
+import torch
+from omegaconf import OmegaConf
+
+from h3o.data.prepared import PreparedDataset, collate
+from h3o.data.transforms import Transform
+from h3o.lit import H3OModule, OptimConfig
+from h3o.model.net import ModelConfig
+
+
+def load_module(ckpt_path: str | Path, map_location: str = "cpu") -> H3OModule:
+    """Rebuild an H3OModule from a checkpoint written by ``h3o.fit`` (its own saved config)."""
+    p = Path(ckpt_path)
+    if not p.is_file():
+        raise FileNotFoundError(f"checkpoint {p} does not exist")
+    try:
+        ck = torch.load(p, map_location=map_location, weights_only=False)
+    except Exception as e:
+        raise ValueError(f"checkpoint {p} is unreadable ({e})") from e
+    hp = ck.get("hyper_parameters") or {}
+    if "model" not in hp:
+        raise ValueError(f"{p} is not an h3o checkpoint (no model hyper-parameters)")
+    model = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(ModelConfig), hp["model"]))
+    optim = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(OptimConfig), hp.get("optim", {})))
+    module = H3OModule(model, optim, free_id=hp["free_id"], class_names=hp["class_names"])
+    module.load_state_dict(ck["state_dict"])
+    return module.eval()
+
+
+@torch.no_grad()
+def predict_split(module: H3OModule, dataset: PreparedDataset, batch_size: int = 1, device: str = "cpu", num_workers: int = 0) -> Iterator[dict]:
+    """Yield ``{"token", "pred" (X, Y, Z) uint8 class ids, "gt", "mask_camera", "logits"?}`` per sample."""
+    module = module.to(device).eval()
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate)
+    for batch in loader:
+        logits = module(batch["images"].to(device), batch["intrinsics"].to(device), batch["cam2ego"].to(device))
+        pred = logits.argmax(1).to(torch.uint8).cpu()
+        for i, tok in enumerate(batch["token"]):
+            yield {"token": tok, "pred": pred[i], "gt": batch["occ"][i], "mask_camera": batch["mask_camera"][i]}
+
+
+def dataset_for(data_cfg, split: str | None = None, limit: int = 0) -> PreparedDataset:
+    """The evaluation dataset of a data config (no augmentation)."""
+    return PreparedDataset(data_cfg.root, split or data_cfg.val_split, Transform(data_cfg.transform, train=False), limit)

@@ -1,0 +1,46 @@
+"""``python -m h3o.predict --conf FILE --ckpt CKPT --out DIR [--split val]``: write Occ3D submission files.
+
+One ``<token>.npz`` per sample holding ``semantics``, a uint8 (X, Y, Z) array of class ids indexed
+[x, y, z] (Occ3D's layout). Files are written atomically and existing ones are skipped, so an
+interrupted run continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from h3o.config import add_config_args, parse_config_args, to_object
+from h3o.data.io import save_npz_atomic
+from h3o.inference import dataset_for, load_module, predict_split
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m h3o.predict", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_config_args(parser)
+    parser.add_argument("--ckpt", required=True, help="checkpoint written by h3o.fit")
+    parser.add_argument("--out", required=True, type=Path, help="output folder for <token>.npz files")
+    parser.add_argument("--split", default=None, help="split to predict (default: data.val_split)")
+    parser.add_argument("--device", default="cpu")
+    args, dcfg = parse_config_args(parser, argv)
+    cfg = to_object(dcfg)
+    try:
+        module = load_module(args.ckpt)
+        ds = dataset_for(cfg.data, args.split)
+    except (FileNotFoundError, ValueError) as e:
+        parser.exit(2, f"error: {e}\n")
+    args.out.mkdir(parents=True, exist_ok=True)
+    todo = [i for i, t in enumerate(ds.tokens) if not (args.out / f"{t}.npz").is_file()]
+    print(f"[h3o.predict] {len(ds.tokens) - len(todo)} of {len(ds.tokens)} predictions already in {args.out}")
+    sub = torch.utils.data.Subset(ds, todo)
+    for s in tqdm(predict_split(module, sub, device=args.device), total=len(todo), desc="predict", file=sys.stderr):
+        save_npz_atomic(args.out / f"{s['token']}.npz", semantics=s["pred"].numpy())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
