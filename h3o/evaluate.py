@@ -310,8 +310,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--pred-dir", type=Path, help="folder of <token>.npz predictions (uint8 X x Y x Z)")
     p.add_argument("--gt-dir", type=Path, help="Occ3D GT folder holding **/<token>/labels.npz")
-    p.add_argument("--conf", action="append", help="model config (model-based mode; not available yet)")
-    p.add_argument("--ckpt", type=Path, help="checkpoint (model-based mode; not available yet)")
+    p.add_argument("--conf", action="append", default=[], help="config of the run (model-based mode; repeatable, then key=value overrides)")
+    p.add_argument("--ckpt", type=Path, help="checkpoint written by h3o.fit (model-based mode)")
     p.add_argument("--json", type=Path, help="also write the results (percent) to this JSON file")
     p.add_argument("--no-rayiou", action="store_true", help="skip RayIoU (the slowest metric)")
     p.add_argument("--limit", type=int, help="score only the first N prediction tokens (sorted)")
@@ -324,14 +324,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> dict:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, overrides = parser.parse_known_args(argv)
     if args.pred_dir is None and args.gt_dir is None:
         if args.conf or args.ckpt:
-            raise SystemExit(
-                "h3o.evaluate: the model-based mode (--conf FILE --ckpt CKPT) is not implemented yet; "
-                "score saved predictions with --pred-dir P --gt-dir G"
-            )
-        parser.error("give --pred-dir P --gt-dir G")
+            return evaluate_checkpoint_cli(parser, args, overrides)
+        parser.error("give --pred-dir P --gt-dir G, or --conf FILE --ckpt CKPT")
+    if overrides:
+        parser.error(f"unrecognised arguments: {' '.join(overrides)}")
     if args.pred_dir is None or args.gt_dir is None:
         parser.error("--pred-dir and --gt-dir go together")
     if args.limit is not None and args.limit < 1:
@@ -361,6 +360,38 @@ def main(argv=None) -> dict:
     print_report(results, class_names)
     if args.json is not None:
         write_json(results, args.json)
+    return results
+
+
+def evaluate_checkpoint_cli(parser, args, overrides) -> dict:
+    """Model-based mode: score ``--ckpt`` on the config's validation split (DDP-capable)."""
+    from h3o.config import ConfigError, load_config, to_object
+    from h3o.evaluation import evaluate_module_on_split
+    from h3o.fit import check_against_dataset, check_checkpoint
+
+    if not args.conf or args.ckpt is None:
+        parser.error("the model-based mode needs both --conf FILE and --ckpt CKPT")
+    bad = [o for o in overrides if o.startswith("-")]
+    if bad:
+        parser.error(f"unrecognised arguments: {' '.join(bad)}")
+    try:
+        cfg = to_object(load_config(args.conf, overrides))
+    except ConfigError as e:
+        parser.exit(2, f"error: {e}\n")
+    from h3o.data.prepared import read_meta
+
+    try:
+        read_meta(cfg.data.root)
+    except (FileNotFoundError, ValueError) as e:
+        parser.exit(2, f"error: data.root: {e}\n")
+    check_against_dataset(cfg)
+    check_checkpoint(args.ckpt, cfg)
+    results = evaluate_module_on_split(cfg, args.ckpt, rayiou=not args.no_rayiou)
+    if args.json is not None:
+        import torch.distributed as dist
+
+        if not (dist.is_available() and dist.is_initialized()) or dist.get_rank() == 0:
+            write_json(results, args.json)
     return results
 
 

@@ -1,0 +1,34 @@
+# The paper's SemanticKITTI SSC setting: left colour camera resized to 192x640, 256x256x32 grid of
+# 0.2 m ([0, 51.2] x [-25.6, 25.6] x [-2, 4.4] m in the velodyne frame), 20 classes (0 = empty).
+# Prepare the data first (docs/DATASETS.md):
+#   python -m h3o.data.semantickitti --root data/semantickitti --out data/semantickitti_prepared
+name: semantickitti
+seed: 0
+data:
+  root: data/semantickitti_prepared
+  transform:
+    image_size: [192, 640]
+    brightness: 0.2
+    contrast: 0.2
+    saturation: 0.2
+  batch_size: 1
+  num_workers: 6
+model:
+  num_classes: 20
+  grid: {range_min: [0.0, -25.6, -2.0], range_max: [51.2, 25.6, 4.4], voxel_size: 0.2}
+  backbone: {name: resnet101, out_indices: [2, 3, 4], channels: 64, stride: 16}
+  occ_head: {channels: 64, num_blocks: 2}
+  renderer: {step_ratio: 0.5, distortion_weight: 0.005}
+  aux:
+    depth: {weight: 0.05}
+    semantics: {weight: 0.05}
+    normals: {weight: 0.05}
+  occ_mask: camera
+optim:
+  lr: 2.0e-4
+  weight_decay: 0.01
+  warmup_steps: 500
+trainer:
+  max_epochs: 24
+  accelerator: auto
+  devices: auto
