@@ -55,6 +55,8 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     try:
         generate(cfg, out, progress=True, workers=a.workers)
+    except FileNotFoundError as e:  # e.g. the rig file missing from a broken install
+        return fail(str(e))
     except (ValueError, PermissionError, OSError) as e:
         return fail(f"out: {e}")
     n = cfg.train + cfg.val
