@@ -1,0 +1,148 @@
+"""``python -m h3o.bench --conf FILE [--conf FILE2] [key=value ...]``: the paper's efficiency table.
+
+Prints (and writes with --json / --md / --plot) MACs, parameters, latency, peak memory, stage shares,
+the aux-vs-3D training-step ratio, the machine's matmul rate and how cost scales with grid and input
+size, for the configured model at batch 1. ``--quick`` shortens everything (for tests and smoke runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import sys
+
+import torch
+
+from h3o.bench.counting import count_params, model_macs
+from h3o.bench.measure import device_info, matmul_rate, run_job, spec_for
+from h3o.bench.report import check_targets, markdown, plot_scaling
+from h3o.config import add_config_args, parse_config_args, to_object
+from h3o.data.io import atomic_write_json, atomic_write_text
+
+
+def scaled_model(model_cfg, grid_factor: float):
+    """The model on the same range with ``grid_factor`` x the voxels per axis."""
+    m = copy.deepcopy(model_cfg)
+    m.grid.voxel_size = model_cfg.grid.voxel_size / grid_factor
+    m.grid.shape  # raises naming the axis if the range is not a whole number of voxels
+    return m
+
+
+def scaled_size(size, factor: float) -> tuple[int, int]:
+    return tuple(max(32, int(round(s * factor / 32)) * 32) for s in size)  # stride-32 backbones
+
+
+def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, amp: str = "none",
+              compile: bool = False, isolate: bool = True, label_size=None, train: bool = True,
+              scaling: bool = True, log=print) -> dict:
+    """Measure everything for ``cfg`` (a full ``h3o.config.Config``); returns the result dict."""
+    from h3o.model.net import H3ONet
+
+    model = cfg.model
+    image_size = tuple(cfg.data.transform.image_size)
+    n_cams = 6
+    label_size = tuple(label_size) if label_size else (image_size[0] // 4, image_size[1] // 4)
+    if quick:
+        repeats = 1
+    common = {"n_cams": n_cams, "device": device, "amp": amp, "compile": compile, "repeats": repeats, "warmup": 1}
+
+    log(f"[bench] {cfg.name}: counting MACs on the meta device")
+    macs = model_macs(model, n_cams, image_size)
+    with torch.device("meta"):
+        params = count_params(H3ONet(model))
+    log(f"[bench] machine matmul rate on {device}")
+    mm_n = 1024 if quick else 2048
+    peak_mm = matmul_rate(device, n=mm_n, repeats=3 if quick else 5)
+    log("[bench] inference latency / memory")
+    inf = run_job("inference", spec_for(model, image_size=list(image_size), **common), isolate)
+    res = {
+        "name": cfg.name,
+        "backbone": model.backbone.name,
+        "n_cams": n_cams,
+        "image_size": list(image_size),
+        "grid_shape": list(model.grid.shape),
+        "channels": model.backbone.channels,
+        **macs,
+        "params": params,
+        **inf,
+        "lifter_share": inf["stage_share"]["lifter"],
+        "peak_matmul_macs_per_s": peak_mm,
+        "matmul_size": mm_n,
+        "achieved_macs_per_s": macs["macs_conv"] / inf["latency_s"],
+        "device": device_info(device),
+        "device_kind": device,
+        "threads": torch.get_num_threads(),
+        "amp": amp,
+        "compile": compile,
+        "repeats": repeats,
+        "quick": quick,
+    }
+    res["achieved_fraction_of_matmul"] = res["achieved_macs_per_s"] / peak_mm
+    res["train"], res["train_step_ratio_aux_vs_3d"] = None, None
+    if train:
+        log(f"[bench] training steps (aux on every labelled pixel vs 3D only), labels {label_size}")
+        tr = run_job("train", spec_for(model, image_size=list(image_size), label_size=list(label_size),
+                                        lidar_fraction=0.07, **common), isolate)
+        res["train"] = tr
+        res["train_step_ratio_aux_vs_3d"] = tr["train_step_ratio_aux_vs_3d"]
+        res["train_peak_mem_bytes_aux"] = tr.get("train_peak_mem_bytes_aux")
+    res["scaling"] = []
+    if scaling:
+        points = [(1.0, 1.0)] + ([(0.5, 1.0), (1.0, 0.5)] if quick else [(0.5, 1.0), (0.75, 1.0), (1.0, 0.5), (1.0, 0.75)])
+        for gf, imf in points:
+            m = scaled_model(model, gf)
+            img = scaled_size(image_size, imf) if imf != 1.0 else image_size
+            log(f"[bench] scaling: grid {m.grid.shape}, input {img}")
+            if (gf, imf) == (1.0, 1.0):
+                r = inf
+            else:
+                r = run_job("inference", spec_for(m, image_size=list(img), **(common | {"repeats": 1})), isolate)
+            res["scaling"].append({"grid_shape": list(m.grid.shape), "image_size": list(img), "n_cams": n_cams,
+                                   "macs_conv": model_macs(m, n_cams, img)["macs_conv"],
+                                   "latency_s": r["latency_s"], "peak_mem_bytes": r["peak_mem_bytes"]})
+    res["targets"] = check_targets(res)
+    return res
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(prog="python -m h3o.bench", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_config_args(p)
+    p.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
+    p.add_argument("--json", metavar="OUT", help="write the result as JSON")
+    p.add_argument("--md", metavar="OUT", help="write the markdown report")
+    p.add_argument("--plot", metavar="OUT.png", help="write the scaling plot")
+    p.add_argument("--repeats", type=int, default=3, help="timed runs after one warm-up (median reported)")
+    p.add_argument("--quick", action="store_true", help="1 repeat, small matmul, 3-point scaling sweep")
+    p.add_argument("--amp", choices=["none", "bf16", "fp16"], default="none", help="autocast dtype (default fp32)")
+    p.add_argument("--compile", action="store_true", help="torch.compile each stage (meant for GPU)")
+    p.add_argument("--label-size", type=int, nargs=2, metavar=("H", "W"), help="2D label resolution (default image/4)")
+    p.add_argument("--no-train", action="store_true", help="skip the training-step ratio")
+    p.add_argument("--no-scaling", action="store_true", help="skip the scaling sweep")
+    p.add_argument("--no-isolate", action="store_true",
+                   help="measure in this process (faster; peak memory less reliable)")
+    args, dcfg = parse_config_args(p, argv)
+    if not args.conf:
+        p.error("give at least one --conf FILE")
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        p.exit(2, "error: --device cuda but torch sees no GPU\n")
+    if args.repeats < 1:
+        p.error("--repeats must be >= 1")
+    cfg = to_object(dcfg)
+    log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
+    res = run_bench(cfg, args.device, args.repeats, args.quick, args.amp, args.compile, not args.no_isolate,
+                    args.label_size, not args.no_train, not args.no_scaling, log)
+    res["command"] = "python -m h3o.bench " + " ".join(sys.argv[1:] if argv is None else argv)
+    md = markdown(res)
+    print(md)
+    if args.json:
+        atomic_write_json(args.json, res)
+    if args.md:
+        atomic_write_text(args.md, md)
+    if args.plot:
+        plot_scaling(res, args.plot)
+    return res
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,279 @@
+"""Latency, stage shares, peak memory, training steps and the machine's matmul rate.
+
+Peak memory. On CUDA: ``max_memory_allocated`` after ``reset_peak_memory_stats``, minus what was
+allocated before the run (model and inputs). On CPU torch's allocator is malloc, so the measure is the
+process's resident set: Linux's peak-RSS counter (VmHWM) is reset to the current RSS by writing 5 to
+``/proc/self/clear_refs``, the run executes, and the peak increase is VmHWM - VmRSS(before). Each
+measured job runs in a fresh subprocess (``isolate=True``), after one warm-up run, so memory freed by
+other configurations cannot be reused and hide the peak (tracemalloc does not see torch's buffers).
+Where clear_refs is not writable the fallback is the ru_maxrss increase of the first run in that fresh
+process.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import re
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from contextlib import contextmanager, nullcontext
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+
+STAGES = ("backbone", "lifter", "occ_head")
+AMP_DTYPES = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+# ---------------------------------------------------------------- the machine
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def device_info(device: str) -> str:
+    """The device in words: GPU name, or CPU model with core and torch thread counts."""
+    if device.startswith("cuda"):
+        return f"{torch.cuda.get_device_name(torch.device(device))} (CUDA {torch.version.cuda}, torch {torch.__version__})"
+    return (f"CPU {cpu_name()}, {os.cpu_count()} cores, {torch.get_num_threads()} torch threads "
+            f"(torch {torch.__version__})")
+
+
+def sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def matmul_rate(device: str = "cpu", n: int = 2048, repeats: int = 5, dtype=torch.float32) -> float:
+    """Dense (n x n) @ (n x n) throughput in MACs/s: the best of ``repeats`` timed products."""
+    a = torch.randn(n, n, device=device, dtype=dtype)
+    b = torch.randn(n, n, device=device, dtype=dtype)
+    a @ b  # warm-up
+    sync(device)
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        a @ b
+        sync(device)
+        best = min(best, time.perf_counter() - t)
+    return n**3 / best
+
+
+# ---------------------------------------------------------------- memory
+def _proc_status_kib(key: str) -> int:
+    m = re.search(rf"^{key}:\s+(\d+)\s+kB", Path("/proc/self/status").read_text(), re.M)
+    if m is None:
+        raise OSError(f"/proc/self/status has no {key}")
+    return int(m.group(1))
+
+
+class PeakMemory:
+    """``with PeakMemory(device) as pm: run()`` -> ``pm.peak_bytes`` (peak increase) and ``pm.method``."""
+
+    def __init__(self, device: str):
+        self.device = device
+        self.peak_bytes = 0
+        self.method = ""
+
+    def __enter__(self):
+        if self.device.startswith("cuda"):
+            torch.cuda.synchronize()
+            torch.cuda.reset_peak_memory_stats()
+            self._base = torch.cuda.memory_allocated()
+            self.method = "cuda max_memory_allocated increase"
+            return self
+        try:
+            Path("/proc/self/clear_refs").write_text("5")
+            self._base = _proc_status_kib("VmRSS") * 1024
+            self.method = "peak RSS increase (VmHWM reset via /proc/self/clear_refs, fresh process)"
+        except OSError:
+            self._base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+            self.method = "ru_maxrss increase (fresh process, first run)"
+        return self
+
+    def __exit__(self, *exc):
+        if self.device.startswith("cuda"):
+            torch.cuda.synchronize()
+            self.peak_bytes = int(torch.cuda.max_memory_allocated() - self._base)
+        elif self.method.startswith("peak RSS"):
+            self.peak_bytes = int(_proc_status_kib("VmHWM") * 1024 - self._base)
+        else:
+            self.peak_bytes = int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - self._base)
+        return False
+
+
+# ---------------------------------------------------------------- building
+def model_config_from(d: dict):
+    from h3o.model.net import ModelConfig
+
+    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(ModelConfig), d))
+
+
+def autocast_ctx(device: str, amp: str):
+    dtype = AMP_DTYPES[amp]
+    if dtype is None:
+        return nullcontext()
+    return torch.autocast(device_type="cuda" if device.startswith("cuda") else "cpu", dtype=dtype)
+
+
+def build_net(model_cfg, device: str = "cpu", compile: bool = False, compile_backend: str = "inductor"):
+    """An eval-mode H3ONet with random weights; ``compile`` compiles each stage separately, so the
+    stage timers (hooks on the stage modules) still see stage boundaries."""
+    from h3o.model.net import H3ONet
+
+    torch.manual_seed(0)
+    net = H3ONet(model_cfg).to(device).eval()
+    if compile:
+        for name in STAGES:
+            setattr(net, name, torch.compile(getattr(net, name), backend=compile_backend))
+    return net
+
+
+@contextmanager
+def stage_timers(net, device: str, totals: dict):
+    """Accumulate wall time per stage (backbone, lifter, occ_head) into ``totals`` via forward hooks."""
+    handles, starts = [], {}
+    for name in STAGES:
+        mod = getattr(net, name)
+
+        def pre(m, args, name=name):
+            sync(device)
+            starts[name] = time.perf_counter()
+
+        def post(m, args, out, name=name):
+            sync(device)
+            totals[name] = totals.get(name, 0.0) + time.perf_counter() - starts[name]
+
+        handles += [mod.register_forward_pre_hook(pre), mod.register_forward_hook(post)]
+    try:
+        yield totals
+    finally:
+        for h in handles:
+            h.remove()
+
+
+# ---------------------------------------------------------------- jobs
+def inference_job(spec: dict) -> dict:
+    """Latency (median), stage shares and peak memory of batch-1 inference for one configuration.
+
+    spec: model (ModelConfig as dict), n_cams, image_size, device, amp, compile, repeats, warmup.
+    """
+    from h3o.bench.inputs import synthetic_inputs
+
+    device, amp = spec["device"], spec.get("amp", "none")
+    cfg = model_config_from(spec["model"])
+    net = build_net(cfg, device, spec.get("compile", False), spec.get("compile_backend", "inductor"))
+    inputs = synthetic_inputs(spec["n_cams"], tuple(spec["image_size"]), 1, device)
+
+    def run():
+        with torch.no_grad(), autocast_ctx(device, amp):
+            out = net(*inputs)
+        sync(device)
+        return out
+
+    for _ in range(max(1, spec.get("warmup", 1))):
+        run()
+    with PeakMemory(device) as pm:
+        run()
+    times, totals = [], {}
+    with stage_timers(net, device, totals):
+        for _ in range(max(1, spec["repeats"])):
+            t = time.perf_counter()
+            run()
+            times.append(time.perf_counter() - t)
+    total = sum(times)
+    return {
+        "latency_s": statistics.median(times),
+        "latency_runs_s": times,
+        "peak_mem_bytes": pm.peak_bytes,
+        "peak_mem_method": pm.method,
+        "stage_s": {k: totals.get(k, 0.0) / len(times) for k in STAGES},
+        "stage_share": {k: totals.get(k, 0.0) / total for k in STAGES},
+    }
+
+
+def train_job(spec: dict) -> dict:
+    """One training step (losses + backward) with all auxiliary heads on every labelled pixel, against
+    one with the 3D loss only, same module and batch; medians over ``repeats`` after one warm-up each.
+
+    spec: model (dict), n_cams, image_size, label_size, lidar_fraction, device, amp, repeats.
+    """
+    from h3o.bench.inputs import label_stats, synthetic_train_batch
+    from h3o.lit import H3OModule, OptimConfig
+
+    device, amp = spec["device"], spec.get("amp", "none")
+    cfg = model_config_from(spec["model"])
+    cfg.renderer.rays_per_sample = 0  # every labelled pixel, as the paper
+    torch.manual_seed(0)
+    module = H3OModule(cfg, OptimConfig(), free_id=cfg.num_classes - 1,
+                       class_names=[str(i) for i in range(cfg.num_classes)]).to(device).train()
+    batch = synthetic_train_batch(cfg, spec["n_cams"], tuple(spec["image_size"]), tuple(spec["label_size"]),
+                                  spec.get("lidar_fraction", 0.07), device)
+    has_aux = module.renderer is not None
+    rays = 0
+    if has_aux:
+        mask = torch.zeros_like(batch["depth"], dtype=torch.bool)
+        for head in module.renderer.heads.values():
+            mask |= head.labelled(batch[head.label_key])
+        rays = int(mask.sum())
+
+    def step(render: bool):
+        module.zero_grad(set_to_none=True)
+        with autocast_ctx(device, amp):
+            terms = module.compute_losses(batch, render=render)
+        terms["total"].backward()
+        sync(device)
+
+    modes = {"3d": False} | ({"aux": True} if has_aux else {})
+    out = {"num_rays": rays, "labels": label_stats(batch), "label_size": list(spec["label_size"])}
+    times = {m: [] for m in modes}
+    for m, render in modes.items():
+        step(render)  # warm-up
+        with PeakMemory(device) as pm:
+            step(render)
+        out[f"train_peak_mem_bytes_{m}"] = pm.peak_bytes
+    for _ in range(max(1, spec["repeats"])):
+        for m, render in modes.items():
+            t = time.perf_counter()
+            step(render)
+            times[m].append(time.perf_counter() - t)
+    for m in modes:
+        out[f"train_step_s_{m}"] = statistics.median(times[m])
+    out["train_step_ratio_aux_vs_3d"] = out["train_step_s_aux"] / out["train_step_s_3d"] if has_aux else None
+    return out
+
+
+JOBS = {"inference": inference_job, "train": train_job}
+
+
+def run_job(kind: str, spec: dict, isolate: bool = True, timeout: float | None = None) -> dict:
+    """Run a job here, or in a fresh ``python -m h3o.bench.worker`` process (``isolate``) so that its
+    peak memory is its own."""
+    if not isolate:
+        return JOBS[kind](spec)
+    with tempfile.TemporaryDirectory(prefix="h3o_bench_") as tmp:
+        src, dst = Path(tmp) / "spec.json", Path(tmp) / "result.json"
+        src.write_text(json.dumps({"kind": kind, "spec": spec}))
+        env = dict(os.environ, OMP_NUM_THREADS=str(torch.get_num_threads()))
+        proc = subprocess.run([sys.executable, "-m", "h3o.bench.worker", str(src), str(dst)], env=env,
+                              capture_output=True, text=True, timeout=timeout)
+        if proc.returncode != 0:
+            raise RuntimeError(f"bench worker ({kind}) failed with code {proc.returncode}:\n{proc.stderr[-4000:]}")
+        return json.loads(dst.read_text())
+
+
+def spec_for(model_cfg, **kw) -> dict:
+    return {"model": asdict(model_cfg), **kw}

@@ -1,0 +1,128 @@
+"""The bench result as a markdown report and a scaling plot."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+# The paper's Table (A100, fp32, 6 x 352x704, 200x200x16) and the project's targets (issue 7).
+PAPER = {"macs": 0.77e12, "latency_s": 0.12, "peak_mem_bytes": 4.9e9}
+TARGETS = [
+    ("macs_conv", "<=", 0.77e12, "conv+matmul MACs <= 0.77 T (paper setting; lite preset: <= 0.20 T)"),
+    ("peak_mem_bytes", "<=", 4.9e9, "peak inference memory <= 4.9 GB (aim 2 GB)"),
+    ("lifter_share", "<=", 0.10, "lifter <= 10% of inference time"),
+    ("train_step_ratio_aux_vs_3d", "<=", 1.5, "aux training step <= 1.5x the 3D-only step"),
+    ("train_peak_mem_bytes_aux", "<=", 16e9, "training step (batch 1, all heads) fits in 16 GB"),
+    ("achieved_fraction_of_matmul", ">=", 0.60, "achieved MAC/s >= 60% of the matmul rate (CPU)"),
+]
+
+
+def check_targets(res: dict) -> list[dict]:
+    out = []
+    for key, op, bound, text in TARGETS:
+        v = res.get(key)
+        met = None if v is None else (v <= bound if op == "<=" else v >= bound)
+        out.append({"key": key, "target": f"{op} {bound:g}", "value": v, "met": met, "what": text})
+    return out
+
+
+def _g(x, unit=1e9, fmt="{:.1f}"):
+    return "n/a" if x is None else fmt.format(x / unit)
+
+
+def markdown(res: dict) -> str:
+    share = res["stage_share"]
+    tr = res.get("train") or {}
+    lines = [
+        f"# H3O efficiency: {res['name']}",
+        "",
+        f"Device: {res['device']}. Batch 1, inference only, {res['n_cams']} x {res['image_size'][0]}x{res['image_size'][1]} "
+        f"images, {'x'.join(map(str, res['grid_shape']))} grid, amp={res['amp']}, compile={res['compile']}, "
+        f"median of {res['repeats']} runs after warm-up.",
+        "",
+        "| Backbone | MACs conv+matmul (T) | MACs sampling (G) | Params (M) | Latency (s) | Peak memory (GB) |",
+        "|---|---|---|---|---|---|",
+        f"| {res['backbone']} | {res['macs_conv'] / 1e12:.3f} | {res['macs_sampling'] / 1e9:.2f} | "
+        f"{res['params'] / 1e6:.2f} | {res['latency_s']:.3f} | {res['peak_mem_bytes'] / 1e9:.2f} |",
+        f"| paper (A100, fp32) | {PAPER['macs'] / 1e12:.2f} | | | {PAPER['latency_s']:.2f} | {PAPER['peak_mem_bytes'] / 1e9:.1f} |",
+        "",
+        f"Peak memory method: {res['peak_mem_method']}.",
+        "",
+        "| Stage | Time (s) | Share |",
+        "|---|---|---|",
+        *[f"| {k} | {res['stage_s'][k]:.3f} | {100 * share[k]:.1f}% |" for k in share],
+        f"| other (intrinsics scaling, glue) | {max(0.0, res['latency_s'] - sum(res['stage_s'].values())):.3f} | "
+        f"{100 * max(0.0, 1 - sum(share.values())):.1f}% |",
+        "",
+        f"Machine dense matmul ({res['matmul_size']}^3 fp32): {res['peak_matmul_macs_per_s'] / 1e9:.1f} GMAC/s; "
+        f"model achieved {res['achieved_macs_per_s'] / 1e9:.1f} GMAC/s (macs_conv / latency) = "
+        f"{100 * res['achieved_fraction_of_matmul']:.0f}% of it.",
+        "",
+    ]
+    if tr:
+        lab = tr.get("labels", {})
+        lines += [
+            "| Training step (batch 1, losses + backward) | Time (s) | Peak memory increase (GB) |",
+            "|---|---|---|",
+            f"| 3D loss only | {tr['train_step_s_3d']:.2f} | {_g(tr.get('train_peak_mem_bytes_3d'), fmt='{:.2f}')} |",
+        ]
+        if tr.get("train_step_ratio_aux_vs_3d") is not None:
+            lines += [
+                f"| + depth, semantics, normals on every labelled pixel ({tr['num_rays']} rays) | "
+                f"{tr['train_step_s_aux']:.2f} | {_g(tr.get('train_peak_mem_bytes_aux'), fmt='{:.2f}')} |",
+                "",
+                f"Ratio aux / 3D-only: **{tr['train_step_ratio_aux_vs_3d']:.2f}x**. Labels at "
+                f"{tr['label_size'][0]}x{tr['label_size'][1]} per camera: depth/semantics on "
+                f"{100 * lab.get('depth_fraction', 0):.1f}% of pixels (LiDAR-like), normals on "
+                f"{100 * lab.get('normals_fraction', 0):.1f}% (dense, all but sky).",
+            ]
+        lines.append("")
+    if res.get("scaling"):
+        lines += ["| Grid | Input | MACs conv (G) | Latency (s) | Peak memory (GB) |", "|---|---|---|---|---|"]
+        for s in res["scaling"]:
+            lines.append(f"| {'x'.join(map(str, s['grid_shape']))} | {s['n_cams']} x {s['image_size'][0]}x{s['image_size'][1]} | "
+                         f"{s['macs_conv'] / 1e9:.1f} | {s['latency_s']:.3f} | {s['peak_mem_bytes'] / 1e9:.2f} |")
+        lines.append("")
+    lines += ["| Target | Value | Met |", "|---|---|---|"]
+    for t in res["targets"]:
+        v = t["value"]
+        vs = "n/a" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))
+        lines.append(f"| {t['what']} | {vs} | {'n/a' if t['met'] is None else ('yes' if t['met'] else 'no')} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_scaling(res: dict, path: str | Path) -> None:
+    """Latency and peak memory against grid size and input size (two panels), written atomically."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from h3o.data.io import atomic_write_bytes
+
+    rows = res.get("scaling") or []
+    base_img, base_grid = tuple(res["image_size"]), tuple(res["grid_shape"])
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    panels = [
+        ("grid voxels (M)", [r for r in rows if tuple(r["image_size"]) == base_img],
+         lambda r: r["grid_shape"][0] * r["grid_shape"][1] * r["grid_shape"][2] / 1e6),
+        ("input pixels per camera (M)", [r for r in rows if tuple(r["grid_shape"]) == base_grid],
+         lambda r: r["image_size"][0] * r["image_size"][1] / 1e6),
+    ]
+    for ax, (xlabel, pts, xf) in zip(axes, panels):
+        pts = sorted(pts, key=xf)
+        x = [xf(r) for r in pts]
+        ax.plot(x, [r["latency_s"] for r in pts], "o-", color="tab:blue")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("latency (s)", color="tab:blue")
+        ax2 = ax.twinx()
+        ax2.plot(x, [r["peak_mem_bytes"] / 1e9 for r in pts], "s--", color="tab:red")
+        ax2.set_ylabel("peak memory (GB)", color="tab:red")
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"{res['name']}: {res['device']}", fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())

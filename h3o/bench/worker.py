@@ -1,0 +1,22 @@
+"""Runs one measurement job in a fresh process: ``python -m h3o.bench.worker SPEC.json RESULT.json``."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+
+def main(argv=None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    src, dst = argv
+    from h3o.bench.measure import JOBS
+
+    job = json.loads(open(src).read())
+    result = JOBS[job["kind"]](job["spec"])
+    from h3o.data.io import atomic_write_json
+
+    atomic_write_json(dst, result)
+
+
+if __name__ == "__main__":
+    main()
