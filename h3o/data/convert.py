@@ -77,8 +77,18 @@ class Summary:
         }
 
 
-# Worker processes inherit the converter's context through fork; see ``run_conversion``.
+# The per-sample function of this process (set in the main process, or by ``_init_worker`` in a
+# worker). Workers are spawned, not forked: forking after torch has used its OpenMP thread pool
+# can hang the children.
 _WORKER_FN: Callable[[str], list[str]] | None = None
+
+
+def _init_worker(fn) -> None:
+    global _WORKER_FN
+    import torch
+
+    torch.set_num_threads(1)
+    _WORKER_FN = fn
 
 
 def _call_worker(token: str):
@@ -102,7 +112,8 @@ def run_conversion(
     """Run ``convert_one(token) -> notes`` over ``tokens``.
 
     ``convert_one`` writes the sample (its ``sample.json`` last) and returns a list of remarks for
-    the summary; it raises ``SampleError`` (or any exception) for a bad sample. The summary is
+    the summary; it raises ``SampleError`` (or any exception) for a bad sample. With ``workers > 1``
+    it must be picklable (it is sent once to each spawned worker process). The summary is
     also written to ``out_root/conversion_summary.json``.
     """
     global _WORKER_FN
@@ -134,8 +145,9 @@ def run_conversion(
                 if stop:
                     break
         else:
-            ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
-            with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            ctx = mp.get_context("spawn")
+            with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+                                     initargs=(convert_one,)) as pool:
                 pending = {pool.submit(_call_worker, t) for t in todo}
                 while pending and not stop:
                     done, pending = wait(pending, return_when=FIRST_EXCEPTION, timeout=1.0)
