@@ -25,7 +25,7 @@ from h3o.data.nuscenes import (
 from h3o.data.nuscenes_splits import SCENE_SPLITS
 from h3o.data.prepared import PreparedDataset, sample_dir
 
-import nuscenes_fixture as nf
+import test_nuscenes_tables as nf
 
 LABEL = (225, 400)
 

@@ -16,7 +16,7 @@ from h3o.data.transforms import FLIP_EGO, Transform, TransformConfig, colour_jit
 from h3o.geometry import check_cam2ego, project_points
 from PIL import Image
 
-import nuscenes_fixture as nf
+import test_nuscenes_tables as nf
 
 CAMS = ["CAM_FRONT", "CAM_BACK_LEFT"]
 LABEL = (225, 400)

@@ -1,6 +1,6 @@
-"""Build a tiny nuScenes-format dataroot (JSON tables, samples/ layout) from the real fixture keyframe.
+"""Builds a tiny nuScenes-format dataroot (JSON tables, samples/ layout) from the real fixture keyframe.
 
-Tables store quaternions [w, x, y, z] and translations, as nuScenes does; the quaternions are derived
+Used by the nuScenes and transform tests. Tables store quaternions [w, x, y, z] and translations, as nuScenes does; the quaternions are derived
 from the fixture's matrices. Images and the LiDAR sweep are symlinked, the Occ3D fixture labels are
 placed at G/scene-0061/<token>/labels.npz.
 """
@@ -94,3 +94,18 @@ def build(tmp: Path, lidarseg: bool = True, occ3d: bool = True, version: str = V
         (gts / "scene-0061" / TOKEN).mkdir(parents=True)
         shutil.copy(OCC3D, gts / "scene-0061" / TOKEN / "labels.npz")
     return root, gts
+
+
+def test_built_tables_reproduce_the_fixture(tmp_path):
+    """The quaternion tables give back the fixture's matrices, and the chain to lidar2cam closes."""
+    from h3o.data.nuscenes import NuScenesTables, inv_rigid
+
+    fx = fixture_json()
+    root, _ = build(tmp_path)
+    t = NuScenesTables(root, VERSION)
+    l2e, e2g = t.sd_pose(t.keyframe_sd[(TOKEN, "LIDAR_TOP")])
+    assert np.abs(l2e - np.asarray(fx["lidar"]["lidar2ego"])).max() < 1e-5
+    for ch in CAMERAS:
+        c2e, c_e2g = t.sd_pose(t.keyframe_sd[(TOKEN, ch)])
+        lidar2cam = inv_rigid(c2e) @ inv_rigid(c_e2g) @ e2g @ l2e
+        assert np.abs(lidar2cam - np.asarray(fx["cameras"][ch]["lidar2cam"])).max() < 1e-4, ch
