@@ -1,0 +1,131 @@
+"""h3o.sweep: validation before any run, failures recorded, finished runs skipped, resume, statistics."""
+
+import csv
+import math
+from pathlib import Path
+
+import pytest
+
+from h3o.sweep import Run, Sweep, SweepError, aggregate, load_sweep, main, markdown_table, mean_std, parse_sweep, plan_runs, run_sweep
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def tiny_overrides(root) -> list[str]:
+    """conf/synthetic.yaml shrunk to a few seconds of CPU work."""
+    return [
+        f"data.root={root}", "data.synthetic.train=4", "data.synthetic.val=2",
+        "data.synthetic.image_size=[48,88]", "data.synthetic.label_size=[24,44]", "data.num_workers=0",
+        "data.batch_size=1", "trainer.max_steps=2", "trainer.max_epochs=1", "trainer.check_val_every_n_epoch=1",
+        "trainer.progress_bar=false", "model.backbone.name=resnet18", "model.backbone.channels=8",
+        "model.occ_head.channels=8", "model.occ_head.num_blocks=1", "model.renderer.rays_per_sample=256",
+    ]
+
+
+def tiny_sweep(root, variants: dict, seeds=(0,)) -> Sweep:
+    return parse_sweep({"name": "t", "base": [str(REPO / "conf/synthetic.yaml")], "overrides": tiny_overrides(root),
+                        "seeds": list(seeds), "variants": variants})
+
+
+def test_every_shipped_sweep_file_validates(tmp_path):
+    files = sorted((REPO / "conf/sweeps").glob("*.yaml"))
+    assert {f.stem for f in files} >= {"aux_ablation", "step_ablation", "label_noise"}
+    for f in files:
+        runs = plan_runs(load_sweep(f), tmp_path / f.stem)
+        assert len(runs) >= 2
+        assert len({r.run_dir for r in runs}) == len(runs)
+
+
+def test_unknown_key_fails_before_any_run_naming_variant_and_key(tmp_path):
+    sweep = tiny_sweep(tmp_path / "data", {"good": [], "typo": ["model.aux.dpeth.weight=0.1"]})
+    with pytest.raises(SweepError) as e:
+        run_sweep(sweep, tmp_path / "out", isolate=False)
+    assert "variant 'typo'" in str(e.value) and "dpeth" in str(e.value)
+    assert "good" not in str(e.value)
+    assert not (tmp_path / "out").exists() and not (tmp_path / "data").exists()
+
+
+def test_missing_config_file_names_variant(tmp_path):
+    sweep = tiny_sweep(tmp_path / "data", {"v": {"conf": ["conf/experiments/no_such.yaml"]}})
+    with pytest.raises(SweepError, match=r"variant 'v'.*no_such.yaml"):
+        plan_runs(sweep, tmp_path / "out")
+
+
+def test_bad_sweep_structure_is_named():
+    with pytest.raises(SweepError, match="seedz"):
+        parse_sweep({"seedz": [0], "variants": {"a": []}})
+    with pytest.raises(SweepError, match="variant 'a'.*overide"):
+        parse_sweep({"variants": {"a": {"overide": []}}})
+    with pytest.raises(SweepError, match="repeats"):
+        parse_sweep({"seeds": [1, 1], "variants": {"a": []}})
+
+
+def test_sweep_records_failure_goes_on_skips_finished_and_resumes(tmp_path):
+    # 'crash' passes config validation but fails when the module is built (an invalid occ_mask),
+    # and comes first: the sweep must go on to 'ok'.
+    sweep = tiny_sweep(tmp_path / "data", {"crash": ["model.occ_mask=bogus"], "ok": []})
+    out = tmp_path / "out"
+    runs = run_sweep(sweep, out, isolate=True, log=lambda *_: None)
+    status = {r.variant: r for r in runs}
+    assert status["crash"].status == "failed" and "occ_mask" in status["crash"].error
+    assert status["ok"].status == "done", status["ok"].error
+    ok_dir = out / "runs" / "ok-seed0"
+    assert (ok_dir / "results.json").is_file() and (ok_dir / "config.yaml").is_file()
+    md = (out / "results.md").read_text()
+    assert "| crash | 0/1 |" in md and "| ok | 1/1 |" in md and "occ_mask" in md
+    rows = {r["variant"]: r for r in csv.DictReader((out / "results.csv").open())}
+    assert rows["ok"]["seeds_ok"] == "1" and rows["crash"]["seeds_ok"] == "0" and "occ_mask" in rows["crash"]["failed"]
+    assert float(rows["ok"]["miou_mean"]) == pytest.approx(status["ok"].results["miou"], rel=1e-5)
+
+    # Rerun: the finished run is skipped without retraining (its files stay untouched).
+    ckpt = ok_dir / "checkpoints" / "last.ckpt"
+    stamps = {p: p.stat().st_mtime_ns for p in (ckpt, ok_dir / "results.json")}
+    runs = run_sweep(sweep, out, isolate=False, log=lambda *_: None)
+    assert {r.variant: r.status for r in runs} == {"crash": "failed", "ok": "skipped"}
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+
+    # A run with a checkpoint but no results is resumed (h3o.fit refuses a fresh start there).
+    (ok_dir / "results.json").unlink()
+    runs = run_sweep(sweep, out, isolate=False, log=lambda *_: None)
+    assert {r.variant: r.status for r in runs}["ok"] == "done"
+    assert (ok_dir / "results.json").is_file()
+
+
+def _fake_run(variant, seed, miou, car, status="done", error=""):
+    res = None if status == "failed" else {
+        "miou": miou, "fscore": 50.0, "per_class_iou": {"car": car, "bus": math.nan},
+        "train_time_s": 10.0 * (seed + 1), "peak_mem_bytes": 2**20 * 100, "baseline": {"miou": 5.0},
+    }
+    return Run(variant, seed, Path(f"/x/{variant}-seed{seed}"), None, status=status, error=error, results=res)
+
+
+def test_mean_std_known_numbers():
+    assert mean_std([1.0, 2.0, 3.0]) == (2.0, 1.0, 3)
+    m, s, n = mean_std([4.0, None, math.nan])
+    assert (m, n) == (4.0, 1) and math.isnan(s)
+    assert mean_std([])[2] == 0
+    runs = [_fake_run("a", 0, 10.0, 20.0), _fake_run("a", 1, 14.0, 30.0), _fake_run("a", 2, 0, 0, "failed", "boom"),
+            _fake_run("b", 0, 7.0, 1.0)]
+    rows = {r["variant"]: r for r in aggregate(runs)}
+    a = rows["a"]
+    assert (a["seeds_ok"], a["seeds_total"], a["failed"]) == (2, 3, [(2, "boom")])
+    assert a["metrics"]["miou"][:2] == pytest.approx((12.0, math.sqrt(8.0)))
+    assert a["metrics"]["train_time_s"][:2] == pytest.approx((15.0, math.sqrt(50.0)))
+    assert a["metrics"]["peak_mem_mib"][0] == pytest.approx(100.0)
+    assert a["per_class"]["car"][:2] == pytest.approx((25.0, math.sqrt(50.0)))
+    assert a["per_class"]["bus"][2] == 0  # absent class: no value, not 0
+    md = markdown_table(Sweep("s", [], [], [0, 1, 2], "/x", []), list(rows.values()))
+    assert "| a | 2/3 | 12.00 ± 2.83 |" in md
+    assert "| b | 1/1 | 7.00 |" in md  # one seed: no std
+    assert "| car | 25.00 ± 7.07 | 1.00 |" in md and "| bus | - | - |" in md
+    assert "a seed 2: boom" in md
+
+
+def test_cli_dry_run_lists_runs_and_rejects_bad_file(tmp_path, capsys):
+    assert main([str(REPO / "conf/sweeps/aux_ablation.yaml"), "--dry-run", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "all configs valid" in out and "3d_only" in out and "new" in out
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("base: [conf/synthetic.yaml]\nvariants:\n  x: [trainer.max_epochz=1]\n")
+    assert main([str(bad), "--dry-run"]) == 2
+    assert "variant 'x'" in capsys.readouterr().err
