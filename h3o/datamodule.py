@@ -68,7 +68,8 @@ class H3ODataModule(L.LightningDataModule):
         self.meta = read_meta(self.cfg.root)
         c = self.cfg
         if stage in (None, "fit"):
-            self.train_set = PreparedDataset(c.root, c.train_split, Transform(c.transform, train=True), c.limit_train)
+            grid_range = (self.meta.range_min, self.meta.range_max)  # a flip needs a grid symmetric in y
+            self.train_set = PreparedDataset(c.root, c.train_split, Transform(c.transform, train=True, grid_range=grid_range), c.limit_train)
         self.val_set = PreparedDataset(c.root, c.val_split, Transform(c.transform, train=False), c.limit_val)
 
     def _loader(self, ds, batch_size: int, shuffle: bool, sampler=None):

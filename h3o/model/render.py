@@ -68,6 +68,19 @@ def points_to_grid_coords(points: Tensor, range_min, range_max) -> Tensor:
     return g.flip(-1)
 
 
+def sample_grid(volume: Tensor, grid: Tensor) -> Tensor:
+    """Trilinear samples at grid_sample coordinates (see ``points_to_grid_coords``), border padding.
+
+    Args:
+        volume: (B, C, X, Y, Z); grid: (B, P, 3) normalised (z, y, x) coordinates.
+    Returns:
+        (B, P, C).
+    """
+    B, P, _ = grid.shape
+    out = F.grid_sample(volume, grid.view(B, P, 1, 1, 3), mode="bilinear", padding_mode="border", align_corners=False)
+    return out.view(B, volume.shape[1], P).transpose(1, 2)
+
+
 def sample_volume(volume: Tensor, points: Tensor, range_min, range_max) -> Tensor:
     """Trilinear samples of a voxel volume at ego-frame points.
 
@@ -80,10 +93,7 @@ def sample_volume(volume: Tensor, points: Tensor, range_min, range_max) -> Tenso
     Returns:
         (B, P, C).
     """
-    B, P, _ = points.shape
-    g = points_to_grid_coords(points, range_min, range_max).view(B, P, 1, 1, 3)
-    out = F.grid_sample(volume, g, mode="bilinear", padding_mode="border", align_corners=False)
-    return out.view(B, volume.shape[1], P).transpose(1, 2)
+    return sample_grid(volume, points_to_grid_coords(points, range_min, range_max))
 
 
 def render_weights(density: Tensor, delta: Tensor):
@@ -132,7 +142,8 @@ class RaySamples:
 
     Attributes:
         t: (R, M) camera-z depth of each sample; delta: (R, M) intervals in t units;
-        valid: (R, M); points: (R, M, 3) ego-frame positions; weights: (R, M) rendering weights;
+        valid: (R, M); points: (R, M, 3) sample positions in grid_sample coordinates
+        (``points_to_grid_coords`` of the ego-frame positions); weights: (R, M) rendering weights;
         transmittance_end: (R,); t_far: (R,) where each ray leaves the grid.
     """
 

@@ -18,7 +18,7 @@ from h3o.model.render import (
     fixed_step_samples,
     ray_box_intersect,
     render_weights,
-    sample_volume,
+    sample_grid,
 )
 
 
@@ -32,8 +32,9 @@ class RendererConfig:
     """Weight lambda_r of the distortion loss on the ray weights (paper: 0.005; 0 = off)."""
     rays_per_sample: int = 0
     """Random subset of labelled rays per sample and step (0 = every labelled pixel, as the paper)."""
-    ray_chunk: int = 8192
-    """Rays rendered together; with ``checkpoint`` this bounds training memory."""
+    ray_chunk: int = 2048
+    """Rays rendered together (sorted by length, so a chunk pads to a similar sample count); with
+    ``checkpoint`` this bounds training memory."""
     checkpoint: bool = True
     """Recompute each chunk in the backward pass instead of storing its samples."""
     jitter: bool = True
@@ -60,8 +61,9 @@ class VolumeRenderer(nn.Module):
         self.step = cfg.step_ratio * voxel_size
         self.density_head = nn.Conv3d(feat_channels, 1, 1)
 
-    def _sampler(self, volume: Tensor, points: Tensor) -> Tensor:
-        return sample_volume(volume, points, self.range_min, self.range_max)
+    @staticmethod
+    def _sampler(volume: Tensor, grid: Tensor) -> Tensor:
+        return sample_grid(volume, grid)
 
     def _render_chunk(self, origins, dirs, cam_rot, jitter, density, *volumes):
         """Render one chunk of rays of one batch element.
@@ -76,13 +78,22 @@ class VolumeRenderer(nn.Module):
         span = ((t_far - t_near) / step_t).clamp(min=0)
         M = max(1, int(math.ceil(float(span.max()))))
         t, delta_t, valid = fixed_step_samples(t_near, t_far, step_t, M, jitter)
-        points = origins[:, None, :] + t[..., None] * dirs[:, None, :]
+        # sample positions directly in grid_sample coordinates: one fused multiply-add per sample
+        lo, hi = origins.new_tensor(self.range_min), origins.new_tensor(self.range_max)
+        o_g = ((origins - lo) / (hi - lo) * 2.0 - 1.0).flip(-1)
+        d_g = (dirs / (hi - lo) * 2.0).flip(-1)
+        points = torch.addcmul(o_g[:, None, :], t[..., None], d_g[:, None, :])
         tau = self._sampler(density, points.reshape(1, -1, 3)).view(t.shape) * valid
         weights, t_end = render_weights(tau, delta_t * dnorm[:, None])
         rs = RaySamples(t=t, delta=delta_t, valid=valid, points=points, weights=weights, transmittance_end=t_end, t_far=t_far)
         fields = RayFields(rs, cam_rot, self._sampler)
         outs = [head.render(fields, vol if vol.numel() else None) for head, vol in zip(self.heads.values(), volumes)]
         return (*outs, distortion_loss(weights, t, delta_t))
+
+    def _span_order(self, origins: Tensor, dirs: Tensor) -> Tensor:
+        with torch.no_grad():
+            t_near, t_far = ray_box_intersect(origins, dirs, self.range_min, self.range_max, self.cfg.near)
+            return ((t_far - t_near) * dirs.norm(dim=-1)).argsort()
 
     def forward(self, feats: Tensor, batch: dict, rays_per_sample: int | None = None):
         """Render the labelled pixels of a batch and return the unweighted losses.
@@ -118,6 +129,9 @@ class VolumeRenderer(nn.Module):
                 continue
             origins, dirs = pixel_rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w))
             origins, dirs = origins.reshape(-1, 3)[idx], dirs.reshape(-1, 3)[idx]
+            # order rays by their length inside the grid so each chunk pads to a similar sample count
+            order = self._span_order(origins, dirs)
+            idx, origins, dirs = idx[order], origins[order], dirs[order]
             cam_rot = batch["cam2ego"][b, idx // (h * w), :3, :3]
             for name in self.heads:
                 lab = pixels_last(labels[name])[b]

@@ -13,7 +13,8 @@ class RayFields:
     Attributes:
         samples: the rays' ``RaySamples``.
         cam_rot: (R, 3, 3) camera-to-ego rotation of each ray's camera.
-        sample: ``sample(volume (1, C, X, Y, Z), points (R, S, 3)) -> (R, S, C)`` trilinear reader.
+        sample: ``sample(volume (1, C, X, Y, Z), points (R, S, 3)) -> (R, S, C)`` trilinear reader of
+            points given like ``samples.points`` (grid_sample coordinates).
     """
 
     def __init__(self, samples: RaySamples, cam_rot: Tensor, sampler):
