@@ -60,12 +60,22 @@ def test_bad_sweep_structure_is_named():
         parse_sweep({"seeds": [1, 1], "variants": {"a": []}})
 
 
-def test_sweep_records_failure_goes_on_skips_finished_and_resumes(tmp_path):
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory):
+    """The tiny synthetic dataset of ``tiny_overrides``, generated once for the module."""
+    from h3o.data.synthetic import SyntheticConfig, ensure_dataset
+
+    root = tmp_path_factory.mktemp("sweepdata") / "syn"
+    ensure_dataset(SyntheticConfig(train=4, val=2, image_size=[48, 88], label_size=[24, 44]), root)
+    return root
+
+
+def test_sweep_records_failure_goes_on_skips_finished_and_resumes(tmp_path, tiny_root):
     # 'crash' passes config validation but fails when the module is built (an invalid occ_mask),
     # and comes first: the sweep must go on to 'ok'.
-    sweep = tiny_sweep(tmp_path / "data", {"crash": ["model.occ_mask=bogus"], "ok": []})
+    sweep = tiny_sweep(tiny_root, {"crash": ["model.occ_mask=bogus"], "ok": []})
     out = tmp_path / "out"
-    runs = run_sweep(sweep, out, isolate=True, log=lambda *_: None)
+    runs = run_sweep(sweep, out, isolate=False, log=lambda *_: None)
     status = {r.variant: r for r in runs}
     assert status["crash"].status == "failed" and "occ_mask" in status["crash"].error
     assert status["ok"].status == "done", status["ok"].error
@@ -89,6 +99,15 @@ def test_sweep_records_failure_goes_on_skips_finished_and_resumes(tmp_path):
     runs = run_sweep(sweep, out, isolate=False, log=lambda *_: None)
     assert {r.variant: r.status for r in runs}["ok"] == "done"
     assert (ok_dir / "results.json").is_file()
+
+
+def test_child_process_failure_is_recorded_with_its_error(tmp_path, tiny_root):
+    # The default isolated mode: the run's error crosses the process boundary into the table.
+    sweep = tiny_sweep(tiny_root, {"mismatch": ["model.num_classes=5"]})
+    runs = run_sweep(sweep, tmp_path / "out", isolate=True, log=lambda *_: None)
+    assert runs[0].status == "failed"
+    assert "num_classes=5" in runs[0].error and "SystemExit" in runs[0].error
+    assert "mismatch seed 0: SystemExit" in (tmp_path / "out" / "results.md").read_text()
 
 
 def _fake_run(variant, seed, miou, car, status="done", error=""):
