@@ -73,6 +73,22 @@ def matmul_rate(device: str = "cpu", n: int = 2048, repeats: int = 5, dtype=torc
 
 
 # ---------------------------------------------------------------- memory
+def release_cpu_heap() -> bool:
+    """Make RSS follow live tensors from here on: glibc keeps freed chunks below its (dynamic) mmap
+    threshold resident and reuses them, which would hide a run's peak. Fix the threshold at 64 KiB
+    (larger blocks are mmapped and unmapped on free) and trim what is free now. False if not glibc."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        M_MMAP_THRESHOLD = -3
+        libc.mallopt(M_MMAP_THRESHOLD, 64 * 1024)
+        libc.malloc_trim(0)
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
 def _proc_status_kib(key: str) -> int:
     m = re.search(rf"^{key}:\s+(\d+)\s+kB", Path("/proc/self/status").read_text(), re.M)
     if m is None:
@@ -186,14 +202,16 @@ def inference_job(spec: dict) -> dict:
 
     for _ in range(max(1, spec.get("warmup", 1))):
         run()
-    with PeakMemory(device) as pm:
-        run()
     times, totals = [], {}
     with stage_timers(net, device, totals):
         for _ in range(max(1, spec["repeats"])):
             t = time.perf_counter()
             run()
             times.append(time.perf_counter() - t)
+    if not device.startswith("cuda"):
+        release_cpu_heap()  # after timing: the fixed threshold would slow the timed runs down
+    with PeakMemory(device) as pm:
+        run()
     total = sum(times)
     return {
         "latency_s": statistics.median(times),
@@ -240,16 +258,20 @@ def train_job(spec: dict) -> dict:
     modes = {"3d": False} | ({"aux": True} if has_aux else {})
     out = {"num_rays": rays, "labels": label_stats(batch), "label_size": list(spec["label_size"])}
     times = {m: [] for m in modes}
-    for m, render in modes.items():
+    for render in modes.values():
         step(render)  # warm-up
-        with PeakMemory(device) as pm:
-            step(render)
-        out[f"train_peak_mem_bytes_{m}"] = pm.peak_bytes
     for _ in range(max(1, spec["repeats"])):
         for m, render in modes.items():
             t = time.perf_counter()
             step(render)
             times[m].append(time.perf_counter() - t)
+    if not device.startswith("cuda"):
+        release_cpu_heap()
+    for m, render in modes.items():
+        module.zero_grad(set_to_none=True)
+        with PeakMemory(device) as pm:
+            step(render)
+        out[f"train_peak_mem_bytes_{m}"] = pm.peak_bytes
     for m in modes:
         out[f"train_step_s_{m}"] = statistics.median(times[m])
     out["train_step_ratio_aux_vs_3d"] = out["train_step_s_aux"] / out["train_step_s_3d"] if has_aux else None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
@@ -25,6 +26,16 @@ def masked_view_mean(samples: Tensor, valid: Tensor):
     return total / count.clamp(min=1.0).unsqueeze(1), count
 
 
+@contextmanager
+def _full_precision(device_type: str):
+    """Autocast off for the projection: in bf16 a 40 m coordinate is only good to 0.25 m."""
+    if device_type in ("cpu", "cuda") and torch.is_autocast_enabled(device_type):
+        with torch.autocast(device_type, enabled=False):
+            yield
+    else:
+        yield
+
+
 def lift_features(
     features: Tensor,
     cam2ego: Tensor,
@@ -39,6 +50,7 @@ def lift_features(
         cam2ego: (B, N, 4, 4); intrinsics: (B, N, 3, 3).
         points: (P, 3) ego-frame points (voxel centres).
         chunk: points per chunk (0 = all at once); bounds the (B, N, C, chunk) temporary.
+        Under autocast the projection runs in the points' precision (fp32 at least, via the Lifter).
     Returns:
         volume: (B, C, P) averaged features; count: (B, P) cameras that see each point.
     """
@@ -53,9 +65,13 @@ def lift_features(
     step = P if chunk <= 0 else chunk
     outs, counts = [], []
     for s in range(0, P, step):
-        pts = points[s : s + step]
-        uv, valid = project_points(pts, cam2ego, intrinsics, (h, w))  # (B, N, p, 2), (B, N, p)
-        grid = pixel_to_grid_sample(uv, (h, w)).reshape(B * N, 1, -1, 2)
+        # (B, p, 3), not (p, 3): the same values, but batch dims that match cam2ego's in the einsums,
+        # which ONNX Einsum needs (it does not broadcast an ellipsis of different rank)
+        pts = points[s : s + step].expand(B, -1, -1)
+        with _full_precision(features.device.type):
+            uv, valid = project_points(pts, cam2ego, intrinsics, (h, w))  # (B, N, p, 2), (B, N, p)
+            grid = pixel_to_grid_sample(uv, (h, w))
+        grid = grid.to(flat.dtype).reshape(B * N, 1, -1, 2)
         # border padding: a point inside the valid half-pixel margin reads the edge pixel, not a blend with 0
         samp = F.grid_sample(flat, grid, mode="bilinear", padding_mode="border", align_corners=False)
         mean, cnt = masked_view_mean(samp.view(B, N, C, -1), valid)
@@ -93,7 +109,7 @@ class Lifter(nn.Module):
         """features (B, N, C, h, w), cam2ego (B, N, 4, 4), intrinsics at feature scale (B, N, 3, 3)
         -> volume (B, C [+1], X, Y, Z)."""
         B, N, C = features.shape[:3]
-        vol, count = lift_features(features, cam2ego, intrinsics, self.points.to(features.dtype), self.cfg.chunk)
+        vol, count = lift_features(features, cam2ego, intrinsics, self.points.to(torch.promote_types(features.dtype, torch.float32)), self.cfg.chunk)
         if self.cfg.append_count:
             vol = torch.cat([vol, (count / N).unsqueeze(1)], dim=1)
         return vol.view(B, vol.shape[1], *self.grid_shape)

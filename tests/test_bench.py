@@ -1,0 +1,162 @@
+"""The efficiency bench: MAC counts against hand counts, the report files, memory, fast paths vs fp32."""
+
+import json
+import math
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+from torch import nn
+
+from h3o.bench.counting import count_macs, model_macs, sampling_macs_formula
+from h3o.bench.inputs import label_stats, synthetic_inputs, synthetic_train_batch
+from h3o.bench.measure import autocast_ctx, build_net, run_job, spec_for
+from h3o.model.net import H3ONet, ModelConfig
+
+TINY = {
+    "grid": {"range_min": [-12.8, -12.8, -1.0], "range_max": [12.8, 12.8, 5.4], "voxel_size": 1.6},
+    "backbone": {"name": "resnet18", "channels": 8, "out_indices": [2, 3], "stride": 8},
+    "occ_head": {"channels": 8, "num_blocks": 1},
+    "renderer": {"ray_chunk": 512},
+}
+
+
+def tiny_cfg(**over) -> ModelConfig:
+    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(ModelConfig), TINY, over))
+
+
+def test_lone_conv3d_and_linear_macs_by_hand():
+    conv = nn.Conv3d(4, 8, 3, padding=1, bias=False)
+    x = torch.zeros(1, 4, 10, 10, 6, device="meta")
+    conv = conv.to("meta")
+    assert count_macs(lambda: conv(x))["macs_conv"] == 8 * 4 * 27 * 10 * 10 * 6
+    lin = nn.Linear(16, 5).to("meta")
+    assert count_macs(lambda: lin(torch.zeros(7, 16, device="meta")))["macs_conv"] == 7 * 16 * 5
+
+
+def test_model_macs_are_backbone_plus_hand_counted_3d_part():
+    """Everything after the backbone by hand: projection and view-mean matmuls, 1x1 stem, 3x3x3 blocks, classifier."""
+    cfg = tiny_cfg()
+    N, H, W = 2, 32, 64
+    total = model_macs(cfg, N, (H, W))
+    with torch.device("meta"):
+        net = H3ONet(cfg)
+        bb = count_macs(lambda: net.backbone(torch.zeros(N, 3, H, W)))["macs_conv"]
+    V = math.prod(cfg.grid.shape)  # 16 x 16 x 4
+    C, K = 8, 18
+    projection = N * 9 + 2 * N * V * 9  # ego2cam R^T t per camera; R p and K p per (camera, voxel)
+    hand = projection + N * C * V + C * C * V + 2 * 27 * C * C * V + C * K * V
+    assert total["macs_conv"] == bb + hand
+
+
+def test_sampling_macs_match_hand_count():
+    cfg = tiny_cfg()
+    m = model_macs(cfg, 2, (32, 64))
+    # lifter: 4 bilinear taps x 8 channels for each of 2 cameras x 16*16*4 voxels
+    assert sampling_macs_formula(2, 8, (16, 16, 4)) == 4 * 8 * 2 * 1024 == 65536
+    assert m["macs_sampling_by_op"]["aten.grid_sampler_2d.default"] == 65536
+    # FPN fusion: the stride-16 map (2 x 8 x 2 x 4) resized bilinearly to stride 8 (4 x 8): 4 taps each
+    assert m["macs_sampling_by_op"]["aten.upsample_bilinear2d.default"] == 4 * 2 * 8 * 4 * 8
+    assert m["macs_sampling"] == 65536 + 4 * 2 * 8 * 4 * 8
+
+
+def test_synthetic_labels_are_lidar_sparse_and_normals_dense():
+    cfg = tiny_cfg()
+    b = synthetic_train_batch(cfg, 6, (32, 64), (24, 48), lidar_fraction=0.07)
+    s = label_stats(b)
+    assert 0.04 < s["depth_fraction"] < 0.10 and s["semantics_fraction"] == s["depth_fraction"]
+    assert 0.4 < s["normals_fraction"] < 0.8  # everything but the sky
+    n = b["normals"][0]  # (N, 3, h, w)
+    hit = (n != 0).any(dim=1)
+    assert torch.allclose(n.norm(dim=1)[hit], torch.ones(int(hit.sum())), atol=1e-5)
+    # the ground below the front camera: normal points up = camera -y, towards the camera
+    assert n[0, :, -1, 24].tolist() == pytest.approx([0.0, -1.0, 0.0], abs=0.05)
+    # labelled depths are positive and within the wall radius range along camera z
+    d = b["depth"][b["depth"] > 0]
+    assert d.min() > 0 and d.max() < 31
+
+
+def test_bench_quick_writes_json_markdown_and_plot(tmp_path):
+    from h3o.bench.__main__ import main
+
+    conf = tmp_path / "tiny.yaml"
+    conf.write_text(OmegaConf.to_yaml({"name": "tiny", "data": {"transform": {"image_size": [32, 64]}}, "model": TINY}))
+    out = tmp_path / "out"
+    res = main(["--conf", str(conf), "--quick", "--no-isolate", "--json", str(out / "b.json"),
+                "--md", str(out / "b.md"), "--plot", str(out / "b.png")])
+    d = json.loads((out / "b.json").read_text())
+    ints = ["macs_conv", "macs_sampling", "params", "peak_mem_bytes"]
+    floats = ["latency_s", "train_step_ratio_aux_vs_3d", "peak_matmul_macs_per_s", "achieved_macs_per_s"]
+    for k in ints:
+        assert isinstance(d[k], int) and d[k] >= 0, k
+    for k in floats:
+        assert isinstance(d[k], float) and math.isfinite(d[k]) and d[k] > 0, k
+    assert "CPU" in d["device"] and "threads" in d["device"]
+    assert d["macs_conv"] == model_macs(tiny_cfg(), 6, (32, 64))["macs_conv"]
+    assert d["achieved_macs_per_s"] == pytest.approx(d["macs_conv"] / d["latency_s"])
+    assert set(d["stage_share"]) == {"backbone", "lifter", "occ_head"} and 0.5 < sum(d["stage_share"].values()) <= 1.0
+    assert d["train"]["num_rays"] > 0 and d["train"]["train_step_s_aux"] > 0
+    assert [s["grid_shape"] for s in d["scaling"]] == [[16, 16, 4], [8, 8, 2], [16, 16, 4]]
+    assert [s["image_size"] for s in d["scaling"]] == [[32, 64], [32, 64], [32, 32]]
+    assert {t["key"] for t in d["targets"]} >= {"macs_conv", "lifter_share", "train_step_ratio_aux_vs_3d"}
+    md = (out / "b.md").read_text()
+    assert "| resnet18 |" in md and "Ratio aux / 3D-only" in md and "| 8x8x2 |" in md
+    assert (out / "b.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert res["macs_conv"] == d["macs_conv"]
+
+
+def test_isolated_memory_covers_the_live_tensors():
+    """In a fresh process the peak RSS increase of one inference is at least its output + lifted volume."""
+    cfg = tiny_cfg(grid={"voxel_size": 0.4})  # 64 x 64 x 16
+    r = run_job("inference", spec_for(cfg, n_cams=2, image_size=[32, 64], device="cpu", repeats=1, warmup=1), isolate=True)
+    V = 64 * 64 * 16
+    assert r["peak_mem_bytes"] >= (18 + 8) * V * 4
+    assert r["peak_mem_bytes"] < 2e9
+    assert "RSS" in r["peak_mem_method"] or "maxrss" in r["peak_mem_method"]
+
+
+# ------------------------------------------------------------------ fast paths against the fp32 path
+def test_channels_last_3d_equals_plain_layout():
+    a = build_net(tiny_cfg(occ_head={"channels_last": True}))
+    b = build_net(tiny_cfg(occ_head={"channels_last": False}))
+    b.load_state_dict(a.state_dict())
+    x = synthetic_inputs(2, (32, 64))
+    with torch.no_grad():
+        la, lb = a(*x), b(*x)
+    assert torch.allclose(la, lb, atol=1e-5, rtol=1e-5)
+
+
+def test_lifter_chunking_equals_one_chunk():
+    a = build_net(tiny_cfg(lifter={"chunk": 0}))
+    b = build_net(tiny_cfg(lifter={"chunk": 100}))
+    b.load_state_dict(a.state_dict())
+    x = synthetic_inputs(2, (32, 64))
+    with torch.no_grad():
+        assert torch.allclose(a(*x), b(*x), atol=1e-5, rtol=1e-5)
+
+
+def test_bf16_autocast_close_to_fp32_and_projection_stays_fp32():
+    net = build_net(tiny_cfg())
+    x = synthetic_inputs(2, (32, 64))
+    with torch.no_grad():
+        ref = net(*x)
+        with autocast_ctx("cpu", "bf16"):
+            low = net(*x)
+            vol_bf16 = net.lifter(torch.ones(1, 2, 8, 4, 8), x[2], x[1] / 8)
+    assert low.dtype == torch.bfloat16
+    err = (low.float() - ref).abs().max() / ref.abs().max()
+    assert err < 0.1, err
+    assert (low.float().argmax(1) == ref.argmax(1)).float().mean() > 0.9
+    # constant features: the lifted value is exactly 1 wherever a camera sees the voxel; with a bf16
+    # projection (0.25 m at 40 m) the visibility mask, not the value, would go wrong
+    with torch.no_grad():
+        vol_fp32 = net.lifter(torch.ones(1, 2, 8, 4, 8), x[2], x[1] / 8)
+    assert torch.equal(vol_bf16.float() > 0, vol_fp32 > 0)
+
+
+def test_compiled_stages_equal_eager():
+    net = build_net(tiny_cfg())
+    comp = build_net(tiny_cfg(), compile=True, compile_backend="eager")
+    x = synthetic_inputs(1, (32, 64))
+    with torch.no_grad():
+        assert torch.allclose(comp(*x), net(*x), atol=1e-5)
