@@ -319,6 +319,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--range-min", type=float, nargs=3, default=[-40.0, -40.0, -1.0], metavar=("X", "Y", "Z"))
     p.add_argument("--range-max", type=float, nargs=3, default=[40.0, 40.0, 5.4], metavar=("X", "Y", "Z"))
     p.add_argument("--voxel-size", type=float, default=0.4)
+    p.add_argument("--viz", type=int, default=0, metavar="N", help="model-based mode: also write h3o.viz pictures of the first N samples")
+    p.add_argument("--viz-dir", type=Path, help="folder of the --viz pictures (default: viz/ in the checkpoint's run folder)")
     return p
 
 
@@ -392,7 +394,25 @@ def evaluate_checkpoint_cli(parser, args, overrides) -> dict:
 
         if not (dist.is_available() and dist.is_initialized()) or dist.get_rank() == 0:
             write_json(results, args.json)
+    if args.viz > 0:
+        write_viz(cfg, args.ckpt, args.viz, args.viz_dir, results)
     return results
+
+
+def write_viz(cfg, ckpt: Path, n: int, viz_dir: Path | None, results: dict) -> None:
+    """The ``--viz N`` pictures (h3o.viz.visualise_dataset), written by rank 0 only."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized() and dist.get_rank() != 0:
+        return
+    from h3o.inference import dataset_for, load_module
+    from h3o.viz import visualise_dataset
+
+    if viz_dir is None:
+        ckpt = Path(ckpt)
+        viz_dir = (ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent) / "viz"
+    paths = visualise_dataset(load_module(ckpt), dataset_for(cfg.data), n, viz_dir, results)
+    print(f"wrote {len(paths)} pictures to {viz_dir}")
 
 
 if __name__ == "__main__":

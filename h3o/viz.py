@@ -1,0 +1,403 @@
+"""Headless pictures of occupancy, rendered maps and metrics (shared by ``h3o.evaluate --viz`` and the notebooks).
+
+Array functions (``bev_labels``, ``bev_errors``, ``colorize``, ``project_occupancy``, ...) are plain
+numpy/torch; ``plot_*`` functions return a ``matplotlib.figure.Figure`` built without pyplot (no global
+state, Agg canvas), which ``save_png`` writes. The ego frame is x forward, y left, z up; a BEV picture
+puts forward (+x) at the top and left (+y) on the left, as seen from above.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Patch
+
+from h3o.data.classes import IGNORE_INDEX, OCC3D_CLASSES
+from h3o.data.prepared import IMAGENET_MEAN, IMAGENET_STD
+from h3o.geometry import project_points, voxel_centres
+
+OCC3D_PALETTE = np.array([
+    [0, 0, 0],        # others
+    [255, 120, 50],   # barrier
+    [255, 192, 203],  # bicycle
+    [255, 255, 0],    # bus
+    [0, 150, 245],    # car
+    [0, 255, 255],    # construction_vehicle
+    [200, 180, 0],    # motorcycle
+    [255, 0, 0],      # pedestrian
+    [255, 240, 150],  # traffic_cone
+    [135, 60, 0],     # trailer
+    [160, 32, 240],   # truck
+    [255, 0, 255],    # driveable_surface
+    [175, 0, 75],     # other_flat
+    [75, 0, 75],      # sidewalk
+    [150, 240, 80],   # terrain
+    [230, 230, 250],  # manmade
+    [0, 175, 0],      # vegetation
+    [255, 255, 255],  # free
+], dtype=np.uint8)
+"""(18, 3) RGB of the Occ3D-nuScenes classes (the colours of the Occ3D / FB-Occ visualisers)."""
+IGNORE_RGB = np.array([128, 128, 128], np.uint8)
+"""Colour of "no label" (255) pixels and voxels."""
+ERROR_RGB = np.array([[255, 255, 255], [170, 170, 170], [230, 60, 40], [40, 90, 230], [250, 170, 0]], np.uint8)
+"""Colours of the ``bev_errors`` codes: both free, correct, false positive, false negative, wrong class."""
+ERROR_NAMES = ["both free", "correct", "false occupied", "missed", "wrong class"]
+
+
+def palette(num_classes: int) -> np.ndarray:
+    """(num_classes, 3) uint8 colours: the Occ3D palette for 18 classes, else matplotlib's tab20."""
+    if num_classes == len(OCC3D_PALETTE):
+        return OCC3D_PALETTE
+    from matplotlib import colormaps
+
+    cmap = colormaps["tab20"]
+    return (np.array([cmap(i % 20)[:3] for i in range(num_classes)]) * 255).astype(np.uint8)
+
+
+def _np(x) -> np.ndarray:
+    return x.detach().cpu().numpy() if torch.is_tensor(x) else np.asarray(x)
+
+
+def colorize(labels, colours: np.ndarray) -> np.ndarray:
+    """Class ids (...) -> RGB (..., 3) uint8; ids outside the palette (255 = no label) are grey."""
+    labels = _np(labels).astype(np.int64)
+    ok = (labels >= 0) & (labels < len(colours))
+    out = np.broadcast_to(IGNORE_RGB, labels.shape + (3,)).copy()
+    out[ok] = colours[labels[ok]]
+    return out
+
+
+def bev_labels(occ, free_id: int, mask=None) -> np.ndarray:
+    """The class seen from above: per (x, y) column the top-most non-free voxel, else ``free_id``.
+
+    Args:
+        occ: (X, Y, Z) class ids.
+        mask: optional (X, Y, Z) bool; voxels outside it count as free (e.g. ``mask_camera``).
+    Returns:
+        (X, Y) int64 class ids.
+    """
+    occ = _np(occ).astype(np.int64)
+    if occ.ndim != 3:
+        raise ValueError(f"bev_labels: occ must be (X, Y, Z), got {occ.shape}")
+    filled = occ != free_id
+    if mask is not None:
+        filled &= _np(mask).astype(bool)
+    Z = occ.shape[2]
+    top = Z - 1 - np.argmax(filled[:, :, ::-1], axis=2)  # highest filled z per column
+    out = np.take_along_axis(occ, top[..., None], axis=2)[..., 0]
+    return np.where(filled.any(axis=2), out, free_id)
+
+
+def bev_errors(pred_bev, gt_bev, free_id: int) -> np.ndarray:
+    """Per-column error codes of two BEV maps (X, Y): 0 both free, 1 correct, 2 false occupied
+    (GT free), 3 missed (prediction free), 4 wrong class (see ``ERROR_RGB``)."""
+    p, g = _np(pred_bev), _np(gt_bev)
+    pf, gf = p == free_id, g == free_id
+    codes = np.full(p.shape, 4, np.int64)
+    codes[(p == g) & ~gf] = 1
+    codes[pf & gf] = 0
+    codes[~pf & gf] = 2
+    codes[pf & ~gf] = 3
+    return codes
+
+
+def bev_image(labels_xy) -> np.ndarray:
+    """(X, Y, ...) ego-grid array -> image rows/cols: +x (forward) up, +y (left) on the left."""
+    return _np(labels_xy)[::-1, ::-1]
+
+
+def denormalise(images) -> np.ndarray:
+    """(N, 3, H, W) ImageNet-normalised images -> (N, H, W, 3) uint8 RGB."""
+    x = _np(images).astype(np.float32)
+    x = x * np.array(IMAGENET_STD, np.float32)[None, :, None, None] + np.array(IMAGENET_MEAN, np.float32)[None, :, None, None]
+    return (np.clip(x, 0, 1) * 255).round().astype(np.uint8).transpose(0, 2, 3, 1)
+
+
+@torch.no_grad()
+def project_occupancy(occ, cam2ego, intrinsics, image_size, range_min, voxel_size: float, free_id: int, mask=None) -> np.ndarray:
+    """Paint the occupied voxel centres into each camera, the nearest voxel winning each pixel.
+
+    Args:
+        occ: (X, Y, Z) class ids.
+        cam2ego: (N, 4, 4); intrinsics: (N, 3, 3) for images of ``image_size`` (H, W).
+        mask: optional (X, Y, Z) bool; only voxels inside it are drawn.
+    Returns:
+        (N, H, W) int64 class ids, ``IGNORE_INDEX`` where no voxel projects.
+    """
+    occ_t = torch.as_tensor(_np(occ)).long()
+    filled = occ_t != free_id
+    if mask is not None:
+        filled &= torch.as_tensor(_np(mask)).bool()
+    centres = voxel_centres(range_min, voxel_size, occ_t.shape)[filled]  # (P, 3)
+    classes = occ_t[filled]
+    cam2ego = torch.as_tensor(_np(cam2ego)).float()
+    intrinsics = torch.as_tensor(_np(intrinsics)).float()
+    N = cam2ego.shape[0]
+    H, W = image_size
+    out = np.full((N, H, W), IGNORE_INDEX, np.int64)
+    if centres.shape[0] == 0:
+        return out
+    uv, valid, depth = project_points(centres, cam2ego, intrinsics, (H, W), return_depth=True)
+    for n in range(N):
+        v = valid[n]
+        order = torch.argsort(depth[n][v], descending=True)  # far first, so near voxels overwrite
+        px = uv[n][v][order].round().long()
+        out[n, px[:, 1].numpy(), px[:, 0].numpy()] = classes[v][order].numpy()
+    return out
+
+
+def normals_rgb(normals) -> np.ndarray:
+    """(..., 3) unit normals -> (..., 3) uint8 RGB as (n + 1) / 2; zero vectors (no label) are black."""
+    n = _np(normals).astype(np.float32)
+    rgb = ((n + 1.0) * 0.5 * 255).clip(0, 255).astype(np.uint8)
+    rgb[np.abs(n).sum(-1) == 0] = 0
+    return rgb
+
+
+# ------------------------------------------------------------------------------------------ figures
+
+
+def new_figure(w: float, h: float) -> Figure:
+    """A Figure on an Agg canvas (headless; never touches pyplot)."""
+    fig = Figure(figsize=(w, h), dpi=100)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def save_png(fig: Figure, path) -> Path:
+    """Write ``fig`` as PNG (parent folders created) and return the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, format="png")
+    return path
+
+
+def _legend(fig: Figure, names, colours, ncol: int = 6) -> None:
+    handles = [Patch(facecolor=np.asarray(c) / 255.0, edgecolor="k", label=n) for n, c in zip(names, colours)]
+    fig.legend(handles=handles, loc="lower center", ncol=ncol, fontsize=7, frameon=False)
+
+
+def plot_bev(gt, pred, free_id: int, class_names=OCC3D_CLASSES, mask=None) -> Figure:
+    """Ground truth, prediction and errors from above. gt, pred: (X, Y, Z) ids; mask: (X, Y, Z) or None
+    (applied to both, e.g. ``mask_camera``)."""
+    colours = palette(len(class_names))
+    g, p = bev_labels(gt, free_id, mask), bev_labels(pred, free_id, mask)
+    fig = new_figure(12, 4.8)
+    panels = [("ground truth", colorize(g, colours)), ("prediction", colorize(p, colours)),
+              ("errors", ERROR_RGB[bev_errors(p, g, free_id)])]
+    for i, (title, img) in enumerate(panels):
+        ax = fig.add_subplot(1, 3, i + 1)
+        ax.imshow(bev_image(img), interpolation="nearest")
+        ax.set_title(title, fontsize=10)
+        ax.set_axis_off()
+    present = sorted(set(np.unique(g)) | set(np.unique(p)))
+    items = [(class_names[c], colours[c]) for c in present if c != free_id] + list(zip(ERROR_NAMES[2:], ERROR_RGB[2:]))
+    _legend(fig, [n for n, _ in items], [c for _, c in items], ncol=8)
+    fig.subplots_adjust(left=0.01, right=0.99, top=0.92, bottom=0.14, wspace=0.03)
+    return fig
+
+
+def plot_voxels_3d(occ, free_id: int, class_names=OCC3D_CLASSES, range_min=(0, 0, 0), voxel_size: float = 1.0,
+                   mask=None, title: str = "occupancy", max_points: int = 40000) -> Figure:
+    """A 3D scatter of the occupied voxel centres coloured by class. occ: (X, Y, Z); mask: (X, Y, Z) or None."""
+    occ = _np(occ).astype(np.int64)
+    filled = occ != free_id
+    if mask is not None:
+        filled &= _np(mask).astype(bool)
+    idx = np.argwhere(filled)
+    if len(idx) > max_points:  # keep the picture fast; a fixed subsample, not a random one
+        idx = idx[np.linspace(0, len(idx) - 1, max_points).astype(int)]
+    xyz = np.asarray(range_min, np.float32) + (idx + 0.5) * voxel_size
+    cls = occ[tuple(idx.T)]
+    fig = new_figure(7, 6)
+    ax = fig.add_subplot(1, 1, 1, projection="3d")
+    ax.scatter(xyz[:, 0], xyz[:, 1], xyz[:, 2], c=palette(len(class_names))[cls] / 255.0, marker="s",
+               s=float(np.clip(20000 / max(len(xyz), 1), 3, 60)), depthshade=False)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.view_init(elev=35, azim=200)
+    if len(xyz):
+        span = np.ptp(xyz[:, :2], axis=0).max() + voxel_size
+        ax.set_box_aspect((1, 1, max(0.08, np.ptp(xyz[:, 2]) / span)))
+    ax.set_title(title, fontsize=10)
+    return fig
+
+
+def plot_camera_overlay(images, projected, class_names=OCC3D_CLASSES, camera_names=None, alpha: float = 0.55) -> Figure:
+    """The camera images with projected occupancy blended on top.
+
+    Args:
+        images: (N, 3, H, W) ImageNet-normalised (the sample contract) or (N, H, W, 3) uint8.
+        projected: (N, H, W) class ids from ``project_occupancy`` (``IGNORE_INDEX`` = nothing drawn).
+    """
+    imgs = _np(images)
+    imgs = denormalise(imgs) if imgs.dtype != np.uint8 else imgs
+    proj = _np(projected)
+    if imgs.shape[:3] != proj.shape:
+        raise ValueError(f"plot_camera_overlay: images {imgs.shape} and projection {proj.shape} differ")
+    colours = palette(len(class_names))
+    N = imgs.shape[0]
+    cols = 3 if N >= 3 else N
+    rows = (N + cols - 1) // cols
+    H, W = proj.shape[1:]
+    fig = new_figure(4 * cols, 4 * rows * H / W + 0.4)
+    for n in range(N):
+        hit = proj[n] != IGNORE_INDEX
+        blend = imgs[n].astype(np.float32)
+        blend[hit] = (1 - alpha) * blend[hit] + alpha * colorize(proj[n], colours)[hit]
+        ax = fig.add_subplot(rows, cols, n + 1)
+        ax.imshow(blend.astype(np.uint8))
+        ax.set_title(camera_names[n] if camera_names else f"camera {n}", fontsize=8)
+        ax.set_axis_off()
+    fig.subplots_adjust(left=0.01, right=0.99, top=0.94, bottom=0.01, wspace=0.02, hspace=0.12)
+    return fig
+
+
+def rendered_to_maps(rendered: dict) -> dict:
+    """``render_maps`` output of one sample {head: (N, h, w, D)} -> display maps: ``depth`` (N, h, w)
+    metres, ``semantics`` (N, h, w) ids (argmax), ``normals`` (N, h, w, 3) camera frame."""
+    out = {}
+    if "depth" in rendered:
+        out["depth"] = _np(rendered["depth"])[..., 0]
+    if "semantics" in rendered:
+        out["semantics"] = _np(rendered["semantics"]).argmax(-1)
+    if "normals" in rendered:
+        out["normals"] = _np(rendered["normals"])
+    return out
+
+
+def plot_rendered_maps(maps: dict, labels: dict, class_names=OCC3D_CLASSES, cameras=None) -> Figure:
+    """Label beside rendering for each head and camera.
+
+    Args:
+        maps: from ``rendered_to_maps``: ``depth`` (N, h, w), ``semantics`` (N, h, w), ``normals`` (N, h, w, 3).
+        labels: the sample contract's ``depth`` (N, h, w) (0 = none), ``semantics`` (N, h, w) (255 = none),
+            ``normals`` (N, 3, h, w) (0 = none).
+        cameras: indices of the cameras to show (default all).
+    """
+    heads = [h for h in ("depth", "semantics", "normals") if h in maps]
+    if not heads:
+        raise ValueError("plot_rendered_maps: no rendered map (the model has no auxiliary head)")
+    N = next(iter(maps.values())).shape[0]
+    cams = list(range(N)) if cameras is None else list(cameras)
+    colours = palette(len(class_names))
+    lab_depth = _np(labels["depth"]) if "depth" in labels else None
+    vmax = float(np.percentile(lab_depth[lab_depth > 0], 98)) if lab_depth is not None and (lab_depth > 0).any() else None
+    fig = new_figure(2.2 * 2 * len(cams), 1.5 * len(heads) + 0.5)
+    for r, head in enumerate(heads):
+        for c, cam in enumerate(cams):
+            for k, which in enumerate(("label", "rendered")):
+                ax = fig.add_subplot(len(heads), 2 * len(cams), r * 2 * len(cams) + 2 * c + k + 1)
+                if head == "depth":
+                    img = (lab_depth[cam] if which == "label" else maps["depth"][cam]).astype(np.float32)
+                    shown = np.ma.masked_where(img <= 0, img) if which == "label" else img
+                    ax.imshow(shown, cmap="turbo", vmin=0, vmax=vmax or float(img.max() or 1))
+                elif head == "semantics":
+                    ids = _np(labels["semantics"])[cam] if which == "label" else maps["semantics"][cam]
+                    ax.imshow(colorize(ids, colours))
+                else:
+                    n = np.moveaxis(_np(labels["normals"])[cam], 0, -1) if which == "label" else maps["normals"][cam]
+                    ax.imshow(normals_rgb(n))
+                ax.set_axis_off()
+                if r == 0:
+                    ax.set_title(f"cam {cam} {which}", fontsize=7)
+                if c == 0 and k == 0:
+                    ax.text(-0.08, 0.5, head, transform=ax.transAxes, rotation=90, va="center", ha="right", fontsize=8)
+    fig.subplots_adjust(left=0.03, right=0.995, top=0.9, bottom=0.02, wspace=0.04, hspace=0.08)
+    return fig
+
+
+def plot_iou_bars(per_class_iou: dict, title: str = "per-class IoU (%)", reference: dict | None = None,
+                  labels=("model", "reference"), class_names=OCC3D_CLASSES) -> Figure:
+    """Horizontal bars of IoU per class (NaN/None = absent class, drawn empty); ``reference`` (e.g. the
+    height baseline) drawn beside each bar."""
+    names = list(per_class_iou)
+    colours = palette(len(class_names))
+    idx = {n: i for i, n in enumerate(class_names)}
+
+    def vals(d):
+        return np.array([np.nan if d.get(n) is None else float(d[n]) for n in names], np.float64)
+
+    v = vals(per_class_iou)
+    y = np.arange(len(names))
+    fig = new_figure(6, 0.28 * len(names) + 1.2)
+    ax = fig.add_subplot(1, 1, 1)
+    h = 0.4 if reference is not None else 0.8
+    ax.barh(y, np.nan_to_num(v), height=h, color=[colours[idx[n]] / 255.0 if n in idx else "C0" for n in names],
+            edgecolor="k", linewidth=0.5, label=labels[0])
+    if reference is not None:
+        ax.barh(y + h, np.nan_to_num(vals(reference)), height=h, color="0.75", edgecolor="k", linewidth=0.5, label=labels[1])
+        ax.legend(fontsize=7, loc="lower right")
+    for yi, vi in zip(y, v):
+        ax.text((0 if np.isnan(vi) else vi) + 0.5, yi, "-" if np.isnan(vi) else f"{vi:.1f}", va="center", fontsize=7)
+    ax.set_yticks(y + (h / 2 if reference is not None else 0))
+    ax.set_yticklabels(names, fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xlim(0, max(100.0 if np.nanmax(np.nan_to_num(v)) > 60 else 60.0, 1.0))
+    ax.set_xlabel("IoU (%)")
+    ax.set_title(title, fontsize=10)
+    fig.subplots_adjust(left=0.28, right=0.97, top=0.93, bottom=0.08)
+    return fig
+
+
+# -------------------------------------------------------------------------------- model + sample
+
+
+@torch.no_grad()
+def predict_and_render(module, sample: dict) -> dict:
+    """Run a trained H3OModule on one contract sample.
+
+    Returns:
+        ``pred`` (X, Y, Z) int64 ids and, when the module has a renderer and the sample 2D labels,
+        ``maps`` (see ``rendered_to_maps``) rendered at the label resolution.
+    """
+    module = module.eval()
+    dev = next(module.parameters()).device
+    images, K, c2e = (sample[k][None].to(dev) for k in ("images", "intrinsics", "cam2ego"))
+    feats, logits = module.net.features(images, K, c2e)
+    out = {"pred": logits.argmax(1)[0].cpu()}
+    if module.renderer is not None and "label_intrinsics" in sample:
+        h, w = sample["depth"].shape[-2:]
+        rendered = module.renderer.render_maps(feats, c2e, sample["label_intrinsics"][None].to(dev), (h, w))
+        out["maps"] = rendered_to_maps({k: v[0].cpu() for k, v in rendered.items()})
+    return out
+
+
+def visualise_sample(module, sample: dict, out_dir, class_names=OCC3D_CLASSES, camera_names=None, free_id: int | None = None) -> list[Path]:
+    """Write every picture of one sample under ``out_dir`` as ``<token>_{bev,voxels_gt,voxels_pred,cameras,rendered}.png``."""
+    g = module.model_cfg.grid
+    free_id = module.free_id if free_id is None else free_id
+    res = predict_and_render(module, sample)
+    pred, gt, mask = res["pred"], sample["occ"], sample.get("mask_camera")
+    tok, out = sample["token"], Path(out_dir)
+    paths = [save_png(plot_bev(gt, pred, free_id, class_names, mask), out / f"{tok}_bev.png")]
+    for which, occ in (("gt", gt), ("pred", pred)):
+        fig = plot_voxels_3d(occ, free_id, class_names, g.range_min, g.voxel_size, mask, title=f"{tok} {which}")
+        paths.append(save_png(fig, out / f"{tok}_voxels_{which}.png"))
+    H, W = sample["images"].shape[-2:]
+    proj = project_occupancy(pred, sample["cam2ego"], sample["intrinsics"], (H, W), g.range_min, g.voxel_size, free_id)
+    paths.append(save_png(plot_camera_overlay(sample["images"], proj, class_names, camera_names), out / f"{tok}_cameras.png"))
+    if "maps" in res:
+        paths.append(save_png(plot_rendered_maps(res["maps"], sample, class_names), out / f"{tok}_rendered.png"))
+    return paths
+
+
+def visualise_dataset(module, dataset, n: int, out_dir, results: dict | None = None) -> list[Path]:
+    """Pictures of the first ``n`` samples of ``dataset`` (a PreparedDataset) and, given evaluation
+    ``results``, ``per_class_iou.png`` (with the height baseline when present)."""
+    names = dataset.meta.class_names
+    cams = list(dataset.meta.camera_names)
+    paths = []
+    for i in range(min(n, len(dataset))):
+        paths += visualise_sample(module, dataset[i], out_dir, names, cams, dataset.meta.free_id)
+    if results is not None:
+        base = results.get("baseline")
+        fig = plot_iou_bars(results["per_class_iou"], f"per-class IoU, mIoU {results['miou']:.2f}",
+                            base["per_class_iou"] if base else None, ("model", "height baseline"), names)
+        paths.append(save_png(fig, Path(out_dir) / "per_class_iou.png"))
+    return paths
