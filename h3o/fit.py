@@ -166,7 +166,10 @@ def main(argv=None) -> int:
     parser.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
     args, dcfg = parse_config_args(parser, argv)
     print(OmegaConf.to_yaml(dcfg), flush=True)
-    fit(dcfg, resume=args.resume, evaluate=not args.no_eval)
+    try:
+        fit(dcfg, resume=args.resume, evaluate=not args.no_eval)
+    except FileNotFoundError as e:  # a missing dataset, split, image or checkpoint: no traceback needed
+        parser.exit(2, f"error: {e}\n")
     return 0
 
 

@@ -1,0 +1,167 @@
+"""The real entry points on a tiny synthetic dataset: fit, resume after a kill, evaluate (1 vs 2 DDP processes), errors."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def tiny(tmp: Path, name: str = "smoke") -> list[str]:
+    return [
+        f"data.root={tmp / 'data'}",
+        "data.synthetic.train=4",
+        "data.synthetic.val=3",
+        "data.synthetic.image_size=[48,88]",
+        "data.synthetic.label_size=[24,44]",
+        "data.num_workers=0",
+        "data.batch_size=2",
+        "model.backbone.channels=8",
+        "model.occ_head.channels=8",
+        "model.occ_head.num_blocks=1",
+        "model.renderer.rays_per_sample=256",
+        "trainer.max_epochs=1",
+        "trainer.check_val_every_n_epoch=1",
+        "trainer.progress_bar=false",
+        "trainer.log_every_n_steps=1",
+        f"out_dir={tmp / 'runs'}",
+        f"name={name}",
+    ]
+
+
+def run(module: str, *args, check=True, timeout=300) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    p = subprocess.run([sys.executable, "-m", module, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env)
+    if check and p.returncode != 0:
+        raise AssertionError(f"{module} failed ({p.returncode}):\n{p.stdout[-3000:]}\n{p.stderr[-5000:]}")
+    return p
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """One real `python -m h3o.fit` run (generating its synthetic data) shared by the tests below."""
+    tmp = tmp_path_factory.mktemp("fit")
+    p = run("h3o.fit", "--conf", "conf/synthetic.yaml", *tiny(tmp))
+    return tmp, p
+
+
+def test_fit_smoke_writes_run_folder(trained):
+    tmp, p = trained
+    run_dir = tmp / "runs" / "smoke"
+    assert (tmp / "data" / "meta.json").is_file()  # the synthetic data was generated first
+    assert "name: smoke" in p.stdout  # resolved config printed
+    saved = (run_dir / "config.yaml").read_text()
+    assert "rays_per_sample: 256" in saved
+    assert (run_dir / "checkpoints" / "last.ckpt").is_file()
+    assert list((run_dir / "checkpoints").glob("best-*.ckpt"))
+    metrics = (run_dir / "csv" / "metrics.csv").read_text()
+    for key in ("train/occ", "train/depth", "train/semantics", "train/normals", "train/distortion", "val/miou"):
+        assert key in metrics
+    assert list((run_dir / "tb").glob("events.out.tfevents.*"))
+    res = json.loads((run_dir / "results.json").read_text())
+    assert res["num_samples"] == 3
+    for key in ("miou", "per_class_iou", "precision", "recall", "fscore", "rayiou", "baseline"):
+        assert key in res
+    assert 0.0 <= res["miou"] <= 100.0 and len(res["per_class_iou"]) == 17
+    assert "mIoU" in p.stdout and "baseline" in p.stdout
+
+
+def test_rerun_without_resume_refuses(trained):
+    tmp, _ = trained
+    p = run("h3o.fit", "--conf", "conf/synthetic.yaml", *tiny(tmp), check=False)
+    assert p.returncode != 0 and "--resume" in p.stderr
+
+
+def test_killed_run_resumes_from_last_checkpoint(trained):
+    tmp, _ = trained
+    args = ["--conf", "conf/synthetic.yaml", *tiny(tmp, "killed"), "trainer.max_epochs=50", "trainer.ckpt_every_n_steps=1", "data.batch_size=1"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "h3o.fit", *args], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    last = tmp / "runs" / "killed" / "checkpoints" / "last.ckpt"
+    deadline = time.time() + 240
+    try:
+        while time.time() < deadline:
+            if last.is_file():
+                step = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
+                if step >= 3:
+                    break
+            time.sleep(0.5)
+        else:
+            pytest.fail("no checkpoint with 3 steps appeared")
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    killed_at = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
+    target = killed_at + 2
+    run("h3o.fit", *args, "--resume", f"trainer.max_steps={target}", "--no-eval")
+    ck = torch.load(last, map_location="cpu", weights_only=False)
+    assert ck["global_step"] == target  # continued from the killed run's step, not from 0
+
+
+def test_evaluate_two_processes_equals_one(trained):
+    tmp, _ = trained
+    ckpt = str(tmp / "runs" / "smoke" / "checkpoints" / "last.ckpt")
+    common = ["--conf", "conf/synthetic.yaml", "--ckpt", ckpt, *tiny(tmp)]
+    run("h3o.evaluate", *common, "--json", str(tmp / "one.json"))
+    run("h3o.evaluate", *common, "trainer.accelerator=cpu", "trainer.devices=2", "trainer.strategy=ddp", "--json", str(tmp / "two.json"))
+    one = json.loads((tmp / "one.json").read_text())
+    two = json.loads((tmp / "two.json").read_text())
+    assert one["num_samples"] == two["num_samples"] == 3  # 3 samples over 2 processes: none repeated
+    for key in ("miou", "precision", "recall", "fscore", "rayiou", "per_class_iou"):
+        assert one[key] == two[key], key
+
+
+def test_predict_writes_submission_files(trained):
+    import numpy as np
+
+    tmp, _ = trained
+    ckpt = str(tmp / "runs" / "smoke" / "checkpoints" / "last.ckpt")
+    out = tmp / "pred"
+    run("h3o.predict", "--conf", "conf/synthetic.yaml", "--ckpt", ckpt, "--out", str(out), *tiny(tmp))
+    files = sorted(out.glob("*.npz"))
+    assert [f.stem for f in files] == ["syn_val_000000", "syn_val_000001", "syn_val_000002"]
+    with np.load(files[0]) as z:
+        assert z["semantics"].dtype == np.uint8 and z["semantics"].shape == (64, 64, 8)
+
+
+def test_checkpoint_from_another_config_is_refused(trained):
+    tmp, _ = trained
+    ckpt = str(tmp / "runs" / "smoke" / "checkpoints" / "last.ckpt")
+    p = run("h3o.evaluate", "--conf", "conf/synthetic.yaml", "--ckpt", ckpt, *tiny(tmp), "model.occ_head.channels=16", check=False)
+    assert p.returncode != 0 and "model.occ_head.channels" in p.stderr
+
+
+def test_cli_typo_fails_before_work_naming_the_key():
+    p = run("h3o.fit", "--conf", "conf/synthetic.yaml", "model.aux.depht.weight=1", check=False)
+    assert p.returncode == 2 and "depht" in p.stderr and "Did you mean" in p.stderr
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--conf", "conf/synthetic.yaml", "trainer.max_epochs=many"], "max_epochs"),
+        (["--conf", "conf/does_not_exist.yaml"], "does_not_exist.yaml"),
+        (["--conf", "conf/synthetic.yaml", "model.occ_head"], "key=value"),
+    ],
+)
+def test_fit_main_config_errors(args, needle, capsys):
+    from h3o.fit import main
+
+    with pytest.raises(SystemExit) as e:
+        main(args)
+    assert e.value.code == 2 and needle in capsys.readouterr().err
+
+
+def test_fit_main_missing_dataset_names_data_root(tmp_path, capsys):
+    from h3o.fit import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--conf", "conf/synthetic.yaml", "data.synthetic=null", f"data.root={tmp_path / 'none'}", f"out_dir={tmp_path}"])
+    assert e.value.code == 2 and "data.root" in capsys.readouterr().err
