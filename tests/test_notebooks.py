@@ -1,0 +1,69 @@
+"""The notebooks execute end to end on tiny settings (given through H3O_NOTEBOOK_PARAMS) and are committed clean."""
+
+import json
+import os
+from pathlib import Path
+
+import nbformat
+import pytest
+from nbclient import NotebookClient
+from omegaconf import OmegaConf
+
+REPO = Path(__file__).resolve().parents[1]
+NOTEBOOKS = REPO / "notebooks"
+TINY_TRAIN = [
+    "data.synthetic.train=4", "data.synthetic.val=2", "data.synthetic.image_size=[48,88]",
+    "data.synthetic.label_size=[24,44]", "data.num_workers=0", "data.batch_size=1", "trainer.max_steps=2",
+    "trainer.max_epochs=1", "trainer.check_val_every_n_epoch=1", "trainer.progress_bar=false",
+    "model.backbone.channels=8", "model.occ_head.channels=8", "model.occ_head.num_blocks=1",
+    "model.renderer.rays_per_sample=256",
+]
+
+
+def run_notebook(name: str, params: dict, monkeypatch) -> nbformat.NotebookNode:
+    nb = nbformat.read(NOTEBOOKS / name, as_version=4)
+    monkeypatch.setenv("H3O_NOTEBOOK_PARAMS", json.dumps({"repo_root": str(REPO), **params}))
+    monkeypatch.setenv("OMP_NUM_THREADS", os.environ.get("OMP_NUM_THREADS", "2"))
+    NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(NOTEBOOKS)}}).execute()
+    return nb
+
+
+def outputs_text(nb) -> str:
+    return "\n".join(o.get("text", "") + json.dumps(o.get("data", {}))[:2000] for c in nb.cells if c.cell_type == "code" for o in c.outputs)
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in NOTEBOOKS.glob("*.ipynb")))
+def test_notebooks_are_committed_without_outputs_and_read_their_parameters(name):
+    nb = nbformat.read(NOTEBOOKS / name, as_version=4)
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert all(not c.outputs and c.execution_count is None for c in code), f"{name} holds outputs"
+    assert "H3O_NOTEBOOK_PARAMS" in code[0].source
+    assert all("def " not in c.source and "class " not in c.source for c in code), f"{name} defines logic of its own"
+
+
+def test_quickstart_executes(tmp_path, monkeypatch):
+    nb = run_notebook("quickstart.ipynb", {"data_root": str(tmp_path / "syn"), "out_dir": str(tmp_path / "runs"), "overrides": TINY_TRAIN}, monkeypatch)
+    viz = tmp_path / "runs" / "quickstart" / "viz"
+    assert (tmp_path / "runs" / "quickstart" / "results.json").is_file()
+    assert {p.name.split("_", 3)[-1] for p in viz.glob("*.png")} >= {"bev.png", "cameras.png", "rendered.png", "iou.png"}
+    assert "image/png" in outputs_text(nb) and "mIoU" in outputs_text(nb)
+
+
+def test_heterogeneous_supervision_executes(tmp_path, monkeypatch):
+    nb = run_notebook("heterogeneous_supervision.ipynb", {"data_root": str(tmp_path / "syn"), "out_dir": str(tmp_path / "runs"),
+                                                         "overrides": TINY_TRAIN, "cameras": [0]}, monkeypatch)
+    assert (tmp_path / "runs" / "heterogeneous_supervision" / "viz" / "rendered_vs_labels.png").is_file()
+    text = outputs_text(nb)
+    assert "'depth'" in text and "'normals'" in text and "'semantics'" in text and "image/png" in text
+
+
+def test_efficiency_executes(tmp_path, monkeypatch):
+    conf = tmp_path / "tiny.yaml"
+    conf.write_text(OmegaConf.to_yaml({"name": "tiny", "data": {"transform": {"image_size": [32, 64]}}, "model": {
+        "grid": {"range_min": [-12.8, -12.8, -1.0], "range_max": [12.8, 12.8, 5.4], "voxel_size": 1.6},
+        "backbone": {"name": "resnet18", "channels": 8, "out_indices": [2, 3], "stride": 8},
+        "occ_head": {"channels": 8, "num_blocks": 1}, "renderer": {"ray_chunk": 512}}}))
+    out = tmp_path / "bench"
+    nb = run_notebook("efficiency.ipynb", {"conf": [str(conf)], "out_dir": str(out), "bench_args": ["--quick", "--no-isolate"]}, monkeypatch)
+    assert json.loads((out / "bench.json").read_text())["name"] == "tiny"
+    assert "text/markdown" in outputs_text(nb) and "image/png" in outputs_text(nb)
