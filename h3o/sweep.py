@@ -310,16 +310,25 @@ def aggregate(runs: list[Run]) -> list[dict]:
         ok = [r.results for r in mine if r.results is not None]
         flat = [_flat_metrics(res) for res in ok]
         keys = [k for k, _ in SUMMARY_METRICS if any(k in f for f in flat)]
-        classes = list(dict.fromkeys(c for res in ok for c in (res.get("per_class_iou") or {})))
+        classes = _class_order(c for res in ok for c in (res.get("per_class_iou") or {}))
         rows.append({
             "variant": vname,
             "seeds_ok": len(ok),
             "seeds_total": len(mine),
+            "pending": sum(r.status == "pending" for r in mine),
             "failed": [(r.seed, r.error) for r in mine if r.status == "failed"],
             "metrics": {k: mean_std(f.get(k) for f in flat) for k in keys},
             "per_class": {c: mean_std((res.get("per_class_iou") or {}).get(c) for res in ok) for c in classes},
         })
     return rows
+
+
+def _class_order(names) -> list[str]:
+    """Unique class names, in the Occ3D id order when they are all Occ3D classes (results.json sorts keys)."""
+    from h3o.data.classes import OCC3D_CLASSES
+
+    names = list(dict.fromkeys(names))
+    return [c for c in OCC3D_CLASSES if c in names] if set(names) <= set(OCC3D_CLASSES) else names
 
 
 def fmt_mean_std(ms: tuple[float, float, int], digits: int = 2) -> str:
@@ -334,14 +343,17 @@ def markdown_table(sweep: Sweep, rows: list[dict]) -> str:
     lines = [f"# Sweep `{sweep.name}`", ""]
     if sweep.description:
         lines += [sweep.description.strip(), ""]
-    lines += [f"Seeds {sweep.seeds}; mean ± sample std over the seeds that finished (percent unless noted).", ""]
+    lines += [f"Seeds {sweep.seeds}; mean ± sample std over the seeds that finished (percent unless noted).", "",
+              "Base config(s): " + ", ".join(f"`{b}`" for b in sweep.base) + "; common overrides: "
+              + (" ".join(f"`{o}`" for o in sweep.overrides) or "none") + ".", ""]
     cols = [(k, t) for k, t in SUMMARY_METRICS if any(k in r["metrics"] for r in rows)]
     lines.append("| variant | seeds ok | " + " | ".join(t for _, t in cols) + " |")
     lines.append("|---|---|" + "---|" * len(cols))
     for r in rows:
         cells = [fmt_mean_std(r["metrics"].get(k, (math.nan, math.nan, 0)), 1 if k in ("train_time_s", "peak_mem_mib") else 2) for k, _ in cols]
-        lines.append(f"| {r['variant']} | {r['seeds_ok']}/{r['seeds_total']} | " + " | ".join(cells) + " |")
-    classes = list(dict.fromkeys(c for r in rows for c in r["per_class"]))
+        pending = f" ({r['pending']} pending)" if r.get("pending") else ""
+        lines.append(f"| {r['variant']} | {r['seeds_ok']}/{r['seeds_total']}{pending} | " + " | ".join(cells) + " |")
+    classes = _class_order(c for r in rows for c in r["per_class"])
     if classes:
         lines += ["", "Per-class IoU:", "", "| class | " + " | ".join(r["variant"] for r in rows) + " |",
                   "|---|" + "---|" * len(rows)]
@@ -360,7 +372,7 @@ def _num(x: float) -> str:
 def csv_table(rows: list[dict]) -> str:
     """results.csv: one row per variant; ``<metric>_mean``, ``<metric>_std`` and ``iou_<class>_mean/std``."""
     keys = [k for k, _ in SUMMARY_METRICS if any(k in r["metrics"] for r in rows)]
-    classes = list(dict.fromkeys(c for r in rows for c in r["per_class"]))
+    classes = _class_order(c for r in rows for c in r["per_class"])
     head = ["variant", "seeds_ok", "seeds_total"]
     head += [f"{k}_{s}" for k in keys for s in ("mean", "std")]
     head += [f"iou_{c}_{s}" for c in classes for s in ("mean", "std")]
