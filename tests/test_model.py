@@ -66,7 +66,7 @@ def test_heads_on_off_losses_and_parameters(nusc_sample, enabled):
         own = {n.split(".")[1] for n, _ in module.renderer.named_parameters() if n.startswith("heads.")}
         assert own <= set(enabled)
         assert ("semantics" in own) == ("semantics" in enabled) and ("normals" in own) == ("normals" in enabled)
-    for B, N in [(1, 1), (2, 6)]:
+    for B, N in itertools.product([1, 2], [1, 6]):
         batch = make_batch(meta, B, N)
         terms = module.compute_losses(batch)
         expected = {"occ", "total", *enabled} | ({"distortion"} if enabled else set())
@@ -145,17 +145,41 @@ def test_checkpoint_refuses_nan_weights():
 
 def test_paper_preset_macs_budget():
     """The paper-size model's conv+matmul MACs at 6 x 352x704, 200x200x16 stay within 0.77 TMACs."""
+    from pathlib import Path
+
     from torch.utils.flop_counter import FlopCounterMode
 
-    cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(ModelConfig), OmegaConf.load("conf/model/paper.yaml")))
-    net = H3ONet(cfg).eval()
-    images = torch.zeros(1, 6, 3, 352, 704, device="meta")
+    from h3o.config import load_config, to_object
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = to_object(load_config([str(root / "conf/occ3d_nuscenes.yaml")]))
     with torch.device("meta"):
-        net_meta = H3ONet(cfg).eval()
-    K = torch.eye(3, device="meta").expand(1, 6, 3, 3)
-    T = torch.eye(4, device="meta").expand(1, 6, 4, 4)
-    del net
+        net = H3ONet(cfg.model).eval()
+        images = torch.zeros(1, 6, 3, 352, 704)
+        K = torch.eye(3).expand(1, 6, 3, 3)
+        T = torch.eye(4).expand(1, 6, 4, 4)
     with FlopCounterMode(display=False) as fc, torch.no_grad():
-        net_meta.features(images, K, T)
+        net.features(images, K, T)
     macs = fc.get_total_flops() / 2
-    assert 0.3e12 < macs <= 0.77e12
+    # ResNet101 at 6 x 352x704 alone is 231 GMACs (LIBRARY-NOTES); one 64-ch 3x3x3 conv over the grid 70.8
+    assert 0.6e12 < macs <= 0.77e12
+
+
+def test_backbone_loads_a_local_torchvision_state_dict(tmp_path):
+    """A torchvision/mmdet-style ResNet state dict (``backbone.`` prefix, as in FCOS3D) loads key for key."""
+    import torchvision
+
+    from h3o.model.backbone import Backbone, BackboneConfig
+
+    ref = torchvision.models.resnet18(weights=None)
+    sd = {f"backbone.{k}": v for k, v in ref.state_dict().items()}
+    path = tmp_path / "r18.pth"
+    torch.save({"state_dict": sd}, path)
+    bb = Backbone(BackboneConfig(name="resnet18", out_indices=[2, 3], channels=8, stride=8, weights=str(path)))
+    assert torch.equal(bb.body.conv1.weight, ref.conv1.weight)
+    assert torch.equal(bb.body.layer3[1].conv2.weight, ref.layer3[1].conv2.weight)
+    with pytest.raises(FileNotFoundError, match="model.backbone.weights"):
+        Backbone(BackboneConfig(name="resnet18", out_indices=[2, 3], channels=8, stride=8, weights=str(tmp_path / "none.pth")))
+    torch.save({"foo.weight": torch.zeros(3)}, tmp_path / "other.pth")
+    with pytest.raises(ValueError, match="matches none"):
+        Backbone(BackboneConfig(name="resnet18", out_indices=[2, 3], channels=8, stride=8, weights=str(tmp_path / "other.pth")))

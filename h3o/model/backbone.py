@@ -41,10 +41,9 @@ def load_backbone_weights(model: nn.Module, path: str) -> None:
         if isinstance(sd, dict) and key in sd and isinstance(sd[key], dict):
             sd = sd[key]
     sd = {k.removeprefix("module.").removeprefix("backbone."): v for k, v in sd.items()}
-    missing, unexpected = model.load_state_dict(sd, strict=False)
-    model_keys = set(model.state_dict())
-    if len(missing) == len(model_keys):
+    if not set(sd) & set(model.state_dict()):
         raise ValueError(f"model.backbone.weights: {p} matches none of the backbone's parameters")
+    missing, unexpected = model.load_state_dict(sd, strict=False)
     if missing:
         print(f"[h3o] backbone weights {p}: {len(missing)} missing keys (e.g. {missing[:3]})")
     if unexpected:

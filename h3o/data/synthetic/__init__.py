@@ -8,6 +8,7 @@ rig (six cameras, a 32-beam LiDAR at LIDAR_TOP); labels follow Occ3D-nuScenes.
 from __future__ import annotations
 
 import json
+import os
 import multiprocessing as mp
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -183,7 +184,7 @@ def ensure_dataset(cfg: SyntheticConfig, root: str | Path) -> Path:
         raise ValueError(f"{root}: existing synthetic dataset was made with different {', '.join(diff)} "
                          f"(stored in meta.json extra); delete it or use another root")
     if diff is None or not all(is_sample_complete(root, t) for ts in tokens(cfg).values() for t in ts):
-        generate(cfg, root, progress=True)
+        generate(cfg, root, progress=True, workers=min(2, os.cpu_count() or 1))
     return root
 
 
