@@ -120,7 +120,9 @@ def main(argv=None) -> dict:
         print("[h3o.export] warning: no --ckpt given, exporting RANDOM weights (a graph check only)", file=sys.stderr)
         torch.manual_seed(0)
         net = H3ONet(cfg.model).eval()
-    inputs = synthetic_inputs(args.cams, tuple(cfg.data.transform.image_size))
+    from h3o.bench.__main__ import input_size
+
+    inputs = synthetic_inputs(args.cams, input_size(cfg))
     used = export_onnx(net, inputs, args.out, args.opset, args.exporter)
     res = {"out": str(args.out), "exporter": used, "opset": args.opset, **check_onnx(args.out, net, inputs)}
     ok = res["max_abs_diff_logits"] <= args.tol and res["confident_label_mismatches"] == 0

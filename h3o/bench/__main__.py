@@ -29,7 +29,18 @@ def scaled_model(model_cfg, grid_factor: float):
 
 
 def scaled_size(size, factor: float) -> tuple[int, int]:
-    return tuple(max(32, int(round(s * factor / 32)) * 32) for s in size)  # stride-32 backbones
+    return tuple(max(32, int(round(s * factor / 16)) * 16) for s in size)
+
+
+def input_size(cfg) -> tuple[int, int]:
+    """The model's input (H, W): the transform's resize target, else the synthetic dataset's image size."""
+    size = tuple(cfg.data.transform.image_size)
+    if size[0] <= 0:
+        syn = getattr(cfg.data, "synthetic", None)
+        size = tuple(getattr(syn, "image_size", (0, 0)) or (0, 0))
+    if len(size) != 2 or size[0] <= 0:
+        raise ValueError("the config sets no input size: set data.transform.image_size=[H,W]")
+    return size
 
 
 def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, amp: str = "none",
@@ -39,7 +50,7 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
     from h3o.model.net import H3ONet
 
     model = cfg.model
-    image_size = tuple(cfg.data.transform.image_size)
+    image_size = input_size(cfg)
     n_cams = 6
     label_size = tuple(label_size) if label_size else (image_size[0] // 4, image_size[1] // 4)
     if quick:
