@@ -19,6 +19,7 @@ model:
   grid: {range_min: [-25.6, -25.6, -1.0], range_max: [25.6, 25.6, 5.4], voxel_size: 0.8}
   backbone: {name: resnet18, out_indices: [1, 2, 3], channels: 32, stride: 8}
   occ_head: {channels: 32, num_blocks: 2}
+  class_weighting: log_inverse
   renderer: {step_ratio: 0.5, rays_per_sample: 2048, ray_chunk: 1024, checkpoint: false}
   aux:
     depth: {weight: 0.05}

@@ -28,6 +28,22 @@ def train_baseline_layers(data_cfg, limit: int = 200) -> torch.Tensor:
     return height_baseline(pairs(), meta.num_classes, meta.free_id)
 
 
+def class_frequencies(data_cfg, limit: int = 200) -> torch.Tensor:
+    """(K,) float64 frequency of each class inside mask_camera over up to ``limit`` training samples."""
+    meta = read_meta(data_cfg.root)
+    counts = torch.zeros(meta.num_classes, dtype=torch.float64)
+    for t in read_split(data_cfg.root, data_cfg.train_split)[:limit]:
+        occ = load_occ_labels(data_cfg.root, t, meta)
+        labels = torch.from_numpy(occ["semantics"][occ["mask_camera"].astype(bool)].astype("int64"))
+        counts += torch.bincount(labels[labels < meta.num_classes], minlength=meta.num_classes).double()
+    return counts / counts.sum().clamp(min=1.0)
+
+
+def log_inverse_weights(freq: torch.Tensor, c: float = 1.02) -> list[float]:
+    """ENet's class weights ``1 / ln(c + f)`` for frequencies ``f`` (K,)."""
+    return (1.0 / torch.log(c + freq)).tolist()
+
+
 def evaluate_module_on_split(cfg, ckpt_path: str | Path | None, trainer: L.Trainer | None = None, module=None, rayiou: bool = True, baseline: bool = True) -> dict:
     """Score a checkpoint (or ``module``) on ``cfg.data.val_split``; returns the results dict (percent).
 

@@ -63,7 +63,9 @@ def check_checkpoint(ckpt_path: Path, cfg: Config) -> None:
         raise SystemExit(f"error: {ckpt_path} is not an h3o checkpoint (no model hyper-parameters)")
     mine = asdict(cfg.model)
     diffs = _diff(mine, theirs, "model")
-    structural = [d for d in diffs if not d.startswith(("model.renderer", "model.aux"))]
+    # training-only settings (losses, rendering, initial weights) may differ; the network may not
+    loss_only = ("model.renderer", "model.aux", "model.class_weight", "model.occ_mask", "model.backbone.weights", "model.backbone.frozen_stages")
+    structural = [d for d in diffs if not d.startswith(loss_only)]
     if structural:
         raise SystemExit(f"error: checkpoint {ckpt_path} was trained with another model config: " + "; ".join(structural[:8]))
 
@@ -127,6 +129,13 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     prepare_data_root(cfg.data)
     check_against_dataset(cfg)
+    if cfg.model.class_weighting not in ("none", "log_inverse"):
+        raise SystemExit(f"error: model.class_weighting must be 'none' or 'log_inverse', got {cfg.model.class_weighting!r}")
+    if cfg.model.class_weighting == "log_inverse" and not cfg.model.class_weights:
+        from h3o.evaluation import class_frequencies, log_inverse_weights
+
+        cfg.model.class_weights = log_inverse_weights(class_frequencies(cfg.data))
+        print(f"[h3o] class weights (log_inverse): {[round(w, 2) for w in cfg.model.class_weights]}", flush=True)
     if resume:
         check_checkpoint(ckpt_path, cfg)
     trainer = build_trainer(cfg, run_dir)

@@ -32,7 +32,11 @@ class ModelConfig:
     occ_mask: str = "camera"
     """Voxels the 3D loss counts: 'camera' (mask_camera, as Occ3D evaluates), 'lidar' or 'none'."""
     class_weights: Optional[list[float]] = None
-    """Optional per-class weights of the occupancy cross-entropy."""
+    """Optional per-class weights of the occupancy cross-entropy (set explicitly, or filled in by
+    ``class_weighting`` at the start of training and then stored with the checkpoint)."""
+    class_weighting: str = "none"
+    """'none', or 'log_inverse': w_c = 1 / ln(1.02 + f_c) from the class frequencies f_c inside
+    mask_camera of (up to 200) training samples, as ENet; counters the dominance of free space."""
 
 
 def check_inputs(images: Tensor, intrinsics: Tensor, cam2ego: Tensor) -> None:
