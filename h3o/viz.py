@@ -118,8 +118,13 @@ def denormalise(images) -> np.ndarray:
 
 
 @torch.no_grad()
-def project_occupancy(occ, cam2ego, intrinsics, image_size, range_min, voxel_size: float, free_id: int, mask=None) -> np.ndarray:
-    """Paint the occupied voxel centres into each camera, the nearest voxel winning each pixel.
+def project_occupancy(occ, cam2ego, intrinsics, image_size, range_min, voxel_size: float, free_id: int, mask=None,
+                      max_radius: int = 4) -> np.ndarray:
+    """Paint the occupied voxels into each camera, the nearest voxel winning each pixel (a z-buffer).
+
+    Each voxel centre (through ``project_points``) is drawn as a square of half-width
+    ``floor(fx * voxel_size / (2 * depth))`` pixels, at most ``max_radius``, so near voxels cover
+    about their apparent size.
 
     Args:
         occ: (X, Y, Z) class ids.
@@ -133,7 +138,7 @@ def project_occupancy(occ, cam2ego, intrinsics, image_size, range_min, voxel_siz
     if mask is not None:
         filled &= torch.as_tensor(_np(mask)).bool()
     centres = voxel_centres(range_min, voxel_size, occ_t.shape)[filled]  # (P, 3)
-    classes = occ_t[filled]
+    classes = occ_t[filled].numpy()
     cam2ego = torch.as_tensor(_np(cam2ego)).float()
     intrinsics = torch.as_tensor(_np(intrinsics)).float()
     N = cam2ego.shape[0]
@@ -143,10 +148,23 @@ def project_occupancy(occ, cam2ego, intrinsics, image_size, range_min, voxel_siz
         return out
     uv, valid, depth = project_points(centres, cam2ego, intrinsics, (H, W), return_depth=True)
     for n in range(N):
-        v = valid[n]
-        order = torch.argsort(depth[n][v], descending=True)  # far first, so near voxels overwrite
-        px = uv[n][v][order].round().long()
-        out[n, px[:, 1].numpy(), px[:, 0].numpy()] = classes[v][order].numpy()
+        v = valid[n].numpy()
+        px = uv[n].numpy()[v].round().astype(np.int64)
+        d, c = depth[n].numpy()[v], classes[v]
+        radius = np.minimum(np.floor(float(intrinsics[n, 0, 0]) * voxel_size / (2 * d)), max_radius).astype(np.int64)
+        pix, dep, cls = [], [], []
+        for dy in range(-max_radius, max_radius + 1):
+            for dx in range(-max_radius, max_radius + 1):
+                keep = radius >= max(abs(dx), abs(dy))
+                x, y = px[keep, 0] + dx, px[keep, 1] + dy
+                inside = (x >= 0) & (x < W) & (y >= 0) & (y < H)
+                pix.append((y * W + x)[inside])
+                dep.append(d[keep][inside])
+                cls.append(c[keep][inside])
+        pix, dep, cls = np.concatenate(pix), np.concatenate(dep), np.concatenate(cls)
+        order = np.lexsort((dep, pix))  # by pixel, then nearest first
+        first = np.unique(pix[order], return_index=True)[1]
+        out[n].reshape(-1)[pix[order][first]] = cls[order][first]
     return out
 
 

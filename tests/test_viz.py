@@ -80,10 +80,17 @@ def test_project_occupancy_known_pixel_and_nearest_wins():
     proj = viz.project_occupancy(occ, cam2ego[None], K[None], (100, 100), (0.0, -0.5, -0.5), 1.0, OCC3D_FREE)
     assert proj.shape == (1, 100, 100)
     assert proj[0, 50, 50] == CAR  # (49.5 + 0) rounds to the pixel at the principal point
-    assert (proj != IGNORE_INDEX).sum() == 1
+    # The near voxel (depth 4.5 m) is a square of half-width min(floor(50 / (2 * 4.5)), 4) = 4 px; the
+    # far one (9.5 m, half-width 2) lies behind it, hidden.
+    assert (proj == CAR).sum() == 81 and (proj[0, 46:55, 46:55] == CAR).all() and (proj == VEG).sum() == 0
     occ[4, 0, 0] = OCC3D_FREE
     proj = viz.project_occupancy(occ, cam2ego[None], K[None], (100, 100), (0.0, -0.5, -0.5), 1.0, OCC3D_FREE)
-    assert proj[0, 50, 50] == VEG
+    assert (proj == VEG).sum() == 25 and proj[0, 50, 50] == VEG
+    # Nearest wins per pixel whatever the order: a near voxel beside (not in front of) a far one.
+    occ[:] = OCC3D_FREE
+    occ[9, 0, 0], occ[5, 0, 0] = VEG, CAR
+    proj = viz.project_occupancy(occ, cam2ego[None], K[None], (100, 100), (0.0, -0.5, -0.5), 1.0, OCC3D_FREE, max_radius=1)
+    assert (proj == CAR).sum() == 9 and (proj == VEG).sum() == 0
 
 
 def test_camera_overlay_blends_the_projected_class_colour():
