@@ -116,9 +116,11 @@ def main(argv=None) -> dict:
         from h3o.inference import load_module
 
         net = load_module(args.ckpt).net.eval()
+        net.lifter.cfg.sparse = False  # the graph must not depend on which pairs are visible
     else:
         print("[h3o.export] warning: no --ckpt given, exporting RANDOM weights (a graph check only)", file=sys.stderr)
         torch.manual_seed(0)
+        cfg.model.lifter.sparse = False  # the graph must not depend on which pairs are visible
         net = H3ONet(cfg.model).eval()
     from h3o.bench.__main__ import input_size
 

@@ -91,3 +91,24 @@ def test_lifter_module_shapes_and_errors(nusc_sample):
     assert vol.shape == (1, 6, 10, 10, 8)
     with pytest.raises(ValueError, match="cam2ego"):
         lifter(torch.randn(1, 6, 5, 9, 16), T[None, :5], K[None, :5])
+
+
+@pytest.mark.parametrize("b", [1, 2])
+def test_sparse_pairs_equal_dense(nusc_sample, b):
+    meta, _ = nusc_sample
+    T, K = rig(meta, 6, 9, 16)
+    feats = torch.randn(b, 6, 5, 9, 16)
+    pts = torch.rand(4000, 3) * torch.tensor([80.0, 80.0, 6.4]) - torch.tensor([40.0, 40.0, 1.0])
+    args = (feats, T.expand(b, 6, 4, 4), K.expand(b, 6, 3, 3), pts)
+    dense = lift_features(*args, chunk=1500, sparse=False)
+    sparse = lift_features(*args, chunk=1500, sparse=True)
+    assert torch.allclose(dense[0], sparse[0], atol=1e-4) and torch.equal(dense[1], sparse[1])
+
+
+def test_sparse_lifter_gradcheck(nusc_sample):
+    meta, _ = nusc_sample
+    T, K = rig(meta, 2, 5, 7)
+    feats = torch.randn(1, 2, 2, 5, 7, dtype=torch.float64, requires_grad=True)
+    pts = torch.tensor([[8.0, 0.5, 0.5], [6.0, -3.0, 1.0], [10.0, -6.0, 0.0], [-9.0, 0.0, 0.0]], dtype=torch.float64)
+    f = lambda x: lift_features(x, T.double()[None], K.double()[None], pts, sparse=True)[0]
+    assert torch.autograd.gradcheck(f, (feats,))

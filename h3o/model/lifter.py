@@ -42,6 +42,7 @@ def lift_features(
     intrinsics: Tensor,
     points: Tensor,
     chunk: int = 0,
+    sparse: bool = False,
 ):
     """Lift multi-camera features onto 3D points by projection and a masked mean over cameras.
 
@@ -50,6 +51,8 @@ def lift_features(
         cam2ego: (B, N, 4, 4); intrinsics: (B, N, 3, 3).
         points: (P, 3) ego-frame points (voxel centres).
         chunk: points per chunk (0 = all at once); bounds the (B, N, C, chunk) temporary.
+        sparse: sample only the (camera, point) pairs where the point is visible (see
+            ``sample_visible_pairs``) instead of every camera for every point; same result.
         Under autocast the projection runs in the points' precision (fp32 at least, via the Lifter).
     Returns:
         volume: (B, C, P) averaged features; count: (B, P) cameras that see each point.
@@ -63,21 +66,74 @@ def lift_features(
     flat = features.reshape(B * N, C, h, w)
     P = points.shape[0]
     step = P if chunk <= 0 else chunk
-    outs, counts = [], []
+    if sparse and features.device.type != "meta":  # (the visible pairs depend on the data)
+        pairs = [visible_pairs(points[s : s + step], cam2ego, intrinsics, (h, w), offset=s) for s in range(0, P, step)]
+        b, n, p, pix = (torch.cat(x) for x in zip(*pairs))
+        return sample_visible_pairs(features, b, n, p, pix, P)
+    # dense: (B, P, C) buffers written chunk by chunk (no concatenation), returned as (B, C, P) views
+    total = features.new_zeros(B, P, C)
+    count = features.new_zeros(B, P)
     for s in range(0, P, step):
-        # (B, p, 3), not (p, 3): the same values, but batch dims that match cam2ego's in the einsums,
-        # which ONNX Einsum needs (it does not broadcast an ellipsis of different rank)
-        pts = points[s : s + step].expand(B, -1, -1)
-        with _full_precision(features.device.type):
-            uv, valid = project_points(pts, cam2ego, intrinsics, (h, w))  # (B, N, p, 2), (B, N, p)
-            grid = pixel_to_grid_sample(uv, (h, w))
-        grid = grid.to(flat.dtype).reshape(B * N, 1, -1, 2)
+        uv, valid = _project(points[s : s + step], cam2ego, intrinsics, (h, w))  # (B, N, p, 2), (B, N, p)
+        grid = pixel_to_grid_sample(uv, (h, w)).to(flat.dtype).reshape(B * N, 1, -1, 2)
         # border padding: a point inside the valid half-pixel margin reads the edge pixel, not a blend with 0
         samp = F.grid_sample(flat, grid, mode="bilinear", padding_mode="border", align_corners=False)
         mean, cnt = masked_view_mean(samp.view(B, N, C, -1), valid)
-        outs.append(mean)
-        counts.append(cnt)
-    return torch.cat(outs, dim=-1), torch.cat(counts, dim=-1)
+        if step == P:
+            return mean, cnt
+        total[:, s : s + step] = mean.transpose(1, 2)
+        count[:, s : s + step] = cnt
+    return total.transpose(1, 2), count
+
+
+def _project(points: Tensor, cam2ego: Tensor, intrinsics: Tensor, size):
+    B = cam2ego.shape[0]
+    # (B, p, 3), not (p, 3): the same values, but batch dims that match cam2ego's in the einsums,
+    # which ONNX Einsum needs (it does not broadcast an ellipsis of different rank)
+    with _full_precision(cam2ego.device.type):
+        return project_points(points.expand(B, -1, -1), cam2ego, intrinsics, size)
+
+
+def visible_pairs(points: Tensor, cam2ego: Tensor, intrinsics: Tensor, size, offset: int = 0):
+    """The (batch, camera, point) triples where a point is visible, with its pixel.
+
+    Args:
+        points: (p, 3); cam2ego: (B, N, 4, 4); intrinsics: (B, N, 3, 3) for an image of ``size``.
+        offset: added to the point indices (for chunks of a larger point set).
+    Returns:
+        b, n, p: (Q,) int64 indices; pix: (Q, 2) pixel coordinates.
+    """
+    uv, valid = _project(points, cam2ego, intrinsics, size)
+    b, n, p = valid.nonzero(as_tuple=True)
+    return b, n, p + offset, uv[b, n, p]
+
+
+def sample_visible_pairs(features: Tensor, b: Tensor, n: Tensor, p: Tensor, pix: Tensor, num_points: int):
+    """Masked view mean from the visible (camera, point) pairs only.
+
+    All B*N feature maps are laid side by side along the width and sampled in one ``grid_sample``
+    call at the visible pairs; pixel coordinates are clamped inside their own map first, which is
+    what border padding does, so the result equals the dense path. A voxel is seen by about 1.1 of
+    the six nuScenes cameras, so this samples about 5x fewer pairs than the dense path.
+
+    Args:
+        features: (B, N, C, h, w); b, n, p, pix: from ``visible_pairs``; num_points: P.
+    Returns:
+        mean: (B, C, P) (a transposed view of a (B, P, C) buffer); count: (B, P).
+    """
+    B, N, C, h, w = features.shape
+    pix = pix.to(features.dtype)
+    W = B * N * w
+    x = (pix[:, 0].clamp(0, w - 1) + ((b * N + n) * w).to(features.dtype) + 0.5) * (2.0 / W) - 1.0
+    y = (pix[:, 1].clamp(0, h - 1) + 0.5) * (2.0 / h) - 1.0
+    grid = torch.stack([x, y], dim=-1).view(1, 1, -1, 2)
+    tiled = features.permute(2, 3, 0, 1, 4).reshape(1, C, h, W)  # (C, h, [B, N, w])
+    samp = F.grid_sample(tiled, grid, mode="bilinear", padding_mode="border", align_corners=False).view(C, -1)
+    target = b * num_points + p
+    total = features.new_zeros(B * num_points, C).index_add_(0, target, samp.t())
+    count = features.new_zeros(B * num_points).index_add_(0, target, torch.ones_like(target, dtype=features.dtype))
+    mean = total / count.clamp(min=1.0).unsqueeze(1)
+    return mean.view(B, num_points, C).transpose(1, 2), count.view(B, num_points)
 
 
 @dataclass
@@ -88,6 +144,9 @@ class LifterConfig:
     """Voxels per projection chunk; bounds memory at B x N x C x chunk floats (0 = no chunking)."""
     append_count: bool = False
     """Append the fraction of cameras seeing each voxel as an extra channel."""
+    sparse: bool = True
+    """Sample only visible (camera, voxel) pairs (faster; same values). The ONNX export uses the
+    dense path, whose shapes do not depend on the data."""
 
 
 class Lifter(nn.Module):
@@ -109,7 +168,9 @@ class Lifter(nn.Module):
         """features (B, N, C, h, w), cam2ego (B, N, 4, 4), intrinsics at feature scale (B, N, 3, 3)
         -> volume (B, C [+1], X, Y, Z)."""
         B, N, C = features.shape[:3]
-        vol, count = lift_features(features, cam2ego, intrinsics, self.points.to(torch.promote_types(features.dtype, torch.float32)), self.cfg.chunk)
+        vol, count = lift_features(features, cam2ego, intrinsics, self.points.to(torch.promote_types(features.dtype, torch.float32)), self.cfg.chunk, self.cfg.sparse)
         if self.cfg.append_count:
             vol = torch.cat([vol, (count / N).unsqueeze(1)], dim=1)
-        return vol.view(B, vol.shape[1], *self.grid_shape)
+        X, Y, Z = self.grid_shape
+        # (B, C, P) -> (B, C, X, Y, Z) in channels_last_3d memory (free when vol is a (B, P, C) view)
+        return vol.transpose(1, 2).reshape(B, X, Y, Z, -1).permute(0, 4, 1, 2, 3)
