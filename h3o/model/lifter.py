@@ -130,8 +130,9 @@ def sample_visible_pairs(features: Tensor, b: Tensor, n: Tensor, p: Tensor, pix:
     tiled = features.permute(2, 3, 0, 1, 4).reshape(1, C, h, W)  # (C, h, [B, N, w])
     samp = F.grid_sample(tiled, grid, mode="bilinear", padding_mode="border", align_corners=False).view(C, -1)
     target = b * num_points + p
-    total = features.new_zeros(B * num_points, C).index_add_(0, target, samp.t())
-    count = features.new_zeros(B * num_points).index_add_(0, target, torch.ones_like(target, dtype=features.dtype))
+    # samp's dtype, not the features': autocast runs grid_sample in fp32
+    total = samp.new_zeros(B * num_points, C).index_add_(0, target, samp.t())
+    count = samp.new_zeros(B * num_points).index_add_(0, target, torch.ones_like(target, dtype=samp.dtype))
     mean = total / count.clamp(min=1.0).unsqueeze(1)
     return mean.view(B, num_points, C).transpose(1, 2), count.view(B, num_points)
 
