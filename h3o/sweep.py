@@ -202,6 +202,26 @@ def read_results(run_dir: Path) -> dict | None:
         return None
 
 
+def stale_keys(run_dir: Path, cfg: DictConfig) -> list[str]:
+    """Dotted keys whose value in ``run_dir/config.yaml`` differs from ``cfg`` (keys that the stored
+    config lacks, added to the schema since, are not counted)."""
+    p = run_dir / "config.yaml"
+    if not p.is_file():
+        return []
+    stored = OmegaConf.to_container(OmegaConf.load(p), resolve=True)
+    planned = OmegaConf.to_container(cfg, resolve=True)
+
+    def diff(a, b, prefix):
+        if isinstance(a, dict) and isinstance(b, dict):
+            return [k for key in a for k in diff(a[key], b.get(key, _MISSING), f"{prefix}{key}.")]
+        return [] if b is _MISSING or a == b else [prefix.rstrip(".")]
+
+    return diff(stored, planned, "")
+
+
+_MISSING = object()
+
+
 def _child(cfg_yaml: str, resume: bool, error_file: str) -> None:
     """Child-process entry: one fit; a failure leaves its message in ``error_file``."""
     try:
@@ -225,6 +245,12 @@ def execute_run(run: Run, isolate: bool = True) -> Run:
     for a failing run (KeyboardInterrupt still stops the sweep)."""
     done = read_results(run.run_dir)
     if done is not None:
+        stale = stale_keys(run.run_dir, run.cfg)
+        if stale:  # never reuse a result trained with other settings under this run's name
+            run.status = "failed"
+            run.error = (f"{run.run_dir} finished with another config ({', '.join(stale[:5])}); "
+                         f"delete that folder or choose another --out")
+            return run
         run.status, run.results = "skipped", done
         return run
     resume = (run.run_dir / "checkpoints" / "last.ckpt").is_file()

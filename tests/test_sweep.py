@@ -94,6 +94,12 @@ def test_sweep_records_failure_goes_on_skips_finished_and_resumes(tmp_path, tiny
     assert {r.variant: r.status for r in runs} == {"crash": "failed", "ok": "skipped"}
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
 
+    # The same run name with other settings is not silently reused (nor retrained over).
+    changed = tiny_sweep(tiny_root, {"ok": ["trainer.max_steps=3"]})
+    runs = run_sweep(changed, out, isolate=False, log=lambda *_: None)
+    assert runs[0].status == "failed" and "trainer.max_steps" in runs[0].error
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+
     # A run with a checkpoint but no results is resumed (h3o.fit refuses a fresh start there).
     (ok_dir / "results.json").unlink()
     runs = run_sweep(sweep, out, isolate=False, log=lambda *_: None)
