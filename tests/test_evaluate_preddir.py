@@ -123,10 +123,16 @@ def test_bad_input_names_file_or_token(dirs, capsys, case, expect):
     assert err.code == 2 and expect in msg, msg
 
 
-def test_conf_ckpt_mode_not_available(capsys):
+def test_conf_ckpt_mode_names_a_missing_config(capsys):
     with pytest.raises(SystemExit) as e:
         main(["--conf", "conf/x.yaml", "--ckpt", "x.ckpt"])
-    assert "--pred-dir" in str(e.value.code)
+    assert e.value.code == 2 and "conf/x.yaml" in capsys.readouterr().err
+
+
+def test_conf_ckpt_mode_needs_both(capsys):
+    with pytest.raises(SystemExit):
+        main(["--ckpt", "x.ckpt"])
+    assert "--conf" in capsys.readouterr().err
 
 
 def test_module_entry_point(dirs, tmp_path):

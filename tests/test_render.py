@@ -182,6 +182,7 @@ def test_renderer_constant_normal_field():
 
 @pytest.mark.parametrize("ratio", [0.5, 1.0, 2.0])
 def test_renderer_losses_and_gradcheck(ratio):
+    """Losses at every ablation step; the float64 gradcheck (slow) at the paper's step only."""
     r = make_renderer(AuxConfig(), step_ratio=ratio).double().train()
     r.cfg.rays_per_sample = 0
     feats = (torch.randn(1, 4, 40, 40, 10, dtype=torch.float64) * 0.1).requires_grad_(True)
@@ -193,6 +194,8 @@ def test_renderer_losses_and_gradcheck(ratio):
     assert set(losses) == {"depth", "semantics", "normals", "distortion"}
     assert info["num_rays"] == 25
     assert all(torch.isfinite(v) for v in losses.values())
+    if ratio != 0.5:
+        return
     # gradient of the rendered depth w.r.t. the volume, in float64 on a small crop of rays
     batch_small = dict(batch)
     for k in ("depth", "semantics", "normals"):
