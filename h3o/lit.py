@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from h3o.losses import occupancy_ce
-from h3o.metrics import Occ3DMIoU, RayIoU, ReconstructionFScore, expand_baseline
+from h3o.metrics import Occ3DMIoU, RayIoU, ReconstructionFScore, SSCMetric, expand_baseline
 from h3o.model.net import H3ONet, ModelConfig, build_renderer
 
 
@@ -67,6 +67,8 @@ class H3OModule(L.LightningModule):
         metrics = nn.ModuleDict({"fscore": ReconstructionFScore(g.voxel_size, g.range_min, free_id=self.free_id)})
         if rayiou:
             metrics["rayiou"] = RayIoU(K, self.free_id, g.voxel_size, g.range_min)
+        if self.free_id == 0:  # SemanticKITTI-style SSC labels: also the benchmark's own SSC metrics
+            metrics["ssc"] = SSCMetric(num_classes=K, empty_id=0)
         if baseline_layers is not None:
             metrics["baseline"] = Occ3DMIoU(num_classes=K, free_id=self.free_id)
             self.baseline_layers = torch.as_tensor(baseline_layers).long()
@@ -111,6 +113,8 @@ class H3OModule(L.LightningModule):
         self.val_miou.update(pred, gt, mask)
         if self.eval_metrics is not None:
             self.eval_metrics["fscore"].update(pred, gt, mask)
+            if "ssc" in self.eval_metrics:  # mask_camera = not .invalid for SemanticKITTI
+                self.eval_metrics["ssc"].update(pred, gt, None if mask is None else ~mask)
             if "rayiou" in self.eval_metrics:
                 self.eval_metrics["rayiou"].update(pred, gt)
             if "baseline" in self.eval_metrics:
@@ -126,6 +130,14 @@ class H3OModule(L.LightningModule):
                 self.val_miou, m["fscore"], m["rayiou"] if "rayiou" in m else None, m["baseline"] if "baseline" in m else None,
                 self.class_names, self.free_id, self.baseline_layers, int(m["fscore"].compute()["num_samples"]),
             )
+            if "ssc" in m:
+                s = m["ssc"].compute()
+                self.eval_results["ssc"] = {
+                    "miou": float(s["miou"]) * 100.0,
+                    "completion_iou": float(s["completion_iou"]) * 100.0,
+                    "completion_precision": float(s["completion_precision"]) * 100.0,
+                    "completion_recall": float(s["completion_recall"]) * 100.0,
+                }
             for metric in m.values():
                 metric.reset()
         res = self.val_miou.compute()

@@ -183,3 +183,21 @@ def test_backbone_loads_a_local_torchvision_state_dict(tmp_path):
     torch.save({"foo.weight": torch.zeros(3)}, tmp_path / "other.pth")
     with pytest.raises(ValueError, match="matches none"):
         Backbone(BackboneConfig(name="resnet18", out_indices=[2, 3], channels=8, stride=8, weights=str(tmp_path / "other.pth")))
+
+
+def test_ssc_metrics_for_empty_id_zero(nusc_sample):
+    """With SemanticKITTI-style labels (free = 0), the full evaluation adds the SSC metrics."""
+    meta, _ = nusc_sample
+    cfg = tiny_model_cfg([])
+    cfg.num_classes = 20
+    module = H3OModule(cfg, OptimConfig(), free_id=0, class_names=[str(i) for i in range(20)]).eval()
+    module.enable_full_eval(rayiou=False)
+    batch = make_batch(meta, 1, 1)
+    batch["occ"] = batch["occ"] % 20
+    with torch.no_grad():
+        module.validation_step(batch, 0)
+    module.log = lambda *a, **k: None
+    module.on_validation_epoch_end()
+    ssc = module.eval_results["ssc"]
+    assert set(ssc) == {"miou", "completion_iou", "completion_precision", "completion_recall"}
+    assert 0.0 <= ssc["completion_iou"] <= 100.0
