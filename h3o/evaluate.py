@@ -1,4 +1,6 @@
-"""Offline evaluation: ``python -m h3o.evaluate --pred-dir P --gt-dir G [--json OUT]``.
+"""Evaluation: ``python -m h3o.evaluate --pred-dir P --gt-dir G [--json OUT]`` scores saved predictions;
+``python -m h3o.evaluate --conf FILE --ckpt CKPT [key=value ...] [--json OUT] [--viz N]`` scores a
+checkpoint on the config's validation split (through ``Trainer.validate``, exact under DDP).
 
 Scores a folder of predictions in the Occ3D submission format (``P/<token>.npz`` holding an integer
 (200, 200, 16) array under ``semantics`` or ``arr_0``) against Occ3D ground truth
@@ -8,7 +10,7 @@ array headers checked before any scoring starts, so a wrong shape, a missing tok
 fails at once, naming the file or token.
 
 The scoring itself is ``score_samples`` (an iterable of sample dicts -> results dict, values in
-percent), shared with the model-based mode (``--conf FILE --ckpt CKPT``, not part of this module yet).
+percent); ``results_from_metrics`` builds the same dict from the metrics of the model-based mode.
 """
 
 from __future__ import annotations

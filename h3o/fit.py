@@ -64,17 +64,22 @@ def check_checkpoint(ckpt_path: Path, cfg: Config) -> None:
     mine = asdict(cfg.model)
     diffs = _diff(mine, theirs, "model")
     # training-only settings (losses, rendering, initial weights) may differ; the network may not
-    loss_only = ("model.renderer", "model.aux", "model.class_weight", "model.occ_mask", "model.backbone.weights", "model.backbone.frozen_stages")
+    loss_only = (
+        "model.renderer", "model.aux", "model.class_weight", "model.occ_mask", "model.backbone.weights",
+        "model.backbone.frozen_stages", "model.lifter.chunk", "model.lifter.sparse",
+    )
     structural = [d for d in diffs if not d.startswith(loss_only)]
     if structural:
         raise SystemExit(f"error: checkpoint {ckpt_path} was trained with another model config: " + "; ".join(structural[:8]))
 
 
 def _diff(a, b, prefix: str) -> list[str]:
+    """Differences between config dicts ``a`` (now) and ``b`` (checkpoint). A key the checkpoint
+    lacks was added to h3o after it was written: its default is what that checkpoint used."""
     if isinstance(a, dict) and isinstance(b, dict):
         out = []
-        for k in sorted(set(a) | set(b)):
-            out += _diff(a.get(k), b.get(k), f"{prefix}.{k}")
+        for k in sorted(b):
+            out += _diff(a.get(k), b[k], f"{prefix}.{k}")
         return out
     return [] if a == b else [f"{prefix}: {b!r} in checkpoint, {a!r} now"]
 
