@@ -1,23 +1,13 @@
 # Which 2D supervision helps? (paper, Occ3D-nuScenes: 3D only 26.04 mIoU, 3D + depth/semantics/normals 28.45)
 #   python -m h3o.sweep conf/sweeps/aux_ablation.yaml [--dry-run] [--out DIR] [--seeds 0] [--set key=value]
-# Sized for the CPU preset: 5 variants x 2 seeds, each ~5-6 min on 2 cores (measured, docs/SWEEPS.md).
+# Sized for the CPU demo config: 5 variants x 2 seeds, each ~4-5 min on 2 idle cores (measured, docs/SWEEPS.md).
 name: aux_ablation
 description: >
-  Auxiliary rendered supervision on the synthetic benchmark (CPU preset: 32 train / 8 val scenes,
-  64x112 images, 16-channel ResNet18 H3O, 4 epochs).
+  Auxiliary rendered supervision on the synthetic benchmark (the CPU demo:
+  conf/synthetic.yaml, 64 train / 16 val scenes at 96x176, ResNet18 with 32 channels, 6 epochs).
 base: [conf/synthetic.yaml]
 overrides:
-  - data.root=data/sweep_cpu
-  - data.synthetic.train=32
-  - data.synthetic.val=8
-  - data.synthetic.image_size=[64,112]
-  - data.synthetic.label_size=[32,56]
-  - data.num_workers=0
-  - model.backbone.channels=16
-  - model.occ_head.channels=16
-  - model.renderer.rays_per_sample=1024
-  - trainer.max_epochs=4
-  - trainer.check_val_every_n_epoch=4
+  - trainer.check_val_every_n_epoch=6
   - trainer.log_every_n_steps=8
   - trainer.progress_bar=false
 seeds: [0, 1]
