@@ -223,3 +223,32 @@ def test_label_shape_mismatch_is_reported():
     batch["semantics"] = torch.zeros(1, 1, 4, 5, dtype=torch.long)
     with pytest.raises(ValueError, match="semantics"):
         r(torch.zeros(1, 4, 40, 40, 10), batch)
+
+
+def test_sample_grid_split_over_threads_matches_plain():
+    """The CPU path that splits many points over threads gives the plain grid_sample's values and gradients."""
+    from h3o.model.render import sample_grid
+
+    vol = torch.randn(1, 3, 20, 20, 8, dtype=torch.float64, requires_grad=True)
+    grid = torch.rand(1, 70001, 3, dtype=torch.float64) * 2 - 1
+    torch.set_num_threads(2)
+    a = sample_grid(vol, grid)
+    ga, = torch.autograd.grad(a.square().sum(), vol)
+    plain = torch.nn.functional.grid_sample(vol, grid.view(1, -1, 1, 1, 3), padding_mode="border", align_corners=False)
+    b = plain.view(1, 3, -1).transpose(1, 2)
+    gb, = torch.autograd.grad(b.square().sum(), vol)
+    assert torch.allclose(a, b) and torch.allclose(ga, gb)
+
+
+def test_min_weight_skips_only_negligible_samples():
+    r_exact = make_renderer(AuxConfig(depth=None, normals=None))
+    r_fast = make_renderer(AuxConfig(depth=None, normals=None))
+    r_fast.load_state_dict(r_exact.state_dict())
+    r_exact.cfg.min_weight, r_fast.cfg.min_weight = 0.0, 1e-4
+    feats = torch.randn(1, 4, 40, 40, 10) * 0.5
+    feats[0, 0] += 1.0
+    T, K = forward_camera()
+    a = r_exact.render_maps(feats, T, K, (5, 5))["semantics"]
+    b = r_fast.render_maps(feats, T, K, (5, 5))["semantics"]
+    scale = a.abs().max()
+    assert (a - b).abs().max() <= 1e-3 * scale

@@ -77,8 +77,18 @@ def sample_grid(volume: Tensor, grid: Tensor) -> Tensor:
         (B, P, C).
     """
     B, P, _ = grid.shape
+    C = volume.shape[1]
+    n = torch.get_num_threads()
+    if volume.device.type == "cpu" and B == 1 and n > 1 and C <= 32 and P >= 65536:
+        # PyTorch's CPU grid_sample runs one thread per batch entry: split the points over an
+        # expanded (not copied) volume so every core works. (Not for many-channel volumes: the
+        # backward pass then allocates one gradient volume per split.)
+        pad = (-P) % n
+        g = torch.cat([grid[0], grid.new_zeros(pad, 3)]) if pad else grid[0]
+        out = F.grid_sample(volume.expand(n, -1, -1, -1, -1), g.view(n, -1, 1, 1, 3), mode="bilinear", padding_mode="border", align_corners=False)
+        return out.view(n, C, -1).permute(0, 2, 1).reshape(1, -1, C)[:, :P]
     out = F.grid_sample(volume, grid.view(B, P, 1, 1, 3), mode="bilinear", padding_mode="border", align_corners=False)
-    return out.view(B, volume.shape[1], P).transpose(1, 2)
+    return out.view(B, C, P).transpose(1, 2)
 
 
 def sample_volume(volume: Tensor, points: Tensor, range_min, range_max) -> Tensor:

@@ -41,6 +41,9 @@ class RendererConfig:
     """Random offset of the samples along each ray while training (stratified sampling)."""
     near: float = 0.05
     """Rays start at least this far (camera-z metres) from the camera."""
+    min_weight: float = 1e-4
+    """Heads that composite a per-voxel volume (semantics) skip samples whose weight is below this;
+    their contribution is below min_weight x value. 0 = composite every sample (exact)."""
 
 
 def softplus_density(x: Tensor) -> Tensor:
@@ -86,7 +89,7 @@ class VolumeRenderer(nn.Module):
         tau = self._sampler(density, points.reshape(1, -1, 3)).view(t.shape) * valid
         weights, t_end = render_weights(tau, delta_t * dnorm[:, None])
         rs = RaySamples(t=t, delta=delta_t, valid=valid, points=points, weights=weights, transmittance_end=t_end, t_far=t_far)
-        fields = RayFields(rs, cam_rot, self._sampler)
+        fields = RayFields(rs, cam_rot, self._sampler, self.cfg.min_weight)
         outs = [head.render(fields, vol if vol.numel() else None) for head, vol in zip(self.heads.values(), volumes)]
         return (*outs, distortion_loss(weights, t, delta_t))
 

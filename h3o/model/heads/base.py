@@ -15,16 +15,34 @@ class RayFields:
         cam_rot: (R, 3, 3) camera-to-ego rotation of each ray's camera.
         sample: ``sample(volume (1, C, X, Y, Z), points (R, S, 3)) -> (R, S, C)`` trilinear reader of
             points given like ``samples.points`` (grid_sample coordinates).
+        min_weight: samples whose rendering weight is below it may be skipped by ``composite``.
     """
 
-    def __init__(self, samples: RaySamples, cam_rot: Tensor, sampler):
+    def __init__(self, samples: RaySamples, cam_rot: Tensor, sampler, min_weight: float = 0.0):
         self.samples = samples
         self.cam_rot = cam_rot
         self._sampler = sampler
+        self.min_weight = min_weight
 
     def sample(self, volume: Tensor, points: Tensor) -> Tensor:
         R, S, _ = points.shape
         return self._sampler(volume, points.reshape(1, R * S, 3)).view(R, S, -1)
+
+    def composite(self, volume: Tensor, num_samples: int | None = None) -> Tensor:
+        """``sum_i w_i V(p_i)`` over the first ``num_samples`` samples of every ray: (R, C).
+
+        Only samples with weight >= ``min_weight`` are read from ``volume`` (the weights are
+        detached for this choice only): most samples of a ray lie in empty space before the surface
+        or behind it, and reading (and back-propagating into) a many-channel volume at all of them
+        dominates the cost of rendering. ``min_weight = 0`` reads every valid sample (exact).
+        """
+        s = self.samples
+        w = s.weights[:, :num_samples] if num_samples else s.weights
+        keep = (w.detach() >= self.min_weight) & s.valid[:, : w.shape[1]] if self.min_weight > 0 else s.valid[:, : w.shape[1]]
+        r, i = keep.nonzero(as_tuple=True)
+        values = self._sampler(volume, s.points[r, i].unsqueeze(0))[0]  # (Q, C)
+        out = values.new_zeros(w.shape[0], values.shape[1])
+        return out.index_add(0, r, w[r, i].unsqueeze(1) * values)
 
 
 class AuxHead(nn.Module):

@@ -9,7 +9,6 @@ from torch import Tensor, nn
 
 from h3o.losses import semantic_ce
 from h3o.model.heads.base import AuxHead, RayFields
-from h3o.model.render import composite
 
 
 @dataclass
@@ -44,10 +43,8 @@ class SemanticHead(AuxHead):
         return labels != 255
 
     def render(self, fields: RayFields, volume: Tensor | None) -> Tensor:
-        s = fields.samples
-        m = max(1, math.ceil(self.cfg.alpha * s.t.shape[1]))
-        values = fields.sample(volume, s.points[:, :m])
-        return composite(s.weights[:, :m], values)
+        m = max(1, math.ceil(self.cfg.alpha * fields.samples.t.shape[1]))
+        return fields.composite(volume, m)
 
     def loss(self, rendered: Tensor, target: Tensor) -> Tensor:
         return semantic_ce(rendered, target)
