@@ -6,7 +6,7 @@ seed: 0
 data:
   root: data/synthetic_cpu
   synthetic:
-    train: 96
+    train: 64
     val: 16
     seed: 0
     grid: cpu
@@ -30,8 +30,8 @@ optim:
   weight_decay: 0.01
   warmup_steps: 20
 trainer:
-  max_epochs: 8
+  max_epochs: 6
   accelerator: cpu
   devices: 1
-  check_val_every_n_epoch: 2
+  check_val_every_n_epoch: 3
   log_every_n_steps: 10
