@@ -6,7 +6,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from h3o.geometry import GridConfig, scale_intrinsics
+from h3o.geometry import scale_intrinsics
 from h3o.lit import H3OModule, OptimConfig
 from h3o.model.net import H3ONet, ModelConfig
 

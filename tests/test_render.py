@@ -4,7 +4,6 @@ import pytest
 import torch
 
 from h3o.model.heads import AuxConfig, build_heads
-from h3o.model.heads.depth import DepthHeadConfig
 from h3o.model.heads.normals import NormalHeadConfig
 from h3o.model.render import (
     composite,

@@ -187,3 +187,21 @@ def read_json_table(path: Path) -> list[dict]:
     if not isinstance(data, list):
         raise ValueError(f"{path}: expected a list of records, got {type(data).__name__}")
     return data
+
+
+def run_cli(run) -> int:
+    """Run a converter's ``run() -> Summary`` and print the summary; the exit code of its CLI:
+    0 done, 1 a bad sample stopped the run (summary printed first), 2 bad input (missing table/folder)."""
+    import sys
+
+    try:
+        summary = run()
+    except ConversionError as e:
+        print(e.summary.text())
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(summary.text())
+    return 0

@@ -24,9 +24,9 @@ from PIL import Image
 
 from h3o.data.classes import IGNORE_INDEX, OCC3D_CLASSES, OCC3D_FREE
 from h3o.data.convert import (
-    ConversionError,
     SampleError,
     read_json_table,
+    run_cli,
     run_conversion,
     setup_logging,
 )
@@ -439,18 +439,8 @@ def main(argv=None) -> int:
     p.add_argument("-v", "--verbose", action="store_true")
     a = p.parse_args(argv)
     setup_logging(a.verbose)
-    try:
-        s = convert(a.nusc_root, a.occ3d_gts, a.version, a.out, tuple(a.label_size), a.normals_dir,
-                    a.sweeps, a.skip_bad, a.workers, a.limit)
-    except ConversionError as e:
-        print(e.summary.text())
-        print(f"error: {e}")
-        return 1
-    except (FileNotFoundError, ValueError) as e:
-        print(f"error: {e}")
-        return 2
-    print(s.text())
-    return 0
+    return run_cli(lambda: convert(a.nusc_root, a.occ3d_gts, a.version, a.out, tuple(a.label_size),
+                                   a.normals_dir, a.sweeps, a.skip_bad, a.workers, a.limit))
 
 
 if __name__ == "__main__":

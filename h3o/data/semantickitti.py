@@ -25,7 +25,7 @@ import numpy as np
 from PIL import Image
 
 from h3o.data.classes import IGNORE_INDEX, SEMANTICKITTI_CLASSES, SEMANTICKITTI_FREE
-from h3o.data.convert import ConversionError, SampleError, run_conversion, setup_logging
+from h3o.data.convert import SampleError, run_cli, run_conversion, setup_logging
 from h3o.data.lidar2d import estimate_normals, label_intrinsics_for, load_normal_map, project_lidar_labels
 from h3o.data.prepared import (
     DatasetMeta,
@@ -282,17 +282,7 @@ def main(argv=None) -> int:
     p.add_argument("-v", "--verbose", action="store_true")
     a = p.parse_args(argv)
     setup_logging(a.verbose)
-    try:
-        s = convert(a.root, a.out, tuple(a.label_size), a.normals_dir, a.skip_bad, a.workers, a.limit)
-    except ConversionError as e:
-        print(e.summary.text())
-        print(f"error: {e}")
-        return 1
-    except (FileNotFoundError, ValueError) as e:
-        print(f"error: {e}")
-        return 2
-    print(s.text())
-    return 0
+    return run_cli(lambda: convert(a.root, a.out, tuple(a.label_size), a.normals_dir, a.skip_bad, a.workers, a.limit))
 
 
 if __name__ == "__main__":
