@@ -107,7 +107,7 @@ def test_lidar_depth_and_semantics_match_render(sim):
 def test_normals_unit_and_facing_camera(sim):
     _, _, s = sim
     nrm = s["normals_lab"]  # (N, 3, h, w)
-    rig, K = s["rig"], s["label_K"]
+    K = s["label_K"]
     h, w = nrm.shape[2:]
     _, dirs = pixel_rays(torch.eye(4, dtype=torch.float64).expand(len(K), 4, 4), torch.from_numpy(K), (h, w))
     dirs = dirs.numpy().reshape(len(K), h, w, 3).transpose(0, 3, 1, 2)  # camera-frame rays
