@@ -1,6 +1,6 @@
 # Ray step size of the volume renderer (paper, Occ3D-nuScenes: 0.5 / 1.0 / 2.0 x voxel -> 28.45 / 26.57 / 24.21 mIoU)
 #   python -m h3o.sweep conf/sweeps/step_ablation.yaml [--dry-run] [--out DIR] [--seeds 0] [--set key=value]
-# Sized for the CPU demo config: 3 variants x 3 seeds, each ~4-5 min on 2 idle cores.
+# Sized for the CPU demo config: 3 variants x 3 seeds, each ~3 min on 2 idle cores (aux_ablation seed 0: 5 runs in 14.7 min).
 name: step_ablation
 description: >
   Ray step of the renderer (all three 2D heads) on the synthetic benchmark (the CPU demo:
