@@ -6,36 +6,45 @@ processes and the distributed sampler repeats no sample).
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import lightning as L
 import torch
 
 from h3o.data.prepared import load_occ_labels, read_meta, read_split
-from h3o.metrics import height_baseline
+from h3o.metrics.baseline import height_baseline_from_histograms, layer_histograms
+
+
+@functools.lru_cache(maxsize=8)
+def _train_histograms(root: str, split: str, limit: int) -> torch.Tensor:
+    meta = read_meta(root)
+    tokens = read_split(root, split)[:limit]
+
+    def pairs():
+        for t in tokens:
+            occ = load_occ_labels(root, t, meta)
+            yield occ["semantics"].astype("int64"), occ["mask_camera"].astype(bool)
+
+    return layer_histograms(pairs(), meta.num_classes)
+
+
+def train_histograms(data_cfg, limit: int = 200) -> torch.Tensor:
+    """(Z, K) class counts per z layer inside mask_camera over up to ``limit`` training samples.
+
+    Read once per process: the class weights at the start of training and the height baseline at the
+    end share it (a copy is returned, so callers may modify theirs)."""
+    return _train_histograms(str(data_cfg.root), data_cfg.train_split, limit).clone()
 
 
 def train_baseline_layers(data_cfg, limit: int = 200) -> torch.Tensor:
     """The height baseline (one class per z layer) fitted on up to ``limit`` training samples' GT."""
-    meta = read_meta(data_cfg.root)
-    tokens = read_split(data_cfg.root, data_cfg.train_split)[:limit]
-
-    def pairs():
-        for t in tokens:
-            occ = load_occ_labels(data_cfg.root, t, meta)
-            yield torch.from_numpy(occ["semantics"].astype("int64")), torch.from_numpy(occ["mask_camera"].astype(bool))
-
-    return height_baseline(pairs(), meta.num_classes, meta.free_id)
+    return height_baseline_from_histograms(train_histograms(data_cfg, limit), read_meta(data_cfg.root).free_id)
 
 
 def class_frequencies(data_cfg, limit: int = 200) -> torch.Tensor:
     """(K,) float64 frequency of each class inside mask_camera over up to ``limit`` training samples."""
-    meta = read_meta(data_cfg.root)
-    counts = torch.zeros(meta.num_classes, dtype=torch.float64)
-    for t in read_split(data_cfg.root, data_cfg.train_split)[:limit]:
-        occ = load_occ_labels(data_cfg.root, t, meta)
-        labels = torch.from_numpy(occ["semantics"][occ["mask_camera"].astype(bool)].astype("int64"))
-        counts += torch.bincount(labels[labels < meta.num_classes], minlength=meta.num_classes).double()
+    counts = train_histograms(data_cfg, limit).sum(0).double()
     return counts / counts.sum().clamp(min=1.0)
 
 
