@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from PIL import Image
 from tqdm import tqdm
 
 from h3o.data.io import atomic_write_json
@@ -205,3 +206,15 @@ def run_cli(run) -> int:
         return 2
     print(summary.text())
     return 0
+
+
+def image_size(path, what: str) -> tuple[int, int]:
+    """(W, H) of an image file, fully decoded so a truncated file is caught; errors name it and ``what``."""
+    if not Path(path).is_file():
+        raise SampleError(f"{what}missing image {path}")
+    try:
+        with Image.open(path) as im:
+            im.load()
+            return im.size
+    except (OSError, ValueError) as e:
+        raise SampleError(f"{what}corrupt image {path} ({e})") from e

@@ -20,11 +20,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 
 from h3o.data.classes import IGNORE_INDEX, OCC3D_CLASSES, OCC3D_FREE
 from h3o.data.convert import (
     SampleError,
+    image_size,
     read_json_table,
     run_cli,
     run_conversion,
@@ -307,14 +307,7 @@ class NuScenesConverter:
         c2e, c_e2g = T.sd_pose(sd_tok)
         cam2keyego = inv_rigid(key_e2g) @ c_e2g @ c2e
         path = (T.root / sd["filename"]).resolve()
-        if not path.is_file():
-            raise SampleError(f"sample {token}: missing image {path}")
-        try:
-            with Image.open(path) as im:
-                im.load()
-                W, H = im.size
-        except (OSError, ValueError) as e:
-            raise SampleError(f"sample {token}: corrupt image {path} ({e})") from e
+        W, H = image_size(path, f"sample {token}: ")
         if sd.get("width") and (sd["width"], sd["height"]) != (W, H):
             raise SampleError(f"sample {token}: image {path} is {W}x{H}, sample_data says "
                               f"{sd['width']}x{sd['height']}")

@@ -22,10 +22,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 
 from h3o.data.classes import IGNORE_INDEX, SEMANTICKITTI_CLASSES, SEMANTICKITTI_FREE
-from h3o.data.convert import SampleError, run_cli, run_conversion, setup_logging
+from h3o.data.convert import SampleError, image_size, run_cli, run_conversion, setup_logging
 from h3o.data.lidar2d import estimate_normals, label_intrinsics_for, load_normal_map, project_lidar_labels
 from h3o.data.prepared import (
     DatasetMeta,
@@ -184,14 +183,7 @@ class KittiConverter:
         occ[invalid == 1] = IGNORE_INDEX
         valid = (invalid == 0).astype(np.uint8)
         img = (sdir / "image_2" / f"{frame}.png").resolve()
-        if not img.is_file():
-            raise SampleError(f"{what}missing image {img}")
-        try:
-            with Image.open(img) as im:
-                im.load()
-                W, H = im.size
-        except (OSError, ValueError) as e:
-            raise SampleError(f"{what}corrupt image {img} ({e})") from e
+        W, H = image_size(img, what)
         scan = read_scan(sdir / "velodyne" / f"{frame}.bin", what)
         lpath = sdir / "labels" / f"{frame}.label"
         if lpath.is_file():
