@@ -93,6 +93,14 @@ class VolumeRenderer(nn.Module):
         outs = [head.render(fields, vol if vol.numel() else None) for head, vol in zip(self.heads.values(), volumes)]
         return (*outs, distortion_loss(weights, t, delta_t))
 
+    def _render_rays(self, origins, dirs, cam_rot, jitter, density, volumes, b: int, use_ckpt: bool):
+        """Yield ``_render_chunk``'s outputs for consecutive chunks of the rays of batch element ``b``."""
+        vols_b = [v[b : b + 1] if v is not None else density.new_empty(0) for v in volumes]
+        for s in range(0, origins.shape[0], self.cfg.ray_chunk):
+            sl = slice(s, s + self.cfg.ray_chunk)
+            args = (origins[sl], dirs[sl], cam_rot[sl], jitter[sl], density[b : b + 1], *vols_b)
+            yield checkpoint(self._render_chunk, *args, use_reentrant=False) if use_ckpt else self._render_chunk(*args)
+
     def _span_order(self, origins: Tensor, dirs: Tensor) -> Tensor:
         with torch.no_grad():
             t_near, t_far = ray_box_intersect(origins, dirs, self.range_min, self.range_max, self.cfg.near)
@@ -140,11 +148,7 @@ class VolumeRenderer(nn.Module):
                 lab = pixels_last(labels[name])[b]
                 targets[name].append(lab.reshape(N * h * w, *lab.shape[3:])[idx])
             jitter = torch.rand_like(idx, dtype=dirs.dtype) if (self.cfg.jitter and self.training) else torch.full_like(idx, 0.5, dtype=dirs.dtype)
-            vols_b = [v[b : b + 1] if v is not None else feats.new_empty(0) for v in volumes]
-            for s in range(0, idx.numel(), self.cfg.ray_chunk):
-                sl = slice(s, s + self.cfg.ray_chunk)
-                args = (origins[sl], dirs[sl], cam_rot[sl], jitter[sl], density[b : b + 1], *vols_b)
-                res = checkpoint(self._render_chunk, *args, use_reentrant=False) if use_ckpt else self._render_chunk(*args)
+            for res in self._render_rays(origins, dirs, cam_rot, jitter, density, volumes, b, use_ckpt):
                 for name, r in zip(self.heads, res[:-1]):
                     outs[name].append(r)
                 dist.append(res[-1])
@@ -177,11 +181,8 @@ class VolumeRenderer(nn.Module):
             origins, dirs = origins.reshape(-1, 3), dirs.reshape(-1, 3)
             cam_rot = cam2ego[b].repeat_interleave(h * w, dim=0)[:, :3, :3]
             jitter = torch.full((origins.shape[0],), 0.5, dtype=dirs.dtype, device=dirs.device)
-            vols_b = [v[b : b + 1] if v is not None else feats.new_empty(0) for v in volumes]
             parts = {name: [] for name in self.heads}
-            for s in range(0, origins.shape[0], self.cfg.ray_chunk):
-                sl = slice(s, s + self.cfg.ray_chunk)
-                res = self._render_chunk(origins[sl], dirs[sl], cam_rot[sl], jitter[sl], density[b : b + 1], *vols_b)
+            for res in self._render_rays(origins, dirs, cam_rot, jitter, density, volumes, b, use_ckpt=False):
                 for name, r in zip(self.heads, res[:-1]):
                     parts[name].append(r)
             for name in self.heads:
