@@ -12,7 +12,7 @@ import pytest
 from h3o.data.classes import OCC3D_CLASSES
 from h3o.evaluate import main, score_samples
 
-FIXTURE = Path(__file__).resolve().parents[1] / "../shared/fixtures/occ3d_sample/labels.npz"
+FIXTURE = Path(__file__).resolve().parent / "fixtures" / "occ3d_sample" / "labels.npz"
 ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -8,7 +8,7 @@ import torch
 
 from h3o.metrics import ReconstructionFScore
 
-FIXTURE = Path(__file__).resolve().parents[1] / "../shared/fixtures/occ3d_sample/labels.npz"
+FIXTURE = Path(__file__).resolve().parent / "fixtures" / "occ3d_sample" / "labels.npz"
 
 
 def ref_prf(pred, gt, mask, thr, vs=0.4, free=17):

@@ -9,7 +9,7 @@ from torchmetrics.classification import MulticlassJaccardIndex
 
 from h3o.metrics import Occ3DMIoU, SSCMetric
 
-FIXTURE = Path(__file__).resolve().parents[1] / "../shared/fixtures/occ3d_sample/labels.npz"
+FIXTURE = Path(__file__).resolve().parent / "fixtures" / "occ3d_sample" / "labels.npz"
 
 
 def ref_occ3d(preds, gts, masks, C=18, free=17):

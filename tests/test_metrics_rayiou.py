@@ -10,7 +10,7 @@ import torch
 from h3o.metrics import RayIoU, cast_rays, lidar_ray_directions
 from h3o.metrics.rayiou import lidar_pitch_angles, rays_in_voxel_units
 
-FIXTURE = Path(__file__).resolve().parents[1] / "../shared/fixtures/occ3d_sample/labels.npz"
+FIXTURE = Path(__file__).resolve().parent / "fixtures" / "occ3d_sample" / "labels.npz"
 
 
 def ref_first_hit(occ, o, d):

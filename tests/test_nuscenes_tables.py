@@ -15,7 +15,7 @@ import numpy as np
 
 from h3o.data.nuscenes import CAMERAS, LIDARSEG_INDEX_ORDER, matrix_to_quat
 
-FIXTURES = Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures"
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
 NUSC = FIXTURES / "nuscenes_sample"
 OCC3D = FIXTURES / "occ3d_sample" / "labels.npz"
 TOKEN = "ca9a282c9e77460f8360f564131a8af5"

@@ -55,9 +55,7 @@ def _half_pixel_tolerance(depth: np.ndarray) -> np.ndarray:
 
 
 def test_rig_matches_fixture():
-    fixture = ROOT.parent / "shared" / "fixtures" / "nuscenes_sample" / "sample.json"
-    if not fixture.is_file():
-        pytest.skip("nuScenes fixture not present")
+    fixture = ROOT / "tests" / "fixtures" / "nuscenes_sample" / "sample.json"
     d = json.loads(fixture.read_text())
     rig = nuscenes_rig()
     for n, name in enumerate(rig.camera_names):
