@@ -42,7 +42,7 @@ def test_fixture_against_itself_report_and_json(dirs, tmp_path, capsys):
     out = tmp_path / "res" / "metrics.json"
     res = main(["--pred-dir", str(pred_dir), "--gt-dir", str(gt_dir), "--json", str(out)])
     text = capsys.readouterr().out
-    assert res["miou"] == 100.0 and res["fscore"] == 100.0 and res["rayiou"] == 100.0
+    assert res["miou"] == 100.0 and res["fscore"] == pytest.approx(100.0, abs=1e-5) and res["rayiou"] == 100.0
     assert "driveable_surface" in text and "100.00" in text and "RayIoU" in text and "free" not in text
     js = json.loads(out.read_text())
     assert {"miou", "per_class_iou", "precision", "recall", "fscore", "rayiou", "num_samples"} <= js.keys()
@@ -65,7 +65,7 @@ def test_imperfect_prediction_matches_score_samples_and_percent(dirs, tmp_path, 
     # over both samples: vegetation TP veg, FN veg; manmade TP 2*man, FP veg
     assert js["per_class_iou"]["vegetation"] == pytest.approx(100 * veg / (2 * veg))
     assert js["per_class_iou"]["manmade"] == pytest.approx(100 * 2 * man / (2 * man + veg))
-    assert js["fscore"] == 100.0  # occupancy is unchanged
+    assert js["fscore"] == pytest.approx(100.0, abs=1e-5)  # occupancy is unchanged
     samples = [
         {"token": "a", "pred": z["semantics"], "gt": z["semantics"], "mask_camera": mask},
         {"token": "b", "pred": sem, "gt": z["semantics"], "mask_camera": mask},
@@ -145,3 +145,67 @@ def test_module_entry_point(dirs, tmp_path):
     )
     assert r.returncode == 0, r.stderr
     assert "mIoU" in r.stdout and json.loads(out.read_text())["miou"] == 100.0
+
+
+def official_fscore_reference(pred, gt, mask, vs=0.4, rmin=(-40.0, -40.0, -1.0), thr=0.4):
+    """P, R, F of one sample from the official Occ3D definition, written without a k-d tree: outside
+    mask_camera both grids become void (255); occupied = not free (17) and not void; centres in float64
+    ``i * vs + vs / 2 + rmin``; a point matches when some point of the other set lies strictly closer than
+    0.4 m. Only the 27 index neighbours can be that close, so each direction checks those."""
+
+    def occ(lab):
+        return (np.where(mask, lab, 255) != 17) & (np.where(mask, lab, 255) != 255)
+
+    def matched(src, dst):
+        hit = np.zeros(src.shape, bool)
+        i = np.argwhere(src)
+        c = [i[:, a] * vs + vs / 2 + rmin[a] for a in range(3)]
+        for off in np.ndindex(3, 3, 3):
+            j = i + np.array(off) - 1
+            ok = ((j >= 0) & (j < np.array(src.shape))).all(1)
+            ok[ok] = dst[tuple(j[ok].T)]
+            cj = [j[:, a] * vs + vs / 2 + rmin[a] for a in range(3)]
+            d = np.sqrt((c[0] - cj[0]) ** 2 + (c[1] - cj[1]) ** 2 + (c[2] - cj[2]) ** 2)
+            hit[tuple(i[ok & (d < thr)].T)] = True
+        return hit[src].mean()
+
+    p_occ, g_occ = occ(pred), occ(gt)
+    if not p_occ.any():
+        return 0.0, 0.0, 0.0
+    p, r = matched(p_occ, g_occ), matched(g_occ, p_occ)
+    return p, r, 2.0 / (1.0 / (p + 1e-8) + 1.0 / (r + 1e-8))
+
+
+def test_official_fscore_on_real_gt_with_perturbed_predictions(tmp_path, capsys):
+    """The real Occ3D GT scored through the CLI against perturbed predictions: shifted by one voxel along
+    x, y or z, with voxels dropped and added. Equal to the official definition to 0.01 points."""
+    z = np.load(FIXTURE)
+    gt, mask = z["semantics"], z["mask_camera"].astype(bool)
+    rng = np.random.default_rng(3)
+    preds = []
+    for axis, shift in ((0, 1), (1, -1), (2, 1)):
+        p = np.roll(gt, shift, axis=axis)
+        p = np.where(rng.random(gt.shape) < 0.1, 17, p)  # drop 10 %
+        p = np.where((p == 17) & (rng.random(gt.shape) < 0.01), 11, p)  # add 1 % of the free voxels
+        preds.append(p.astype(np.uint8))
+    preds.append(gt.copy())
+    gt_dir, pred_dir = tmp_path / "gts", tmp_path / "pred"
+    pred_dir.mkdir()
+    for n, p in enumerate(preds):
+        d = gt_dir / "scene-0001" / f"tok{n}"
+        d.mkdir(parents=True)
+        shutil.copy(FIXTURE, d / "labels.npz")
+        np.savez_compressed(pred_dir / f"tok{n}.npz", semantics=p)
+    res = main(["--pred-dir", str(pred_dir), "--gt-dir", str(gt_dir), "--no-rayiou"])
+    ref = np.array([official_fscore_reference(p, gt, mask) for p in preds]).mean(0) * 100
+    assert abs(res["precision"] - ref[0]) < 0.01 and abs(res["recall"] - ref[1]) < 0.01
+    assert abs(res["fscore"] - ref[2]) < 0.01
+    assert 50 < ref[2] < 99  # a real test: neither trivial nor perfect
+    # the float centres matter here: counting identical voxels only would score far lower
+    exact = np.mean([2 * np.sum(occ_and(p, gt, mask)) / (np.sum(occ_and(p, p, mask)) + np.sum(occ_and(gt, gt, mask)))
+                     for p in preds]) * 100
+    assert ref[2] - exact > 5
+
+
+def occ_and(a, b, mask):
+    return (a != 17) & (b != 17) & mask

@@ -1,24 +1,23 @@
-"""Reconstruction precision / recall / F-score of the Occ3D evaluation.
+"""Reconstruction precision / recall / F-score, as the official Occ3D script computes them.
 
-Per sample, the occupied voxels (not free, not 255, inside ``mask_camera``) of prediction and GT are
-taken as point sets of voxel centres. Precision = fraction of predicted points whose nearest GT point is
-strictly closer than ``threshold``; recall = fraction of GT points whose nearest predicted point is;
-F = 2 / (1/P + 1/R). The three are averaged over samples.
+Definition (``Metric_FScore`` of the CVPR 2023 occupancy challenge code, called there with
+``threshold_acc = threshold_complete = 0.4``, ``void = [17, 255]``, ``use_image_mask=True``): per sample,
+voxels outside ``mask_camera`` are set to 255 in both grids, and the voxels that are neither free nor 255
+become points at their centres, built in float64 per axis as ``index * voxel + voxel / 2 + range_min``.
+Precision = fraction of predicted points whose nearest GT point is strictly closer than the threshold;
+recall = fraction of GT points whose nearest predicted point is; F = 2 / (1/(P + eps) + 1/(R + eps))
+with eps = 1e-8. P, R and F are averaged over samples (per sample, then the mean).
 
-Edge cases (documented choices):
-- empty prediction: P = R = F = 0 (as the Occ3D code), whatever the GT;
-- non-empty prediction but empty GT: no predicted point has a GT neighbour, so P = 0; R (0/0) is
-  defined as 0; F = 0. So a sample where either side is empty scores 0, and it still counts in the mean.
-- F = 0 when P or R is 0 (no epsilon in the harmonic mean).
+The float centres matter: two face neighbours lie 0.4 m apart only up to rounding, and for about two
+thirds of the pairs the computed distance comes out just below 0.4 (e.g. 0.39999999999999858), so they
+count as matches at the strict 0.4 m threshold. Published F-scores include that effect, so we build the
+centres with the same operations in the same order; an "exact" integer-distance variant (only identical
+voxels match at 0.4 m) scores lower and matches no published number, so it is not offered.
 
-Exactness: distances are computed between voxel *indices* (integers, so squared distances are exact)
-and compared with ``threshold / voxel_size``. Centres in metres differ by 0.4 only up to rounding
-(e.g. 0.39999999999999858), which would flip the strict test for face neighbours at the default
-threshold, so at the default threshold only identical voxels match. (The Occ3D reference code builds
-the centres as ``i * 0.4 + 0.2 - 40`` in floating point, where about half (float32) to two thirds
-(float64) of the face-neighbour gaps come out just below 0.4 and so count: its F-scores can be higher
-than this exact definition.) Nearest neighbours come from ``scipy.spatial.cKDTree`` (exact;
-torch.cdist's mm mode is not).
+Edge cases: an empty prediction scores P = R = F = 0 (as the script). The script fails on an empty GT
+with a non-empty prediction (its k-d tree is empty); here P = 0 (no GT neighbour), R = 0 (0/0 taken as
+0) and F = 1e-8 from the eps formula. Every sample counts in the mean. Nearest neighbours come from
+``scipy.spatial.cKDTree`` (exact Euclidean distances, like the script's sklearn KDTree).
 
 DDP: the per-sample P, R, F are accumulated as int64 fixed-point numbers (units of 2**-40), so the
 summed state and hence ``compute()`` are bit-identical whatever the number of processes or the order
@@ -37,35 +36,47 @@ from h3o.data.classes import IGNORE_INDEX
 from h3o.metrics.occ3d import check_label_grids
 
 _FIXED = float(2**40)
+EPS = 1e-8
+"""The epsilon of the official harmonic mean."""
 
 
-def occupied_indices(labels: np.ndarray, free_id: int, mask: np.ndarray | None = None) -> np.ndarray:
-    """(N, 3) int64 indices of the voxels of an (X, Y, Z) grid that are neither free nor 255 (and in mask)."""
+def occupied_points(
+    labels: np.ndarray, free_id: int, voxel_size: float, range_min, mask: np.ndarray | None = None
+) -> np.ndarray:
+    """(N, 3) float64 centres in metres of the voxels of an (X, Y, Z) grid that are neither free nor 255
+    (and inside ``mask``), computed as the official script does: ``index * voxel + voxel / 2 + range_min``."""
     occ = (labels != free_id) & (labels != IGNORE_INDEX)
     if mask is not None:
         occ &= mask.astype(bool)
-    return np.argwhere(occ)
+    idx = np.nonzero(occ)
+    return np.stack(
+        [idx[a].astype(np.int64) * float(voxel_size) + float(voxel_size) / 2 + float(range_min[a]) for a in range(3)],
+        axis=1,
+    ).reshape(-1, 3)
 
 
-def precision_recall_fscore(pred_idx: np.ndarray, gt_idx: np.ndarray, radius: float) -> tuple[float, float, float]:
-    """P, R, F of two (N, 3) point sets with the strict ``distance < radius`` rule and the edge cases above."""
-    if len(pred_idx) == 0 or len(gt_idx) == 0:
+def precision_recall_fscore(pred_pts: np.ndarray, gt_pts: np.ndarray, threshold: float) -> tuple[float, float, float]:
+    """P, R, F of two (N, 3) point sets with the strict ``distance < threshold`` rule and the edge cases above."""
+    if len(pred_pts) == 0:
         return 0.0, 0.0, 0.0
-    d_pred, _ = cKDTree(gt_idx).query(pred_idx, k=1)
-    d_gt, _ = cKDTree(pred_idx).query(gt_idx, k=1)
-    p = float(np.mean(d_pred < radius))
-    r = float(np.mean(d_gt < radius))
-    f = 0.0 if p == 0.0 or r == 0.0 else 2.0 / (1.0 / p + 1.0 / r)
+    if len(gt_pts) == 0:
+        p = r = 0.0
+    else:
+        d_pred, _ = cKDTree(gt_pts).query(pred_pts, k=1)
+        d_gt, _ = cKDTree(pred_pts).query(gt_pts, k=1)
+        p = float(np.mean(d_pred < threshold))
+        r = float(np.mean(d_gt < threshold))
+    f = 2.0 / (1.0 / (p + EPS) + 1.0 / (r + EPS))
     return p, r, f
 
 
 class ReconstructionFScore(Metric):
-    """Occ3D reconstruction precision / recall / F-score, averaged over samples.
+    """Occ3D reconstruction precision / recall / F-score (the official definition), averaged over samples.
 
     Args:
         voxel_size: edge of a voxel in metres.
-        range_min: lower grid corner (x, y, z) in metres; distances do not depend on it (kept so that
-            ``occupied_points`` can return metres).
+        range_min: lower grid corner (x, y, z) in metres; it enters the rounding of the centres, as in
+            the official script.
         threshold: distance threshold in metres (strict); default the voxel size.
         free_id: label of free space.
 
@@ -95,8 +106,7 @@ class ReconstructionFScore(Metric):
 
     def occupied_points(self, labels: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
         """(N, 3) float64 centres in metres of the occupied voxels of one (X, Y, Z) grid."""
-        idx = occupied_indices(labels, self.free_id, mask)
-        return np.asarray(self.range_min) + (idx + 0.5) * self.voxel_size
+        return occupied_points(labels, self.free_id, self.voxel_size, self.range_min, mask)
 
     def update(self, pred: Tensor, target: Tensor, mask: Tensor | None = None) -> None:
         """pred, target: (B, X, Y, Z) integer labels; mask: (B, X, Y, Z) bool (``mask_camera``) or None."""
@@ -106,15 +116,10 @@ class ReconstructionFScore(Metric):
             mask = None if mask is None else mask[None]
         pred_np, target_np = pred.cpu().numpy(), target.cpu().numpy()
         mask_np = None if mask is None else mask.cpu().numpy()
-        radius = self.threshold / self.voxel_size
         sums = torch.zeros(3, dtype=torch.long)
         for b in range(pred_np.shape[0]):
             m = None if mask_np is None else mask_np[b]
-            prf = precision_recall_fscore(
-                occupied_indices(pred_np[b], self.free_id, m),
-                occupied_indices(target_np[b], self.free_id, m),
-                radius,
-            )
+            prf = precision_recall_fscore(self.occupied_points(pred_np[b], m), self.occupied_points(target_np[b], m), self.threshold)
             sums += torch.tensor([round(v * _FIXED) for v in prf], dtype=torch.long)
         dev = self.num_samples.device
         self.sum_precision += sums[0].to(dev)
