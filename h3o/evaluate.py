@@ -1,11 +1,13 @@
-"""Evaluation: ``python -m h3o.evaluate --pred-dir P --gt-dir G [--json OUT]`` scores saved predictions;
+"""Evaluation: ``python -m h3o.evaluate --pred-dir P --gt-dir G [--nusc-root R] [--json OUT]`` scores saved predictions;
 ``python -m h3o.evaluate --conf FILE --ckpt CKPT [key=value ...] [--json OUT] [--viz N]`` scores a
 checkpoint on the config's validation split (through ``Trainer.validate``, exact under DDP).
 
 Scores a folder of predictions in the Occ3D submission format (``P/<token>.npz`` holding an integer
 (200, 200, 16) array under ``semantics`` or ``arr_0``) against Occ3D ground truth
 (``G/**/<token>/labels.npz`` with ``semantics`` and ``mask_camera``): per-class IoU and mIoU inside the
-camera mask, reconstruction precision / recall / F-score, and RayIoU. All inputs are scanned and their
+camera mask, reconstruction precision / recall / F-score (the official Occ3D definition), and RayIoU,
+cast from SparseOcc's keyframe origins when ``--nusc-root`` gives the nuScenes tables and from one origin
+otherwise (``rayiou_origins`` in the results says which). All inputs are scanned and their
 array headers checked before any scoring starts, so a wrong shape, a missing token or a corrupt file
 fails at once, naming the file or token.
 
@@ -31,6 +33,13 @@ from h3o.geometry import grid_shape
 from h3o.metrics import Occ3DMIoU, RayIoU, ReconstructionFScore, expand_baseline, height_baseline
 
 PRED_KEYS = ("semantics", "arr_0")
+RAY_ORIGIN_TEXT = {
+    "sparseocc_keyframes": "SparseOcc's origins (LiDAR positions of up to 8 keyframes of the scene, from the nuScenes ego poses)",
+    "one_origin": "one-origin variant (the current keyframe's LiDAR only; --nusc-root gives SparseOcc's origins)",
+    "given": "origins given per sample",
+    "mixed": "some samples from the one-origin variant, some from given origins",
+}
+"""Report text of ``results["rayiou_origins"]``."""
 GT_KEYS = ("semantics", "mask_camera")
 
 
@@ -119,6 +128,7 @@ def results_from_metrics(miou, fscore, rayiou, base, class_names, free_id: int, 
         r = rayiou.compute()
         results["rayiou"] = _pct(r["rayiou"])
         results["rayiou_at"] = {f"{t:g}": _pct(v) for t, v in zip(rayiou.thresholds, r["rayiou_at"])}
+        results["rayiou_origins"] = rayiou.origins_used()
     if base is not None:
         b = base.compute()
         results["baseline"] = {
@@ -161,6 +171,8 @@ def print_report(results: dict, class_names=OCC3D_CLASSES, file=None) -> None:
     if "rayiou" in results:
         at = "  ".join(f"@{k}m {_fmt(v).strip()}" for k, v in results.get("rayiou_at", {}).items())
         lines.append(f"RayIoU {_fmt(results['rayiou']).strip()}  ({at})")
+        if "rayiou_origins" in results:
+            lines.append("RayIoU rays: " + RAY_ORIGIN_TEXT.get(results["rayiou_origins"], results["rayiou_origins"]))
     if base:
         lines.append("baseline: one class per height: " + ", ".join(base["layer_classes"]))
     print("\n".join(lines), file=file)
@@ -268,8 +280,9 @@ def scan_pred_dir(pred_dir, gt_dir, shape, limit: int | None = None) -> list[tup
     return out
 
 
-def load_pred_dir_samples(pairs, num_classes: int) -> Iterator[dict]:
-    """Yield the sample dicts of ``score_samples`` for the validated (token, pred, key, gt) tuples."""
+def load_pred_dir_samples(pairs, num_classes: int, ray_origins: dict | None = None) -> Iterator[dict]:
+    """Yield the sample dicts of ``score_samples`` for the validated (token, pred, key, gt) tuples;
+    ``ray_origins``: token -> (T, 3) RayIoU origins (metres), or None for the one-origin variant."""
     for tok, pred_path, key, gt_path in pairs:
         try:
             pred = load_npz(pred_path, [key])[key]
@@ -280,7 +293,23 @@ def load_pred_dir_samples(pairs, num_classes: int) -> Iterator[dict]:
             raise EvaluationInputError(
                 f"{pred_path}: labels must be in [0, {num_classes}), got [{pred.min()}, {pred.max()}]"
             )
-        yield {"token": tok, "pred": pred, "gt": gt["semantics"], "mask_camera": gt["mask_camera"].astype(bool)}
+        sample = {"token": tok, "pred": pred, "gt": gt["semantics"], "mask_camera": gt["mask_camera"].astype(bool)}
+        if ray_origins is not None:
+            sample["ray_origins"] = torch.as_tensor(ray_origins[tok], dtype=torch.float64)
+        yield sample
+
+
+def keyframe_ray_origins(nusc_root, version, tokens) -> dict:
+    """token -> SparseOcc's RayIoU origins (T, 3) from the nuScenes tables, all computed before scoring."""
+    from h3o.data.nuscenes_poses import KeyframeOrigins
+
+    try:
+        origins_of = KeyframeOrigins.from_root(nusc_root, version)
+        return {tok: origins_of(tok) for tok in tokens}
+    except (FileNotFoundError, ValueError) as e:
+        raise EvaluationInputError(f"--nusc-root: {e}") from e
+    except KeyError as e:
+        raise EvaluationInputError(f"--nusc-root {nusc_root}: a table record lacks the key {e}") from e
 
 
 def baseline_from_gt_dir(gt_dir, shape, num_classes: int, free_id: int):
@@ -316,6 +345,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ckpt", type=Path, help="checkpoint written by h3o.fit (model-based mode)")
     p.add_argument("--json", type=Path, help="also write the results (percent) to this JSON file")
     p.add_argument("--no-rayiou", action="store_true", help="skip RayIoU (the slowest metric)")
+    p.add_argument("--nusc-root", type=Path, help="nuScenes root with the JSON tables: RayIoU from SparseOcc's keyframe origins (else one origin)")
+    p.add_argument("--nusc-version", help="table folder under --nusc-root (default: the only <version>/sample.json)")
     p.add_argument("--limit", type=int, help="score only the first N prediction tokens (sorted)")
     p.add_argument("--baseline-gt-dir", type=Path, help="training GT folder: also score the height baseline")
     p.add_argument("--range-min", type=float, nargs=3, default=[-40.0, -40.0, -1.0], metavar=("X", "Y", "Z"))
@@ -346,11 +377,14 @@ def main(argv=None) -> dict:
     class_names, free_id = OCC3D_CLASSES, OCC3D_FREE
     try:
         pairs = scan_pred_dir(args.pred_dir, args.gt_dir, shape, args.limit)
+        origins = None
+        if args.nusc_root is not None and not args.no_rayiou:
+            origins = keyframe_ray_origins(args.nusc_root, args.nusc_version, [t for t, *_ in pairs])
         layers = None
         if args.baseline_gt_dir is not None:
             layers = baseline_from_gt_dir(args.baseline_gt_dir, shape, len(class_names), free_id)
         results = score_samples(
-            load_pred_dir_samples(pairs, len(class_names)),
+            load_pred_dir_samples(pairs, len(class_names), origins),
             class_names=class_names,
             free_id=free_id,
             voxel_size=args.voxel_size,
@@ -361,6 +395,8 @@ def main(argv=None) -> dict:
         )
     except EvaluationInputError as e:
         parser.error(str(e))
+    if origins is not None and results.get("rayiou_origins") == "given":
+        results["rayiou_origins"] = "sparseocc_keyframes"
     print_report(results, class_names)
     if args.json is not None:
         write_json(results, args.json)

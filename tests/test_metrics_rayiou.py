@@ -152,3 +152,140 @@ def test_rayiou_real_fixture():
     assert m.compute()["rayiou"].item() == 0.0
     with pytest.raises(ValueError, match="labels must be in"):
         m.update(torch.full_like(g, 18)[None], g[None])
+
+
+# ------------------------------------------------------------------ origins from nuScenes ego poses
+
+YAW90 = [math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)]  # [w, x, y, z]
+
+
+def write_tables(root, scenes, version="v1.0-test"):
+    """Minimal nuScenes tables: ``scenes`` = {name: [(sample_token, ego_translation, ego_rotation), ...]}
+    in time order; one LIDAR_TOP at (1, 0, 2) in the ego frame (identity rotation), one keyframe
+    sample_data per sample. Returns the table folder."""
+    import json
+
+    tdir = root / version
+    tdir.mkdir(parents=True)
+    tab = {k: [] for k in ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor")}
+    tab["sensor"].append({"token": "sen_lidar", "channel": "LIDAR_TOP", "modality": "lidar"})
+    tab["calibrated_sensor"].append(
+        {"token": "cal_lidar", "sensor_token": "sen_lidar", "translation": [1.0, 0.0, 2.0], "rotation": [1.0, 0, 0, 0]}
+    )
+    for name, frames in scenes.items():
+        toks = [f[0] for f in frames]
+        tab["scene"].append({"token": f"sc_{name}", "name": name, "first_sample_token": toks[0], "nbr_samples": len(toks)})
+        for i, (tok, t, q) in enumerate(frames):
+            tab["sample"].append({"token": tok, "scene_token": f"sc_{name}", "timestamp": i,
+                                  "prev": toks[i - 1] if i else "", "next": toks[i + 1] if i + 1 < len(toks) else ""})
+            tab["ego_pose"].append({"token": f"ep_{tok}", "translation": list(t), "rotation": list(q), "timestamp": i})
+            tab["sample_data"].append({"token": f"sd_{tok}", "sample_token": tok, "ego_pose_token": f"ep_{tok}",
+                                       "calibrated_sensor_token": "cal_lidar", "is_key_frame": True,
+                                       "filename": f"samples/LIDAR_TOP/{tok}.pcd.bin"})
+    for k, v in tab.items():
+        (tdir / f"{k}.json").write_text(json.dumps(v))
+    return tdir
+
+
+def hand_scene(tmp_path):
+    """Three keyframes: s0 at (100, 200, 0), s1 at (110, 200, 0) turned 90 degrees left, s2 at (150, 200, 0).
+    In s1's ego frame the LiDARs are at s0: R^T (101 - 110, 0, 2) = (0, 9, 2); s1: (1, 0, 2);
+    s2: R^T (41, 0, 2) = (0, -41, 2), outside |y| < 39, dropped."""
+    I = [1.0, 0.0, 0.0, 0.0]
+    write_tables(tmp_path / "nusc", {"scene-1": [("s0", (100, 200, 0), I), ("s1", (110, 200, 0), YAW90),
+                                                 ("s2", (150, 200, 0), I)]})
+    return tmp_path / "nusc"
+
+
+def test_keyframe_origins_hand_scene(tmp_path):
+    from h3o.data.nuscenes_poses import KeyframeOrigins
+
+    origins = KeyframeOrigins.from_root(hand_scene(tmp_path))
+    np.testing.assert_allclose(origins("s1"), [[0, 9, 2], [1, 0, 2]], atol=1e-5)
+    # from s0 (identity rotation): s1's LiDAR is at (110, 200, 0) + R (1, 0, 2) = (110, 201, 2) in the
+    # world, so (10, 1, 2); s2's at (151, 200, 2), so (51, 0, 2), dropped
+    np.testing.assert_allclose(origins("s0"), [[1, 0, 2], [10, 1, 2]], atol=1e-5)
+    with pytest.raises(ValueError, match="nope"):
+        origins("nope")
+
+
+def test_keyframe_origins_keep_eight_of_twelve(tmp_path):
+    from h3o.data.nuscenes_poses import KeyframeOrigins
+
+    I = [1.0, 0.0, 0.0, 0.0]
+    write_tables(tmp_path / "n", {"long": [(f"k{i}", (float(i), 0.0, 0.0), I) for i in range(12)]})
+    got = KeyframeOrigins.from_root(tmp_path / "n")("k0")
+    # round(linspace(0, 11, 8)) = 0, 2, 3, 5, 6, 8, 9, 11; frame i's LiDAR is at (i + 1, 0, 2)
+    np.testing.assert_allclose(got[:, 0], [1, 3, 4, 6, 7, 9, 10, 12], atol=1e-5)
+
+
+def wall_grids():
+    """GT: a wall at x in [10, 10.4) m for y in [8, 10) m and a wall at x in [20, 20.4) m everywhere (class
+    15); prediction: only the far wall."""
+    gt = np.full((200, 200, 16), 17, np.uint8)
+    gt[150] = 15
+    gt[125, 120:125] = 15
+    pred = gt.copy()
+    pred[125] = 17
+    return gt, pred
+
+
+def test_rayiou_from_keyframe_origins_known_depths(tmp_path):
+    """One ray along +x from each origin of s1: from (0, 9, 2) the GT ray leaves the near wall at 10.4 m and
+    the predicted one the far wall at 20.4 m (error 10 m, no TP); from (1, 0, 2) both leave the far wall at
+    19.4 m (TP). So gt = pred = 2 rays, tp = 1, IoU = 1/3 at every threshold; one origin would give 1."""
+    from h3o.data.nuscenes_poses import KeyframeOrigins
+    from h3o.metrics.rayiou import ray_classes_and_depths
+
+    origins = torch.from_numpy(KeyframeOrigins.from_root(hand_scene(tmp_path))("s1"))
+    gt, pred = wall_grids()
+    x = torch.tensor([[1.0, 0.0, 0.0]])
+    o, d = rays_in_voxel_units(origins, x, (-40.0, -40.0, -1.0), 0.4)
+    cls, depth = ray_classes_and_depths(torch.from_numpy(gt).long(), o, d, 17, 0.4)
+    assert cls.tolist() == [15, 15] and depth.numpy() == pytest.approx([10.4, 19.4], abs=1e-4)
+    _, depth = ray_classes_and_depths(torch.from_numpy(pred).long(), o, d, 17, 0.4)
+    assert depth.numpy() == pytest.approx([20.4, 19.4], abs=1e-4)
+    m = RayIoU(ray_directions=x)
+    m.update(torch.from_numpy(pred)[None].long(), torch.from_numpy(gt)[None].long(), [origins])
+    out = m.compute()
+    assert out["gt_count"][15] == 2 and out["pred_count"][15] == 2 and out["tp_count"][:, 15].tolist() == [1, 1, 1]
+    assert out["rayiou"].item() == pytest.approx(1 / 3) and m.origins_used() == "given"
+    one = RayIoU(ray_directions=x)
+    one.update(torch.from_numpy(pred)[None].long(), torch.from_numpy(gt)[None].long())
+    assert one.compute()["rayiou"].item() == 1.0 and one.origins_used() == "one_origin"
+
+
+def test_evaluate_cli_nusc_root_origins(tmp_path, capsys):
+    """--nusc-root: the CLI casts from the keyframe origins (same numbers as the metric given them) and says
+    so in the report and the JSON; without it the one-origin variant is named."""
+    import json
+
+    from h3o.data.nuscenes_poses import KeyframeOrigins
+    from h3o.evaluate import main
+
+    nusc = hand_scene(tmp_path)
+    gt, pred = wall_grids()
+    d = tmp_path / "gts" / "scene-1" / "s1"
+    d.mkdir(parents=True)
+    np.savez_compressed(d / "labels.npz", semantics=gt, mask_lidar=np.ones_like(gt), mask_camera=np.ones_like(gt))
+    (tmp_path / "pred").mkdir()
+    np.savez_compressed(tmp_path / "pred" / "s1.npz", semantics=pred)
+    base = ["--pred-dir", str(tmp_path / "pred"), "--gt-dir", str(tmp_path / "gts")]
+    res = main(base + ["--nusc-root", str(nusc), "--json", str(tmp_path / "a.json")])
+    text = capsys.readouterr().out
+    m = RayIoU()
+    m.update(torch.from_numpy(pred)[None].long(), torch.from_numpy(gt)[None].long(),
+             [torch.from_numpy(KeyframeOrigins.from_root(nusc)("s1"))])
+    assert res["rayiou"] == pytest.approx(100 * m.compute()["rayiou"].item(), abs=1e-9)
+    assert json.loads((tmp_path / "a.json").read_text())["rayiou_origins"] == "sparseocc_keyframes"
+    assert "SparseOcc's origins" in text
+    res1 = main(base + ["--json", str(tmp_path / "b.json")])
+    text = capsys.readouterr().out
+    assert json.loads((tmp_path / "b.json").read_text())["rayiou_origins"] == "one_origin"
+    assert "one-origin variant" in text and res1["rayiou"] != res["rayiou"]
+    # a token missing from the tables is named
+    (tmp_path / "pred" / "s1.npz").rename(tmp_path / "pred" / "zz.npz")
+    (tmp_path / "gts" / "scene-1" / "s1").rename(tmp_path / "gts" / "scene-1" / "zz")
+    with pytest.raises(SystemExit):
+        main(base + ["--nusc-root", str(nusc)])
+    assert "zz" in capsys.readouterr().err

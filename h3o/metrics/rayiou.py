@@ -16,11 +16,13 @@ spacing up to 0.21 rad (39 pitches), times 360 azimuths (1 degree) = 14,040 rays
 ``num_azimuths`` makes it coarser or finer. Ray origins and end points are rounded to float32 in voxel
 units before the traversal in float64, as the reference does.
 
-Simplification: SparseOcc casts from up to 8 origins per sample, the LiDAR positions of the scene's
-keyframes (those within 39 m) expressed in the current ego frame; that needs the scene's ego poses.
-When no origins are passed to ``update`` we use one origin, the current keyframe's LiDAR position
-(``DEFAULT_LIDAR_ORIGIN``, the value in SparseOcc's code), so such numbers are close to, not equal to,
-the official RayIoU. Pass ``origins`` to get the official protocol. Origins must lie inside the grid.
+Origins: SparseOcc casts from up to 8 origins per sample, the LiDAR positions of the scene's keyframes
+(those within 39 m) expressed in the current ego frame; ``h3o.data.nuscenes_poses.KeyframeOrigins``
+builds them from the nuScenes tables, and ``update(..., origins=...)`` takes them. Without origins a
+sample is cast from one origin, the current keyframe's LiDAR position (``DEFAULT_LIDAR_ORIGIN``, the
+value in SparseOcc's code): the *one-origin variant*, close to but not equal to the official RayIoU.
+The metric counts the samples scored each way (``origins_used()`` says which), so reports can name the
+variant. Origins must lie inside the grid.
 The traversal is the exact voxel walk (not fixed-step marching), vectorised over rays.
 """
 
@@ -177,6 +179,9 @@ class RayIoU(Metric):
         self.add_state("gt_count", torch.zeros(C, dtype=torch.long), dist_reduce_fx="sum")
         self.add_state("pred_count", torch.zeros(C, dtype=torch.long), dist_reduce_fx="sum")
         self.add_state("tp_count", torch.zeros(K, C, dtype=torch.long), dist_reduce_fx="sum")
+        # samples cast from the default single origin / from origins given to update
+        self.add_state("one_origin_samples", torch.zeros((), dtype=torch.long), dist_reduce_fx="sum")
+        self.add_state("given_origin_samples", torch.zeros((), dtype=torch.long), dist_reduce_fx="sum")
 
     def update(self, pred: Tensor, target: Tensor, origins=None) -> None:
         """pred, target: (B, X, Y, Z) integer labels in [0, num_classes).
@@ -193,12 +198,15 @@ class RayIoU(Metric):
         B = pred.shape[0]
         if origins is None:
             per_sample = [self.default_origins] * B
+            self.one_origin_samples += B
         elif isinstance(origins, Tensor) and origins.dim() == 2:
             per_sample = [origins] * B
         else:
             per_sample = list(origins)
             if len(per_sample) != B:
                 raise ValueError(f"RayIoU: {len(per_sample)} origin sets for a batch of {B}")
+        if origins is not None:
+            self.given_origin_samples += B
         C = self.num_classes
         thr = torch.tensor(self.thresholds, dtype=torch.float64)
         for b in range(B):
@@ -214,6 +222,12 @@ class RayIoU(Metric):
             self.gt_count += torch.bincount(gt_cls, minlength=C).to(dev)
             self.pred_count += torch.bincount(pr_cls, minlength=C).to(dev)
             self.tp_count += tp.to(dev)
+
+    def origins_used(self) -> str:
+        """``"one_origin"`` (every sample cast from ``origin`` only), ``"given"`` (every sample from the
+        origins passed to ``update``), ``"mixed"``, or ``"none"`` before any sample."""
+        one, given = int(self.one_origin_samples), int(self.given_origin_samples)
+        return {(False, False): "none", (True, False): "one_origin", (False, True): "given"}.get((one > 0, given > 0), "mixed")
 
     def compute(self) -> dict[str, Tensor]:
         gt, pr, tp = self.gt_count.double(), self.pred_count.double(), self.tp_count.double()
