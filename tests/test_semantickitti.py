@@ -31,6 +31,16 @@ H, W = 370, 1226
 LABEL = (96, 320)
 
 
+def official_target(raw):
+    """evaluate_completion.py's GT remap, written from semantic-kitti-api: learning_map, then every id sent
+    to 0 becomes 255 except raw 0 (empty)."""
+    remap = np.zeros(max(LEARNING_MAP) + 100, np.int32)
+    remap[list(LEARNING_MAP.keys())] = list(LEARNING_MAP.values())
+    remap[remap == 0] = 255
+    remap[0] = 0
+    return remap[raw]
+
+
 def write_frame(seq_dir, frame, rng):
     """Write one frame in the real layout; return what was written."""
     for sub in ("voxels", "velodyne", "labels", "image_2"):
@@ -80,8 +90,7 @@ def test_readers_roundtrip_exactly(kitti):
     assert np.array_equal(read_packed(vdir / "000005.bin"), d["bits"])
     assert np.array_equal(read_packed(vdir / "000005.invalid"), d["invalid"])
     lut = {k: v for k, v in LEARNING_MAP.items()}
-    want = np.vectorize(lut.get)(d["labels"]).astype(np.uint8)
-    assert np.array_equal(read_voxel_label(vdir / "000005.label"), want)
+    assert np.array_equal(read_voxel_label(vdir / "000005.label"), official_target(d["labels"]))
     # MSB first: voxel [0, 0, 0] is the top bit of the first byte
     assert (np.fromfile(vdir / "000005.bin", np.uint8)[0] >> 7) == d["bits"][0, 0, 0]
     pl = read_point_labels(root / "sequences/00/labels/000005.label", len(d["points"]))
@@ -101,8 +110,7 @@ def test_prepared_labels_and_splits(kitti):
     assert ds.meta.grid_shape == (256, 256, 32)
     s = ds[0]
     d = data["08"]["000000"]
-    lut = np.vectorize(LEARNING_MAP.get)
-    want = lut(d["labels"]).astype(np.int64)
+    want = official_target(d["labels"]).astype(np.int64)
     want[d["invalid"] == 1] = IGNORE_INDEX
     assert torch.equal(s["occ"], torch.as_tensor(want))
     assert torch.equal(s["mask_camera"], torch.as_tensor(d["invalid"] == 0))
@@ -169,3 +177,43 @@ def test_bad_voxel_file_names_file_and_token(tmp_path):
     s = convert(root, tmp_path / "out", label_size=LABEL, skip_bad=True)
     assert list(s.failed) == ["08_000005"] and s.skipped == ["08_000000"]
     assert (tmp_path / "out/splits/val.txt").read_text().split() == ["08_000000"]
+
+
+def test_voxel_targets_equal_evaluate_completion(tmp_path):
+    """Raw ids 0 (empty), 1 (outlier), 52 (other-structure), 99 (other-object) and real classes, some
+    voxels invalid: the prepared target and the SSC metric score exactly the voxels and classes of
+    evaluate_completion.py (target = remap, eval mask = target != 255 and not invalid)."""
+    from h3o.data.semantickitti import _LUT
+    from h3o.metrics.ssc import SSCMetric
+
+    assert _LUT[[0, 1, 52, 99]].tolist() == [0, 255, 255, 255]
+    rng = np.random.default_rng(5)
+    root = tmp_path / "dataset"
+    data = write_sequence(root, "08", ["000000"], rng)["000000"]
+    vdir = root / "sequences" / "08" / "voxels"
+    raw = np.zeros(GRID_SHAPE, np.uint16)
+    ids = np.array([0, 1, 52, 99, 10, 40, 50, 70], np.uint16)
+    raw[:, :, :8] = rng.choice(ids, (256, 256, 8))
+    invalid = np.zeros(GRID_SHAPE, np.uint8)
+    invalid[100:140] = 1
+    raw.tofile(vdir / "000000.label")
+    np.packbits(invalid.ravel()).tofile(vdir / "000000.invalid")
+    convert(root, tmp_path / "out", label_size=LABEL)
+    s = PreparedDataset(tmp_path / "out", "val")[0]
+    target = official_target(raw)
+    want = target.copy()
+    want[invalid == 1] = IGNORE_INDEX
+    occ = s["occ"].numpy()
+    assert np.array_equal(occ, want)
+    for rid in (1, 52, 99):
+        assert (occ[(raw == rid) & (invalid == 0)] == IGNORE_INDEX).all()
+    assert (occ[(raw == 0) & (invalid == 0)] == 0).all()
+    # the SSC metric on the prepared target = the official confusion over the official eval mask
+    pred = rng.integers(0, 20, GRID_SHAPE)
+    m = SSCMetric()
+    m.update(torch.as_tensor(pred)[None], s["occ"][None], ~s["mask_camera"][None])
+    keep = (target != 255) & (invalid != 1)
+    conf = np.zeros((20, 20), np.int64)
+    np.add.at(conf, (target[keep], pred[keep]), 1)
+    assert np.array_equal(m.compute()["confusion"].numpy(), conf)
+    assert keep.sum() < (invalid == 0).sum()  # the 255 voxels really are left out

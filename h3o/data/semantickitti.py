@@ -55,14 +55,27 @@ LEARNING_MAP: dict[int, int] = {
 
 
 def learning_lut() -> np.ndarray:
-    """(65536,) uint8 lookup of ``LEARNING_MAP``; ids not in the map give 255."""
+    """(65536,) uint8 lookup of ``LEARNING_MAP`` as is; ids not in the map give 255."""
     lut = np.full(1 << 16, IGNORE_INDEX, np.uint8)
     for k, v in LEARNING_MAP.items():
         lut[k] = v
     return lut
 
 
-_LUT = learning_lut()
+def completion_lut() -> np.ndarray:
+    """(65536,) uint8 raw id -> SSC target of semantic-kitti-api's ``evaluate_completion.py``.
+
+    For voxels, class 0 means "empty", not "unlabelled": only raw id 0 stays 0, and every other id that
+    ``learning_map`` sends to 0 (1 outlier, 52 other-structure, 99 other-object) becomes 255 = ignored,
+    like ids outside the map. (The official script: ``remap_lut[remap_lut == 0] = 255; remap_lut[0] = 0``.)
+    """
+    lut = learning_lut()
+    lut[lut == 0] = IGNORE_INDEX
+    lut[0] = 0
+    return lut
+
+
+_LUT = completion_lut()
 
 
 def read_packed(path: Path, what: str = "") -> np.ndarray:
@@ -77,7 +90,8 @@ def read_packed(path: Path, what: str = "") -> np.ndarray:
 
 
 def read_voxel_label(path: Path, what: str = "") -> np.ndarray:
-    """A voxel ``.label`` (uint16 raw ids) -> (256, 256, 32) SSC classes via the learning map."""
+    """A voxel ``.label`` (uint16 raw ids) -> (256, 256, 32) SSC targets (``completion_lut``: 0 empty only
+    for raw 0, 255 for the other ids the learning map sends to 0). ``.invalid`` is applied by the caller."""
     n = int(np.prod(GRID_SHAPE))
     if not path.is_file():
         raise SampleError(f"{what}missing file {path}")
@@ -105,7 +119,7 @@ def read_point_labels(path: Path, n_points: int, what: str = "") -> np.ndarray:
     if raw.size != n_points:
         raise SampleError(f"{what}{path} has {raw.size} labels for {n_points} points")
     cls = _LUT[raw & 0xFFFF]
-    # class 0 means "empty" for voxels; a LiDAR point labelled unlabelled/outlier has no 2D class
+    # a LiDAR return is never "empty": unlabelled (raw 0) has no 2D class either
     cls[cls == 0] = IGNORE_INDEX
     return cls
 
@@ -205,8 +219,8 @@ class KittiConverter:
             except (FileNotFoundError, ValueError) as e:
                 raise SampleError(str(e)) from e
         d = sample_dir(self.out, token)
-        # SSC protocol: invalid voxels are ignored; both masks = "not invalid" (no camera-visibility
-        # mask in SemanticKITTI; the SSC metric already scores only valid voxels)
+        # SSC protocol (evaluate_completion.py's get_eval_mask): voxels whose target is 255 or that are
+        # invalid are ignored; both masks = "not invalid" (no camera-visibility mask in SemanticKITTI)
         write_occ_labels(d / "labels.npz", occ, valid, valid)
         write_labels2d(d / "labels2d.npz", depth, sem, normals, LK)
         cams = [{"name": "image_2", "image": str(img), "image_size": [H, W], "cam2img": K.tolist(),
