@@ -34,7 +34,8 @@ from h3o.metrics import Occ3DMIoU, RayIoU, ReconstructionFScore, expand_baseline
 
 PRED_KEYS = ("semantics", "arr_0")
 RAY_ORIGIN_TEXT = {
-    "sparseocc_keyframes": "SparseOcc's origins (LiDAR positions of up to 8 keyframes of the scene, from the nuScenes ego poses)",
+    "sparseocc_keyframes": "SparseOcc's origins (LiDAR positions of up to 8 keyframes of the scene, "
+    "from the nuScenes ego poses)",
     "one_origin": "one-origin variant (the current keyframe's LiDAR only; --nusc-root gives SparseOcc's origins)",
     "given": "origins given per sample",
     "mixed": "some samples from the one-origin variant, some from given origins",
@@ -345,7 +346,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ckpt", type=Path, help="checkpoint written by h3o.fit (model-based mode)")
     p.add_argument("--json", type=Path, help="also write the results (percent) to this JSON file")
     p.add_argument("--no-rayiou", action="store_true", help="skip RayIoU (the slowest metric)")
-    p.add_argument("--nusc-root", type=Path, help="nuScenes root with the JSON tables: RayIoU from SparseOcc's keyframe origins (else one origin)")
+    p.add_argument("--nusc-root", type=Path,
+                   help="nuScenes root with the JSON tables: RayIoU from SparseOcc's keyframe origins (else one origin)")
     p.add_argument("--nusc-version", help="table folder under --nusc-root (default: the only <version>/sample.json)")
     p.add_argument("--limit", type=int, help="score only the first N prediction tokens (sorted)")
     p.add_argument("--baseline-gt-dir", type=Path, help="training GT folder: also score the height baseline")

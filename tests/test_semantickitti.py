@@ -89,12 +89,11 @@ def test_readers_roundtrip_exactly(kitti):
     vdir = root / "sequences" / "00" / "voxels"
     assert np.array_equal(read_packed(vdir / "000005.bin"), d["bits"])
     assert np.array_equal(read_packed(vdir / "000005.invalid"), d["invalid"])
-    lut = {k: v for k, v in LEARNING_MAP.items()}
     assert np.array_equal(read_voxel_label(vdir / "000005.label"), official_target(d["labels"]))
     # MSB first: voxel [0, 0, 0] is the top bit of the first byte
     assert (np.fromfile(vdir / "000005.bin", np.uint8)[0] >> 7) == d["bits"][0, 0, 0]
     pl = read_point_labels(root / "sequences/00/labels/000005.label", len(d["points"]))
-    ref = np.vectorize(lut.get)(d["point_sem"]).astype(np.uint8)
+    ref = np.vectorize(LEARNING_MAP.get)(d["point_sem"]).astype(np.uint8)
     ref[ref == 0] = IGNORE_INDEX
     assert np.array_equal(pl, ref)
 

@@ -119,7 +119,8 @@ class ReconstructionFScore(Metric):
         sums = torch.zeros(3, dtype=torch.long)
         for b in range(pred_np.shape[0]):
             m = None if mask_np is None else mask_np[b]
-            prf = precision_recall_fscore(self.occupied_points(pred_np[b], m), self.occupied_points(target_np[b], m), self.threshold)
+            pts_pred, pts_gt = self.occupied_points(pred_np[b], m), self.occupied_points(target_np[b], m)
+            prf = precision_recall_fscore(pts_pred, pts_gt, self.threshold)
             sums += torch.tensor([round(v * _FIXED) for v in prf], dtype=torch.long)
         dev = self.num_samples.device
         self.sum_precision += sums[0].to(dev)

@@ -227,7 +227,8 @@ class RayIoU(Metric):
         """``"one_origin"`` (every sample cast from ``origin`` only), ``"given"`` (every sample from the
         origins passed to ``update``), ``"mixed"``, or ``"none"`` before any sample."""
         one, given = int(self.one_origin_samples), int(self.given_origin_samples)
-        return {(False, False): "none", (True, False): "one_origin", (False, True): "given"}.get((one > 0, given > 0), "mixed")
+        names = {(False, False): "none", (True, False): "one_origin", (False, True): "given"}
+        return names.get((one > 0, given > 0), "mixed")
 
     def compute(self) -> dict[str, Tensor]:
         gt, pr, tp = self.gt_count.double(), self.pred_count.double(), self.tp_count.double()
