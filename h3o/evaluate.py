@@ -1,5 +1,5 @@
-"""Evaluation: ``python -m h3o.evaluate --pred-dir P --gt-dir G [--nusc-root R] [--json OUT]`` scores saved predictions;
-``python -m h3o.evaluate --conf FILE --ckpt CKPT [key=value ...] [--json OUT] [--viz N]`` scores a
+"""Evaluation: ``python -m h3o.evaluate --pred-dir P --gt-dir G [--nusc-root R] [--json OUT]`` scores saved
+predictions; ``python -m h3o.evaluate --conf FILE --ckpt CKPT [key=value ...] [--json OUT] [--viz N]`` scores a
 checkpoint on the config's validation split (through ``Trainer.validate``, exact under DDP).
 
 Scores a folder of predictions in the Occ3D submission format (``P/<token>.npz`` holding an integer
