@@ -189,3 +189,21 @@ def test_ssc_hand_computed():
     out = m.compute()
     assert out["completion_iou"].item() == 1.0 and np.isnan(out["per_class_iou"][1].item())
     assert out["miou"].item() == 0.5 and out["miou_present"].item() == 1.0
+
+
+def test_iou_from_counts_known_answer():
+    """The shared IoU helper: tp / (gt + pred - tp), NaN for 0/0, broadcasting over thresholds."""
+    from h3o.metrics.iou import iou_from_counts
+    from h3o.metrics.occ3d import iou_from_confusion
+
+    tp = torch.tensor([[2, 0, 0], [1, 0, 0]])  # (K=2 thresholds, C=3 classes)
+    gt = torch.tensor([4, 3, 0])
+    pred = torch.tensor([3, 0, 0])
+    iou = iou_from_counts(tp, gt[None], pred[None])
+    assert iou.dtype == torch.float64 and iou.shape == (2, 3)
+    assert iou[0, 0] == 2 / 5 and iou[1, 0] == 1 / 6 and iou[0, 1] == 0.0
+    assert torch.isnan(iou[:, 2]).all()
+    # a confusion matrix C[true, pred]: class 0 has tp 1, gt 2, pred 1 -> 1/2; class 2 is absent
+    cm = torch.tensor([[1, 1, 0], [0, 3, 0], [0, 0, 0]])
+    got = iou_from_confusion(cm)
+    assert got[0] == 0.5 and got[1] == 0.75 and torch.isnan(got[2])

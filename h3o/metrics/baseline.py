@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from h3o.data.classes import IGNORE_INDEX
+from h3o.metrics.occ3d import iou_from_confusion
 
 
 def layer_histograms(samples: Iterable, num_classes: int = 18) -> Tensor:
@@ -52,9 +53,7 @@ def baseline_miou(hist: Tensor, layer_classes, free_id: int = 17) -> float:
     conf = torch.zeros(C, C, dtype=torch.float64)
     for z, c in enumerate(layer_classes):
         conf[:, int(c)] += hist[z].double()
-    tp = conf.diagonal()
-    union = conf.sum(0) + conf.sum(1) - tp
-    iou = torch.where(union > 0, tp / union.clamp(min=1), torch.full_like(tp, float("nan")))
+    iou = iou_from_confusion(conf)
     keep = [c for c in range(C) if c != free_id]
     return float(iou[keep].nanmean())
 

@@ -14,6 +14,7 @@ from torch import Tensor
 from torchmetrics import Metric
 
 from h3o.data.classes import IGNORE_INDEX
+from h3o.metrics.iou import iou_from_counts
 
 
 def check_label_grids(pred: Tensor, target: Tensor, mask: Tensor | None, name: str) -> None:
@@ -60,10 +61,7 @@ def confusion_matrix(
 
 def iou_from_confusion(confmat: Tensor) -> Tensor:
     """Per-class IoU (C,) float64 = TP / (TP + FP + FN); NaN where a class is in neither pred nor GT."""
-    cm = confmat.double()
-    tp = cm.diagonal()
-    union = cm.sum(0) + cm.sum(1) - tp
-    return torch.where(union > 0, tp / union.clamp(min=1), torch.full_like(tp, float("nan")))
+    return iou_from_counts(confmat.diagonal(), confmat.sum(1), confmat.sum(0))
 
 
 class Occ3DMIoU(Metric):
