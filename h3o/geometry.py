@@ -15,6 +15,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import torch
+from kornia.core.check import KORNIA_CHECK_SHAPE
+from kornia.geometry.linalg import inverse_transformation
 from torch import Tensor
 
 
@@ -63,21 +65,18 @@ def voxel_centres(range_min, voxel_size: float, shape, device=None, dtype=torch.
 
 
 def invert_rigid(T: Tensor) -> Tensor:
-    """Inverse of rigid transforms (..., 4, 4), computed as [R^T | -R^T t] (exact for rigid T)."""
-    R = T[..., :3, :3]
-    t = T[..., :3, 3:]
-    Rt = R.transpose(-1, -2)
-    out = torch.zeros_like(T)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3:] = -Rt @ t
-    out[..., 3, 3] = 1.0
-    return out
+    """Inverse of rigid transforms (..., 4, 4) as [R^T | -R^T t] (exact for rigid T, not checked).
+
+    kornia's ``inverse_transformation`` takes only (4, 4) or (M, 4, 4), so leading dimensions are
+    flattened around it.
+    """
+    KORNIA_CHECK_SHAPE(T, ["*", "4", "4"], "invert_rigid: expected rigid transforms (..., 4, 4)")
+    return inverse_transformation(T.reshape(-1, 4, 4)).reshape(T.shape)
 
 
 def check_cam2ego(cam2ego: Tensor, name: str = "cam2ego", tol: float = 1e-3) -> None:
     """Raise a ValueError if ``cam2ego`` (..., 4, 4) is not finite and rigid (orthonormal rotation)."""
-    if cam2ego.shape[-2:] != (4, 4):
-        raise ValueError(f"{name}: expected (..., 4, 4), got {tuple(cam2ego.shape)}")
+    KORNIA_CHECK_SHAPE(cam2ego, ["*", "4", "4"], f"{name}: expected camera-to-ego transforms (..., 4, 4)")
     if not torch.isfinite(cam2ego).all():
         raise ValueError(f"{name}: contains NaN or Inf")
     R = cam2ego[..., :3, :3].double()
@@ -100,6 +99,7 @@ def ego_to_camera(points_ego: Tensor, cam2ego: Tensor) -> Tensor:
     Returns:
         (N, P, 3) or (B, N, P, 3) points in each camera frame.
     """
+    KORNIA_CHECK_SHAPE(points_ego, ["*", "3"], "ego_to_camera: expected points_ego (P, 3) or (B, P, 3)")
     ego2cam = invert_rigid(cam2ego)
     R = ego2cam[..., :3, :3]  # (..., N, 3, 3)
     t = ego2cam[..., :3, 3]  # (..., N, 3)
@@ -128,13 +128,9 @@ def project_points(
         valid: (N, P) bool, in front of the camera and inside [-0.5, W - 0.5) x [-0.5, H - 0.5).
         depth: (N, P) camera z, only if ``return_depth``.
     """
-    if points_ego.shape[-1] != 3:
-        raise ValueError(f"project_points: points_ego must be (P, 3), got {tuple(points_ego.shape)}")
-    if cam2ego.shape[-2:] != (4, 4) or intrinsics.shape[-2:] != (3, 3):
-        raise ValueError(
-            f"project_points: expected cam2ego (N, 4, 4) and intrinsics (N, 3, 3), got "
-            f"{tuple(cam2ego.shape)} and {tuple(intrinsics.shape)}"
-        )
+    KORNIA_CHECK_SHAPE(points_ego, ["*", "3"], "project_points: expected points_ego (P, 3) or (B, P, 3)")
+    KORNIA_CHECK_SHAPE(cam2ego, ["*", "4", "4"], "project_points: expected cam2ego (N, 4, 4) or (B, N, 4, 4)")
+    KORNIA_CHECK_SHAPE(intrinsics, ["*", "3", "3"], "project_points: expected intrinsics (N, 3, 3) or (B, N, 3, 3)")
     if cam2ego.shape[:-2] != intrinsics.shape[:-2]:
         raise ValueError(
             f"project_points: {cam2ego.shape[-3]} cam2ego for {intrinsics.shape[-3]} intrinsics"
@@ -154,6 +150,7 @@ def project_points(
 
 def pixel_to_grid_sample(uv: Tensor, image_size: tuple[int, int]) -> Tensor:
     """Pixel coordinates (..., 2) -> normalised [-1, 1] coordinates for ``grid_sample(align_corners=False)``."""
+    KORNIA_CHECK_SHAPE(uv, ["*", "2"], "pixel_to_grid_sample: expected pixel coordinates (..., 2)")
     H, W = image_size
     scale = uv.new_tensor([2.0 / W, 2.0 / H])
     return (uv + 0.5) * scale - 1.0
@@ -164,6 +161,7 @@ def scale_intrinsics(K: Tensor, sx: float, sy: float) -> Tensor:
 
     A pixel centre u maps to (u + 0.5) * sx - 0.5.
     """
+    KORNIA_CHECK_SHAPE(K, ["*", "3", "3"], "scale_intrinsics: expected intrinsics (..., 3, 3)")
     K = K.clone()
     K[..., 0, 0] *= sx
     K[..., 0, 1] *= sx
@@ -183,6 +181,8 @@ def pixel_rays(cam2ego: Tensor, intrinsics: Tensor, image_size: tuple[int, int])
         ray parameter t equals camera-z depth (``p = o + t * d`` has camera z = t).
         Pixels are in row-major order (v, u).
     """
+    KORNIA_CHECK_SHAPE(cam2ego, ["N", "4", "4"], "pixel_rays: expected cam2ego (N, 4, 4)")
+    KORNIA_CHECK_SHAPE(intrinsics, ["N", "3", "3"], "pixel_rays: expected intrinsics (N, 3, 3)")
     h, w = image_size
     dev, dt = cam2ego.device, cam2ego.dtype
     v, u = torch.meshgrid(

@@ -20,6 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
+from kornia.geometry.conversions import quaternion_to_rotation_matrix, rotation_matrix_to_quaternion
 
 from h3o.data.classes import IGNORE_INDEX, OCC3D_CLASSES, OCC3D_FREE
 from h3o.data.convert import (
@@ -47,6 +49,7 @@ from h3o.data.prepared import (
     write_sample_json,
     write_split,
 )
+from h3o.geometry import invert_rigid
 
 log = logging.getLogger("h3o.data.nuscenes")
 
@@ -103,33 +106,24 @@ LIDARSEG_INDEX_ORDER = list(LIDARSEG_TO_OCC3D)
 
 
 def quat_to_matrix(q) -> np.ndarray:
-    """Rotation matrix (3, 3) of a quaternion [w, x, y, z] (nuScenes order); normalised first."""
-    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    """Rotation matrix (3, 3) float64 of a quaternion [w, x, y, z]; normalised first.
+
+    nuScenes stores rotations as pyquaternion's Hamilton quaternions with the real part first, the
+    order and convention of kornia's ``quaternion_to_rotation_matrix``.
+    """
+    q = torch.as_tensor(np.asarray(q, np.float64))
+    if q.shape != (4,):
+        raise ValueError(f"quaternion must be [w, x, y, z], got shape {tuple(q.shape)}")
+    return quaternion_to_rotation_matrix(q).numpy()
 
 
 def matrix_to_quat(R) -> list[float]:
-    """Quaternion [w, x, y, z] (w >= 0) of a rotation matrix (3, 3); re-orthonormalised via SVD."""
+    """Quaternion [w, x, y, z] (w >= 0) of a rotation matrix (3, 3); re-orthonormalised via SVD first.
+
+    kornia returns either of q and -q; the sign is fixed here so that equal rotations give equal records.
+    """
     U, _, Vt = np.linalg.svd(np.asarray(R, np.float64)[:3, :3])
-    R = U @ Vt
-    t = np.trace(R)
-    if t > 0:
-        s = 2.0 * np.sqrt(1.0 + t)
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
-        v = [0.0, 0.0, 0.0]
-        v[i] = 0.25 * s
-        v[j] = (R[j, i] + R[i, j]) / s
-        v[k] = (R[k, i] + R[i, k]) / s
-        q = [(R[k, j] - R[j, k]) / s] + v
-    q = np.asarray(q)
+    q = rotation_matrix_to_quaternion(torch.from_numpy(U @ Vt)).numpy()
     return (q if q[0] >= 0 else -q).tolist()
 
 
@@ -142,10 +136,8 @@ def pose_matrix(rec: dict) -> np.ndarray:
 
 
 def inv_rigid(T: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
+    """Inverse (4, 4) float64 of a rigid transform (4, 4), [R^T | -R^T t] (``h3o.geometry.invert_rigid``)."""
+    return invert_rigid(torch.as_tensor(np.asarray(T, np.float64))).numpy()
 
 
 class NuScenesTables:
