@@ -12,11 +12,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from kornia.enhance import denormalize
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
 from h3o.data.classes import IGNORE_INDEX, OCC3D_CLASSES
+from h3o.data.lidar2d import zbuffer
 from h3o.data.prepared import IMAGENET_MEAN, IMAGENET_STD
 from h3o.geometry import project_points, voxel_centres
 
@@ -112,8 +114,8 @@ def bev_image(labels_xy) -> np.ndarray:
 
 def denormalise(images) -> np.ndarray:
     """(N, 3, H, W) ImageNet-normalised images -> (N, H, W, 3) uint8 RGB."""
-    x = _np(images).astype(np.float32)
-    x = x * np.array(IMAGENET_STD, np.float32)[None, :, None, None] + np.array(IMAGENET_MEAN, np.float32)[None, :, None, None]
+    mean, std = torch.tensor(IMAGENET_MEAN), torch.tensor(IMAGENET_STD)
+    x = denormalize(torch.as_tensor(_np(images), dtype=torch.float32), mean, std).numpy()
     return (np.clip(x, 0, 1) * 255).round().astype(np.uint8).transpose(0, 2, 3, 1)
 
 
@@ -161,10 +163,7 @@ def project_occupancy(occ, cam2ego, intrinsics, image_size, range_min, voxel_siz
                 pix.append((y * W + x)[inside])
                 dep.append(d[keep][inside])
                 cls.append(c[keep][inside])
-        pix, dep, cls = np.concatenate(pix), np.concatenate(dep), np.concatenate(cls)
-        order = np.lexsort((dep, pix))  # by pixel, then nearest first
-        first = np.unique(pix[order], return_index=True)[1]
-        out[n].reshape(-1)[pix[order][first]] = cls[order][first]
+        out[n] = zbuffer(np.concatenate(pix), np.concatenate(dep), np.concatenate(cls), H * W)[1].reshape(H, W)
     return out
 
 

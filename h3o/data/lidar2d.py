@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+from kornia.filters import gaussian_blur2d
+from kornia.geometry.depth import depth_to_normals
 from PIL import Image
 
 from h3o.data.classes import IGNORE_INDEX
@@ -28,20 +30,21 @@ def label_intrinsics_for(cam2img: np.ndarray, image_size, label_size) -> np.ndar
     return scale_intrinsics(K, w / W, h / H).numpy()
 
 
-def zbuffer(pix: np.ndarray, depth: np.ndarray, values: np.ndarray | None, size: int):
-    """Keep the nearest point per pixel.
+def zbuffer(pix: np.ndarray, depth: np.ndarray, values: np.ndarray | None, size: int, fill: int = IGNORE_INDEX):
+    """Keep the nearest point per pixel (the one z-buffer of h3o: LiDAR labels and ``viz.project_occupancy``).
 
     Args:
         pix: (P,) flat pixel index; depth: (P,) camera z; values: optional (P,) per-point value.
-        size: number of pixels.
+        size: number of pixels; fill: value of pixels no point reaches.
     Returns:
-        (size,) depth map (0 = no point) and (size,) value map (255 = no point) or None.
+        (size,) float32 depth map (0 = no point) and (size,) value map of ``values``' dtype (``fill`` =
+        no point) or None. Of equally near points of a pixel the first in input order wins.
     """
     out_d = np.zeros(size, np.float32)
-    out_v = np.full(size, IGNORE_INDEX, np.uint8) if values is not None else None
+    out_v = np.full(size, fill, values.dtype) if values is not None else None
     if pix.size == 0:
         return out_d, out_v
-    order = np.lexsort((depth, pix))  # by pixel, then by depth: first of each pixel is nearest
+    order = np.lexsort((depth, pix))  # by pixel, then by depth (stable): first of each pixel is nearest
     p_sorted = pix[order]
     first = np.ones(p_sorted.size, bool)
     first[1:] = p_sorted[1:] != p_sorted[:-1]
@@ -111,14 +114,9 @@ def densify_depth(depth: np.ndarray, sigma: float = 2.0, min_weight: float = 0.0
     """Fill sparse depth maps (N, h, w) by normalised Gaussian convolution; 0 where no point is near."""
     d = torch.as_tensor(np.asarray(depth, np.float32)).unsqueeze(1)
     m = (d > 0).float()
-    r = max(1, int(round(3 * sigma)))
-    x = torch.arange(-r, r + 1, dtype=torch.float32)
-    g = torch.exp(-0.5 * (x / sigma) ** 2)
-    g = g / g.sum()
-    def blur(t):
-        t = F.conv2d(F.pad(t, (r, r, 0, 0)), g.view(1, 1, 1, -1))
-        return F.conv2d(F.pad(t, (0, 0, r, r)), g.view(1, 1, -1, 1))
-    num, den = blur(d * m), blur(m)
+    k = 2 * max(1, int(round(3 * sigma))) + 1  # the kernel reaches 3 sigma
+    # separable normalised Gaussian with zero padding: pixels beyond the border add no weight
+    num, den = (gaussian_blur2d(t, (k, k), (sigma, sigma), border_type="constant") for t in (d * m, m))
     dense = torch.where(den > min_weight, num / den.clamp(min=1e-8), torch.zeros_like(num))
     return dense.squeeze(1).numpy()
 
@@ -129,12 +127,10 @@ def estimate_normals(depth: np.ndarray, label_intrinsics: np.ndarray, sigma: flo
     A weaker substitute for foundation-model normals: LiDAR is sparse, so the normals are smooth
     over a few pixels and missing (0) far from any point.
     """
-    import kornia
-
     dense = densify_depth(depth, sigma)
     d = torch.as_tensor(dense).unsqueeze(1)
     K = torch.as_tensor(np.asarray(label_intrinsics, np.float32))
-    n = kornia.geometry.depth.depth_to_normals(d, K)  # points away from the camera (LIBRARY-NOTES)
+    n = depth_to_normals(d, K)  # points away from the camera (LIBRARY-NOTES)
     n = -n
     # a normal needs valid depth at the pixel and its right/bottom neighbours
     ok = d > 0

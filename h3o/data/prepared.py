@@ -25,6 +25,7 @@ from typing import Callable
 
 import numpy as np
 import torch
+from kornia.enhance import normalize
 from PIL import Image
 
 from h3o.data.classes import IGNORE_INDEX
@@ -242,11 +243,9 @@ def to_contract(raw: dict) -> dict:
     ``token`` str.
     """
     img = torch.from_numpy(np.ascontiguousarray(raw["images"])).permute(0, 3, 1, 2).float() / 255.0
-    mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
     out = {
         "token": raw["token"],
-        "images": (img - mean) / std,
+        "images": normalize(img, torch.tensor(IMAGENET_MEAN), torch.tensor(IMAGENET_STD)),
         "intrinsics": torch.as_tensor(np.asarray(raw["intrinsics"], np.float32)),
         "cam2ego": torch.as_tensor(np.asarray(raw["cam2ego"], np.float32)),
         "occ": torch.as_tensor(np.asarray(raw["occ"]).astype(np.int64)),
