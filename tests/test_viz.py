@@ -93,6 +93,21 @@ def test_project_occupancy_known_pixel_and_nearest_wins():
     assert (proj == CAR).sum() == 9 and (proj == VEG).sum() == 0
 
 
+def test_zbuffer_shared_with_the_lidar_labels_keeps_the_nearest_and_the_value_dtype():
+    """The one z-buffer (h3o.data.lidar2d.zbuffer) behind project_occupancy and the LiDAR 2D labels."""
+    from h3o.data.lidar2d import zbuffer
+
+    pix = np.array([2, 0, 2, 2, 0])
+    depth = np.array([5.0, 3.0, 1.5, 1.5, 4.0], np.float32)
+    classes = np.array([7, 300, 9, 11, 4], np.int64)  # 300 would not fit the LiDAR labels' uint8
+    d, v = zbuffer(pix, depth, classes, 4)
+    assert d.tolist() == [3.0, 0.0, 1.5, 0.0]
+    assert v.dtype == np.int64 and v.tolist() == [300, IGNORE_INDEX, 9, IGNORE_INDEX]  # a tie: first in input order
+    d8, v8 = zbuffer(pix, depth, (classes % 200).astype(np.uint8), 4)
+    assert v8.dtype == np.uint8 and v8.tolist() == [100, IGNORE_INDEX, 9, IGNORE_INDEX]
+    assert zbuffer(pix, depth, None, 4)[1] is None
+
+
 def test_camera_overlay_blends_the_projected_class_colour():
     mean, std = torch.tensor(IMAGENET_MEAN).view(3, 1, 1), torch.tensor(IMAGENET_STD).view(3, 1, 1)
     images = ((torch.zeros(2, 3, 40, 60) - mean) / std)  # black images in the contract's normalisation
