@@ -8,6 +8,7 @@ last and atomically), optionally uses worker processes, and returns a ``Summary`
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import multiprocessing as mp
@@ -23,7 +24,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from h3o.data.io import atomic_write_json
-from h3o.data.prepared import is_sample_complete
+from h3o.data.prepared import is_sample_complete, write_split
 
 log = logging.getLogger("h3o.data")
 
@@ -171,6 +172,41 @@ def run_conversion(
     return summary
 
 
+def convert_splits(
+    splits: dict[str, list[str]],
+    convert_one: Callable[[str], list[str]],
+    out_root: str | Path,
+    skip_bad: bool = False,
+    workers: int = 1,
+    desc: str = "converting",
+    estimated_normals: bool = False,
+) -> Summary:
+    """``run_conversion`` over the tokens of every split (in split order), then ``splits/<split>.txt`` of
+    each split with its complete samples (a bad sample passed over with ``skip_bad`` is left out).
+
+    ``estimated_normals``: warn that the normals come from LiDAR depth, not from precomputed maps.
+    """
+    if estimated_normals:
+        log.warning("no --normals-dir: normals are estimated from densified LiDAR depth, a weaker "
+                    "substitute for foundation-model normals (e.g. Metric3D v2) used by the paper")
+    tokens = [t for toks in splits.values() for t in toks]
+    summary = run_conversion(tokens, convert_one, out_root, skip_bad=skip_bad, workers=workers, desc=desc)
+    for split, toks in splits.items():
+        write_split(out_root, split, [t for t in toks if is_sample_complete(out_root, t)])
+    return summary
+
+
+def add_conversion_args(p: argparse.ArgumentParser, label_size: tuple[int, int], normals_help: str) -> None:
+    """The options every converter's command line shares (label size, normals, bad samples, workers, limit)."""
+    p.add_argument("--label-size", type=int, nargs=2, default=list(label_size), metavar=("H", "W"),
+                   help="resolution of the 2D labels (depth, semantics, normals)")
+    p.add_argument("--normals-dir", default=None, help=normals_help)
+    p.add_argument("--skip-bad", action="store_true", help="record bad samples and go on")
+    p.add_argument("--workers", type=int, default=1, help="converter processes")
+    p.add_argument("--limit", type=int, default=0, help="convert only the first N samples")
+    p.add_argument("-v", "--verbose", action="store_true")
+
+
 def setup_logging(verbose: bool = False) -> None:
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
@@ -193,8 +229,6 @@ def read_json_table(path: Path) -> list[dict]:
 def run_cli(run) -> int:
     """Run a converter's ``run() -> Summary`` and print the summary; the exit code of its CLI:
     0 done, 1 a bad sample stopped the run (summary printed first), 2 bad input (missing table/folder)."""
-    import sys
-
     try:
         summary = run()
     except ConversionError as e:

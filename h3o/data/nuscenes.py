@@ -26,10 +26,11 @@ from kornia.geometry.conversions import quaternion_to_rotation_matrix, rotation_
 from h3o.data.classes import IGNORE_INDEX, OCC3D_CLASSES, OCC3D_FREE
 from h3o.data.convert import (
     SampleError,
+    add_conversion_args,
+    convert_splits,
     image_size,
     read_json_table,
     run_cli,
-    run_conversion,
     setup_logging,
 )
 from h3o.data.io import load_npz
@@ -42,12 +43,10 @@ from h3o.data.lidar2d import (
 from h3o.data.nuscenes_splits import VERSION_SPLITS, split_of_scene
 from h3o.data.prepared import (
     DatasetMeta,
-    is_sample_complete,
     sample_dir,
     write_labels2d,
     write_meta,
     write_sample_json,
-    write_split,
 )
 from h3o.geometry import invert_rigid
 
@@ -399,14 +398,8 @@ def convert(nusc_root, occ3d_gts, version, out, label_size=DEFAULT_LABEL_SIZE, n
     ))
     conv = NuScenesConverter(tables, occ3d_gts, out, scene_of, tuple(label_size),
                              Path(normals_dir) if normals_dir else None, sweeps)
-    tokens = [t for s in splits.values() for t in s]
-    if normals_dir is None:
-        log.warning("no --normals-dir: normals are estimated from densified LiDAR depth, a weaker "
-                    "substitute for foundation-model normals (e.g. Metric3D v2) used by the paper")
-    summary = run_conversion(tokens, conv, out, skip_bad=skip_bad, workers=workers, desc="nuScenes")
-    for split, toks in splits.items():
-        write_split(out, split, [t for t in toks if is_sample_complete(out, t)])
-    return summary
+    return convert_splits(splits, conv, out, skip_bad=skip_bad, workers=workers, desc="nuScenes",
+                          estimated_normals=normals_dir is None)
 
 
 def main(argv=None) -> int:
@@ -415,13 +408,8 @@ def main(argv=None) -> int:
     p.add_argument("--occ3d-gts", required=True, help="Occ3D-nuScenes gts/ folder: scene-*/<token>/labels.npz")
     p.add_argument("--version", default="v1.0-trainval", choices=sorted(VERSION_SPLITS))
     p.add_argument("--out", required=True, help="prepared-dataset folder to write")
-    p.add_argument("--label-size", type=int, nargs=2, default=list(DEFAULT_LABEL_SIZE), metavar=("H", "W"))
-    p.add_argument("--normals-dir", default=None, help="precomputed normal maps (see docs/DATASETS.md)")
     p.add_argument("--sweeps", type=int, default=0, help="also project K previous LiDAR sweeps (depth only)")
-    p.add_argument("--skip-bad", action="store_true", help="record bad samples and go on")
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--limit", type=int, default=0, help="convert only the first N samples")
-    p.add_argument("-v", "--verbose", action="store_true")
+    add_conversion_args(p, DEFAULT_LABEL_SIZE, "precomputed normal maps (see docs/DATASETS.md)")
     a = p.parse_args(argv)
     setup_logging(a.verbose)
     return run_cli(lambda: convert(a.nusc_root, a.occ3d_gts, a.version, a.out, tuple(a.label_size),
