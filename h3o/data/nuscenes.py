@@ -20,14 +20,17 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
+from kornia.geometry.conversions import quaternion_to_rotation_matrix, rotation_matrix_to_quaternion
 
 from h3o.data.classes import IGNORE_INDEX, OCC3D_CLASSES, OCC3D_FREE
 from h3o.data.convert import (
     SampleError,
+    add_conversion_args,
+    convert_splits,
     image_size,
     read_json_table,
     run_cli,
-    run_conversion,
     setup_logging,
 )
 from h3o.data.io import load_npz
@@ -40,13 +43,12 @@ from h3o.data.lidar2d import (
 from h3o.data.nuscenes_splits import VERSION_SPLITS, split_of_scene
 from h3o.data.prepared import (
     DatasetMeta,
-    is_sample_complete,
     sample_dir,
     write_labels2d,
     write_meta,
     write_sample_json,
-    write_split,
 )
+from h3o.geometry import invert_rigid
 
 log = logging.getLogger("h3o.data.nuscenes")
 
@@ -103,33 +105,24 @@ LIDARSEG_INDEX_ORDER = list(LIDARSEG_TO_OCC3D)
 
 
 def quat_to_matrix(q) -> np.ndarray:
-    """Rotation matrix (3, 3) of a quaternion [w, x, y, z] (nuScenes order); normalised first."""
-    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    """Rotation matrix (3, 3) float64 of a quaternion [w, x, y, z]; normalised first.
+
+    nuScenes stores rotations as pyquaternion's Hamilton quaternions with the real part first, the
+    order and convention of kornia's ``quaternion_to_rotation_matrix``.
+    """
+    q = torch.as_tensor(np.asarray(q, np.float64))
+    if q.shape != (4,):
+        raise ValueError(f"quaternion must be [w, x, y, z], got shape {tuple(q.shape)}")
+    return quaternion_to_rotation_matrix(q).numpy()
 
 
 def matrix_to_quat(R) -> list[float]:
-    """Quaternion [w, x, y, z] (w >= 0) of a rotation matrix (3, 3); re-orthonormalised via SVD."""
+    """Quaternion [w, x, y, z] (w >= 0) of a rotation matrix (3, 3); re-orthonormalised via SVD first.
+
+    kornia returns either of q and -q; the sign is fixed here so that equal rotations give equal records.
+    """
     U, _, Vt = np.linalg.svd(np.asarray(R, np.float64)[:3, :3])
-    R = U @ Vt
-    t = np.trace(R)
-    if t > 0:
-        s = 2.0 * np.sqrt(1.0 + t)
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
-        v = [0.0, 0.0, 0.0]
-        v[i] = 0.25 * s
-        v[j] = (R[j, i] + R[i, j]) / s
-        v[k] = (R[k, i] + R[i, k]) / s
-        q = [(R[k, j] - R[j, k]) / s] + v
-    q = np.asarray(q)
+    q = rotation_matrix_to_quaternion(torch.from_numpy(U @ Vt)).numpy()
     return (q if q[0] >= 0 else -q).tolist()
 
 
@@ -142,10 +135,8 @@ def pose_matrix(rec: dict) -> np.ndarray:
 
 
 def inv_rigid(T: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
+    """Inverse (4, 4) float64 of a rigid transform (4, 4), [R^T | -R^T t] (``h3o.geometry.invert_rigid``)."""
+    return invert_rigid(torch.as_tensor(np.asarray(T, np.float64))).numpy()
 
 
 class NuScenesTables:
@@ -407,14 +398,8 @@ def convert(nusc_root, occ3d_gts, version, out, label_size=DEFAULT_LABEL_SIZE, n
     ))
     conv = NuScenesConverter(tables, occ3d_gts, out, scene_of, tuple(label_size),
                              Path(normals_dir) if normals_dir else None, sweeps)
-    tokens = [t for s in splits.values() for t in s]
-    if normals_dir is None:
-        log.warning("no --normals-dir: normals are estimated from densified LiDAR depth, a weaker "
-                    "substitute for foundation-model normals (e.g. Metric3D v2) used by the paper")
-    summary = run_conversion(tokens, conv, out, skip_bad=skip_bad, workers=workers, desc="nuScenes")
-    for split, toks in splits.items():
-        write_split(out, split, [t for t in toks if is_sample_complete(out, t)])
-    return summary
+    return convert_splits(splits, conv, out, skip_bad=skip_bad, workers=workers, desc="nuScenes",
+                          estimated_normals=normals_dir is None)
 
 
 def main(argv=None) -> int:
@@ -423,13 +408,8 @@ def main(argv=None) -> int:
     p.add_argument("--occ3d-gts", required=True, help="Occ3D-nuScenes gts/ folder: scene-*/<token>/labels.npz")
     p.add_argument("--version", default="v1.0-trainval", choices=sorted(VERSION_SPLITS))
     p.add_argument("--out", required=True, help="prepared-dataset folder to write")
-    p.add_argument("--label-size", type=int, nargs=2, default=list(DEFAULT_LABEL_SIZE), metavar=("H", "W"))
-    p.add_argument("--normals-dir", default=None, help="precomputed normal maps (see docs/DATASETS.md)")
     p.add_argument("--sweeps", type=int, default=0, help="also project K previous LiDAR sweeps (depth only)")
-    p.add_argument("--skip-bad", action="store_true", help="record bad samples and go on")
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--limit", type=int, default=0, help="convert only the first N samples")
-    p.add_argument("-v", "--verbose", action="store_true")
+    add_conversion_args(p, DEFAULT_LABEL_SIZE, "precomputed normal maps (see docs/DATASETS.md)")
     a = p.parse_args(argv)
     setup_logging(a.verbose)
     return run_cli(lambda: convert(a.nusc_root, a.occ3d_gts, a.version, a.out, tuple(a.label_size),
