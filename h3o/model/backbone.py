@@ -29,6 +29,10 @@ class BackboneConfig:
     """Optional local file with a timm/torchvision state dict (never downloaded)."""
     frozen_stages: int = 0
     """Freeze the stem and this many ResNet stages (0 = train everything)."""
+    channels_last: bool = True
+    """Run the backbone and FPN in channels_last memory format (NHWC): oneDNN's fast convolution
+    layout on CPU (fp32 and, more so, bf16 on AMX) and the tensor cores' on GPU. Same values as
+    NCHW up to float rounding."""
 
 
 def load_backbone_weights(model: nn.Module, path: str) -> None:
@@ -65,6 +69,9 @@ class Backbone(nn.Module):
             raise ValueError(f"model.backbone.stride={cfg.stride} is not one of the chosen stages' strides {self.strides}")
         self.fpn = FeaturePyramidNetwork(info.channels(), cfg.channels)
         self._freeze(cfg.frozen_stages)
+        if cfg.channels_last:
+            # the weights too: a channels_last input with NCHW weights makes oneDNN reorder every call
+            self.to(memory_format=torch.channels_last)
 
     def _freeze(self, n: int) -> None:
         if n <= 0:
@@ -75,6 +82,8 @@ class Backbone(nn.Module):
                 p.requires_grad_(False)
 
     def forward(self, images: Tensor) -> Tensor:
+        if self.cfg.channels_last:
+            images = images.contiguous(memory_format=torch.channels_last)
         feats = self.body(images)
         pyramid = self.fpn(OrderedDict((str(i), f) for i, f in enumerate(feats)))
         target = list(pyramid.values())[self.strides.index(self.cfg.stride)]

@@ -44,6 +44,9 @@ class OccHead(nn.Module):
         self.stem = nn.Sequential(nn.Conv3d(in_channels, c, 1, bias=False), nn.BatchNorm3d(c), nn.ReLU(inplace=True))
         self.blocks = nn.Sequential(*[ResBlock3d(c) for _ in range(cfg.num_blocks)])
         self.classifier = nn.Conv3d(c, num_classes, 1)
+        if cfg.channels_last:
+            # weights in the same layout as the activations: no reorder inside every oneDNN call
+            self.to(memory_format=torch.channels_last_3d)
 
     def forward(self, volume: Tensor):
         if self.cfg.channels_last:

@@ -68,6 +68,24 @@ def points_to_grid_coords(points: Tensor, range_min, range_max) -> Tensor:
     return g.flip(-1)
 
 
+def rays_to_grid_coords(origins: Tensor, dirs: Tensor, range_min, range_max):
+    """Rays ``o + t d`` in grid_sample coordinates: ``(o_g, d_g)`` with ``o_g + t d_g`` equal to
+    ``points_to_grid_coords(o + t d)`` (the map is affine), so every sample costs one multiply-add.
+
+    Args:
+        origins, dirs: (R, 3) ego frame.
+    Returns:
+        o_g, d_g: (R, 3) in (z, y, x) order.
+    """
+    span = dirs.new_tensor(range_max) - dirs.new_tensor(range_min)
+    return points_to_grid_coords(origins, range_min, range_max), (dirs / span * 2.0).flip(-1)
+
+
+def ray_points(o_g: Tensor, d_g: Tensor, t: Tensor) -> Tensor:
+    """Sample positions ``o_g + t d_g``: (R, 3), (R, 3), (R, M) -> (R, M, 3)."""
+    return torch.addcmul(o_g[:, None, :], t[..., None], d_g[:, None, :])
+
+
 def sample_grid(volume: Tensor, grid: Tensor) -> Tensor:
     """Trilinear samples at grid_sample coordinates (see ``points_to_grid_coords``), border padding.
 
@@ -109,11 +127,21 @@ def sample_volume(volume: Tensor, points: Tensor, range_min, range_max) -> Tenso
 def render_weights(density: Tensor, delta: Tensor):
     """Volume-rendering weights ``w_i = T_i (1 - exp(-tau_i delta_i))``, ``T_i = exp(-sum_{j<i} tau_j delta_j)``.
 
+    Always computed in fp32 or wider, autocast or not: in bf16 (8 bits of mantissa) the running sum
+    of optical depth along a ray of a hundred samples, and so the transmittance, would be off by
+    percents.
+
     Args:
         density: (R, M) tau >= 0; delta: (R, M) interval lengths (0 for masked samples).
     Returns:
         weights: (R, M); transmittance_end: (R,) light left after the last sample (sum w = 1 - T_end).
     """
+    with torch.autocast(density.device.type, enabled=False):
+        wide = torch.promote_types(density.dtype, torch.float32)
+        return _render_weights(density.to(wide), delta.to(wide))
+
+
+def _render_weights(density: Tensor, delta: Tensor):
     sigma_delta = density * delta
     cum = torch.cumsum(sigma_delta, dim=-1)
     excl = torch.cat([torch.zeros_like(cum[:, :1]), cum[:, :-1]], dim=-1)

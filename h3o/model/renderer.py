@@ -17,6 +17,8 @@ from h3o.model.render import (
     distortion_loss,
     fixed_step_samples,
     ray_box_intersect,
+    ray_points,
+    rays_to_grid_coords,
     render_weights,
     sample_grid,
 )
@@ -44,6 +46,11 @@ class RendererConfig:
     min_weight: float = 1e-4
     """Heads that composite a per-voxel volume (semantics) skip samples whose weight is below this;
     their contribution is below min_weight x value. 0 = composite every sample (exact)."""
+
+
+def at_least_fp32(x: Tensor) -> Tensor:
+    """``x`` in fp32 when it is in a lower precision (bf16/fp16 under autocast), else unchanged."""
+    return x.to(torch.promote_types(x.dtype, torch.float32))
 
 
 def softplus_density(x: Tensor) -> Tensor:
@@ -81,11 +88,7 @@ class VolumeRenderer(nn.Module):
         span = ((t_far - t_near) / step_t).clamp(min=0)
         M = max(1, int(math.ceil(float(span.max()))))
         t, delta_t, valid = fixed_step_samples(t_near, t_far, step_t, M, jitter)
-        # sample positions directly in grid_sample coordinates: one fused multiply-add per sample
-        lo, hi = origins.new_tensor(self.range_min), origins.new_tensor(self.range_max)
-        o_g = ((origins - lo) / (hi - lo) * 2.0 - 1.0).flip(-1)
-        d_g = (dirs / (hi - lo) * 2.0).flip(-1)
-        points = torch.addcmul(o_g[:, None, :], t[..., None], d_g[:, None, :])
+        points = ray_points(*rays_to_grid_coords(origins, dirs, self.range_min, self.range_max), t)
         tau = self._sampler(density, points.reshape(1, -1, 3)).view(t.shape) * valid
         weights, t_end = render_weights(tau, delta_t * dnorm[:, None])
         rs = RaySamples(t=t, delta=delta_t, valid=valid, points=points, weights=weights, transmittance_end=t_end, t_far=t_far)
@@ -106,6 +109,35 @@ class VolumeRenderer(nn.Module):
             t_near, t_far = ray_box_intersect(origins, dirs, self.range_min, self.range_max, self.cfg.near)
             return ((t_far - t_near) * dirs.norm(dim=-1)).argsort()
 
+    def _volumes(self, feats: Tensor):
+        """Per-forward set-up: density (B, 1, X, Y, Z) and each head's prepared volume (or None)."""
+        density = softplus_density(self.density_head(feats))
+        return density, [head.prepare(feats) for head in self.heads.values()]
+
+    def _rays(self, cam2ego: Tensor, intrinsics: Tensor, size: tuple[int, int], idx: Tensor | None, jitter: bool):
+        """The rays of one batch element's pixels, ordered by their length inside the grid so that
+        each chunk pads to a similar sample count.
+
+        Args:
+            cam2ego: (N, 4, 4); intrinsics: (N, 3, 3) at ``size`` (h, w); idx: flat (camera, pixel)
+                indices into N*h*w of the pixels to cast (None = all); jitter: random offsets along
+                the rays (else step centres).
+        Returns:
+            idx (R,) in the rays' order, origins (R, 3), dirs (R, 3), cam_rot (R, 3, 3), jitter (R,).
+        """
+        h, w = size
+        origins, dirs = pixel_rays(cam2ego, intrinsics, (h, w))
+        origins, dirs = origins.reshape(-1, 3), dirs.reshape(-1, 3)
+        if idx is None:
+            idx = torch.arange(origins.shape[0], device=origins.device)
+        else:
+            origins, dirs = origins[idx], dirs[idx]
+        order = self._span_order(origins, dirs)
+        idx, origins, dirs = idx[order], origins[order], dirs[order]
+        cam_rot = cam2ego[idx // (h * w), :3, :3]
+        offsets = torch.rand_like(idx, dtype=dirs.dtype) if jitter else torch.full_like(idx, 0.5, dtype=dirs.dtype)
+        return idx, origins, dirs, cam_rot, offsets
+
     def forward(self, feats: Tensor, batch: dict, rays_per_sample: int | None = None):
         """Render the labelled pixels of a batch and return the unweighted losses.
 
@@ -116,8 +148,7 @@ class VolumeRenderer(nn.Module):
         Returns:
             {head name: loss, "distortion": loss (if its weight > 0)}, {"num_rays": int}.
         """
-        density = softplus_density(self.density_head(feats))
-        volumes = [head.prepare(feats) for head in self.heads.values()]
+        density, volumes = self._volumes(feats)
         labels = {name: batch[head.label_key] for name, head in self.heads.items()}
         B, N = batch["cam2ego"].shape[:2]
         h, w = next(iter(labels.values())).shape[-2:]
@@ -138,16 +169,11 @@ class VolumeRenderer(nn.Module):
                 idx = idx[torch.randperm(idx.numel(), device=idx.device)[:k]]
             if idx.numel() == 0:
                 continue
-            origins, dirs = pixel_rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w))
-            origins, dirs = origins.reshape(-1, 3)[idx], dirs.reshape(-1, 3)[idx]
-            # order rays by their length inside the grid so each chunk pads to a similar sample count
-            order = self._span_order(origins, dirs)
-            idx, origins, dirs = idx[order], origins[order], dirs[order]
-            cam_rot = batch["cam2ego"][b, idx // (h * w), :3, :3]
+            idx, origins, dirs, cam_rot, jitter = self._rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w), idx,
+                                                        jitter=self.cfg.jitter and self.training)
             for name in self.heads:
                 lab = pixels_last(labels[name])[b]
                 targets[name].append(lab.reshape(N * h * w, *lab.shape[3:])[idx])
-            jitter = torch.rand_like(idx, dtype=dirs.dtype) if (self.cfg.jitter and self.training) else torch.full_like(idx, 0.5, dtype=dirs.dtype)
             for res in self._render_rays(origins, dirs, cam_rot, jitter, density, volumes, b, use_ckpt):
                 for name, r in zip(self.heads, res[:-1]):
                     outs[name].append(r)
@@ -157,9 +183,10 @@ class VolumeRenderer(nn.Module):
             zero = feats.sum() * 0.0
             return {name: zero for name in self.heads} | ({"distortion": zero} if self.cfg.distortion_weight > 0 else {}), {"num_rays": 0}
         for name, head in self.heads.items():
-            losses[name] = head.loss(torch.cat(outs[name]), torch.cat(targets[name]))
+            # losses in fp32: under autocast a head's MLP output is bf16
+            losses[name] = head.loss(at_least_fp32(torch.cat(outs[name])), torch.cat(targets[name]))
         if self.cfg.distortion_weight > 0:
-            losses["distortion"] = torch.cat(dist).mean()
+            losses["distortion"] = at_least_fp32(torch.cat(dist)).mean()
         return losses, {"num_rays": int(sum(d.numel() for d in dist))}
 
     def loss_weights(self) -> dict[str, float]:
@@ -171,20 +198,19 @@ class VolumeRenderer(nn.Module):
     @torch.no_grad()
     def render_maps(self, feats: Tensor, cam2ego: Tensor, label_intrinsics: Tensor, size: tuple[int, int]) -> dict:
         """Render full maps of every head (for visualisation): {name: (B, N, h, w, D)}."""
-        density = softplus_density(self.density_head(feats))
-        volumes = [head.prepare(feats) for head in self.heads.values()]
+        density, volumes = self._volumes(feats)
         B, N = cam2ego.shape[:2]
         h, w = size
         out = {name: [] for name in self.heads}
         for b in range(B):
-            origins, dirs = pixel_rays(cam2ego[b], label_intrinsics[b], (h, w))
-            origins, dirs = origins.reshape(-1, 3), dirs.reshape(-1, 3)
-            cam_rot = cam2ego[b].repeat_interleave(h * w, dim=0)[:, :3, :3]
-            jitter = torch.full((origins.shape[0],), 0.5, dtype=dirs.dtype, device=dirs.device)
+            idx, origins, dirs, cam_rot, jitter = self._rays(cam2ego[b], label_intrinsics[b], (h, w), None, jitter=False)
             parts = {name: [] for name in self.heads}
             for res in self._render_rays(origins, dirs, cam_rot, jitter, density, volumes, b, use_ckpt=False):
                 for name, r in zip(self.heads, res[:-1]):
                     parts[name].append(r)
             for name in self.heads:
-                out[name].append(torch.cat(parts[name]).view(N, h, w, -1))
+                rendered = torch.cat(parts[name])
+                # back from the rays' (length-sorted) order to pixel order
+                full = torch.empty_like(rendered).index_copy_(0, idx, rendered)
+                out[name].append(full.view(N, h, w, -1))
         return {name: torch.stack(v) for name, v in out.items()}

@@ -9,6 +9,7 @@ from torch import Tensor
 
 from h3o.losses import depth_l1
 from h3o.model.heads.base import AuxHead, RayFields
+from h3o.model.render import composite
 
 
 @dataclass
@@ -38,7 +39,7 @@ class DepthHead(AuxHead):
 
     def render(self, fields: RayFields, volume: Tensor | None) -> Tensor:
         s = fields.samples
-        depth = (s.weights * s.t).sum(dim=-1)
+        depth = composite(s.weights, s.t.unsqueeze(-1)).squeeze(-1)
         return torch.stack([depth, s.t_far], dim=-1)
 
     def loss(self, rendered: Tensor, target: Tensor) -> Tensor:

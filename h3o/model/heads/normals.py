@@ -10,6 +10,7 @@ from torch import Tensor, nn
 
 from h3o.losses import normal_loss
 from h3o.model.heads.base import AuxHead, RayFields
+from h3o.model.render import composite
 
 
 @dataclass
@@ -60,7 +61,7 @@ class NormalHead(AuxHead):
             pts = pts.gather(1, idx.unsqueeze(-1).expand(-1, -1, 3))
         feats = fields.sample(volume, pts)  # (R, S, C)
         n = F.normalize(self.mlp(feats), dim=-1)
-        n_ego = F.normalize(torch.einsum("rs,rsc->rc", w, n), dim=-1, eps=1e-6)
+        n_ego = F.normalize(composite(w, n), dim=-1, eps=1e-6)
         return torch.einsum("rji,rj->ri", fields.cam_rot, n_ego)  # R^T n: ego -> camera frame
 
     def loss(self, rendered: Tensor, target: Tensor) -> Tensor:
