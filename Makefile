@@ -8,7 +8,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e ".[dev]"
 	touch $(STAMP)
 
-.PHONY: setup demo test bench
+.PHONY: setup demo test bench gpu-check
 setup: $(STAMP)
 
 demo: $(STAMP)
@@ -19,3 +19,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m h3o.bench --conf conf/occ3d_nuscenes.yaml
+
+# One GPU, <= 8 minutes: paper-setting inference (fp32, bf16) and 30 training steps with all heads, one table
+gpu-check: $(STAMP)
+	$(PY) -m h3o.bench.gpu_check --conf conf/occ3d_nuscenes.yaml

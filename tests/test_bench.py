@@ -82,7 +82,7 @@ def test_bench_quick_writes_json_markdown_and_plot(tmp_path):
     conf = tmp_path / "tiny.yaml"
     conf.write_text(OmegaConf.to_yaml({"name": "tiny", "data": {"transform": {"image_size": [32, 64]}}, "model": TINY}))
     out = tmp_path / "out"
-    res = main(["--conf", str(conf), "--quick", "--no-isolate", "--json", str(out / "b.json"),
+    res = main(["--conf", str(conf), "--quick", "--no-isolate", "--no-onnx", "--json", str(out / "b.json"),
                 "--md", str(out / "b.md"), "--plot", str(out / "b.png")])
     d = json.loads((out / "b.json").read_text())
     ints = ["macs_conv", "macs_sampling", "params", "peak_mem_bytes"]
@@ -160,3 +160,74 @@ def test_compiled_stages_equal_eager():
     x = synthetic_inputs(1, (32, 64))
     with torch.no_grad():
         assert torch.allclose(comp(*x), net(*x), atol=1e-5)
+
+
+# ------------------------------------------------------------------ dtype-matched peak, agreement, ONNX Runtime
+def test_agreement_known_answer():
+    from h3o.bench.measure import agreement
+
+    ref = torch.zeros(1, 3, 2, 2, 1)
+    ref[0, 0, 0, 0], ref[0, 1, 0, 1], ref[0, 2, 1, 0], ref[0, 2, 1, 1] = 1.0, 1.0, 1.0, 1.0
+    low = ref.clone().bfloat16()
+    low[0, 0, 1, 1] = 2.0  # voxel (1, 1): argmax 2 -> 0
+    a = agreement(low, ref)
+    assert a["agreement_vs_fp32"] == 0.75 and a["max_abs_logit_diff_vs_fp32"] == 2.0
+
+
+def test_build_net_loads_checkpoint_weights(tmp_path):
+    """--ckpt: the bench's network carries the checkpoint's weights, not the seeded init."""
+    from dataclasses import asdict
+
+    from h3o.lit import H3OModule, OptimConfig
+
+    cfg = tiny_cfg()
+    torch.manual_seed(123)
+    module = H3OModule(cfg, OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)])
+    ck = tmp_path / "m.ckpt"
+    torch.save({"hyper_parameters": {"model": asdict(cfg), "optim": asdict(OptimConfig()), "free_id": 17,
+                                     "class_names": [str(i) for i in range(18)]},
+                "state_dict": module.state_dict()}, ck)
+    net = build_net(cfg, ckpt=str(ck))
+    seeded = build_net(cfg)
+    w = "occ_head.classifier.weight"
+    assert torch.equal(net.state_dict()[w], module.net.state_dict()[w])
+    assert not torch.equal(seeded.state_dict()[w], module.net.state_dict()[w])
+
+
+def test_bench_bf16_side_by_side_with_onnxruntime(tmp_path):
+    """--amp bf16 --side-by-side: the matmul peak is bf16's, fp32 / bf16 / ONNX Runtime rows on the
+    same input, the bf16 logits compared with fp32's, ONNX Runtime equal to PyTorch fp32."""
+    from h3o.bench.__main__ import main
+
+    conf = tmp_path / "tiny.yaml"
+    conf.write_text(OmegaConf.to_yaml({"name": "tiny", "data": {"transform": {"image_size": [32, 64]}}, "model": TINY}))
+    res = main(["--conf", str(conf), "--quick", "--no-isolate", "--no-train", "--no-scaling", "--amp", "bf16",
+                "--side-by-side", "--md", str(tmp_path / "b.md")])
+    assert res["matmul_dtype"] == "bfloat16" and res["amp"] == "bf16"
+    assert res["achieved_fraction_of_matmul"] == pytest.approx(res["achieved_macs_per_s"] / res["peak_matmul_macs_per_s"])
+    assert 0.9 < res["agreement_vs_fp32"] <= 1.0 and 0 < res["max_abs_logit_diff_vs_fp32"] < 1.0
+    rows = res["side_by_side"]
+    assert [r["runtime"].split(" (")[0] for r in rows] == ["PyTorch fp32", "PyTorch bf16 autocast",
+                                                           f"ONNX Runtime {res['onnxruntime_version']} fp32"]
+    assert rows[0]["agreement_vs_fp32"] == 1.0 and rows[1]["agreement_vs_fp32"] == res["agreement_vs_fp32"]
+    assert res["onnxruntime_latency_s"] > 0 and res["onnxruntime_max_abs_logit_diff_vs_fp32"] < 1e-4
+    assert res["onnxruntime_agreement_vs_fp32"] > 0.999
+    md = (tmp_path / "b.md").read_text()
+    assert "| ONNX Runtime" in md and "bfloat16, the run's dtype" in md
+
+
+def test_gpu_check_runs_on_cpu_at_a_tiny_setting(tmp_path, capsys):
+    """``make gpu-check``'s command on CPU at a tiny setting: one table, inference and training rows."""
+    from h3o.bench.gpu_check import main
+
+    conf = tmp_path / "tiny.yaml"
+    conf.write_text(OmegaConf.to_yaml({"name": "tiny", "data": {"transform": {"image_size": [32, 64]}}, "model": TINY}))
+    res = main(["--conf", str(conf), "--device", "cpu", "--steps", "2", "--quick", "--no-isolate",
+                "--label-size", "4", "8", "--json", str(tmp_path / "g.json")])
+    assert [r["amp"] for r in res["rows"]] == ["none", "bf16", "none", "bf16"]
+    assert all(r["time_s"] > 0 and r["peak_mem_bytes"] >= 0 for r in res["rows"])
+    assert res["rows"][0]["agreement_vs_fp32"] == 1.0 and res["rows"][1]["agreement_vs_fp32"] > 0.9
+    assert all(r["steps"] == 2 and math.isfinite(r["loss_last"]) for r in res["rows"][2:])
+    out = capsys.readouterr().out
+    assert out.count("| inference, batch 1") == 2 and out.count("| training step") == 2 and "0.12 s, 4.9 GB" in out
+    assert json.loads((tmp_path / "g.json").read_text())["rows"][3]["amp"] == "bf16"

@@ -201,3 +201,106 @@ def test_ssc_metrics_for_empty_id_zero(nusc_sample):
     ssc = module.eval_results["ssc"]
     assert set(ssc) == {"miou", "completion_iou", "completion_precision", "completion_recall"}
     assert 0.0 <= ssc["completion_iou"] <= 100.0
+
+
+# ------------------------------------------------------------------ bf16 on CPU against fp32
+def _bench_batch(cfg):
+    from h3o.bench.inputs import synthetic_train_batch
+
+    return synthetic_train_batch(cfg, 2, (32, 64), (8, 16), lidar_fraction=0.2)
+
+
+def test_backbone_channels_last_equals_nchw():
+    """Same weights, NHWC vs NCHW: the same feature map up to float rounding; weights stored NHWC."""
+    from h3o.model.backbone import Backbone, BackboneConfig
+
+    torch.manual_seed(0)
+    a = Backbone(BackboneConfig(name="resnet18", channels=8, out_indices=[2, 3], stride=8, channels_last=True)).eval()
+    b = Backbone(BackboneConfig(name="resnet18", channels=8, out_indices=[2, 3], stride=8, channels_last=False)).eval()
+    b.load_state_dict(a.state_dict())
+    assert a.body.conv1.weight.is_contiguous(memory_format=torch.channels_last)
+    assert b.body.conv1.weight.is_contiguous()
+    x = torch.randn(2, 3, 32, 64)
+    with torch.no_grad():
+        fa, fb = a(x), b(x)
+    assert fa.is_contiguous(memory_format=torch.channels_last)
+    assert torch.allclose(fa, fb, atol=1e-5, rtol=1e-4)
+
+
+def test_bf16_training_losses_fp32_and_close_to_fp32():
+    """Under CPU bf16 autocast every loss term is fp32 and within a few percent of the fp32 step's;
+    the logits are bf16 (the convolutions ran in bf16); gradients reach the backbone."""
+    cfg = tiny_model_cfg()
+    cfg.renderer.rays_per_sample = 0
+    torch.manual_seed(0)
+    module = H3OModule(cfg, OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)]).eval()
+    batch = _bench_batch(cfg)
+    with torch.no_grad():
+        ref = module.compute_losses(batch)
+    seen = {}
+    hook = module.net.occ_head.register_forward_hook(lambda m, a, out: seen.update(logits=out[1].dtype))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        low = module.compute_losses(batch)
+    hook.remove()
+    assert seen["logits"] == torch.bfloat16
+    assert set(low) == set(ref)
+    for k in ref:
+        assert low[k].dtype == torch.float32, k
+        assert abs(low[k].item() - ref[k].item()) <= 0.05 * abs(ref[k].item()) + 1e-3, (k, low[k], ref[k])
+    low["total"].backward()
+    assert module.net.backbone.body.conv1.weight.grad.abs().sum() > 0
+
+
+def test_bf16_inference_agrees_with_fp32_on_seeded_model():
+    """Seeded random init, same input: bf16 argmax equals fp32's on most voxels, logits close."""
+    from h3o.bench.inputs import synthetic_inputs
+    from h3o.bench.measure import agreement, build_net
+
+    net = build_net(tiny_model_cfg([]))
+    x = synthetic_inputs(2, (32, 64))
+    with torch.no_grad():
+        ref = net(*x)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low = net(*x)
+    a = agreement(low, ref)
+    assert a["agreement_vs_fp32"] > 0.95
+    assert a["max_abs_logit_diff_vs_fp32"] < 0.1 * ref.abs().max()
+
+
+def test_bf16_conv3d_head_on_a_one_voxel_thick_grid():
+    """oneDNN once computed bf16 Conv3d wrongly for an output width of 1 (pytorch#169688, strided
+    case): the 3D head on a Z = 1 grid in bf16 must match fp32."""
+    from h3o.model.occ_head import OccHead, OccHeadConfig
+
+    torch.manual_seed(0)
+    head = OccHead(OccHeadConfig(channels=16, num_blocks=2), 8, 18).eval()
+    for shape in [(12, 10, 1), (7, 1, 5), (1, 1, 1)]:
+        v = torch.randn(1, 8, *shape)
+        with torch.no_grad():
+            ref = head(v)[1]
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                low = head(v)[1]
+        assert (low.float() - ref).abs().max() < 0.05 * ref.abs().max() + 0.02, shape
+
+
+def test_lightning_bf16_mixed_on_cpu_trains(tmp_path):
+    """``trainer.precision=bf16-mixed`` on CPU through Lightning: two optimiser steps run under bf16
+    autocast (bf16 logits), with finite fp32 losses and fp32 weights that change."""
+    import lightning as L
+
+    cfg = tiny_model_cfg()
+    torch.manual_seed(0)
+    module = H3OModule(cfg, OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)])
+    batch = _bench_batch(cfg)
+    seen = []
+    module.net.occ_head.register_forward_hook(lambda m, a, out: seen.append(out[1].dtype))
+    before = module.net.occ_head.classifier.weight.detach().clone()
+    trainer = L.Trainer(accelerator="cpu", devices=1, precision="bf16-mixed", max_steps=2, logger=False,
+                        enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+                        default_root_dir=tmp_path)
+    loader = torch.utils.data.DataLoader([batch, batch], batch_size=None)
+    trainer.fit(module, train_dataloaders=loader)
+    assert seen and all(d == torch.bfloat16 for d in seen)
+    w = module.net.occ_head.classifier.weight
+    assert w.dtype == torch.float32 and not torch.equal(w.detach(), before)
+    assert torch.isfinite(w).all()

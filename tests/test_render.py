@@ -9,7 +9,10 @@ from h3o.model.render import (
     composite,
     distortion_loss,
     fixed_step_samples,
+    points_to_grid_coords,
     ray_box_intersect,
+    ray_points,
+    rays_to_grid_coords,
     render_weights,
     sample_volume,
 )
@@ -251,3 +254,64 @@ def test_min_weight_skips_only_negligible_samples():
     b = r_fast.render_maps(feats, T, K, (5, 5))["semantics"]
     scale = a.abs().max()
     assert (a - b).abs().max() <= 1e-3 * scale
+
+
+def test_ray_grid_coords_equal_points_grid_coords():
+    """The renderer's per-ray affine form ``o_g + t d_g`` equals mapping every point ``o + t d``."""
+    g = torch.Generator().manual_seed(0)
+    o = torch.randn(7, 3, generator=g, dtype=torch.float64)
+    d = torch.randn(7, 3, generator=g, dtype=torch.float64)
+    t = torch.rand(7, 11, generator=g, dtype=torch.float64) * 20
+    pts = o[:, None, :] + t[..., None] * d[:, None, :]
+    ref = points_to_grid_coords(pts, RMIN, RMAX)
+    assert torch.allclose(ray_points(*rays_to_grid_coords(o, d, RMIN, RMAX), t), ref, atol=1e-12)
+    # the box's corners map to -1 / +1 in (z, y, x) order
+    corners = points_to_grid_coords(torch.tensor([RMIN, RMAX], dtype=torch.float64), RMIN, RMAX)
+    assert corners.tolist() == [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
+
+
+def test_render_weights_stay_fp32_under_bf16_autocast():
+    """bf16 densities in, fp32 weights out under autocast: equal to the fp32 computation on the same
+    (bf16-representable) values, whereas a bf16 cumulative sum would be off by far more."""
+    g = torch.Generator().manual_seed(0)
+    tau = (torch.rand(64, 150, generator=g) * 0.5).bfloat16()
+    delta = torch.full((64, 150), 0.2).bfloat16()
+    ref_w, ref_t = render_weights(tau.float(), delta.float())
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        w, t_end = render_weights(tau, delta)
+    assert w.dtype == torch.float32 and t_end.dtype == torch.float32
+    assert torch.equal(w, ref_w) and torch.equal(t_end, ref_t)
+    bf16_cum = torch.cumsum(tau * delta, dim=-1)  # what bf16 throughout would have used
+    assert (bf16_cum.float() - torch.cumsum(tau.float() * delta.float(), -1)).abs().max() > 1e-2
+
+
+def test_renderer_losses_fp32_and_close_under_bf16_autocast():
+    """All heads under CPU bf16 autocast: fp32 loss terms within a few percent of the fp32 ones."""
+    r = make_renderer(AuxConfig())
+    r.cfg.rays_per_sample = 0
+    feats = torch.randn(1, 4, 40, 40, 10, generator=torch.Generator().manual_seed(1)) * 0.5
+    T, K = forward_camera()
+    batch = {"cam2ego": T, "label_intrinsics": K, **labels(depth=3.0)}
+    with torch.no_grad():
+        ref, _ = r(feats, batch)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low, info = r(feats, batch)
+    assert info["num_rays"] == 25 and set(low) == set(ref)
+    for k in ref:
+        assert low[k].dtype == torch.float32, k
+        assert abs(low[k].item() - ref[k].item()) <= 0.05 * abs(ref[k].item()) + 1e-3, (k, low[k], ref[k])
+
+
+def test_render_maps_are_in_pixel_order():
+    """render_maps casts its rays in length order and puts the results back: equal to rendering each
+    camera alone and to a renderer whose chunks hold one ray each."""
+    r = make_renderer(AuxConfig())
+    feats = torch.randn(1, 4, 40, 40, 10, generator=torch.Generator().manual_seed(2)) * 0.5
+    T, K = forward_camera(N=2)
+    T[0, 1, :3, :3] = T[0, 1, :3, :3] @ torch.tensor([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+    both = r.render_maps(feats, T, K, (5, 5))
+    r.cfg.ray_chunk = 1
+    for n in range(2):
+        one = r.render_maps(feats, T[:, n : n + 1], K[:, n : n + 1], (5, 5))
+        for name in both:
+            assert torch.allclose(both[name][:, n], one[name][:, 0], atol=1e-5), (name, n)

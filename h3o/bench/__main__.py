@@ -1,8 +1,11 @@
 """``python -m h3o.bench --conf FILE [--conf FILE2] [key=value ...]``: the paper's efficiency table.
 
 Prints (and writes with --json / --md / --plot) MACs, parameters, latency, peak memory, stage shares,
-the aux-vs-3D training-step ratio, the machine's matmul rate and how cost scales with grid and input
-size, for the configured model at batch 1. ``--quick`` shortens everything (for tests and smoke runs).
+the aux-vs-3D training-step ratio, the machine's matmul rate in the run's dtype, how cost scales with
+grid and input size, agreement with the fp32 model and ONNX Runtime's latency on the same input, for
+the configured model at batch 1 (seeded random weights, or ``--ckpt``'s). ``--side-by-side`` adds
+the other of fp32 / bf16 so that one table holds fp32, bf16 and ONNX Runtime. ``--quick`` shortens
+everything (for tests and smoke runs).
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ import sys
 import torch
 
 from h3o.bench.counting import count_params, model_macs
-from h3o.bench.measure import device_info, matmul_rate, run_job, spec_for
+from h3o.bench.measure import amp_dtype, device_info, matmul_rate, run_job, spec_for
 from h3o.bench.report import check_targets, markdown, plot_scaling
 from h3o.config import add_config_args, parse_config_args, to_object
 from h3o.data.io import atomic_write_json, atomic_write_text
@@ -43,27 +46,56 @@ def input_size(cfg) -> tuple[int, int]:
     return size
 
 
+RUNTIMES = {"none": "PyTorch fp32", "bf16": "PyTorch bf16 autocast", "fp16": "PyTorch fp16 autocast"}
+
+
+def side_table(rows: dict, res: dict) -> list[dict]:
+    """One row per runtime measured on the same input: PyTorch in fp32 / bf16 (``rows``: amp ->
+    inference result) and ONNX Runtime (from ``res``), in that order."""
+    out = [{"runtime": RUNTIMES[a], "latency_s": r["latency_s"], "peak_mem_bytes": r["peak_mem_bytes"],
+            "agreement_vs_fp32": r["agreement_vs_fp32"], "max_abs_logit_diff_vs_fp32": r["max_abs_logit_diff_vs_fp32"]}
+           for a, r in sorted(rows.items(), key=lambda kv: list(RUNTIMES).index(kv[0]))]
+    if res.get("onnxruntime_latency_s") is not None:
+        out.append({"runtime": f"ONNX Runtime {res['onnxruntime_version']} fp32 (CPU, dense lifter)",
+                    "latency_s": res["onnxruntime_latency_s"], "peak_mem_bytes": res["onnxruntime_peak_mem_bytes"],
+                    "agreement_vs_fp32": res["onnxruntime_agreement_vs_fp32"],
+                    "max_abs_logit_diff_vs_fp32": res["onnxruntime_max_abs_logit_diff_vs_fp32"]})
+    return out
+
+
 def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, amp: str = "none",
               compile: bool = False, isolate: bool = True, label_size=None, train: bool = True,
-              scaling: bool = True, log=print) -> dict:
-    """Measure everything for ``cfg`` (a full ``h3o.config.Config``); returns the result dict."""
+              scaling: bool = True, log=print, ckpt: str | None = None, onnx: bool = True,
+              side_by_side: bool = False) -> dict:
+    """Measure everything for ``cfg`` (a full ``h3o.config.Config``); returns the result dict.
+
+    ckpt: weights of an ``h3o.fit`` checkpoint (its own model config replaces ``cfg.model``).
+    onnx: also time the exported model under ONNX Runtime (CPU only). side_by_side: also measure
+    inference in the other of fp32 / bf16 (``side_by_side`` rows: fp32, bf16, ONNX Runtime).
+    """
     from h3o.model.net import H3ONet
 
     model = cfg.model
+    if ckpt:
+        from h3o.inference import load_module
+
+        model = load_module(ckpt).net.cfg
     image_size = input_size(cfg)
     n_cams = 6
     label_size = tuple(label_size) if label_size else (image_size[0] // 4, image_size[1] // 4)
     if quick:
         repeats = 1
-    common = {"n_cams": n_cams, "device": device, "amp": amp, "compile": compile, "repeats": repeats, "warmup": 1}
+    common = {"n_cams": n_cams, "device": device, "amp": amp, "compile": compile, "repeats": repeats, "warmup": 1,
+              "ckpt": ckpt}
 
     log(f"[bench] {cfg.name}: counting MACs on the meta device")
     macs = model_macs(model, n_cams, image_size)
     with torch.device("meta"):
         params = count_params(H3ONet(model))
-    log(f"[bench] machine matmul rate on {device}")
+    mm_dtype = amp_dtype(amp)
+    log(f"[bench] machine matmul rate on {device} in {mm_dtype}")
     mm_n = 1024 if quick else 2048
-    peak_mm = matmul_rate(device, n=mm_n, repeats=3 if quick else 5)
+    peak_mm = matmul_rate(device, n=mm_n, repeats=3 if quick else 5, dtype=mm_dtype)
     log("[bench] inference latency / memory")
     inf = run_job("inference", spec_for(model, image_size=list(image_size), **common), isolate)
     res = {
@@ -79,6 +111,8 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
         "lifter_share": inf["stage_share"]["lifter"],
         "peak_matmul_macs_per_s": peak_mm,
         "matmul_size": mm_n,
+        "matmul_dtype": str(mm_dtype).removeprefix("torch."),
+        "weights": ckpt or "seeded random init (torch.manual_seed(0))",
         "achieved_macs_per_s": macs["macs_conv"] / inf["latency_s"],
         "device": device_info(device),
         "device_kind": device,
@@ -89,6 +123,17 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
         "quick": quick,
     }
     res["achieved_fraction_of_matmul"] = res["achieved_macs_per_s"] / peak_mm
+    rows = {amp: inf}
+    if side_by_side and amp in ("none", "bf16"):
+        other = "bf16" if amp == "none" else "none"
+        log(f"[bench] inference latency / memory, amp={other} (side by side)")
+        rows[other] = run_job("inference", spec_for(model, image_size=list(image_size), **(common | {"amp": other})), isolate)
+    res["onnxruntime_latency_s"] = None
+    if onnx and device == "cpu":
+        log("[bench] ONNX export and ONNX Runtime latency (CPU, dense lifter)")
+        ort_res = run_job("onnxruntime", spec_for(model, image_size=list(image_size), **common), isolate)
+        res.update(ort_res)
+    res["side_by_side"] = side_table(rows, res)
     res["train"], res["train_step_ratio_aux_vs_3d"] = None, None
     if train:
         log(f"[bench] training steps (aux on every labelled pixel vs 3D only), labels {label_size}")
@@ -130,6 +175,10 @@ def main(argv=None) -> dict:
     p.add_argument("--label-size", type=int, nargs=2, metavar=("H", "W"), help="2D label resolution (default image/4)")
     p.add_argument("--no-train", action="store_true", help="skip the training-step ratio")
     p.add_argument("--no-scaling", action="store_true", help="skip the scaling sweep")
+    p.add_argument("--ckpt", help="h3o.fit checkpoint: its weights and model config (default: seeded random init)")
+    p.add_argument("--side-by-side", action="store_true",
+                   help="also measure inference in the other of fp32 / bf16: one table of fp32, bf16, ONNX Runtime")
+    p.add_argument("--no-onnx", action="store_true", help="skip the ONNX export and ONNX Runtime latency")
     p.add_argument("--no-isolate", action="store_true",
                    help="measure in this process (faster; peak memory less reliable)")
     args, dcfg = parse_config_args(p, argv)
@@ -142,7 +191,8 @@ def main(argv=None) -> dict:
     cfg = to_object(dcfg)
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     res = run_bench(cfg, args.device, args.repeats, args.quick, args.amp, args.compile, not args.no_isolate,
-                    args.label_size, not args.no_train, not args.no_scaling, log)
+                    args.label_size, not args.no_train, not args.no_scaling, log, ckpt=args.ckpt,
+                    onnx=not args.no_onnx, side_by_side=args.side_by_side)
     res["command"] = "python -m h3o.bench " + " ".join(sys.argv[1:] if argv is None else argv)
     md = markdown(res)
     print(md)

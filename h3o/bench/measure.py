@@ -12,6 +12,7 @@ process.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
@@ -28,6 +29,7 @@ from pathlib import Path
 
 import torch
 from omegaconf import OmegaConf
+from torch import Tensor
 
 STAGES = ("backbone", "lifter", "occ_head")
 AMP_DTYPES = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -58,7 +60,7 @@ def sync(device: str) -> None:
 
 
 def matmul_rate(device: str = "cpu", n: int = 2048, repeats: int = 5, dtype=torch.float32) -> float:
-    """Dense (n x n) @ (n x n) throughput in MACs/s: the best of ``repeats`` timed products."""
+    """Dense (n x n) @ (n x n) throughput in MACs/s in ``dtype``: the best of ``repeats`` timed products."""
     a = torch.randn(n, n, device=device, dtype=dtype)
     b = torch.randn(n, n, device=device, dtype=dtype)
     a @ b  # warm-up
@@ -138,6 +140,19 @@ def model_config_from(d: dict):
     return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(ModelConfig), d))
 
 
+def amp_dtype(amp: str) -> torch.dtype:
+    """The dtype a run's matrix products use: the autocast dtype, else fp32."""
+    return AMP_DTYPES[amp] or torch.float32
+
+
+def agreement(logits: Tensor, ref: Tensor) -> dict:
+    """``agreement_vs_fp32`` (fraction of voxels whose argmax equals ``ref``'s) and
+    ``max_abs_logit_diff_vs_fp32`` of (B, K, X, Y, Z) logits against fp32 logits of the same input."""
+    logits, ref = logits.float(), ref.float()
+    return {"agreement_vs_fp32": float((logits.argmax(1) == ref.argmax(1)).double().mean()),
+            "max_abs_logit_diff_vs_fp32": float((logits - ref).abs().max())}
+
+
 def autocast_ctx(device: str, amp: str):
     dtype = AMP_DTYPES[amp]
     if dtype is None:
@@ -145,13 +160,20 @@ def autocast_ctx(device: str, amp: str):
     return torch.autocast(device_type="cuda" if device.startswith("cuda") else "cpu", dtype=dtype)
 
 
-def build_net(model_cfg, device: str = "cpu", compile: bool = False, compile_backend: str = "inductor"):
-    """An eval-mode H3ONet with random weights; ``compile`` compiles each stage separately, so the
+def build_net(model_cfg, device: str = "cpu", compile: bool = False, compile_backend: str = "inductor",
+              ckpt: str | None = None):
+    """An eval-mode H3ONet: the seeded random init, or the weights of the ``h3o.fit`` checkpoint
+    ``ckpt`` (whose model must be ``model_cfg``); ``compile`` compiles each stage separately, so the
     stage timers (hooks on the stage modules) still see stage boundaries."""
     from h3o.model.net import H3ONet
 
     torch.manual_seed(0)
-    net = H3ONet(model_cfg).to(device).eval()
+    net = H3ONet(model_cfg)
+    if ckpt:
+        from h3o.inference import load_module
+
+        net.load_state_dict(load_module(ckpt).net.state_dict())
+    net = net.to(device).eval()
     if compile:
         for name in STAGES:
             setattr(net, name, torch.compile(getattr(net, name), backend=compile_backend))
@@ -185,13 +207,15 @@ def stage_timers(net, device: str, totals: dict):
 def inference_job(spec: dict) -> dict:
     """Latency (median), stage shares and peak memory of batch-1 inference for one configuration.
 
-    spec: model (ModelConfig as dict), n_cams, image_size, device, amp, compile, repeats, warmup.
+    spec: model (ModelConfig as dict), n_cams, image_size, device, amp, compile, repeats, warmup,
+    ckpt (optional weights). Under autocast the logits are also compared with the same model's fp32
+    logits on the same input (``agreement``).
     """
     from h3o.bench.inputs import synthetic_inputs
 
     device, amp = spec["device"], spec.get("amp", "none")
     cfg = model_config_from(spec["model"])
-    net = build_net(cfg, device, spec.get("compile", False), spec.get("compile_backend", "inductor"))
+    net = build_net(cfg, device, spec.get("compile", False), spec.get("compile_backend", "inductor"), spec.get("ckpt"))
     inputs = synthetic_inputs(spec["n_cams"], tuple(spec["image_size"]), 1, device)
 
     def run():
@@ -211,9 +235,15 @@ def inference_job(spec: dict) -> dict:
     if not device.startswith("cuda"):
         release_cpu_heap()  # after timing: the fixed threshold would slow the timed runs down
     with PeakMemory(device) as pm:
-        run()
+        low = run()
+    if AMP_DTYPES[amp] is None:
+        agree = {"agreement_vs_fp32": 1.0, "max_abs_logit_diff_vs_fp32": 0.0}  # the fp32 model itself
+    else:
+        with torch.no_grad():
+            agree = agreement(low, net(*inputs))
     total = sum(times)
     return {
+        **agree,
         "latency_s": statistics.median(times),
         "latency_runs_s": times,
         "peak_mem_bytes": pm.peak_bytes,
@@ -278,7 +308,89 @@ def train_job(spec: dict) -> dict:
     return out
 
 
-JOBS = {"inference": inference_job, "train": train_job}
+def train_steps_job(spec: dict) -> dict:
+    """``steps`` optimiser steps (AdamW) with all auxiliary heads on every labelled pixel of one batch:
+    median time per step after the first (warm-up) step, and the peak memory increase over all of them
+    (optimiser state included). spec: as ``train_job`` plus steps."""
+    from h3o.bench.inputs import synthetic_train_batch
+    from h3o.lit import H3OModule, OptimConfig
+
+    device, amp = spec["device"], spec.get("amp", "none")
+    cfg = model_config_from(spec["model"])
+    cfg.renderer.rays_per_sample = 0  # every labelled pixel, as the paper
+    torch.manual_seed(0)
+    module = H3OModule(cfg, OptimConfig(), free_id=cfg.num_classes - 1,
+                       class_names=[str(i) for i in range(cfg.num_classes)]).to(device).train()
+    batch = synthetic_train_batch(cfg, spec["n_cams"], tuple(spec["image_size"]), tuple(spec["label_size"]),
+                                  spec.get("lidar_fraction", 0.07), device)
+    opt = torch.optim.AdamW([p for p in module.parameters() if p.requires_grad], lr=1e-4)
+    if not device.startswith("cuda"):
+        release_cpu_heap()
+    times, losses = [], []
+    with PeakMemory(device) as pm:
+        for _ in range(max(2, spec["steps"])):
+            t = time.perf_counter()
+            opt.zero_grad(set_to_none=True)
+            with autocast_ctx(device, amp):
+                terms = module.compute_losses(batch, render=True)
+            terms["total"].backward()
+            opt.step()
+            sync(device)
+            times.append(time.perf_counter() - t)
+            losses.append(float(terms["total"].detach()))
+    return {"train_steps": len(times), "train_step_s": statistics.median(times[1:]), "train_step_runs_s": times,
+            "train_peak_mem_bytes": pm.peak_bytes, "train_peak_mem_method": pm.method,
+            "train_loss_first": losses[0], "train_loss_last": losses[-1],
+            "has_aux": module.renderer is not None}
+
+
+def onnxruntime_job(spec: dict) -> dict:
+    """The model exported by ``h3o.export.export_onnx`` (dense lifter, fp32) run by ONNX Runtime on the
+    CPU on the same input as ``inference_job``: latency (median after warm-up), peak memory, and
+    agreement with PyTorch's fp32 logits. spec: as ``inference_job`` (device must be cpu)."""
+    import onnxruntime as ort
+
+    from h3o.bench.inputs import synthetic_inputs
+    from h3o.export import export_onnx
+
+    cfg = model_config_from(spec["model"])
+    cfg.lifter.sparse = False  # the exported graph's shapes must not depend on the data
+    net = build_net(cfg, "cpu", ckpt=spec.get("ckpt"))
+    inputs = synthetic_inputs(spec["n_cams"], tuple(spec["image_size"]), 1, "cpu")
+    with torch.no_grad():
+        ref = net(*inputs)
+    with tempfile.TemporaryDirectory(prefix="h3o_bench_onnx_") as tmp:
+        path = Path(tmp) / "h3o.onnx"
+        with contextlib.redirect_stdout(sys.stderr):  # the exporter's progress lines; stdout is the report
+            exporter = export_onnx(net, inputs, path, exporter=spec.get("exporter", "auto"))
+        del net
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = torch.get_num_threads()
+        sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    feed = {i.name: t.numpy() for i, t in zip(sess.get_inputs(), inputs)}
+    for _ in range(max(1, spec.get("warmup", 1))):
+        sess.run(None, feed)
+    times = []
+    for _ in range(max(1, spec["repeats"])):
+        t = time.perf_counter()
+        sess.run(None, feed)
+        times.append(time.perf_counter() - t)
+    release_cpu_heap()
+    with PeakMemory("cpu") as pm:
+        logits = sess.run(None, feed)[0]
+    agree = agreement(torch.from_numpy(logits), ref)
+    return {
+        "onnxruntime_latency_s": statistics.median(times),
+        "onnxruntime_latency_runs_s": times,
+        "onnxruntime_peak_mem_bytes": pm.peak_bytes,
+        "onnxruntime_agreement_vs_fp32": agree["agreement_vs_fp32"],
+        "onnxruntime_max_abs_logit_diff_vs_fp32": agree["max_abs_logit_diff_vs_fp32"],
+        "onnxruntime_version": ort.__version__,
+        "onnx_exporter": exporter,
+    }
+
+
+JOBS = {"inference": inference_job, "train": train_job, "train_steps": train_steps_job, "onnxruntime": onnxruntime_job}
 
 
 def run_job(kind: str, spec: dict, isolate: bool = True, timeout: float | None = None) -> dict:

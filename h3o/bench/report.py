@@ -12,7 +12,8 @@ TARGETS = [
     ("lifter_share", "<=", 0.10, "lifter <= 10% of inference time"),
     ("train_step_ratio_aux_vs_3d", "<=", 1.5, "aux training step <= 1.5x the 3D-only step"),
     ("train_peak_mem_bytes_aux", "<=", 16e9, "training step (batch 1, all heads) fits in 16 GB"),
-    ("achieved_fraction_of_matmul", ">=", 0.60, "achieved MAC/s >= 60% of the matmul rate (CPU)"),
+    ("achieved_fraction_of_matmul", ">=", 0.60, "achieved MAC/s >= 60% of the matmul rate in the run's dtype (CPU)"),
+    ("agreement_vs_fp32", ">=", 0.995, "argmax agreement with the fp32 model >= 99.5% (meant for a trained --ckpt)"),
 ]
 
 
@@ -53,11 +54,14 @@ def markdown(res: dict) -> str:
         f"| other (intrinsics scaling, glue) | {max(0.0, res['latency_s'] - sum(res['stage_s'].values())):.3f} | "
         f"{100 * max(0.0, 1 - sum(share.values())):.1f}% |",
         "",
-        f"Machine dense matmul ({res['matmul_size']}^3 fp32): {res['peak_matmul_macs_per_s'] / 1e9:.1f} GMAC/s; "
+        f"Machine dense matmul ({res['matmul_size']}^3 {res.get('matmul_dtype', 'float32')}, the run's dtype): "
+        f"{res['peak_matmul_macs_per_s'] / 1e9:.1f} GMAC/s; "
         f"model achieved {res['achieved_macs_per_s'] / 1e9:.1f} GMAC/s (macs_conv / latency) = "
         f"{100 * res['achieved_fraction_of_matmul']:.0f}% of it.",
         "",
     ]
+    if res.get("side_by_side"):
+        lines += [side_by_side_markdown(res["side_by_side"]), ""]
     if tr:
         lab = tr.get("labels", {})
         lines += [
@@ -88,6 +92,16 @@ def markdown(res: dict) -> str:
         vs = "n/a" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))
         lines.append(f"| {t['what']} | {vs} | {'n/a' if t['met'] is None else ('yes' if t['met'] else 'no')} |")
     return "\n".join(lines) + "\n"
+
+
+def side_by_side_markdown(rows: list[dict]) -> str:
+    """The fp32 / bf16 / ONNX Runtime table (same model, same input)."""
+    lines = ["| Runtime (same input) | Latency (s) | Peak memory (GB) | Argmax agreement with fp32 | Max abs logit diff |",
+             "|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['runtime']} | {r['latency_s']:.3f} | {r['peak_mem_bytes'] / 1e9:.2f} | "
+                     f"{100 * r['agreement_vs_fp32']:.3f}% | {r['max_abs_logit_diff_vs_fp32']:.3g} |")
+    return "\n".join(lines)
 
 
 def plot_scaling(res: dict, path: str | Path) -> None:
