@@ -2,7 +2,8 @@
 
 Folders of the package follow what is measured: ``counting`` (MACs and parameters on the meta device),
 ``inputs`` (synthetic camera inputs and 2D labels on the packaged nuScenes rig), ``measure`` (latency,
-stage shares, peak memory, training steps, the machine's matmul rate), ``report`` (markdown and plot).
+stage shares, peak memory, training steps, the machine's matmul rate, ONNX Runtime), ``report`` (markdown
+and plot), ``gpu_check`` (``make gpu-check``: the paper setting on one GPU, one table).
 """
 
 from h3o.bench.counting import count_macs, count_params, sampling_macs_formula
