@@ -192,6 +192,17 @@ def test_build_net_loads_checkpoint_weights(tmp_path):
     w = "occ_head.classifier.weight"
     assert torch.equal(net.state_dict()[w], module.net.state_dict()[w])
     assert not torch.equal(seeded.state_dict()[w], module.net.state_dict()[w])
+    # the bench takes the checkpoint's model config over the conf's (here: 8 channels, not 16)
+    from h3o.bench.__main__ import main
+
+    conf = tmp_path / "tiny.yaml"
+    model16 = {**TINY, "backbone": {**TINY["backbone"], "channels": 16}, "occ_head": {"channels": 16, "num_blocks": 1}}
+    conf.write_text(OmegaConf.to_yaml({"name": "tiny", "data": {"transform": {"image_size": [32, 64]}}, "model": model16}))
+    res = main(["--conf", str(conf), "--ckpt", str(ck), "--quick", "--no-isolate", "--no-train", "--no-scaling",
+                "--no-onnx", "--amp", "bf16"])
+    assert res["channels"] == 8 and res["weights"] == str(ck)
+    assert res["macs_conv"] == model_macs(cfg, 6, (32, 64))["macs_conv"]
+    assert 0.9 < res["agreement_vs_fp32"] <= 1.0
 
 
 def test_bench_bf16_side_by_side_with_onnxruntime(tmp_path):
