@@ -9,7 +9,7 @@ from typing import Optional
 import lightning as L
 import torch
 
-from h3o.data.prepared import PreparedDataset, collate, read_meta
+from h3o.data.prepared import PreparedDataset, collate, occ_budget_tokens, read_meta, read_split
 from h3o.data.synthetic import SyntheticConfig
 from h3o.data.transforms import Transform, TransformConfig
 
@@ -38,6 +38,22 @@ class DataConfig:
     """Use only the first N training samples (0 = all)."""
     limit_val: int = 0
     """Use only the first N validation samples (0 = all)."""
+    occ_label_fraction: float = 1.0
+    """3D-label budget: the share of training samples that keep their 3D labels (a seeded choice,
+    ``h3o.data.prepared.occ_budget_tokens``); the others train on their 2D labels only. Validation is
+    unaffected. 1.0 = all."""
+    occ_label_seed: int = 0
+    """Seed of the choice of ``occ_label_fraction``'s kept training samples."""
+
+
+def occ_label_tokens(cfg: DataConfig) -> set[str] | None:
+    """The training tokens that keep their 3D labels under ``cfg.occ_label_fraction`` (None = all)."""
+    if float(cfg.occ_label_fraction) >= 1.0:
+        return None
+    tokens = read_split(cfg.root, cfg.train_split)
+    if cfg.limit_train:
+        tokens = tokens[: cfg.limit_train]
+    return occ_budget_tokens(tokens, cfg.occ_label_fraction, cfg.occ_label_seed)
 
 
 def prepare_data_root(cfg: DataConfig) -> Path:
@@ -69,8 +85,23 @@ class H3ODataModule(L.LightningDataModule):
         c = self.cfg
         if stage in (None, "fit"):
             grid_range = (self.meta.range_min, self.meta.range_max)  # a flip needs a grid symmetric in y
-            self.train_set = PreparedDataset(c.root, c.train_split, Transform(c.transform, train=True, grid_range=grid_range), c.limit_train)
-        self.val_set = PreparedDataset(c.root, c.val_split, Transform(c.transform, train=False), c.limit_val)
+            kept = occ_label_tokens(c)
+            self.train_set = PreparedDataset(c.root, c.train_split, Transform(c.transform, train=True, grid_range=grid_range), c.limit_train, occ_tokens=kept)
+            if kept is not None:
+                self._record_budget(kept)
+        self.val_set = PreparedDataset(c.root, c.val_split, Transform(c.transform, train=False), c.limit_val, require_occ=True)
+
+    def _record_budget(self, kept: set[str]) -> None:
+        """Say which training samples keep their 3D labels, and write them to the run folder."""
+        n = len(self.train_set.tokens)
+        print(f"[h3o] 3D-label budget {self.cfg.occ_label_fraction:g}: {len(kept)} of {n} training samples keep their 3D labels (seed {self.cfg.occ_label_seed})", flush=True)
+        trainer = getattr(self, "trainer", None)
+        if trainer is not None and trainer.is_global_zero and trainer.default_root_dir:
+            from h3o.data.io import atomic_write_text
+
+            path = Path(trainer.default_root_dir) / "occ_label_tokens.txt"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(path, "".join(t + "\n" for t in sorted(kept)))
 
     def _loader(self, ds, batch_size: int, shuffle: bool, sampler=None):
         return torch.utils.data.DataLoader(

@@ -163,7 +163,28 @@ def print_report(results: dict, class_names=OCC3D_CLASSES, file=None) -> None:
         lines.append(f"RayIoU {_fmt(results['rayiou']).strip()}  ({at})")
     if base:
         lines.append("baseline: one class per height: " + ", ".join(base["layer_classes"]))
+    lines += reconstruction_lines(results.get("reconstruction"))
     print("\n".join(lines), file=file)
+
+
+def reconstruction_lines(rec: dict | None) -> list[str]:
+    """Report lines of the rendered maps' scores (``results["reconstruction"]``), one per head."""
+    if not rec:
+        return []
+    out = ["rendered 2D maps vs their labels (labelled pixels of the split):"]
+    if "depth_abs_rel" in rec:
+        out.append(
+            f"  depth     AbsRel {rec['depth_abs_rel']:.3f}  RMSE {_fmt(rec['depth_rmse']).strip()} m  "
+            f"delta<1.25 {_fmt(rec['depth_delta1']).strip()} %  (labels inside the grid)"
+        )
+    if "semantics_miou" in rec:
+        out.append(f"  semantics mIoU {_fmt(rec['semantics_miou']).strip()} %")
+    if "normals_mean_angle_deg" in rec:
+        out.append(
+            f"  normals   mean angle {_fmt(rec['normals_mean_angle_deg']).strip()} deg  "
+            f"within 30 deg {_fmt(rec['normals_within_30deg']).strip()} %"
+        )
+    return out
 
 
 def _json_safe(obj):

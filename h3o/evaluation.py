@@ -7,19 +7,24 @@ processes and the distributed sampler repeats no sample).
 from __future__ import annotations
 
 import functools
+import itertools
 from pathlib import Path
 
 import lightning as L
 import torch
 
-from h3o.data.prepared import load_occ_labels, read_meta, read_split
+from h3o.data.prepared import has_occ_labels, load_occ_labels, occ_budget_tokens, read_meta, read_split
 from h3o.metrics.baseline import height_baseline_from_histograms, layer_histograms
 
 
 @functools.lru_cache(maxsize=8)
-def _train_histograms(root: str, split: str, limit: int) -> torch.Tensor:
+def _train_histograms(root: str, split: str, limit: int, occ_fraction: float = 1.0, occ_seed: int = 0, limit_train: int = 0) -> torch.Tensor:
     meta = read_meta(root)
-    tokens = read_split(root, split)[:limit]
+    tokens = read_split(root, split)
+    if occ_fraction < 1.0:  # a 3D-label budget: only the kept samples' labels may be read
+        kept = occ_budget_tokens(tokens[:limit_train] if limit_train else tokens, occ_fraction, occ_seed)
+        tokens = [t for t in tokens if t in kept]
+    tokens = list(itertools.islice((t for t in tokens if has_occ_labels(root, t)), limit))
 
     def pairs():
         for t in tokens:
@@ -30,11 +35,15 @@ def _train_histograms(root: str, split: str, limit: int) -> torch.Tensor:
 
 
 def train_histograms(data_cfg, limit: int = 200) -> torch.Tensor:
-    """(Z, K) class counts per z layer inside mask_camera over up to ``limit`` training samples.
+    """(Z, K) class counts per z layer inside mask_camera over up to ``limit`` training samples that
+    have 3D labels (under a 3D-label budget, only the kept ones).
 
     Read once per process: the class weights at the start of training and the height baseline at the
     end share it (a copy is returned, so callers may modify theirs)."""
-    return _train_histograms(str(data_cfg.root), data_cfg.train_split, limit).clone()
+    return _train_histograms(
+        str(data_cfg.root), data_cfg.train_split, limit, float(getattr(data_cfg, "occ_label_fraction", 1.0)),
+        int(getattr(data_cfg, "occ_label_seed", 0)), int(getattr(data_cfg, "limit_train", 0)),
+    ).clone()
 
 
 def train_baseline_layers(data_cfg, limit: int = 200) -> torch.Tensor:

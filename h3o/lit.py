@@ -13,6 +13,7 @@ from torch import nn
 
 from h3o.losses import occupancy_ce
 from h3o.metrics import Occ3DMIoU, RayIoU, ReconstructionFScore, SSCMetric, expand_baseline
+from h3o.metrics.reconstruction import build_reconstruction_metrics, reconstruction_results, update_from_maps
 from h3o.model.net import H3ONet, ModelConfig, build_renderer
 
 
@@ -55,6 +56,8 @@ class H3OModule(L.LightningModule):
         cw = torch.tensor(model.class_weights, dtype=torch.float32) if model.class_weights else None
         self.register_buffer("class_weights", cw, persistent=False)
         self.val_miou = Occ3DMIoU(num_classes=model.num_classes, free_id=free_id)
+        # rendered maps of every enabled head scored against their labels at each validation
+        self.val_recon = build_reconstruction_metrics(self.renderer.heads if self.renderer is not None else [], model.num_classes, free_id)
         self.eval_metrics: nn.ModuleDict | None = None
         self.baseline_layers: torch.Tensor | None = None
         self.eval_results: dict | None = None
@@ -108,7 +111,12 @@ class H3OModule(L.LightningModule):
         return terms["total"]
 
     def validation_step(self, batch, batch_idx):
-        logits = self.net(batch["images"], batch["intrinsics"], batch["cam2ego"])
+        if "has_occ" in batch and not bool(batch["has_occ"].all()):
+            bad = [t for t, h in zip(batch.get("token", []), batch["has_occ"].tolist()) if not h]
+            raise ValueError(f"validation sample(s) {bad} have no 3D labels; the validation split must be fully labelled")
+        feats, logits = self.net.features(batch["images"], batch["intrinsics"], batch["cam2ego"])
+        if len(self.val_recon) and "label_intrinsics" in batch:
+            self._update_reconstruction(feats, batch)
         pred, gt, mask = logits.argmax(1), batch["occ"], batch.get("mask_camera")
         self.val_miou.update(pred, gt, mask)
         if self.eval_metrics is not None:
@@ -121,7 +129,30 @@ class H3OModule(L.LightningModule):
                 base = expand_baseline(self.baseline_layers, gt.shape[1:]).to(gt.device)
                 self.eval_metrics["baseline"].update(base.expand_as(gt), gt, mask)
 
+    def _update_reconstruction(self, feats, batch) -> None:
+        """Render every pixel of the label maps (renderer in eval mode: samples at step centres, no
+        jitter and no ray subsampling) and score the labelled ones. Full maps cost about
+        N x h x w rays per sample, more than a training step's ``rays_per_sample``."""
+        h, w = batch["depth"].shape[-2:] if "depth" in batch else batch["semantics"].shape[-2:]
+        was_training = self.renderer.training
+        self.renderer.eval()
+        maps = self.renderer.render_maps(feats, batch["cam2ego"], batch["label_intrinsics"], (h, w))
+        self.renderer.train(was_training)
+        depth_head = self.renderer.heads["depth"] if "depth" in self.renderer.heads else None
+        inside = bool(getattr(getattr(depth_head, "cfg", None), "inside_grid_only", True))
+        update_from_maps(self.val_recon, maps, batch, depth_inside_grid_only=inside)
+
     def on_validation_epoch_end(self):
+        recon = {}
+        if len(self.val_recon):
+            with warnings.catch_warnings():  # no labelled pixel (compute before update): NaN scores
+                warnings.filterwarnings("ignore", message=".*compute.*before.*update")
+                recon = reconstruction_results(self.val_recon)
+            for k, v in recon.items():
+                if not math.isnan(v):
+                    self.log(f"val/{k}", v, sync_dist=False)  # compute() already summed the states over ranks
+            for metric in self.val_recon.values():
+                metric.reset()
         if self.eval_metrics is not None:
             from h3o.evaluate import results_from_metrics
 
@@ -138,6 +169,8 @@ class H3OModule(L.LightningModule):
                     "completion_precision": float(s["completion_precision"]) * 100.0,
                     "completion_recall": float(s["completion_recall"]) * 100.0,
                 }
+            if recon:
+                self.eval_results["reconstruction"] = recon
             for metric in m.values():
                 metric.reset()
         res = self.val_miou.compute()

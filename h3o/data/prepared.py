@@ -7,7 +7,8 @@ Layout (documented for users in ``docs/FORMAT.md``)::
       splits/<split>.txt         one sample token per line
       samples/<token>/
         sample.json              cameras (image path, cam2img, cam2ego, image size) and label paths
-        labels.npz               3D labels, Occ3D layout (may live elsewhere: ``occ_path``)
+        labels.npz               3D labels, Occ3D layout (may live elsewhere: ``occ_path``; absent when
+                                 sample.json's "occ" is null: a sample with 2D labels only)
         labels2d.npz             2D labels of every camera: depth, semantics, normals, label_intrinsics
         <images>                 one image per camera (may live elsewhere: absolute paths)
 
@@ -133,7 +134,7 @@ def write_sample_json(
     root: str | Path,
     token: str,
     cameras: list[dict],
-    occ_path: str = "labels.npz",
+    occ_path: str | None = "labels.npz",
     labels2d_path: str | None = "labels2d.npz",
     extra: dict | None = None,
 ) -> None:
@@ -141,6 +142,7 @@ def write_sample_json(
 
     Each camera dict: ``name``, ``image`` (path), ``image_size`` [H, W], ``cam2img`` 3x3 at that size,
     ``cam2ego`` 4x4 (camera x right, y down, z forward -> ego frame of the 3D labels).
+    ``occ_path=None`` writes a sample without 3D labels (2D labels only).
     """
     for c in cameras:
         missing = {"name", "image", "image_size", "cam2img", "cam2ego"} - set(c)
@@ -179,9 +181,40 @@ def _sample_json(root: str | Path, token: str) -> tuple[Path, dict]:
         raise ValueError(f"sample {token}: corrupt {jpath} ({e})") from e
 
 
+def has_occ_labels(root: str | Path, token: str) -> bool:
+    """Whether a sample has 3D labels (``sample.json`` "occ" is a path, not null)."""
+    return bool(_sample_json(root, token)[1].get("occ"))
+
+
+def unlabelled_occ(meta: DatasetMeta) -> dict[str, np.ndarray]:
+    """The 3D "labels" of a sample without them: every voxel 255 (ignored), both masks empty, so the
+    occupancy loss counts none of its voxels."""
+    shape = meta.grid_shape
+    return {
+        "semantics": np.full(shape, IGNORE_INDEX, np.uint8),
+        "mask_lidar": np.zeros(shape, np.uint8),
+        "mask_camera": np.zeros(shape, np.uint8),
+    }
+
+
+def occ_budget_tokens(tokens: list[str], fraction: float, seed: int = 0) -> set[str]:
+    """The tokens that keep their 3D labels under a 3D-label budget: ``round(fraction * n)`` of the
+    ``n`` tokens, drawn without replacement by a seeded permutation of the sorted tokens (so the
+    choice depends only on the set of tokens, the fraction and the seed, not on the split's order)."""
+    if not 0.0 <= float(fraction) <= 1.0:
+        raise ValueError(f"data.occ_label_fraction must lie in [0, 1], got {fraction!r}")
+    ordered = sorted(set(tokens))
+    k = int(round(float(fraction) * len(ordered)))
+    perm = np.random.default_rng(int(seed)).permutation(len(ordered))
+    return {ordered[i] for i in perm[:k]}
+
+
 def load_occ_labels(root: str | Path, token: str, meta: DatasetMeta) -> dict[str, np.ndarray]:
-    """The 3D labels of one sample: ``semantics``, ``mask_lidar``, ``mask_camera`` uint8 (X, Y, Z)."""
+    """The 3D labels of one sample: ``semantics``, ``mask_lidar``, ``mask_camera`` uint8 (X, Y, Z).
+    Raises ValueError naming the sample if it has none (see ``has_occ_labels``)."""
     sdir, sj = _sample_json(root, token)
+    if not sj.get("occ"):
+        raise ValueError(f"sample {token}: has no 3D labels (sample.json \"occ\" is null)")
     occ = load_npz(_resolve(sdir, sj["occ"]), ["semantics", "mask_lidar", "mask_camera"], f"sample {token}: ")
     shape = meta.grid_shape
     for k, v in occ.items():
@@ -190,12 +223,14 @@ def load_occ_labels(root: str | Path, token: str, meta: DatasetMeta) -> dict[str
     return occ
 
 
-def load_raw_sample(root: str | Path, token: str, meta: DatasetMeta) -> dict:
+def load_raw_sample(root: str | Path, token: str, meta: DatasetMeta, drop_occ: bool = False) -> dict:
     """Read one sample as stored, before any resizing or normalisation.
 
     Returns a dict with ``images`` uint8 (N, H, W, 3) numpy, ``intrinsics`` (N, 3, 3),
-    ``cam2ego`` (N, 4, 4), ``occ`` / ``mask_camera`` / ``mask_lidar`` (X, Y, Z), the 2D labels
-    (``depth``, ``semantics``, ``normals``, ``label_intrinsics``) and ``token``.
+    ``cam2ego`` (N, 4, 4), ``occ`` / ``mask_camera`` / ``mask_lidar`` (X, Y, Z), ``has_occ`` bool,
+    the 2D labels (``depth``, ``semantics``, ``normals``, ``label_intrinsics``) and ``token``.
+    A sample without 3D labels (sample.json "occ" null), or any sample when ``drop_occ`` (a
+    3D-label budget), gets ``unlabelled_occ`` and ``has_occ = False``.
     """
     sdir, sj = _sample_json(root, token)
     cams = sj["cameras"]
@@ -208,7 +243,8 @@ def load_raw_sample(root: str | Path, token: str, meta: DatasetMeta) -> dict:
             )
     if len({im.shape for im in images}) != 1:
         raise ValueError(f"sample {token}: cameras have different image sizes {[im.shape for im in images]}")
-    occ = load_occ_labels(root, token, meta)
+    has_occ = bool(sj.get("occ")) and not drop_occ
+    occ = load_occ_labels(root, token, meta) if has_occ else unlabelled_occ(meta)
     out = {
         "token": token,
         "images": np.stack(images),
@@ -217,6 +253,7 @@ def load_raw_sample(root: str | Path, token: str, meta: DatasetMeta) -> dict:
         "occ": occ["semantics"],
         "mask_lidar": occ["mask_lidar"],
         "mask_camera": occ["mask_camera"],
+        "has_occ": has_occ,
     }
     if sj.get("labels2d"):
         l2 = load_npz(
@@ -239,7 +276,7 @@ def to_contract(raw: dict) -> dict:
     Returns ``images`` float32 (N, 3, H, W) ImageNet-normalised, ``intrinsics`` (N, 3, 3), ``cam2ego``
     (N, 4, 4), ``occ`` int64 (X, Y, Z), ``mask_camera``/``mask_lidar`` bool (X, Y, Z), ``depth``
     (N, h, w), ``semantics`` int64 (N, h, w), ``normals`` (N, 3, h, w), ``label_intrinsics`` (N, 3, 3),
-    ``token`` str.
+    ``has_occ`` bool scalar (False: no 3D labels, ``occ`` all 255 and masks empty), ``token`` str.
     """
     img = torch.from_numpy(np.ascontiguousarray(raw["images"])).permute(0, 3, 1, 2).float() / 255.0
     mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
@@ -252,6 +289,7 @@ def to_contract(raw: dict) -> dict:
         "occ": torch.as_tensor(np.asarray(raw["occ"]).astype(np.int64)),
         "mask_camera": torch.as_tensor(np.asarray(raw["mask_camera"]).astype(bool)),
         "mask_lidar": torch.as_tensor(np.asarray(raw["mask_lidar"]).astype(bool)),
+        "has_occ": torch.tensor(bool(raw.get("has_occ", True))),
     }
     if "depth" in raw:
         out["depth"] = torch.as_tensor(np.asarray(raw["depth"], np.float32))
@@ -271,9 +309,15 @@ class PreparedDataset(torch.utils.data.Dataset):
             (resize, crop, flip, colour jitter: see ``h3o.data.transforms``); it must keep images,
             intrinsics, extrinsics and labels consistent.
         limit: keep only the first ``limit`` samples (0 = all).
+        occ_tokens: if given, only these tokens keep their 3D labels (a 3D-label budget; the others
+            load as samples without 3D labels).
+        require_occ: refuse (ValueError naming it) a sample without 3D labels, e.g. in validation.
     """
 
-    def __init__(self, root: str | Path, split: str, transform: Callable | None = None, limit: int = 0):
+    def __init__(
+        self, root: str | Path, split: str, transform: Callable | None = None, limit: int = 0,
+        occ_tokens: set[str] | None = None, require_occ: bool = False,
+    ):
         self.root = Path(root)
         if not self.root.is_dir():
             raise FileNotFoundError(f"dataset folder {self.root} does not exist")
@@ -285,12 +329,22 @@ class PreparedDataset(torch.utils.data.Dataset):
         if not self.tokens:
             raise ValueError(f"{self.root}: split '{split}' is empty")
         self.transform = transform
+        self.occ_tokens = None if occ_tokens is None else set(occ_tokens)
+        self.require_occ = require_occ
 
     def __len__(self) -> int:
         return len(self.tokens)
 
     def raw(self, index: int) -> dict:
-        return load_raw_sample(self.root, self.tokens[index], self.meta)
+        token = self.tokens[index]
+        drop = self.occ_tokens is not None and token not in self.occ_tokens
+        raw = load_raw_sample(self.root, token, self.meta, drop_occ=drop)
+        if self.require_occ and not raw["has_occ"]:
+            raise ValueError(
+                f"sample {token} of split '{self.split}' has no 3D labels (sample.json \"occ\" is null); "
+                f"the {self.split} split must be fully labelled"
+            )
+        return raw
 
     def __getitem__(self, index: int) -> dict:
         raw = self.raw(index)

@@ -1,0 +1,111 @@
+"""Samples without 3D labels, the 3D-label budget knob, and the occupancy loss that skips them."""
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from PIL import Image
+
+from h3o.data.prepared import (
+    DatasetMeta,
+    PreparedDataset,
+    collate,
+    has_occ_labels,
+    load_occ_labels,
+    occ_budget_tokens,
+    sample_dir,
+    write_labels2d,
+    write_meta,
+    write_occ_labels,
+    write_sample_json,
+    write_split,
+)
+from h3o.datamodule import DataConfig, H3ODataModule, occ_label_tokens
+from h3o.losses import occupancy_ce
+
+RANGE_MIN, RANGE_MAX, VOXEL = [-2.0, -2.0, -1.0], [2.0, 2.0, 1.0], 1.0  # grid (4, 4, 2)
+
+
+def make_dataset(root, train=("a", "b", "c", "d", "e"), val=("v0",), no_occ=("c",)):
+    meta = DatasetMeta("tiny", [f"c{i}" for i in range(4)], 3, RANGE_MIN, RANGE_MAX, VOXEL, ["CAM"])
+    write_meta(root, meta)
+    write_split(root, "train", list(train))
+    write_split(root, "val", list(val))
+    rng = np.random.default_rng(0)
+    for t in [*train, *val]:
+        d = sample_dir(root, t)
+        d.mkdir(parents=True)
+        Image.fromarray(rng.integers(0, 255, (8, 12, 3), dtype=np.uint8)).save(d / "CAM.png")
+        write_labels2d(d / "labels2d.npz", rng.random((1, 4, 6)) * 5, rng.integers(0, 3, (1, 4, 6)), np.zeros((1, 3, 4, 6)), np.eye(3)[None])
+        occ = None
+        if t not in no_occ:
+            write_occ_labels(d / "labels.npz", rng.integers(0, 4, (4, 4, 2)), np.ones((4, 4, 2)), np.ones((4, 4, 2)))
+            occ = "labels.npz"
+        cam = {"name": "CAM", "image": "CAM.png", "image_size": [8, 12], "cam2img": np.eye(3).tolist(), "cam2ego": np.eye(4).tolist()}
+        write_sample_json(root, t, [cam], occ_path=occ)
+    return meta
+
+
+def test_sample_without_3d_labels_loads_ignored(tmp_path):
+    make_dataset(tmp_path)
+    assert not has_occ_labels(tmp_path, "c") and has_occ_labels(tmp_path, "a")
+    with pytest.raises(ValueError, match="sample c: has no 3D labels"):
+        load_occ_labels(tmp_path, "c", DatasetMeta("tiny", ["x"] * 4, 3, RANGE_MIN, RANGE_MAX, VOXEL, ["CAM"]))
+    ds = PreparedDataset(tmp_path, "train")
+    batch = collate([ds[1], ds[2]])  # b (labelled), c (not)
+    assert batch["has_occ"].tolist() == [True, False]
+    assert (batch["occ"][1] == 255).all() and not batch["mask_camera"][1].any() and not batch["mask_lidar"][1].any()
+    assert batch["depth"][1].abs().sum() > 0  # its 2D labels are there
+
+
+def test_validation_refuses_a_sample_without_3d_labels(tmp_path):
+    make_dataset(tmp_path, val=("v0", "v1"), no_occ=("v1",))
+    ds = PreparedDataset(tmp_path, "val", require_occ=True)
+    ds[0]
+    with pytest.raises(ValueError, match="sample v1 of split 'val' has no 3D labels"):
+        ds[1]
+
+
+def test_occ_budget_is_seeded_and_order_free():
+    tokens = [f"t{i:02d}" for i in range(50)]
+    kept = occ_budget_tokens(tokens, 0.2, seed=3)
+    assert len(kept) == 10 and kept <= set(tokens)
+    assert kept == occ_budget_tokens(tokens[::-1], 0.2, seed=3)  # independent of the split's order
+    assert kept != occ_budget_tokens(tokens, 0.2, seed=4)
+    assert occ_budget_tokens(tokens, 1.0) == set(tokens) and occ_budget_tokens(tokens, 0.0) == set()
+    with pytest.raises(ValueError, match="occ_label_fraction"):
+        occ_budget_tokens(tokens, 1.5)
+
+
+def test_datamodule_budget_drops_train_labels_only(tmp_path, capsys):
+    make_dataset(tmp_path, no_occ=())
+    cfg = DataConfig(root=str(tmp_path), occ_label_fraction=0.4, occ_label_seed=1)
+    kept = occ_label_tokens(cfg)
+    assert len(kept) == 2
+    dm = H3ODataModule(cfg)
+    dm.setup("fit")
+    assert "2 of 5 training samples keep their 3D labels" in capsys.readouterr().out
+    has = {t: bool(dm.train_set[i]["has_occ"]) for i, t in enumerate(dm.train_set.tokens)}
+    assert {t for t, h in has.items() if h} == kept
+    assert bool(dm.val_set[0]["has_occ"])  # validation unaffected
+    assert occ_label_tokens(DataConfig(root=str(tmp_path))) is None
+
+
+def test_occupancy_ce_normalises_over_labelled_voxels_of_the_batch():
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(2, 4, 3, 3, 2, generator=g, requires_grad=True)
+    target = torch.randint(0, 4, (2, 3, 3, 2), generator=g)
+    w = torch.tensor([1.0, 2.0, 0.5, 3.0])
+    unlabelled = target.clone()
+    unlabelled[1] = 255
+    mask = torch.ones(2, 3, 3, 2, dtype=torch.bool)
+    mask[1] = False
+    # sample 1 has no 3D labels: the loss is sample 0's alone (weighted mean over its voxels)
+    want = F.cross_entropy(logits[:1], target[:1], weight=w)
+    assert torch.allclose(occupancy_ce(logits, unlabelled, mask, w), want)
+    lp = -F.log_softmax(logits[0], 0).gather(0, target[0][None])[0]
+    assert torch.allclose(want, (w[target[0]] * lp).sum() / w[target[0]].sum())  # by hand
+    # no labelled voxel in the batch: 0 with a finite (zero) gradient
+    none = occupancy_ce(logits, torch.full_like(target, 255), None, w)
+    none.backward()
+    assert none.item() == 0.0 and torch.isfinite(logits.grad).all() and logits.grad.abs().sum() == 0
