@@ -40,6 +40,10 @@ SUMMARY_METRICS = [  # (results.json key, column title)
     ("train_time_s", "train time (s)"),
     ("peak_mem_mib", "peak mem (MiB)"),
     ("baseline_miou", "baseline mIoU"),
+    ("depth_abs_rel", "depth AbsRel"),  # the rendered maps' scores (results.json "reconstruction")
+    ("depth_delta1", "depth d<1.25"),
+    ("semantics_miou", "2D sem. mIoU"),
+    ("normals_mean_angle_deg", "normal err (deg)"),
 ]
 
 
@@ -324,6 +328,8 @@ def _flat_metrics(results: dict) -> dict[str, float]:
         out["peak_mem_mib"] = results["peak_mem_bytes"] / 2**20
     if isinstance(results.get("baseline"), dict):
         out["baseline_miou"] = results["baseline"].get("miou")
+    rec = results.get("reconstruction") or {}
+    out.update({k: rec[k] for k, _ in SUMMARY_METRICS if k in rec})
     return {k: (math.nan if v is None else float(v)) for k, v in out.items()}
 
 
@@ -376,7 +382,7 @@ def markdown_table(sweep: Sweep, rows: list[dict]) -> str:
     lines.append("| variant | seeds ok | " + " | ".join(t for _, t in cols) + " |")
     lines.append("|---|---|" + "---|" * len(cols))
     for r in rows:
-        cells = [fmt_mean_std(r["metrics"].get(k, (math.nan, math.nan, 0)), 1 if k in ("train_time_s", "peak_mem_mib") else 2) for k, _ in cols]
+        cells = [fmt_mean_std(r["metrics"].get(k, (math.nan, math.nan, 0)), 1 if k in ("train_time_s", "peak_mem_mib") else 3 if k == "depth_abs_rel" else 2) for k, _ in cols]
         pending = f" ({r['pending']} pending)" if r.get("pending") else ""
         lines.append(f"| {r['variant']} | {r['seeds_ok']}/{r['seeds_total']}{pending} | " + " | ".join(cells) + " |")
     classes = _class_order(c for r in rows for c in r["per_class"])
