@@ -1,0 +1,133 @@
+"""Training diagnostics: how much each loss term pulls on the occupancy features.
+
+``python -m h3o.diagnostics --conf FILE [--ckpt CKPT] [--batches N] [key=value ...]`` prints, for N
+training batches of the config (a fresh model, or a checkpoint's), each weighted loss term's gradient
+on the occupancy-head features: its norm, its share of the sum of norms, its cosine with the 3D loss's
+gradient and the share of voxels it reaches at all. The rendered terms reach the 3D output only through
+these features (the density and head volumes are 1x1x1 convolutions of them), so this is where 2D
+supervision must compete with the 3D loss.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import torch
+from torch import Tensor
+
+from h3o.losses import occupancy_ce
+
+
+def loss_terms_from_features(module, batch: dict, rays_per_sample: int | None = None) -> tuple[Tensor, dict[str, Tensor], dict[str, float]]:
+    """The occupancy features (B, C, X, Y, Z) and every unweighted loss term computed from them,
+    as ``H3OModule.compute_losses`` does, and the terms' weights ({"occ": 1, head: lambda, ...})."""
+    feats, logits = module.net.features(batch["images"], batch["intrinsics"], batch["cam2ego"])
+    mask = {"camera": batch.get("mask_camera"), "lidar": batch.get("mask_lidar"), "none": None}[module.model_cfg.occ_mask]
+    terms = {"occ": occupancy_ce(logits, batch["occ"], mask, module.class_weights)}
+    weights = {"occ": 1.0}
+    if module.renderer is not None:
+        aux, _ = module.renderer(feats, batch, rays_per_sample)
+        terms.update(aux)
+        weights.update(module.renderer.loss_weights())
+    return feats, terms, weights
+
+
+def term_gradients(module, batch: dict, rays_per_sample: int | None = None):
+    """({term: d(weight * loss)/d features (B, C, X, Y, Z)}, {term: loss}, {term: weight}) from one
+    forward pass; the gradients sum to that of the training loss's total."""
+    feats, terms, weights = loss_terms_from_features(module, batch, rays_per_sample)
+    grads = {}
+    names = list(terms)
+    for i, name in enumerate(names):
+        w = float(weights[name])
+        g = torch.autograd.grad(w * terms[name], feats, retain_graph=i < len(names) - 1, allow_unused=True)[0]
+        grads[name] = torch.zeros_like(feats) if g is None else g.detach()
+    return grads, terms, weights
+
+
+def feature_gradient_shares(module, batch: dict, rays_per_sample: int | None = None) -> dict[str, dict[str, float]]:
+    """Per loss term: ``weight``, ``loss`` (unweighted), ``grad_norm`` (L2 norm of the gradient of
+    ``weight * loss`` with respect to the occupancy features), ``share`` (grad_norm over the sum of
+    all terms' grad_norm), ``cos_occ`` (cosine between its gradient and the 3D loss's) and
+    ``voxels_reached`` (share of feature voxels with a non-zero gradient from it).
+
+    Runs one forward pass in the module's current mode (train: jittered, ray-subsampled as in
+    training); the parameters' ``.grad`` are left untouched.
+    """
+    grads, terms, weights = term_gradients(module, batch, rays_per_sample)
+    total = sum(float(g.norm()) for g in grads.values())
+    g_occ = grads["occ"].flatten().double()
+    out = {}
+    for name, g in grads.items():
+        gn = float(g.norm())
+        gf = g.flatten().double()
+        denom = float(gf.norm() * g_occ.norm())
+        reached = g.abs().amax(dim=1) > 0  # (B, X, Y, Z): any channel receives gradient
+        out[name] = {
+            "weight": float(weights[name]),
+            "loss": float(terms[name].detach()),
+            "grad_norm": gn,
+            "share": gn / total if total > 0 else float("nan"),
+            "cos_occ": float((gf @ g_occ) / denom) if denom > 0 else float("nan"),
+            "voxels_reached": float(reached.float().mean()),
+        }
+    return out
+
+
+def average_shares(per_batch: list[dict[str, dict[str, float]]]) -> dict[str, dict[str, float]]:
+    """Mean of each number over batches (NaN entries skipped)."""
+    out = {}
+    for name in per_batch[0]:
+        out[name] = {}
+        for key in per_batch[0][name]:
+            vals = [b[name][key] for b in per_batch if b[name][key] == b[name][key]]
+            out[name][key] = sum(vals) / len(vals) if vals else float("nan")
+    return out
+
+
+def format_shares(shares: dict[str, dict[str, float]]) -> str:
+    lines = [f"{'term':<12}{'weight':>8}{'loss':>10}{'|grad|':>11}{'share':>8}{'cos(occ)':>10}{'voxels':>8}"]
+    for name, s in shares.items():
+        lines.append(
+            f"{name:<12}{s['weight']:>8.3g}{s['loss']:>10.4f}{s['grad_norm']:>11.3e}{s['share'] * 100:>7.1f}%"
+            f"{s['cos_occ']:>10.3f}{s['voxels_reached'] * 100:>7.1f}%"
+        )
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    from h3o.config import add_config_args, parse_config_args, to_object
+    from h3o.datamodule import H3ODataModule, prepare_data_root
+
+    p = argparse.ArgumentParser(prog="python -m h3o.diagnostics", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_config_args(p)
+    p.add_argument("--ckpt", help="checkpoint to diagnose (default: a freshly initialised model)")
+    p.add_argument("--batches", type=int, default=4, help="training batches to average over")
+    args, dcfg = parse_config_args(p, argv)
+    cfg = to_object(dcfg)
+    torch.manual_seed(cfg.seed)
+    prepare_data_root(cfg.data)
+    if args.ckpt:
+        from h3o.inference import load_module
+
+        module = load_module(args.ckpt)
+    else:
+        from h3o.fit import build_module
+
+        module = build_module(cfg)
+    module.train()
+    dm = H3ODataModule(cfg.data)
+    dm.setup("fit")
+    per_batch = []
+    for i, batch in enumerate(dm.train_dataloader()):
+        if i >= args.batches:
+            break
+        per_batch.append(feature_gradient_shares(module, batch))
+    print(f"gradient of each weighted loss term on the occupancy features, mean over {len(per_batch)} training batches")
+    print(format_shares(average_shares(per_batch)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,52 @@
+"""The gradient-share diagnostic: per-term gradients on the occupancy features add up and scale."""
+
+import math
+
+import pytest
+import torch
+
+from h3o.diagnostics import feature_gradient_shares, format_shares, loss_terms_from_features, term_gradients
+from h3o.lit import H3OModule, OptimConfig
+from test_lit_reconstruction import batch, tiny_cfg
+
+
+def make(enabled=("depth", "semantics", "normals"), weights=None):
+    cfg = tiny_cfg(list(enabled))
+    for name, w in (weights or {}).items():
+        getattr(cfg.aux, name).weight = w
+    m = H3OModule(cfg, OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)])
+    m.renderer.eval()  # no jitter: two forward passes give the same rays and samples
+    return m
+
+
+def test_term_gradients_sum_to_the_total_gradient():
+    torch.manual_seed(0)
+    m = make()
+    b = batch(B=2)
+    grads, terms, weights = term_gradients(m, b, rays_per_sample=0)
+    assert set(grads) == {"occ", "depth", "semantics", "normals", "distortion"}
+    feats, terms2, _ = loss_terms_from_features(m, b, rays_per_sample=0)
+    total = sum(weights[k] * v for k, v in terms2.items())
+    (g_total,) = torch.autograd.grad(total, feats)
+    assert torch.allclose(sum(grads.values()), g_total, atol=1e-6, rtol=1e-4)
+    assert all(grads[k].abs().sum() > 0 for k in grads)
+
+
+def test_shares_scale_with_the_weights_and_sum_to_one():
+    b = batch(B=1)
+    torch.manual_seed(0)
+    a = feature_gradient_shares(make(weights={"depth": 0.05}), b, rays_per_sample=0)
+    torch.manual_seed(0)
+    c = feature_gradient_shares(make(weights={"depth": 0.5}), b, rays_per_sample=0)
+    assert c["depth"]["grad_norm"] == pytest.approx(10 * a["depth"]["grad_norm"], rel=1e-4)
+    assert c["occ"]["grad_norm"] == pytest.approx(a["occ"]["grad_norm"], rel=1e-5)
+    assert sum(s["share"] for s in a.values()) == pytest.approx(1.0)
+    assert a["occ"]["cos_occ"] == pytest.approx(1.0) and a["occ"]["voxels_reached"] == 1.0
+    assert 0 < a["depth"]["voxels_reached"] < 1  # the rays of one camera touch part of the grid
+    assert "depth" in format_shares(a)
+
+
+def test_3d_only_has_all_the_share():
+    m = H3OModule(tiny_cfg([]), OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)])
+    s = feature_gradient_shares(m, batch())
+    assert list(s) == ["occ"] and s["occ"]["share"] == 1.0 and math.isfinite(s["occ"]["grad_norm"])
