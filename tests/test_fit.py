@@ -62,7 +62,7 @@ def test_fit_smoke_writes_run_folder(trained):
     assert (run_dir / "checkpoints" / "last.ckpt").is_file()
     assert list((run_dir / "checkpoints").glob("best-*.ckpt"))
     metrics = (run_dir / "csv" / "metrics.csv").read_text()
-    for key in ("train/occ", "train/depth", "train/semantics", "train/normals", "train/distortion", "val/miou"):
+    for key in ("train/occ", "train/depth", "train/semantics", "train/normals", "train/distortion", "val/miou", "val/depth_abs_rel", "val/semantics_miou", "val/normals_mean_angle_deg"):
         assert key in metrics
     assert list((run_dir / "tb").glob("events.out.tfevents.*"))
     res = json.loads((run_dir / "results.json").read_text())
@@ -70,6 +70,9 @@ def test_fit_smoke_writes_run_folder(trained):
     for key in ("miou", "per_class_iou", "precision", "recall", "fscore", "rayiou", "baseline"):
         assert key in res
     assert 0.0 <= res["miou"] <= 100.0 and len(res["per_class_iou"]) == 17
+    rec = res["reconstruction"]
+    assert set(rec) == {"depth_abs_rel", "depth_rmse", "depth_delta1", "semantics_miou", "normals_mean_angle_deg", "normals_within_30deg"}
+    assert rec["depth_abs_rel"] >= 0 and 0 <= rec["depth_delta1"] <= 100 and 0 <= rec["normals_mean_angle_deg"] <= 180
     assert "mIoU" in p.stdout and "baseline" in p.stdout
 
 

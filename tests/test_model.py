@@ -97,12 +97,15 @@ def test_inference_path_calls_no_renderer(nusc_sample, monkeypatch):
     def boom(*a, **k):
         raise AssertionError("renderer called at inference")
 
+    render_maps = module.renderer.render_maps
     monkeypatch.setattr(module.renderer, "forward", boom)
     monkeypatch.setattr(module.renderer, "render_maps", boom)
     batch = make_batch(meta, 2, 6)
     module.eval()
     with torch.no_grad():
         logits = module(batch["images"], batch["intrinsics"], batch["cam2ego"])
+        # validation renders the label maps for the reconstruction scores, never the training losses
+        monkeypatch.setattr(module.renderer, "render_maps", render_maps)
         module.validation_step(batch, 0)
     assert logits.shape == (2, 18, 16, 16, 4)
     assert module.val_miou.compute()["miou"] >= 0
