@@ -17,7 +17,9 @@ def occupancy_ce(logits: Tensor, target: Tensor, mask: Tensor | None = None, cla
         mask: optional (B, X, Y, Z) bool, voxels that count (e.g. mask_camera);
         class_weights: optional (K,).
     Returns:
-        scalar mean over counted voxels (0 if none).
+        scalar (class-weighted) mean over the counted voxels of the whole batch, so a sample without
+        3D labels (target all 255, mask empty) adds nothing to it nor to its normaliser; 0 with a zero
+        gradient if no voxel counts.
     """
     if mask is not None:
         target = torch.where(mask, target, torch.full_like(target, IGNORE_INDEX))
@@ -33,11 +35,13 @@ def depth_l1(pred: Tensor, target: Tensor, valid: Tensor) -> Tensor:
     return (pred[valid] - target[valid]).abs().mean()
 
 
-def semantic_ce(logits: Tensor, target: Tensor) -> Tensor:
-    """2D semantic cross-entropy over labelled rays: logits (R, K), target (R,) with 255 = no label."""
+def semantic_ce(logits: Tensor, target: Tensor, class_weights: Tensor | None = None) -> Tensor:
+    """2D semantic cross-entropy over labelled rays: logits (R, K), target (R,) with 255 = no label;
+    optional class_weights (K,) (then the weighted mean, normalised by the labelled rays' weights)."""
     if not (target != IGNORE_INDEX).any():
         return logits.sum() * 0.0
-    return F.cross_entropy(logits, target, ignore_index=IGNORE_INDEX)
+    w = None if class_weights is None else class_weights.to(logits.dtype)
+    return F.cross_entropy(logits, target, weight=w, ignore_index=IGNORE_INDEX)
 
 
 def normal_loss(pred: Tensor, target: Tensor, valid: Tensor, angular_weight: float = 1.0, l1_weight: float = 1.0) -> Tensor:

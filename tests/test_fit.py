@@ -119,6 +119,8 @@ def test_evaluate_two_processes_equals_one(trained):
     assert one["num_samples"] == two["num_samples"] == 3  # 3 samples over 2 processes: none repeated
     for key in ("miou", "precision", "recall", "fscore", "rayiou", "per_class_iou"):
         assert one[key] == two[key], key
+    for key, v in one["reconstruction"].items():  # summed per-pixel states: equal up to float summation order
+        assert two["reconstruction"][key] == pytest.approx(v, rel=1e-5, abs=1e-9), key
 
 
 def test_predict_writes_submission_files(trained):

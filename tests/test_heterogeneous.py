@@ -109,3 +109,54 @@ def test_occupancy_ce_normalises_over_labelled_voxels_of_the_batch():
     none = occupancy_ce(logits, torch.full_like(target, 255), None, w)
     none.backward()
     assert none.item() == 0.0 and torch.isfinite(logits.grad).all() and logits.grad.abs().sum() == 0
+
+
+def test_budget_tokens_are_written_to_the_run_folder(tmp_path):
+    from types import SimpleNamespace
+
+    make_dataset(tmp_path / "data", no_occ=())
+    dm = H3ODataModule(DataConfig(root=str(tmp_path / "data"), occ_label_fraction=0.6))
+    dm.trainer = SimpleNamespace(is_global_zero=True, default_root_dir=str(tmp_path / "run"))
+    dm.setup("fit")
+    written = (tmp_path / "run" / "occ_label_tokens.txt").read_text().split()
+    assert set(written) == occ_label_tokens(dm.cfg) and len(written) == 3
+
+
+def test_a_batch_without_3d_labels_trains_its_2d_losses():
+    from test_lit_reconstruction import batch, tiny_cfg
+
+    from h3o.lit import H3OModule, OptimConfig
+
+    m = H3OModule(tiny_cfg(), OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)]).eval()
+    b = batch(B=2)
+    b["occ"][1] = 255
+    b["mask_camera"][1] = False
+    b["has_occ"][1] = False
+    torch.manual_seed(0)
+    terms = m.compute_losses(b)
+    with torch.no_grad():
+        _, logits = m.net.features(b["images"], b["intrinsics"], b["cam2ego"])
+    assert torch.allclose(terms["occ"], occupancy_ce(logits[:1], b["occ"][:1], b["mask_camera"][:1]), atol=1e-6)
+    # no 3D label in the whole batch: the 3D term is 0, the 2D terms still train the network
+    b["occ"][:] = 255
+    b["mask_camera"][:] = False
+    m.zero_grad()
+    terms = m.compute_losses(b)
+    assert terms["occ"].item() == 0.0 and all(terms[k] > 0 for k in ("depth", "semantics", "normals"))
+    terms["total"].backward()
+    grads = [p.grad for p in m.parameters() if p.grad is not None]
+    assert all(torch.isfinite(g).all() for g in grads)
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in m.net.occ_head.blocks.parameters())
+    assert m.net.occ_head.classifier.weight.grad is None or m.net.occ_head.classifier.weight.grad.abs().sum() == 0
+
+
+def test_semantic_ce_class_weights_by_hand():
+    from h3o.losses import semantic_ce
+
+    logits = torch.tensor([[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 3.0]])
+    target = torch.tensor([0, 1, 255])
+    w = torch.tensor([1.0, 3.0, 1.0])
+    nll = -F.log_softmax(logits, -1)
+    want = (1.0 * nll[0, 0] + 3.0 * nll[1, 1]) / 4.0
+    assert torch.allclose(semantic_ce(logits, target, w), want)
+    assert torch.allclose(semantic_ce(logits, target), (nll[0, 0] + nll[1, 1]) / 2)
