@@ -28,8 +28,9 @@ from dataclasses import asdict
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 from torch import Tensor
+
+from h3o.structured import dataclass_from_dict
 
 STAGES = ("backbone", "lifter", "occ_head")
 AMP_DTYPES = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -137,7 +138,7 @@ class PeakMemory:
 def model_config_from(d: dict):
     from h3o.model.net import ModelConfig
 
-    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(ModelConfig), d))
+    return dataclass_from_dict(ModelConfig, d, "bench spec: model")
 
 
 def amp_dtype(amp: str) -> torch.dtype:

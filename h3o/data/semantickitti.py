@@ -24,17 +24,22 @@ from pathlib import Path
 import numpy as np
 
 from h3o.data.classes import IGNORE_INDEX, SEMANTICKITTI_CLASSES, SEMANTICKITTI_FREE
-from h3o.data.convert import SampleError, image_size, run_cli, run_conversion, setup_logging
+from h3o.data.convert import (
+    SampleError,
+    add_conversion_args,
+    convert_splits,
+    image_size,
+    run_cli,
+    setup_logging,
+)
 from h3o.data.lidar2d import estimate_normals, label_intrinsics_for, load_normal_map, project_lidar_labels
 from h3o.data.prepared import (
     DatasetMeta,
-    is_sample_complete,
     sample_dir,
     write_labels2d,
     write_meta,
     write_occ_labels,
     write_sample_json,
-    write_split,
 )
 
 log = logging.getLogger("h3o.data.semantickitti")
@@ -265,27 +270,16 @@ def convert(root, out, label_size=DEFAULT_LABEL_SIZE, normals_dir=None, skip_bad
         extra={"label_size": list(label_size), "normals": "precomputed" if normals_dir else "estimated_from_lidar",
                "root": str(root.resolve()), "masks": "mask_camera = mask_lidar = not invalid"},
     ))
-    if normals_dir is None:
-        log.warning("no --normals-dir: normals are estimated from densified LiDAR depth, a weaker "
-                    "substitute for foundation-model normals (e.g. Metric3D v2) used by the paper")
     conv = KittiConverter(root, out, tuple(label_size), Path(normals_dir) if normals_dir else None)
-    summary = run_conversion([t for s in splits.values() for t in s], conv, out, skip_bad, workers,
-                             desc="SemanticKITTI")
-    for split, toks in splits.items():
-        write_split(out, split, [t for t in toks if is_sample_complete(out, t)])
-    return summary
+    return convert_splits(splits, conv, out, skip_bad=skip_bad, workers=workers, desc="SemanticKITTI",
+                          estimated_normals=normals_dir is None)
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m h3o.data.semantickitti", description=__doc__.split("\n")[0])
     p.add_argument("--root", required=True, help="folder with sequences/XX/...")
     p.add_argument("--out", required=True)
-    p.add_argument("--label-size", type=int, nargs=2, default=list(DEFAULT_LABEL_SIZE), metavar=("H", "W"))
-    p.add_argument("--normals-dir", default=None, help="D/sequences/XX/image_2/NNNNNN.npy|png")
-    p.add_argument("--skip-bad", action="store_true")
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--limit", type=int, default=0)
-    p.add_argument("-v", "--verbose", action="store_true")
+    add_conversion_args(p, DEFAULT_LABEL_SIZE, "D/sequences/XX/image_2/NNNNNN.npy|png")
     a = p.parse_args(argv)
     setup_logging(a.verbose)
     return run_cli(lambda: convert(a.root, a.out, tuple(a.label_size), a.normals_dir, a.skip_bad, a.workers, a.limit))

@@ -34,6 +34,7 @@ import torch
 from torch import Tensor
 from torchmetrics import Metric
 
+from h3o.metrics.iou import iou_from_counts
 from h3o.metrics.occ3d import check_label_grids
 
 DEFAULT_LIDAR_ORIGIN = (0.9858, 0.0, 1.8402)
@@ -231,9 +232,7 @@ class RayIoU(Metric):
         return names.get((one > 0, given > 0), "mixed")
 
     def compute(self) -> dict[str, Tensor]:
-        gt, pr, tp = self.gt_count.double(), self.pred_count.double(), self.tp_count.double()
-        union = gt[None] + pr[None] - tp
-        iou = torch.where(union > 0, tp / union.clamp(min=1), torch.full_like(tp, float("nan")))
+        iou = iou_from_counts(self.tp_count, self.gt_count[None], self.pred_count[None])
         keep = [c for c in range(self.num_classes) if c != self.free_id]
         per_class = iou[:, keep]
         return {
