@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass, field
+import contextlib
+from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +51,12 @@ class TrainerConfig:
     progress_bar: bool = True
     """Show the TQDM progress bar."""
 
+    def check(self) -> None:
+        if self.ckpt_every_n_steps < 0:
+            raise ValueError(f"ckpt_every_n_steps must be >= 0, got {self.ckpt_every_n_steps}")
+        if self.log_every_n_steps < 1 or self.accumulate_grad_batches < 1 or self.check_val_every_n_epoch < 1:
+            raise ValueError("log_every_n_steps, accumulate_grad_batches and check_val_every_n_epoch must be >= 1")
+
 
 @dataclass
 class Config:
@@ -65,6 +72,11 @@ class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
+
+    def check(self) -> None:
+        lo, hi = float(self.model.grid.range_min[1]), float(self.model.grid.range_max[1])
+        if self.data.transform.flip_prob > 0 and abs(lo + hi) > 1e-6:
+            raise ValueError(f"data.transform.flip_prob > 0 needs a grid y range symmetric about 0 (model.grid: [{lo}, {hi}])")
 
 
 class ConfigError(ValueError):
@@ -98,10 +110,53 @@ def load_config(conf_files: list[str] | None = None, overrides: list[str] | None
     except OmegaConfBaseException as e:
         raise ConfigError(f"override: {_describe(e)}") from e
     try:
-        OmegaConf.to_object(cfg)  # resolves interpolations and runs every type check
+        obj = OmegaConf.to_object(cfg)  # resolves interpolations and runs every type check
     except OmegaConfBaseException as e:
         raise ConfigError(_describe(e)) from e
+    check_values(obj)
     return cfg
+
+
+def check_values(obj, key: str = "") -> None:
+    """Run the ``check()`` of every config dataclass in ``obj`` (ranges, enumerations, grid consistency).
+
+    Each ``check()`` sits next to its dataclass and raises ValueError starting with the field name;
+    this prefixes the full key, so the user reads e.g. ``model.renderer.step_ratio must be > 0``.
+    """
+    if not is_dataclass(obj):
+        return
+    if hasattr(obj, "check"):
+        try:
+            obj.check()
+        except ValueError as e:
+            raise ConfigError(f"{key}.{e}" if key else str(e)) from None
+    for f in fields(obj):
+        check_values(getattr(obj, f.name), f"{key}.{f.name}" if key else f.name)
+
+
+@contextlib.contextmanager
+def user_errors(parser: argparse.ArgumentParser, debug: bool = False):
+    """Report a user-facing error (bad data, checkpoint, config) as one ``error:`` line and exit.
+
+    Exit code 2 for something missing (FileNotFoundError), 1 for bad content. ``debug`` re-raises, so
+    the traceback shows. Errors raised in DataLoader workers arrive with the worker's traceback in
+    their message: only its last line (the original message) is shown.
+    """
+    try:
+        yield
+    except (FileNotFoundError, ValueError, FloatingPointError, OSError) as e:
+        if debug:
+            raise
+        parser.exit(2 if isinstance(e, FileNotFoundError) else 1, f"error: {one_line(e)}\n")
+
+
+def one_line(e: BaseException) -> str:
+    msg = str(e).strip()
+    if "Original Traceback" in msg:  # re-raised from a DataLoader worker: "...\nValueError: <message>"
+        last = msg.splitlines()[-1]
+        msg = last.split(": ", 1)[1] if ": " in last else last
+    lines = msg.splitlines()
+    return lines[0] if lines else type(e).__name__
 
 
 def _describe(e: OmegaConfBaseException) -> str:

@@ -55,6 +55,49 @@ def prepare_data_root(cfg: DataConfig) -> Path:
     return root
 
 
+class EpochSampler(torch.utils.data.Sampler):
+    """Yields ``(epoch, index)`` pairs, shuffled per epoch from ``(seed, epoch)`` when ``shuffle``.
+
+    The epoch travels with each index, so the dataset's seeded augmentations vary per epoch in every
+    DataLoader worker, persistent or not (workers hold copies of the dataset: a ``set_epoch`` on the
+    main process's copy would not reach them). Lightning calls ``set_epoch`` before every epoch."""
+
+    def __init__(self, n: int, shuffle: bool, seed: int):
+        self.n, self.shuffle, self.seed, self.epoch = n, shuffle, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self):
+        if self.shuffle:
+            g = torch.Generator().manual_seed(self.seed * 100003 + self.epoch)
+            order = torch.randperm(self.n, generator=g).tolist()
+        else:
+            order = range(self.n)
+        epoch = self.epoch
+        return iter([(epoch, i) for i in order])
+
+
+class EpochDataset(torch.utils.data.Dataset):
+    """A training set read with ``(epoch, index)`` keys (from ``EpochSampler``): sets the transform's
+    epoch before reading the sample."""
+
+    def __init__(self, ds: PreparedDataset):
+        self.ds = ds
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def __getitem__(self, key):
+        epoch, index = key
+        if self.ds.transform is not None and hasattr(self.ds.transform, "set_epoch"):
+            self.ds.transform.set_epoch(epoch)
+        return self.ds[index]
+
+
 class H3ODataModule(L.LightningDataModule):
     def __init__(self, cfg: DataConfig):
         super().__init__()
@@ -85,7 +128,8 @@ class H3ODataModule(L.LightningDataModule):
         )
 
     def train_dataloader(self):
-        return self._loader(self.train_set, self.cfg.batch_size, True)
+        sampler = EpochSampler(len(self.train_set), shuffle=True, seed=torch.initial_seed() % (2**31))
+        return self._loader(EpochDataset(self.train_set), self.cfg.batch_size, False, sampler)
 
     def val_dataloader(self):
         # Lightning's default DistributedSampler pads the split with repeated samples, which would

@@ -323,6 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--voxel-size", type=float, default=0.4)
     p.add_argument("--viz", type=int, default=0, metavar="N", help="model-based mode: also write h3o.viz pictures of the first N samples")
     p.add_argument("--viz-dir", type=Path, help="folder of the --viz pictures (default: viz/ in the checkpoint's run folder)")
+    p.add_argument("--debug", action="store_true", help="show the full traceback of an error")
     return p
 
 
@@ -369,9 +370,11 @@ def main(argv=None) -> dict:
 
 def evaluate_checkpoint_cli(parser, args, overrides) -> dict:
     """Model-based mode: score ``--ckpt`` on the config's validation split (DDP-capable)."""
-    from h3o.config import ConfigError, load_config, to_object
+    from h3o.checkpoints import read_compatible
+    from h3o.config import ConfigError, load_config, to_object, user_errors
     from h3o.evaluation import evaluate_module_on_split
-    from h3o.fit import check_against_dataset, check_checkpoint
+    from h3o.fit import check_against_dataset
+    from h3o.inference import load_module
 
     if not args.conf or args.ckpt is None:
         parser.error("the model-based mode needs both --conf FILE and --ckpt CKPT")
@@ -388,20 +391,21 @@ def evaluate_checkpoint_cli(parser, args, overrides) -> dict:
         read_meta(cfg.data.root)
     except (FileNotFoundError, ValueError) as e:
         parser.exit(2, f"error: data.root: {e}\n")
-    check_against_dataset(cfg)
-    check_checkpoint(args.ckpt, cfg)
-    results = evaluate_module_on_split(cfg, args.ckpt, rayiou=not args.no_rayiou)
-    if args.json is not None:
-        import torch.distributed as dist
+    with user_errors(parser, args.debug):
+        check_against_dataset(cfg)
+        module = load_module(read_compatible(args.ckpt, cfg.model))  # the file is read once, safely
+        results = evaluate_module_on_split(cfg, args.ckpt, module=module, rayiou=not args.no_rayiou)
+        if args.json is not None:
+            import torch.distributed as dist
 
-        if not (dist.is_available() and dist.is_initialized()) or dist.get_rank() == 0:
-            write_json(results, args.json)
-    if args.viz > 0:
-        write_viz(cfg, args.ckpt, args.viz, args.viz_dir, results)
+            if not (dist.is_available() and dist.is_initialized()) or dist.get_rank() == 0:
+                write_json(results, args.json)
+        if args.viz > 0:
+            write_viz(cfg, args.ckpt, args.viz, args.viz_dir, results, module=module)
     return results
 
 
-def write_viz(cfg, ckpt: Path, n: int, viz_dir: Path | None, results: dict) -> None:
+def write_viz(cfg, ckpt: Path, n: int, viz_dir: Path | None, results: dict, module=None) -> None:
     """The ``--viz N`` pictures (h3o.viz.visualise_dataset), written by rank 0 only."""
     import torch.distributed as dist
 
@@ -413,7 +417,7 @@ def write_viz(cfg, ckpt: Path, n: int, viz_dir: Path | None, results: dict) -> N
     if viz_dir is None:
         ckpt = Path(ckpt)
         viz_dir = (ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent) / "viz"
-    paths = visualise_dataset(load_module(ckpt), dataset_for(cfg.data), n, viz_dir, results)
+    paths = visualise_dataset(module if module is not None else load_module(ckpt), dataset_for(cfg.data), n, viz_dir, results)
     print(f"wrote {len(paths)} pictures to {viz_dir}")
 
 

@@ -7,11 +7,13 @@ processes and the distributed sampler repeats no sample).
 from __future__ import annotations
 
 import functools
+import sys
 from pathlib import Path
 
 import lightning as L
 import torch
 
+from h3o.config import one_line
 from h3o.data.prepared import load_occ_labels, read_meta, read_split
 from h3o.metrics.baseline import height_baseline_from_histograms, layer_histograms
 
@@ -64,7 +66,12 @@ def evaluate_module_on_split(cfg, ckpt_path: str | Path | None, trainer: L.Train
 
     if module is None:
         module = load_module(ckpt_path)
-    layers = train_baseline_layers(cfg.data) if baseline else None
+    layers = None
+    if baseline:  # scoring the validation split must not depend on the training split being intact
+        try:
+            layers = train_baseline_layers(cfg.data)
+        except (FileNotFoundError, ValueError) as e:
+            print(f"[h3o] warning: height baseline skipped (training labels unreadable: {one_line(e)})", file=sys.stderr, flush=True)
     module.enable_full_eval(rayiou=rayiou, baseline_layers=layers)
     if trainer is None:
         tc = cfg.trainer

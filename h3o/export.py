@@ -113,9 +113,11 @@ def main(argv=None) -> dict:
     from h3o.model.net import H3ONet
 
     if args.ckpt:
+        from h3o.config import user_errors
         from h3o.inference import load_module
 
-        net = load_module(args.ckpt).net.eval()
+        with user_errors(p):  # an unsafe, non-finite or unreadable checkpoint: one line, exit 1
+            net = load_module(args.ckpt).net.eval()
         net.lifter.cfg.sparse = False  # the graph must not depend on which pairs are visible
     else:
         print("[h3o.export] warning: no --ckpt given, exporting RANDOM weights (a graph check only)", file=sys.stderr)

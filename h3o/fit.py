@@ -8,21 +8,21 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
-from dataclasses import asdict
 from pathlib import Path
 
 import lightning as L
 import torch
 from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
-from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+from lightning.pytorch.loggers import TensorBoardLogger
 from omegaconf import DictConfig, OmegaConf
 
-from h3o.config import Config, add_config_args, parse_config_args, to_object
+from h3o.checkpoints import read_compatible
+from h3o.config import Config, add_config_args, parse_config_args, to_object, user_errors
 from h3o.data.io import atomic_write_json, atomic_write_text
 from h3o.data.prepared import read_meta
 from h3o.datamodule import H3ODataModule, prepare_data_root
 from h3o.lit import H3OModule
+from h3o.runs import LastCheckpoint, ResumableCSVLogger
 
 
 def run_dir_of(cfg: Config) -> Path:
@@ -50,52 +50,22 @@ def build_module(cfg: Config) -> H3OModule:
     return H3OModule(cfg.model, cfg.optim, free_id=meta.free_id, class_names=meta.class_names)
 
 
-def check_checkpoint(ckpt_path: Path, cfg: Config) -> None:
-    """Refuse a checkpoint whose model config differs from the current one (names the keys)."""
-    if not ckpt_path.is_file():
-        raise SystemExit(f"error: checkpoint {ckpt_path} does not exist")
-    try:
-        ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-    except Exception as e:
-        raise SystemExit(f"error: checkpoint {ckpt_path} is unreadable ({e})")
-    theirs = (ck.get("hyper_parameters") or {}).get("model")
-    if theirs is None:
-        raise SystemExit(f"error: {ckpt_path} is not an h3o checkpoint (no model hyper-parameters)")
-    mine = asdict(cfg.model)
-    diffs = _diff(mine, theirs, "model")
-    # training-only settings (losses, rendering, initial weights) may differ; the network may not
-    loss_only = (
-        "model.renderer", "model.aux", "model.class_weight", "model.occ_mask", "model.backbone.weights",
-        "model.backbone.frozen_stages", "model.lifter.chunk", "model.lifter.sparse",
-    )
-    structural = [d for d in diffs if not d.startswith(loss_only)]
-    if structural:
-        raise SystemExit(f"error: checkpoint {ckpt_path} was trained with another model config: " + "; ".join(structural[:8]))
-
-
-def _diff(a, b, prefix: str) -> list[str]:
-    """Differences between config dicts ``a`` (now) and ``b`` (checkpoint). A key the checkpoint
-    lacks was added to h3o after it was written: its default is what that checkpoint used."""
-    if isinstance(a, dict) and isinstance(b, dict):
-        out = []
-        for k in sorted(b):
-            out += _diff(a.get(k), b[k], f"{prefix}.{k}")
-        return out
-    return [] if a == b else [f"{prefix}: {b!r} in checkpoint, {a!r} now"]
-
-
-def build_trainer(cfg: Config, run_dir: Path, extra_callbacks=()) -> L.Trainer:
+def build_trainer(cfg: Config, run_dir: Path, extra_callbacks=(), resume_step: int | None = None) -> L.Trainer:
+    """The Trainer of a run; ``resume_step``: the global step of the checkpoint being resumed (the CSV
+    history is kept up to it)."""
     tc = cfg.trainer
     ckpt_dir = run_dir / "checkpoints"
     callbacks = [
-        ModelCheckpoint(dirpath=ckpt_dir, filename="best-{epoch:03d}-{step:06d}", monitor="val/miou", mode="max", save_last=True, save_top_k=1),
+        ModelCheckpoint(dirpath=ckpt_dir, filename="best-{epoch:03d}-{step:06d}", monitor="val/miou", mode="max", save_top_k=1),
+        LastCheckpoint(ckpt_dir, tc.ckpt_every_n_steps),  # the only writer of last.ckpt
         *extra_callbacks,
     ]
-    if tc.ckpt_every_n_steps > 0:
-        callbacks.append(ModelCheckpoint(dirpath=ckpt_dir, filename="step", every_n_train_steps=tc.ckpt_every_n_steps, save_last=True, save_top_k=0))
     if tc.progress_bar:
         callbacks.append(TQDMProgressBar(refresh_rate=1))
-    loggers = [CSVLogger(run_dir, name="", version="csv"), TensorBoardLogger(run_dir, name="", version="tb", default_hp_metric=False)]
+    loggers = [
+        ResumableCSVLogger(run_dir, name="", version="csv", resume_step=resume_step),
+        TensorBoardLogger(run_dir, name="", version="tb", default_hp_metric=False),
+    ]
     return L.Trainer(
         default_root_dir=run_dir,
         max_epochs=tc.max_epochs,
@@ -131,27 +101,25 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
         raise SystemExit(f"error: --resume: no checkpoint at {ckpt_path}")
     if not resume and ckpt_path.is_file():
         raise SystemExit(f"error: run folder {run_dir} already has a checkpoint; pass --resume to continue it or choose another name=...")
+    ck = read_compatible(ckpt_path, cfg.model) if resume else None  # before any work: refuse an unsafe or foreign file
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     prepare_data_root(cfg.data)
     check_against_dataset(cfg)
-    if cfg.model.class_weighting not in ("none", "log_inverse"):
-        raise SystemExit(f"error: model.class_weighting must be 'none' or 'log_inverse', got {cfg.model.class_weighting!r}")
     if cfg.model.class_weighting == "log_inverse" and not cfg.model.class_weights:
         from h3o.evaluation import class_frequencies, log_inverse_weights
 
         cfg.model.class_weights = log_inverse_weights(class_frequencies(cfg.data))
         print(f"[h3o] class weights (log_inverse): {[round(w, 2) for w in cfg.model.class_weights]}", flush=True)
-    if resume:
-        check_checkpoint(ckpt_path, cfg)
-    trainer = build_trainer(cfg, run_dir)
+    trainer = build_trainer(cfg, run_dir, resume_step=int(ck["global_step"]) if ck else None)
+    del ck
     if trainer.is_global_zero:
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(dcfg))
     module = build_module(cfg)
     dm = H3ODataModule(cfg.data)
-    t0 = time.time()
-    trainer.fit(module, datamodule=dm, ckpt_path=str(ckpt_path) if resume else None)
-    train_time = time.time() - t0
+    # weights_only=True: Lightning's own torch.load of the resumed file unpickles no objects either
+    trainer.fit(module, datamodule=dm, ckpt_path=str(ckpt_path) if resume else None, weights_only=True)
+    train_time = module.train_time_s()
     if not evaluate:
         return {}
     from h3o.evaluation import evaluate_module_on_split
@@ -178,12 +146,11 @@ def main(argv=None) -> int:
     add_config_args(parser)
     parser.add_argument("--resume", action="store_true", help="continue the run from its checkpoints/last.ckpt")
     parser.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
+    parser.add_argument("--debug", action="store_true", help="show the full traceback of an error")
     args, dcfg = parse_config_args(parser, argv)
     print(OmegaConf.to_yaml(dcfg), flush=True)
-    try:
+    with user_errors(parser, args.debug):
         fit(dcfg, resume=args.resume, evaluate=not args.no_eval)
-    except FileNotFoundError as e:  # a missing dataset, split, image or checkpoint: no traceback needed
-        parser.exit(2, f"error: {e}\n")
     return 0
 
 

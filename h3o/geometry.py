@@ -29,6 +29,14 @@ class GridConfig:
     voxel_size: float = 0.4
     """Edge length of one (cubic) voxel in metres."""
 
+    def check(self) -> None:
+        """Value checks run when the config is loaded (``h3o.config.check_values``)."""
+        if len(self.range_min) != 3 or len(self.range_max) != 3:
+            raise ValueError(f"range_min/range_max take 3 values (x, y, z), got {list(self.range_min)}, {list(self.range_max)}")
+        if not self.voxel_size > 0:
+            raise ValueError(f"voxel_size must be > 0, got {self.voxel_size}")
+        grid_shape(self.range_min, self.range_max, self.voxel_size)  # whole, positive voxel counts
+
     @property
     def shape(self) -> tuple[int, int, int]:
         """(X, Y, Z) number of voxels per axis."""

@@ -8,24 +8,22 @@ from typing import Iterator
 import torch
 from omegaconf import OmegaConf
 
+from h3o.checkpoints import read_checkpoint
 from h3o.data.prepared import PreparedDataset, collate
 from h3o.data.transforms import Transform
 from h3o.lit import H3OModule, OptimConfig
 from h3o.model.net import ModelConfig
 
 
-def load_module(ckpt_path: str | Path, map_location: str = "cpu") -> H3OModule:
-    """Rebuild an H3OModule from a checkpoint written by ``h3o.fit`` (its own saved config)."""
-    p = Path(ckpt_path)
-    if not p.is_file():
-        raise FileNotFoundError(f"checkpoint {p} does not exist")
-    try:
-        ck = torch.load(p, map_location=map_location, weights_only=False)
-    except Exception as e:
-        raise ValueError(f"checkpoint {p} is unreadable ({e})") from e
-    hp = ck.get("hyper_parameters") or {}
-    if "model" not in hp:
-        raise ValueError(f"{p} is not an h3o checkpoint (no model hyper-parameters)")
+def load_module(ckpt: str | Path | dict, map_location: str = "cpu", path: str | Path | None = None) -> H3OModule:
+    """Rebuild an H3OModule from a checkpoint written by ``h3o.fit`` (its own saved config).
+
+    ``ckpt``: a path, or a dict already returned by ``h3o.checkpoints.read_checkpoint`` (so a command
+    reads each file once). Raises ``CheckpointError`` (a ValueError) for a missing, unsafe, non-finite or
+    foreign checkpoint.
+    """
+    ck = ckpt if isinstance(ckpt, dict) else read_checkpoint(ckpt, map_location)
+    hp = ck["hyper_parameters"]
     model = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(ModelConfig), hp["model"]))
     optim = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(OptimConfig), hp.get("optim", {})))
     module = H3OModule(model, optim, free_id=hp["free_id"], class_names=hp["class_names"])

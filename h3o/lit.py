@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 import warnings
 from dataclasses import dataclass
 
@@ -32,6 +33,13 @@ class OptimConfig:
     """Gradient-norm clip (0 = off)."""
     on_nonfinite: str = "raise"
     """What a NaN/Inf loss does: 'raise' (stop, naming the term) or 'skip' (skip the step with a warning)."""
+
+    def check(self) -> None:
+        """Value checks run when the config is loaded (``h3o.config.check_values``)."""
+        if self.on_nonfinite not in ("raise", "skip"):
+            raise ValueError(f"on_nonfinite must be 'raise' or 'skip', got {self.on_nonfinite!r}")
+        if not self.lr > 0 or self.weight_decay < 0 or self.backbone_lr_mult < 0 or self.grad_clip < 0 or self.warmup_steps < 0:
+            raise ValueError("lr must be > 0; weight_decay, backbone_lr_mult, grad_clip and warmup_steps >= 0")
 
 
 class H3OModule(L.LightningModule):
@@ -94,12 +102,24 @@ class H3OModule(L.LightningModule):
         return terms
 
     def training_step(self, batch, batch_idx):
+        # BatchNorm running statistics change in the forward pass, before the loss is known: keep a
+        # copy so that a rejected step leaves them (and so every later checkpoint) as they were
+        saved = {k: b.detach().clone() for k, b in self.named_buffers() if b is not None}
         terms = self.compute_losses(batch, render=True)
         bad = [k for k, v in terms.items() if not torch.isfinite(v)]
-        if bad:
-            msg = f"non-finite loss term(s) {bad} at step {self.global_step} (samples {batch.get('token')})"
+        bad_buffers = [k for k, b in self.named_buffers() if b is not None and b.is_floating_point() and not torch.isfinite(b).all()]
+        if bad or bad_buffers:
+            with torch.no_grad():
+                for k, b in self.named_buffers():
+                    if k in saved:
+                        b.copy_(saved[k])
+            what = f"non-finite loss term(s) {bad}" if bad else f"non-finite BatchNorm statistics {bad_buffers[:3]}"
+            msg = f"{what} at step {self.global_step} (samples {batch.get('token')})"
             if self.optim_cfg.on_nonfinite == "raise":
-                raise FloatingPointError(msg + "; set optim.on_nonfinite=skip to skip such steps")
+                raise FloatingPointError(
+                    msg + "; the last checkpoint is the last finite state: lower optim.lr and --resume, "
+                    "or set optim.on_nonfinite=skip to skip such steps"
+                )
             warnings.warn(msg + "; step skipped")
             return None
         bs = batch["images"].shape[0]
@@ -144,10 +164,26 @@ class H3OModule(L.LightningModule):
         self.log("val/miou", res["miou"] * 100.0, prog_bar=True, sync_dist=False)
         self.val_miou.reset()
 
+    def on_fit_start(self):
+        self._fit_started = time.monotonic()
+
+    def train_time_s(self) -> float:
+        """Training seconds so far, over every resume of the run."""
+        started = getattr(self, "_fit_started", None)
+        return getattr(self, "_train_time_before", 0.0) + (time.monotonic() - started if started is not None else 0.0)
+
     def on_save_checkpoint(self, checkpoint):
-        for name, p in self.named_parameters():
-            if not torch.isfinite(p).all():
-                raise FloatingPointError(f"refusing to write a checkpoint: parameter {name} is not finite")
+        # parameters, buffers (BatchNorm statistics) and optimizer moments alike: a checkpoint must
+        # stay a state training can resume from
+        from h3o.checkpoints import nonfinite_tensors
+
+        bad = nonfinite_tensors(checkpoint.get("state_dict", {})) + nonfinite_tensors(checkpoint.get("optimizer_states", []), "optimizer_states")
+        if bad:
+            raise FloatingPointError(f"refusing to write a checkpoint: {', '.join(bad[:5])} not finite")
+        checkpoint["h3o_train_time_s"] = self.train_time_s()
+
+    def on_load_checkpoint(self, checkpoint):
+        self._train_time_before = float(checkpoint.get("h3o_train_time_s", 0.0))
 
     # ------------------------------------------------------------------ optim
     def configure_optimizers(self):

@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from h3o.config import add_config_args, parse_config_args, to_object
+from h3o.config import add_config_args, parse_config_args, to_object, user_errors
 from h3o.data.io import save_npz_atomic
 from h3o.inference import dataset_for, load_module, predict_split
 
@@ -26,19 +26,18 @@ def main(argv=None) -> int:
     parser.add_argument("--out", required=True, type=Path, help="output folder for <token>.npz files")
     parser.add_argument("--split", default=None, help="split to predict (default: data.val_split)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--debug", action="store_true", help="show the full traceback of an error")
     args, dcfg = parse_config_args(parser, argv)
     cfg = to_object(dcfg)
-    try:
+    with user_errors(parser, args.debug):  # an unsafe/non-finite checkpoint or a corrupt sample: one line
         module = load_module(args.ckpt)
         ds = dataset_for(cfg.data, args.split)
-    except (FileNotFoundError, ValueError) as e:
-        parser.exit(2, f"error: {e}\n")
-    args.out.mkdir(parents=True, exist_ok=True)
-    todo = [i for i, t in enumerate(ds.tokens) if not (args.out / f"{t}.npz").is_file()]
-    print(f"[h3o.predict] {len(ds.tokens) - len(todo)} of {len(ds.tokens)} predictions already in {args.out}")
-    sub = torch.utils.data.Subset(ds, todo)
-    for s in tqdm(predict_split(module, sub, device=args.device), total=len(todo), desc="predict", file=sys.stderr):
-        save_npz_atomic(args.out / f"{s['token']}.npz", semantics=s["pred"].numpy())
+        args.out.mkdir(parents=True, exist_ok=True)
+        todo = [i for i, t in enumerate(ds.tokens) if not (args.out / f"{t}.npz").is_file()]
+        print(f"[h3o.predict] {len(ds.tokens) - len(todo)} of {len(ds.tokens)} predictions already in {args.out}")
+        sub = torch.utils.data.Subset(ds, todo)
+        for s in tqdm(predict_split(module, sub, device=args.device), total=len(todo), desc="predict", file=sys.stderr):
+            save_npz_atomic(args.out / f"{s['token']}.npz", semantics=s["pred"].numpy())
     return 0
 
 

@@ -182,12 +182,61 @@ def _sample_json(root: str | Path, token: str) -> tuple[Path, dict]:
 def load_occ_labels(root: str | Path, token: str, meta: DatasetMeta) -> dict[str, np.ndarray]:
     """The 3D labels of one sample: ``semantics``, ``mask_lidar``, ``mask_camera`` uint8 (X, Y, Z)."""
     sdir, sj = _sample_json(root, token)
-    occ = load_npz(_resolve(sdir, sj["occ"]), ["semantics", "mask_lidar", "mask_camera"], f"sample {token}: ")
+    occ = _read_npz(_resolve(sdir, sj["occ"]), ["semantics", "mask_lidar", "mask_camera"], token)
     shape = meta.grid_shape
     for k, v in occ.items():
         if v.shape != shape:
             raise ValueError(f"sample {token}: 3D label '{k}' has shape {v.shape}, grid is {shape}")
     return occ
+
+
+NPZ_SIGNATURE = b"PK\x03\x04"  # .npz files are zip archives
+
+
+def _read_npz(path: Path, keys: list[str], token: str) -> dict[str, np.ndarray]:
+    """``load_npz`` with errors that name the sample and say what is wrong with the file."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"sample {token}: missing file {path}") from None
+    if head != NPZ_SIGNATURE:
+        # np.load would take such a file for a pickle and report "pickled data", which misleads
+        raise ValueError(f"sample {token}: {path} is not an .npz file (corrupt or not written by h3o)")
+    try:
+        return load_npz(path, keys, f"sample {token}: ")
+    except KeyError as e:
+        raise ValueError(e.args[0] if e.args else f"sample {token}: {path}: missing arrays") from None
+    except ValueError:
+        raise
+    except Exception as e:  # zlib / CRC errors of a truncated archive
+        raise ValueError(f"sample {token}: {path}: corrupt or truncated npz ({type(e).__name__}: {e})") from None
+
+
+def _check_labels2d(l2: dict, n: int, path: Path, token: str) -> None:
+    """Shapes: depth (N, h, w), semantics (N, h, w), normals (N, 3, h, w), label_intrinsics (N, 3, 3)."""
+    d = l2["depth"].shape
+    if len(d) != 3 or d[0] != n:
+        raise ValueError(f"sample {token}: {path}: depth has shape {d}, expected ({n}, h, w) for {n} cameras")
+    want = {"semantics": d, "normals": (n, 3, *d[1:]), "label_intrinsics": (n, 3, 3)}
+    for k, shape in want.items():
+        if l2[k].shape != shape:
+            raise ValueError(f"sample {token}: {path}: {k} has shape {l2[k].shape}, expected {shape}")
+
+
+def _check_calibration(cams: list[dict], token: str) -> None:
+    """Every camera's cam2ego must be a finite rigid transform and cam2img a finite pinhole matrix."""
+    from h3o.geometry import check_cam2ego
+
+    for c in cams:
+        name = c.get("name", "?")
+        try:
+            K = np.asarray(c["cam2img"], np.float64)
+            check_cam2ego(torch.as_tensor(np.asarray(c["cam2ego"], np.float64)), "cam2ego")
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"sample {token}: camera {name}: {e}") from None
+        if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise ValueError(f"sample {token}: camera {name}: cam2img is not a finite 3x3 pinhole matrix with positive focal lengths")
 
 
 def load_raw_sample(root: str | Path, token: str, meta: DatasetMeta) -> dict:
@@ -208,6 +257,7 @@ def load_raw_sample(root: str | Path, token: str, meta: DatasetMeta) -> dict:
             )
     if len({im.shape for im in images}) != 1:
         raise ValueError(f"sample {token}: cameras have different image sizes {[im.shape for im in images]}")
+    _check_calibration(cams, token)
     occ = load_occ_labels(root, token, meta)
     out = {
         "token": token,
@@ -219,16 +269,9 @@ def load_raw_sample(root: str | Path, token: str, meta: DatasetMeta) -> dict:
         "mask_camera": occ["mask_camera"],
     }
     if sj.get("labels2d"):
-        l2 = load_npz(
-            _resolve(sdir, sj["labels2d"]),
-            ["depth", "semantics", "normals", "label_intrinsics"],
-            f"sample {token}: ",
-        )
-        n = len(cams)
-        if l2["depth"].shape[0] != n or l2["normals"].shape[:2] != (n, 3):
-            raise ValueError(
-                f"sample {token}: 2D labels for {l2['depth'].shape[0]} cameras, sample has {n}"
-            )
+        l2path = _resolve(sdir, sj["labels2d"])
+        l2 = _read_npz(l2path, ["depth", "semantics", "normals", "label_intrinsics"], token)
+        _check_labels2d(l2, len(cams), l2path, token)
         out.update(l2)
     return out
 

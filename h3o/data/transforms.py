@@ -56,6 +56,19 @@ class TransformConfig:
     """None: fresh randomness on every call. An int: augmentation drawn from (seed, epoch, index),
     reproducible; call ``Transform.set_epoch`` each epoch to vary it."""
 
+    def check(self) -> None:
+        """Value checks run when the config is loaded (``h3o.config.check_values``)."""
+        for name in ("image_size", "crop_anchor", "resize_range"):
+            if len(getattr(self, name)) != 2:
+                raise ValueError(f"{name} takes 2 values, got {list(getattr(self, name))}")
+        if not 0.0 <= self.flip_prob <= 1.0:
+            raise ValueError(f"flip_prob must be in [0, 1], got {self.flip_prob}")
+        if any(v < 0 for v in self.image_size) or not 0 < self.resize_range[0] <= self.resize_range[1]:
+            raise ValueError(f"image_size must be >= 0 and resize_range 0 < lo <= hi, got {list(self.image_size)}, {list(self.resize_range)}")
+        for name in ("brightness", "contrast", "saturation"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+
 
 def _resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """(H, W, 3) uint8 -> (h, w, 3) uint8, bilinear with antialiasing."""

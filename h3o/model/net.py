@@ -37,6 +37,17 @@ class ModelConfig:
     """'none', or 'log_inverse': w_c = 1 / ln(1.02 + f_c) from the class frequencies f_c inside
     mask_camera of (up to 200) training samples, as ENet; counters the dominance of free space."""
 
+    def check(self) -> None:
+        """Value checks run when the config is loaded (``h3o.config.check_values``)."""
+        if self.occ_mask not in ("camera", "lidar", "none"):
+            raise ValueError(f"occ_mask must be 'camera', 'lidar' or 'none', got {self.occ_mask!r}")
+        if self.class_weighting not in ("none", "log_inverse"):
+            raise ValueError(f"class_weighting must be 'none' or 'log_inverse', got {self.class_weighting!r}")
+        if self.num_classes < 2:
+            raise ValueError(f"num_classes must be >= 2, got {self.num_classes}")
+        if self.class_weights is not None and len(self.class_weights) != self.num_classes:
+            raise ValueError(f"class_weights has {len(self.class_weights)} values, num_classes is {self.num_classes}")
+
 
 def check_inputs(images: Tensor, intrinsics: Tensor, cam2ego: Tensor) -> None:
     """Shape guard for the model's inputs."""

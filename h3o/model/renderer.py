@@ -45,6 +45,15 @@ class RendererConfig:
     """Heads that composite a per-voxel volume (semantics) skip samples whose weight is below this;
     their contribution is below min_weight x value. 0 = composite every sample (exact)."""
 
+    def check(self) -> None:
+        """Value checks run when the config is loaded (``h3o.config.check_values``)."""
+        if not self.step_ratio > 0:
+            raise ValueError(f"step_ratio must be > 0, got {self.step_ratio}")
+        if self.distortion_weight < 0 or self.min_weight < 0 or self.near < 0:
+            raise ValueError(f"distortion_weight, min_weight and near must be >= 0, got {self.distortion_weight}, {self.min_weight}, {self.near}")
+        if self.rays_per_sample < 0 or self.ray_chunk < 1:
+            raise ValueError(f"rays_per_sample must be >= 0 and ray_chunk >= 1, got {self.rays_per_sample}, {self.ray_chunk}")
+
 
 def softplus_density(x: Tensor) -> Tensor:
     return F.softplus(x)

@@ -45,6 +45,10 @@ class SyntheticConfig:
     jitter_rig: bool = False
     """Perturb the camera calibration per sample (<= 1 deg, 3 cm, 2 % focal)."""
 
+    def check(self) -> None:
+        """Value checks run when the config is loaded (``h3o.config.check_values``)."""
+        validate(self)
+
 
 def grid_preset(name: str) -> GridConfig:
     """The GridConfig of a preset name ("cpu" or "occ3d")."""

@@ -22,6 +22,13 @@ class SemanticHeadConfig:
     alpha: float = 1.0
     """Fraction of the M ray samples composited (paper: M_s = alpha * M, alpha in (0, 1])."""
 
+    def check(self) -> None:
+        """Value checks run when the config is loaded (``h3o.config.check_values``)."""
+        if not 0.0 < self.alpha <= 1.0:
+            raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
+        if self.weight < 0:
+            raise ValueError(f"weight must be >= 0, got {self.weight}")
+
     def build(self, feat_channels: int, num_classes: int) -> "SemanticHead":
         return SemanticHead(self, feat_channels, num_classes)
 

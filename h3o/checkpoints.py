@@ -1,0 +1,100 @@
+"""Reading h3o checkpoints safely: one reader for every command (fit --resume, evaluate, predict, export, viz).
+
+``torch.load(weights_only=False)`` unpickles arbitrary objects, so a checkpoint received from someone
+else could run code when opened. Every checkpoint is read with ``weights_only=True``: tensors, plain
+containers and numbers only. h3o stores its hyper-parameters as plain dicts and Lightning 2.6 stores
+only plain types too (loop and callback state, optimizer and LambdaLR state dicts), so nothing needs to
+be allow-listed; ``SAFE_GLOBALS`` is where a class would go if a future Lightning stored one.
+"""
+
+from __future__ import annotations
+
+import pickle
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+
+SAFE_GLOBALS: list = []
+"""Classes allowed in checkpoints beyond torch's weights-only defaults (none needed with Lightning 2.6)."""
+
+# training-only settings (losses, rendering, initial weights) may differ from the checkpoint's; the network may not
+TRAINING_ONLY_KEYS = (
+    "model.renderer", "model.aux", "model.class_weight", "model.occ_mask", "model.backbone.weights",
+    "model.backbone.frozen_stages", "model.lifter.chunk", "model.lifter.sparse",
+)
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, unreadable, unsafe, not h3o's, non-finite or from another model config."""
+
+
+def read_checkpoint(path: str | Path, map_location: str = "cpu") -> dict:
+    """Read ``path`` with ``weights_only=True`` and check it is a finite h3o checkpoint.
+
+    Returns the checkpoint dict. Raises CheckpointError naming the file (and the offending object,
+    key or tensor): a file that would need arbitrary unpickling is refused, never executed.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"checkpoint {p} does not exist")
+    try:
+        with torch.serialization.safe_globals(SAFE_GLOBALS):
+            ck = torch.load(p, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as e:
+        first = str(e).strip().splitlines()
+        why = next((line for line in first if "Unsupported global" in line or "GLOBAL" in line), first[0] if first else "")
+        raise CheckpointError(
+            f"refusing checkpoint {p}: it holds objects other than tensors and plain values, which could run "
+            f"code when loaded ({why.strip()}); only load checkpoints from people you trust, re-saved as plain data"
+        ) from None
+    except Exception as e:
+        raise CheckpointError(f"checkpoint {p} is unreadable ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
+    if not isinstance(ck, dict) or "state_dict" not in ck:
+        raise CheckpointError(f"{p} is not an h3o checkpoint (no state_dict)")
+    hp = ck.get("hyper_parameters")
+    if not isinstance(hp, dict) or not isinstance(hp.get("model"), dict):
+        raise CheckpointError(f"{p} is not an h3o checkpoint (no model hyper-parameters)")
+    bad = nonfinite_tensors(ck["state_dict"])
+    if bad:
+        raise CheckpointError(f"checkpoint {p} holds non-finite values in {len(bad)} tensor(s): {', '.join(bad[:5])}")
+    return ck
+
+
+def read_compatible(path: str | Path, model_cfg) -> dict:
+    """``read_checkpoint`` plus ``check_compatible``: the checkpoint dict of a network like ``model_cfg``."""
+    ck = read_checkpoint(path)
+    check_compatible(ck, path, model_cfg)
+    return ck
+
+
+def nonfinite_tensors(tree, prefix: str = "") -> list[str]:
+    """Names of the floating-point tensors in a nested dict/list ``tree`` holding NaN or Inf."""
+    if torch.is_tensor(tree):
+        return [prefix or "tensor"] if tree.is_floating_point() and not torch.isfinite(tree).all() else []
+    items = tree.items() if isinstance(tree, dict) else enumerate(tree) if isinstance(tree, (list, tuple)) else ()
+    out: list[str] = []
+    for k, v in items:
+        out += nonfinite_tensors(v, f"{prefix}.{k}" if prefix else str(k))
+    return out
+
+
+def check_compatible(ck: dict, path: str | Path, model_cfg) -> None:
+    """Refuse a checkpoint whose network config differs from ``model_cfg`` (a ModelConfig); names the keys."""
+    diffs = config_diff(asdict(model_cfg), ck["hyper_parameters"]["model"], "model")
+    structural = [d for d in diffs if not d.startswith(TRAINING_ONLY_KEYS)]
+    if structural:
+        raise CheckpointError(f"checkpoint {path} was trained with another model config: " + "; ".join(structural[:8]))
+
+
+def config_diff(a, b, prefix: str) -> list[str]:
+    """Differences between config dicts ``a`` (now) and ``b`` (checkpoint). A key the checkpoint
+    lacks was added to h3o after it was written: its default is what that checkpoint used."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(b):
+            out += config_diff(a.get(k), b[k], f"{prefix}.{k}")
+        return out
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        a, b = list(a), list(b)
+    return [] if a == b else [f"{prefix}: {b!r} in checkpoint, {a!r} now"]
