@@ -60,7 +60,11 @@ class EpochSampler(torch.utils.data.Sampler):
 
     The epoch travels with each index, so the dataset's seeded augmentations vary per epoch in every
     DataLoader worker, persistent or not (workers hold copies of the dataset: a ``set_epoch`` on the
-    main process's copy would not reach them). Lightning calls ``set_epoch`` before every epoch."""
+    main process's copy would not reach them). Lightning calls ``set_epoch`` before every epoch.
+
+    Under DDP each process takes every ``world``-th index of the shared order (padded by repetition to
+    a multiple of ``world``, as DistributedSampler), so the Trainer must not wrap it
+    (``use_distributed_sampler=False``: Lightning's wrapper would not forward ``set_epoch``)."""
 
     def __init__(self, n: int, shuffle: bool, seed: int):
         self.n, self.shuffle, self.seed, self.epoch = n, shuffle, seed, 0
@@ -68,17 +72,26 @@ class EpochSampler(torch.utils.data.Sampler):
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
 
+    @staticmethod
+    def _world() -> tuple[int, int]:
+        d = torch.distributed
+        if d.is_available() and d.is_initialized():
+            return d.get_rank(), d.get_world_size()
+        return 0, 1
+
     def __len__(self) -> int:
-        return self.n
+        return -(-self.n // self._world()[1])
 
     def __iter__(self):
         if self.shuffle:
             g = torch.Generator().manual_seed(self.seed * 100003 + self.epoch)
             order = torch.randperm(self.n, generator=g).tolist()
         else:
-            order = range(self.n)
+            order = list(range(self.n))
+        rank, world = self._world()
+        order += order[: len(self) * world - self.n]
         epoch = self.epoch
-        return iter([(epoch, i) for i in order])
+        return iter([(epoch, i) for i in order[rank::world]])
 
 
 class EpochDataset(torch.utils.data.Dataset):

@@ -84,6 +84,7 @@ def build_trainer(cfg: Config, run_dir: Path, extra_callbacks=(), resume_step: i
         deterministic=tc.deterministic,
         callbacks=callbacks,
         logger=loggers,
+        use_distributed_sampler=False,  # the training sampler shards itself (EpochSampler), validation's is set by the datamodule
         enable_progress_bar=tc.progress_bar,
         enable_model_summary=False,
     )
@@ -124,7 +125,12 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
         return {}
     from h3o.evaluation import evaluate_module_on_split
 
-    best = trainer.checkpoint_callback.best_model_path or str(ckpt_path)
+    best = trainer.checkpoint_callback.best_model_path
+    if not best or not Path(best).is_file():
+        # a kill between writing a new best-*.ckpt (removing the old one) and last.ckpt leaves a
+        # last.ckpt that names the removed file: take the newest best on disk instead
+        on_disk = sorted(ckpt_path.parent.glob("best-*.ckpt"), key=lambda p: p.stat().st_mtime)
+        best = str(on_disk[-1] if on_disk else ckpt_path)
     results = evaluate_module_on_split(cfg, best, trainer=trainer)
     results["train_time_s"] = train_time
     results["peak_mem_bytes"] = _peak_memory_bytes()

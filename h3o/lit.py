@@ -184,6 +184,22 @@ class H3OModule(L.LightningModule):
 
     def on_load_checkpoint(self, checkpoint):
         self._train_time_before = float(checkpoint.get("h3o_train_time_s", 0.0))
+        # A resume trains with the current optim.lr / weight_decay (e.g. a saner lr after a
+        # divergence): the optimizer and scheduler states would otherwise bring back the old ones.
+        oc = self.optim_cfg
+        bases = [oc.lr * oc.backbone_lr_mult, oc.lr]
+        for opt in checkpoint.get("optimizer_states", []):
+            for g, base in zip(opt.get("param_groups", []), bases):
+                old = g.get("initial_lr") or g.get("lr") or base
+                g["lr"] = base * (g.get("lr", old) / old if old else 1.0)
+                g["initial_lr"] = base
+                g["weight_decay"] = oc.weight_decay
+        for sch in checkpoint.get("lr_schedulers", []):
+            if "base_lrs" in sch:
+                old = list(sch["base_lrs"])
+                sch["base_lrs"] = bases[: len(old)]
+                if "_last_lr" in sch:
+                    sch["_last_lr"] = [b * (lr / o if o else 1.0) for b, lr, o in zip(bases, sch["_last_lr"], old)]
 
     # ------------------------------------------------------------------ optim
     def configure_optimizers(self):

@@ -5,8 +5,8 @@
   the kill. This one keeps the rows up to the checkpoint's step and appends; rows of steps after the
   checkpoint (logged before the kill, run again after the resume) are dropped, so every logged step
   appears once. Rows are flushed as they are logged, so a kill loses none that a checkpoint covers.
-- ``LastCheckpoint``: the single callback writing ``last.ckpt`` (every N steps and at every
-  validation), so two ``save_last`` callbacks no longer leave a stale ``last-v1.ckpt``.
+- ``LastCheckpoint``: the single callback writing ``last.ckpt`` (so two ``save_last`` callbacks no
+  longer leave a stale ``last-v1.ckpt``), and only with states that trained (see its docstring).
 """
 
 from __future__ import annotations
@@ -16,7 +16,6 @@ import os
 from pathlib import Path
 
 import lightning as L
-from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger
 from lightning.pytorch.loggers.csv_logs import ExperimentWriter
 
@@ -45,11 +44,14 @@ class _ResumingWriter(ExperimentWriter):
             except ValueError:
                 continue  # a row cut by the kill
             keys = frozenset(k for k, v in r.items() if v not in ("", None) and k not in ("step", "epoch"))
-            # the checkpoint at step G holds the training rows of steps < G; a validation row at G
-            # (logged just before an epoch-end checkpoint) is kept too and not written twice
-            if step < G or (step == G and not any(k.startswith(TRAIN_PREFIX) for k in keys)):
+            # The checkpoint at step G follows the training rows of steps < G. Validation rows are
+            # logged at step G - 1 of the epoch's last batch: one there may come from a validation
+            # that Lightning runs again after the resume (a checkpoint written just before it), so
+            # it is kept and the repeat is not written.
+            train = any(k.startswith(TRAIN_PREFIX) for k in keys)
+            if step < G or (step == G and not train):
                 kept.append(r)
-                if step == G:
+                if not train and step >= G - 1:
                     self._kept_at_resume.add((step, keys))
         tmp = path.with_name(path.name + ".tmp")
         with open(tmp, "w", newline="") as f:
@@ -82,13 +84,60 @@ class ResumableCSVLogger(CSVLogger):
         return self._experiment
 
 
-class LastCheckpoint(ModelCheckpoint):
-    """Writes ``last.ckpt`` every ``every_n_train_steps`` steps (if > 0) and after every validation."""
+class LastCheckpoint(L.Callback):
+    """The only writer of ``last.ckpt``: every ``every_n_train_steps`` steps (if > 0), after every
+    validation and at the start, each written only once the next training step has proved it.
+
+    A state is trainable when its forward pass is finite, which is known only at the next step: an
+    optimizer step with a far too large learning rate leaves finite but useless weights whose next
+    forward overflows. So the checkpoint is serialised when due and written when the next step is
+    accepted (or training ends); a step rejected as non-finite (``optim.on_nonfinite=raise``) leaves
+    on disk the last state that trained, which ``--resume`` with a saner setting continues. The
+    pending copy costs one checkpoint of host memory; a kill loses at most the last step.
+    """
 
     def __init__(self, dirpath: Path, every_n_train_steps: int = 0):
-        super().__init__(dirpath=dirpath, save_last=True, save_top_k=0, every_n_train_steps=every_n_train_steps or None)
+        self.path = Path(dirpath) / "last.ckpt"
+        self.every = int(every_n_train_steps)
+        self._pending: bytes | None = None
+
+    def _dump(self, trainer: L.Trainer) -> None:
+        import io
+
+        import torch
+
+        ck = trainer._checkpoint_connector.dump_checkpoint(weights_only=False)
+        if trainer.is_global_zero:
+            buf = io.BytesIO()
+            torch.save(ck, buf)
+            self._pending = buf.getvalue()
+
+    def _write(self, trainer: L.Trainer) -> None:
+        if self._pending is None or not trainer.is_global_zero:
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with open(tmp, "wb") as f:
+            f.write(self._pending)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
+        self._pending = None
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if trainer.global_step == 0:  # the initial state: what a run diverging at once resumes from
+            self._dump(trainer)
+
+    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs, batch, batch_idx) -> None:
+        self._write(trainer)  # this step was accepted: the pending state trained
+        if self.every > 0 and trainer.global_step % self.every == 0:
+            self._dump(trainer)
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        super().on_validation_end(trainer, pl_module)
-        if self._every_n_train_steps > 0 and not trainer.sanity_checking and not self._should_skip_saving_checkpoint(trainer):
-            self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
+        if trainer.sanity_checking or trainer.state.fn != "fit":
+            return
+        self._dump(trainer)
+
+    def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self._dump(trainer)  # training ended normally: its final state is the one to keep
+        self._write(trainer)
