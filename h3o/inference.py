@@ -15,7 +15,7 @@ from h3o.lit import H3OModule, OptimConfig
 from h3o.model.net import ModelConfig
 
 
-def load_module(ckpt: str | Path | dict, map_location: str = "cpu", path: str | Path | None = None) -> H3OModule:
+def load_module(ckpt: str | Path | dict, map_location: str = "cpu") -> H3OModule:
     """Rebuild an H3OModule from a checkpoint written by ``h3o.fit`` (its own saved config).
 
     ``ckpt``: a path, or a dict already returned by ``h3o.checkpoints.read_checkpoint`` (so a command

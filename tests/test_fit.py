@@ -1,5 +1,6 @@
 """The real entry points on a tiny synthetic dataset: fit, resume after a kill, evaluate (1 vs 2 DDP processes), errors."""
 
+import csv
 import json
 import os
 import signal
@@ -89,7 +90,7 @@ def test_killed_run_resumes_from_last_checkpoint(trained):
     try:
         while time.time() < deadline:
             if last.is_file():
-                step = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
+                step = torch.load(last, map_location="cpu", weights_only=True)["global_step"]
                 if step >= 3:
                     break
             time.sleep(0.5)
@@ -98,11 +99,31 @@ def test_killed_run_resumes_from_last_checkpoint(trained):
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-    killed_at = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
+    killed_at = torch.load(last, map_location="cpu", weights_only=True)["global_step"]
     target = killed_at + 2
     run("h3o.fit", *args, "--resume", f"trainer.max_steps={target}", "--no-eval")
-    ck = torch.load(last, map_location="cpu", weights_only=False)
+    ck = torch.load(last, map_location="cpu", weights_only=True)
     assert ck["global_step"] == target  # continued from the killed run's step, not from 0
+    # the CSV history survived the resume, every training step exactly once
+    with open(tmp / "runs" / "killed" / "csv" / "metrics.csv", newline="") as f:
+        steps = [int(r["step"]) for r in csv.DictReader(f) if r.get("train/total")]
+    assert sorted(steps) == list(range(target)), steps
+    assert sorted(p.name for p in last.parent.glob("last*")) == ["last.ckpt"]  # no stale last-v1.ckpt
+    assert ck["h3o_train_time_s"] > 0
+
+
+def test_diverged_run_resumes_from_its_last_good_state(trained):
+    """optim.lr=1e6 stops the run naming the cause; last.ckpt is then finite and resumable with a sane lr."""
+    tmp, _ = trained
+    args = ["--conf", "conf/synthetic.yaml", *tiny(tmp, "diverged"), "trainer.ckpt_every_n_steps=1", "trainer.max_epochs=2"]
+    p = run("h3o.fit", *args, "optim.lr=1e6", "--no-eval", check=False)
+    assert p.returncode == 1 and "non-finite" in p.stderr and "Traceback" not in p.stderr
+    last = tmp / "runs" / "diverged" / "checkpoints" / "last.ckpt"
+    ck = torch.load(last, map_location="cpu", weights_only=True)
+    assert all(torch.isfinite(v).all() for v in ck["state_dict"].values() if v.is_floating_point())
+    run("h3o.fit", *args, "--resume", "--no-eval")
+    ck = torch.load(last, map_location="cpu", weights_only=True)
+    assert ck["global_step"] == 4 and all(torch.isfinite(v).all() for v in ck["state_dict"].values() if v.is_floating_point())
 
 
 def test_evaluate_two_processes_equals_one(trained):
