@@ -111,15 +111,20 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
 
         cfg.model.class_weights = log_inverse_weights(class_frequencies(cfg.data))
         print(f"[h3o] class weights (log_inverse): {[round(w, 2) for w in cfg.model.class_weights]}", flush=True)
-    trainer = build_trainer(cfg, run_dir, resume_step=int(ck["global_step"]) if ck else None)
+    resume_step = int(ck["global_step"]) if ck else None
     del ck
+    # A step-0 last.ckpt is the initial state (written before the first step, see LastCheckpoint):
+    # the seed rebuilds it, and Lightning's loop restore assumes a checkpoint written after a step
+    # (it would number the steps from 1), so such a resume starts afresh.
+    from_ckpt = str(ckpt_path) if resume and resume_step else None
+    trainer = build_trainer(cfg, run_dir, resume_step=resume_step)
     if trainer.is_global_zero:
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(dcfg))
     module = build_module(cfg)
     dm = H3ODataModule(cfg.data)
     # weights_only=True: Lightning's own torch.load of the resumed file unpickles no objects either
-    trainer.fit(module, datamodule=dm, ckpt_path=str(ckpt_path) if resume else None, weights_only=True)
+    trainer.fit(module, datamodule=dm, ckpt_path=from_ckpt, weights_only=True)
     train_time = module.train_time_s()
     if not evaluate:
         return {}

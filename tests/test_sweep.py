@@ -71,20 +71,20 @@ def tiny_root(tmp_path_factory):
 
 
 def test_sweep_records_failure_goes_on_skips_finished_and_resumes(tmp_path, tiny_root):
-    # 'crash' passes config validation but fails when the module is built (an invalid occ_mask),
-    # and comes first: the sweep must go on to 'ok'.
-    sweep = tiny_sweep(tiny_root, {"crash": ["model.occ_mask=bogus"], "ok": []})
+    # 'crash' passes config validation but fails when the run starts (a class count unlike the
+    # dataset's), and comes first: the sweep must go on to 'ok'.
+    sweep = tiny_sweep(tiny_root, {"crash": ["model.num_classes=5"], "ok": []})
     out = tmp_path / "out"
     runs = run_sweep(sweep, out, isolate=False, log=lambda *_: None)
     status = {r.variant: r for r in runs}
-    assert status["crash"].status == "failed" and "occ_mask" in status["crash"].error
+    assert status["crash"].status == "failed" and "num_classes" in status["crash"].error
     assert status["ok"].status == "done", status["ok"].error
     ok_dir = out / "runs" / "ok-seed0"
     assert (ok_dir / "results.json").is_file() and (ok_dir / "config.yaml").is_file()
     md = (out / "results.md").read_text()
-    assert "| crash | 0/1 |" in md and "| ok | 1/1 |" in md and "occ_mask" in md
+    assert "| crash | 0/1 |" in md and "| ok | 1/1 |" in md and "num_classes" in md
     rows = {r["variant"]: r for r in csv.DictReader((out / "results.csv").open())}
-    assert rows["ok"]["seeds_ok"] == "1" and rows["crash"]["seeds_ok"] == "0" and "occ_mask" in rows["crash"]["failed"]
+    assert rows["ok"]["seeds_ok"] == "1" and rows["crash"]["seeds_ok"] == "0" and "num_classes" in rows["crash"]["failed"]
     assert float(rows["ok"]["miou_mean"]) == pytest.approx(status["ok"].results["miou"], rel=1e-5)
 
     # Rerun: the finished run is skipped without retraining (its files stay untouched).

@@ -143,7 +143,7 @@ def test_lightning_own_resume_load_is_weights_only(setup, tmp_path, monkeypatch)
     last = tmp / "runs" / "t" / "checkpoints" / "last.ckpt"
     last.parent.mkdir(parents=True)
     evil_copy(good, last, marker)
-    monkeypatch.setattr(fit, "read_compatible", lambda path, model_cfg: {"global_step": 0})
+    monkeypatch.setattr(fit, "read_compatible", lambda path, model_cfg: {"global_step": 1})
     with pytest.raises(pickle.UnpicklingError):
         fit.main(["--conf", "conf/synthetic.yaml", *overrides(tmp), "--resume", "--debug", "trainer.accelerator=cpu", "trainer.devices=1"])
     assert not marker.exists()
