@@ -7,6 +7,7 @@ The run folder ``out_dir/name`` receives the resolved ``config.yaml``, CSV and T
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -48,6 +49,22 @@ def check_against_dataset(cfg: Config) -> None:
 def build_module(cfg: Config) -> H3OModule:
     meta = read_meta(cfg.data.root)
     return H3OModule(cfg.model, cfg.optim, free_id=meta.free_id, class_names=meta.class_names)
+
+
+def drop_untracked_best(ck: dict, ckpt_dir: Path) -> None:
+    """Remove the best-*.ckpt files that the resumed checkpoint does not know: they were written after
+    it (before a kill), the resume redoes that work, and the best callback would otherwise save its
+    own copy beside them (``best-...-v1.ckpt``)."""
+    if int(os.environ.get("LOCAL_RANK", "0")) != 0 or int(os.environ.get("NODE_RANK", "0")) != 0:
+        return
+    known = set()
+    for key, state in (ck.get("callbacks") or {}).items():
+        if "val/miou" in str(key) and isinstance(state, dict):
+            known |= {Path(p).name for p in (state.get("best_k_models") or {})}
+            known.add(Path(str(state.get("best_model_path") or "")).name)
+    for p in ckpt_dir.glob("best-*.ckpt"):
+        if p.name not in known:
+            p.unlink(missing_ok=True)
 
 
 def build_trainer(cfg: Config, run_dir: Path, extra_callbacks=(), resume_step: int | None = None) -> L.Trainer:
@@ -112,6 +129,8 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
         cfg.model.class_weights = log_inverse_weights(class_frequencies(cfg.data))
         print(f"[h3o] class weights (log_inverse): {[round(w, 2) for w in cfg.model.class_weights]}", flush=True)
     resume_step = int(ck["global_step"]) if ck else None
+    if ck is not None:
+        drop_untracked_best(ck, ckpt_path.parent)
     del ck
     # A step-0 last.ckpt is the initial state (written before the first step, see LastCheckpoint):
     # the seed rebuilds it, and Lightning's loop restore assumes a checkpoint written after a step

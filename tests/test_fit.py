@@ -124,6 +124,9 @@ def test_diverged_run_resumes_from_its_last_good_state(trained):
     run("h3o.fit", *args, "--resume", "--no-eval")
     ck = torch.load(last, map_location="cpu", weights_only=True)
     assert ck["global_step"] == 4 and all(torch.isfinite(v).all() for v in ck["state_dict"].values() if v.is_floating_point())
+    with open(tmp / "runs" / "diverged" / "csv" / "metrics.csv", newline="") as f:
+        steps = [int(r["step"]) for r in csv.DictReader(f) if r.get("train/total")]
+    assert steps == [0, 1, 2, 3]  # the diverged attempt's rows were replaced, none twice
 
 
 def test_evaluate_two_processes_equals_one(trained):

@@ -409,3 +409,16 @@ def test_seeded_augmentation_differs_per_epoch(tmp_path):
     ds = EpochDataset(PreparedDataset(tmp_path, "train", Transform(tc, train=True)))
     a0, a0b, a1 = ds[(0, 0)]["images"], ds[(0, 0)]["images"], ds[(1, 0)]["images"]
     assert torch.equal(a0, a0b) and not torch.equal(a0, a1)
+
+
+def test_resume_drops_best_checkpoints_written_after_it(tmp_path):
+    """A kill between a new best-*.ckpt and the next last.ckpt: the resume removes the untracked best
+    (its validation runs again) instead of leaving best-...-v1.ckpt beside it."""
+    from h3o.fit import drop_untracked_best
+
+    for name in ("best-epoch=000-step=000004.ckpt", "best-epoch=001-step=000008.ckpt", "last.ckpt"):
+        (tmp_path / name).write_bytes(b"x")
+    known = str(tmp_path / "best-epoch=000-step=000004.ckpt")
+    ck = {"callbacks": {"ModelCheckpoint{'monitor': 'val/miou', 'mode': 'max'}": {"best_k_models": {known: 1.0}, "best_model_path": known}}}
+    drop_untracked_best(ck, tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["best-epoch=000-step=000004.ckpt", "last.ckpt"]
