@@ -101,7 +101,7 @@ def test_malicious_checkpoint_payload_is_live(setup, tmp_path):
     assert marker.exists()
 
 
-@pytest.mark.parametrize("command", ["evaluate", "predict", "export", "fit --resume"])
+@pytest.mark.parametrize("command", ["evaluate", "predict", "export", "fit --resume"])  # viz: evaluate --viz
 def test_malicious_checkpoint_runs_nothing(setup, tmp_path, capsys, command):
     tmp, _, good = setup
     marker = tmp_path / "pwned"
@@ -118,7 +118,7 @@ def test_malicious_checkpoint_runs_nothing(setup, tmp_path, capsys, command):
         if command == "evaluate":
             from h3o.evaluate import main
 
-            code, err = run_main(main, [*conf, "--ckpt", bad], capsys)
+            code, err = run_main(main, [*conf, "--ckpt", bad, "--viz", "1"], capsys)  # viz reads the same module
         elif command == "predict":
             from h3o.predict import main
 
