@@ -71,6 +71,62 @@ def prepare_data_root(cfg: DataConfig) -> Path:
     return root
 
 
+class EpochSampler(torch.utils.data.Sampler):
+    """Yields ``(epoch, index)`` pairs, shuffled per epoch from ``(seed, epoch)`` when ``shuffle``.
+
+    The epoch travels with each index, so the dataset's seeded augmentations vary per epoch in every
+    DataLoader worker, persistent or not (workers hold copies of the dataset: a ``set_epoch`` on the
+    main process's copy would not reach them). Lightning calls ``set_epoch`` before every epoch.
+
+    Under DDP each process takes every ``world``-th index of the shared order (padded by repetition to
+    a multiple of ``world``, as DistributedSampler), so the Trainer must not wrap it
+    (``use_distributed_sampler=False``: Lightning's wrapper would not forward ``set_epoch``)."""
+
+    def __init__(self, n: int, shuffle: bool, seed: int):
+        self.n, self.shuffle, self.seed, self.epoch = n, shuffle, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    @staticmethod
+    def _world() -> tuple[int, int]:
+        d = torch.distributed
+        if d.is_available() and d.is_initialized():
+            return d.get_rank(), d.get_world_size()
+        return 0, 1
+
+    def __len__(self) -> int:
+        return -(-self.n // self._world()[1])
+
+    def __iter__(self):
+        if self.shuffle:
+            g = torch.Generator().manual_seed(self.seed * 100003 + self.epoch)
+            order = torch.randperm(self.n, generator=g).tolist()
+        else:
+            order = list(range(self.n))
+        rank, world = self._world()
+        order += order[: len(self) * world - self.n]
+        epoch = self.epoch
+        return iter([(epoch, i) for i in order[rank::world]])
+
+
+class EpochDataset(torch.utils.data.Dataset):
+    """A training set read with ``(epoch, index)`` keys (from ``EpochSampler``): sets the transform's
+    epoch before reading the sample."""
+
+    def __init__(self, ds: PreparedDataset):
+        self.ds = ds
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def __getitem__(self, key):
+        epoch, index = key
+        if self.ds.transform is not None and hasattr(self.ds.transform, "set_epoch"):
+            self.ds.transform.set_epoch(epoch)
+        return self.ds[index]
+
+
 class H3ODataModule(L.LightningDataModule):
     def __init__(self, cfg: DataConfig):
         super().__init__()
@@ -116,7 +172,8 @@ class H3ODataModule(L.LightningDataModule):
         )
 
     def train_dataloader(self):
-        return self._loader(self.train_set, self.cfg.batch_size, True)
+        sampler = EpochSampler(len(self.train_set), shuffle=True, seed=torch.initial_seed() % (2**31))
+        return self._loader(EpochDataset(self.train_set), self.cfg.batch_size, False, sampler)
 
     def val_dataloader(self):
         # Lightning's default DistributedSampler pads the split with repeated samples, which would
