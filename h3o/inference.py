@@ -6,13 +6,13 @@ from pathlib import Path
 from typing import Iterator
 
 import torch
-from omegaconf import OmegaConf
 
 from h3o.checkpoints import read_checkpoint
 from h3o.data.prepared import PreparedDataset, collate
 from h3o.data.transforms import Transform
 from h3o.lit import H3OModule, OptimConfig
 from h3o.model.net import ModelConfig
+from h3o.structured import dataclass_from_dict
 
 
 def load_module(ckpt: str | Path | dict, map_location: str = "cpu") -> H3OModule:
@@ -24,8 +24,9 @@ def load_module(ckpt: str | Path | dict, map_location: str = "cpu") -> H3OModule
     """
     ck = ckpt if isinstance(ckpt, dict) else read_checkpoint(ckpt, map_location)
     hp = ck["hyper_parameters"]
-    model = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(ModelConfig), hp["model"]))
-    optim = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(OptimConfig), hp.get("optim", {})))
+    what = f"checkpoint {ckpt}" if not isinstance(ckpt, dict) else "checkpoint"
+    model = dataclass_from_dict(ModelConfig, hp["model"], f"{what}: model")
+    optim = dataclass_from_dict(OptimConfig, hp.get("optim"), f"{what}: optim")
     module = H3OModule(model, optim, free_id=hp["free_id"], class_names=hp["class_names"])
     module.load_state_dict(ck["state_dict"])
     return module.eval()
