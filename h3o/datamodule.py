@@ -9,6 +9,7 @@ from typing import Optional
 import lightning as L
 import torch
 
+from h3o.data.aux_labels import DEFAULT_LABELS
 from h3o.data.prepared import PreparedDataset, collate, occ_budget_tokens, read_meta, read_split
 from h3o.data.synthetic import SyntheticConfig
 from h3o.data.transforms import Transform, TransformConfig
@@ -72,9 +73,14 @@ def prepare_data_root(cfg: DataConfig) -> Path:
 
 
 class H3ODataModule(L.LightningDataModule):
-    def __init__(self, cfg: DataConfig):
+    """The training and validation sets of ``cfg``. ``labels``: the ``LabelSpec`` of each enabled
+    auxiliary head (``h3o.model.heads.label_specs(model.aux)``), the 2D label maps the reader loads and
+    the transforms flip; the default reads the paper's three."""
+
+    def __init__(self, cfg: DataConfig, labels=DEFAULT_LABELS):
         super().__init__()
         self.cfg = cfg
+        self.labels = tuple(labels)
         self.meta = None
 
     def prepare_data(self) -> None:
@@ -86,10 +92,12 @@ class H3ODataModule(L.LightningDataModule):
         if stage in (None, "fit"):
             grid_range = (self.meta.range_min, self.meta.range_max)  # a flip needs a grid symmetric in y
             kept = occ_label_tokens(c)
-            self.train_set = PreparedDataset(c.root, c.train_split, Transform(c.transform, train=True, grid_range=grid_range), c.limit_train, occ_tokens=kept)
+            train_tf = Transform(c.transform, train=True, grid_range=grid_range, labels=self.labels)
+            self.train_set = PreparedDataset(c.root, c.train_split, train_tf, c.limit_train, occ_tokens=kept, labels=self.labels)
             if kept is not None:
                 self._record_budget(kept)
-        self.val_set = PreparedDataset(c.root, c.val_split, Transform(c.transform, train=False), c.limit_val, require_occ=True)
+        self.val_set = PreparedDataset(c.root, c.val_split, Transform(c.transform, train=False, labels=self.labels), c.limit_val,
+                                       require_occ=True, labels=self.labels)
 
     def _record_budget(self, kept: set[str]) -> None:
         """Say which training samples keep their 3D labels, and write them to the run folder."""

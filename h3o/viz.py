@@ -17,60 +17,20 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
+from h3o.data.aux_labels import DEFAULT_LABELS
 from h3o.data.classes import IGNORE_INDEX, OCC3D_CLASSES
+from h3o.data.colours import IGNORE_RGB, OCC3D_PALETTE, colorize, normals_rgb, palette  # noqa: F401 (re-exported)
 from h3o.data.lidar2d import zbuffer
 from h3o.data.prepared import IMAGENET_MEAN, IMAGENET_STD
 from h3o.geometry import project_points, voxel_centres
 
-OCC3D_PALETTE = np.array([
-    [0, 0, 0],        # others
-    [255, 120, 50],   # barrier
-    [255, 192, 203],  # bicycle
-    [255, 255, 0],    # bus
-    [0, 150, 245],    # car
-    [0, 255, 255],    # construction_vehicle
-    [200, 180, 0],    # motorcycle
-    [255, 0, 0],      # pedestrian
-    [255, 240, 150],  # traffic_cone
-    [135, 60, 0],     # trailer
-    [160, 32, 240],   # truck
-    [255, 0, 255],    # driveable_surface
-    [175, 0, 75],     # other_flat
-    [75, 0, 75],      # sidewalk
-    [150, 240, 80],   # terrain
-    [230, 230, 250],  # manmade
-    [0, 175, 0],      # vegetation
-    [255, 255, 255],  # free
-], dtype=np.uint8)
-"""(18, 3) RGB of the Occ3D-nuScenes classes (the colours of the Occ3D / FB-Occ visualisers)."""
-IGNORE_RGB = np.array([128, 128, 128], np.uint8)
-"""Colour of "no label" (255) pixels and voxels."""
 ERROR_RGB = np.array([[255, 255, 255], [170, 170, 170], [230, 60, 40], [40, 90, 230], [250, 170, 0]], np.uint8)
 """Colours of the ``bev_errors`` codes: both free, correct, false positive, false negative, wrong class."""
 ERROR_NAMES = ["both free", "correct", "false occupied", "missed", "wrong class"]
 
 
-def palette(num_classes: int) -> np.ndarray:
-    """(num_classes, 3) uint8 colours: the Occ3D palette for 18 classes, else matplotlib's tab20."""
-    if num_classes == len(OCC3D_PALETTE):
-        return OCC3D_PALETTE
-    from matplotlib import colormaps
-
-    cmap = colormaps["tab20"]
-    return (np.array([cmap(i % 20)[:3] for i in range(num_classes)]) * 255).astype(np.uint8)
-
-
 def _np(x) -> np.ndarray:
     return x.detach().cpu().numpy() if torch.is_tensor(x) else np.asarray(x)
-
-
-def colorize(labels, colours: np.ndarray) -> np.ndarray:
-    """Class ids (...) -> RGB (..., 3) uint8; ids outside the palette (255 = no label) are grey."""
-    labels = _np(labels).astype(np.int64)
-    ok = (labels >= 0) & (labels < len(colours))
-    out = np.broadcast_to(IGNORE_RGB, labels.shape + (3,)).copy()
-    out[ok] = colours[labels[ok]]
-    return out
 
 
 def bev_labels(occ, free_id: int, mask=None) -> np.ndarray:
@@ -165,14 +125,6 @@ def project_occupancy(occ, cam2ego, intrinsics, image_size, range_min, voxel_siz
                 cls.append(c[keep][inside])
         out[n] = zbuffer(np.concatenate(pix), np.concatenate(dep), np.concatenate(cls), H * W)[1].reshape(H, W)
     return out
-
-
-def normals_rgb(normals) -> np.ndarray:
-    """(..., 3) unit normals -> (..., 3) uint8 RGB as (n + 1) / 2; zero vectors (no label) are black."""
-    n = _np(normals).astype(np.float32)
-    rgb = ((n + 1.0) * 0.5 * 255).clip(0, 255).astype(np.uint8)
-    rgb[np.abs(n).sum(-1) == 0] = 0
-    return rgb
 
 
 # ------------------------------------------------------------------------------------------ figures
@@ -275,56 +227,43 @@ def plot_camera_overlay(images, projected, class_names=OCC3D_CLASSES, camera_nam
     return fig
 
 
-def rendered_to_maps(rendered: dict) -> dict:
-    """``render_maps`` output of one sample {head: (N, h, w, D)} -> display maps: ``depth`` (N, h, w)
-    metres, ``semantics`` (N, h, w) ids (argmax), ``normals`` (N, h, w, 3) camera frame."""
-    out = {}
-    if "depth" in rendered:
-        out["depth"] = _np(rendered["depth"])[..., 0]
-    if "semantics" in rendered:
-        out["semantics"] = _np(rendered["semantics"]).argmax(-1)
-    if "normals" in rendered:
-        out["normals"] = _np(rendered["normals"])
-    return out
+def rendered_to_maps(rendered: dict, labels=DEFAULT_LABELS) -> dict:
+    """``render_maps`` output of one sample {key: (N, h, w, D)} -> display maps {key: (N, h, w[, C])}
+    through each ``LabelSpec.display_rendered`` (depth in metres, semantics argmax ids, normals in the
+    camera frame). ``labels``: the specs of the heads, keyed as ``rendered`` by label key."""
+    return {s.key: s.display_rendered(_np(rendered[s.key])) for s in labels if s.key in rendered}
 
 
-def plot_rendered_maps(maps: dict, labels: dict, class_names=OCC3D_CLASSES, cameras=None) -> Figure:
-    """Label beside rendering for each head and camera.
+def plot_rendered_maps(maps: dict, labels: dict, class_names=OCC3D_CLASSES, cameras=None, specs=DEFAULT_LABELS) -> Figure:
+    """Label beside rendering for each head and camera, one row per spec of ``specs`` present in ``maps``.
 
     Args:
-        maps: from ``rendered_to_maps``: ``depth`` (N, h, w), ``semantics`` (N, h, w), ``normals`` (N, h, w, 3).
-        labels: the sample contract's ``depth`` (N, h, w) (0 = none), ``semantics`` (N, h, w) (255 = none),
-            ``normals`` (N, 3, h, w) (0 = none).
+        maps: from ``rendered_to_maps``: {key: (N, h, w[, C])}.
+        labels: the sample contract's label maps {key: (N, [C,] h, w)}; a head without its label gets
+            an empty label panel.
         cameras: indices of the cameras to show (default all).
+        specs: the heads' ``LabelSpec``s, which draw each map (``display_style``, ``image``).
     """
-    heads = [h for h in ("depth", "semantics", "normals") if h in maps]
-    if not heads:
+    rows = [s for s in specs if s.key in maps]
+    if not rows:
         raise ValueError("plot_rendered_maps: no rendered map (the model has no auxiliary head)")
-    N = next(iter(maps.values())).shape[0]
+    N = maps[rows[0].key].shape[0]
     cams = list(range(N)) if cameras is None else list(cameras)
-    colours = palette(len(class_names))
-    lab_depth = _np(labels["depth"]) if "depth" in labels else None
-    vmax = float(np.percentile(lab_depth[lab_depth > 0], 98)) if lab_depth is not None and (lab_depth > 0).any() else None
-    fig = new_figure(2.2 * 2 * len(cams), 1.5 * len(heads) + 0.5)
-    for r, head in enumerate(heads):
+    fig = new_figure(2.2 * 2 * len(cams), 1.5 * len(rows) + 0.5)
+    for r, spec in enumerate(rows):
+        lab = _np(labels[spec.key]) if spec.key in labels else None
+        style = spec.display_style(lab, len(class_names))
+        shown = {"label": None if lab is None else spec.display_label(lab), "rendered": maps[spec.key]}
         for c, cam in enumerate(cams):
             for k, which in enumerate(("label", "rendered")):
-                ax = fig.add_subplot(len(heads), 2 * len(cams), r * 2 * len(cams) + 2 * c + k + 1)
-                if head == "depth":
-                    img = (lab_depth[cam] if which == "label" else maps["depth"][cam]).astype(np.float32)
-                    shown = np.ma.masked_where(img <= 0, img) if which == "label" else img
-                    ax.imshow(shown, cmap="turbo", vmin=0, vmax=vmax or float(img.max() or 1))
-                elif head == "semantics":
-                    ids = _np(labels["semantics"])[cam] if which == "label" else maps["semantics"][cam]
-                    ax.imshow(colorize(ids, colours))
-                else:
-                    n = np.moveaxis(_np(labels["normals"])[cam], 0, -1) if which == "label" else maps["normals"][cam]
-                    ax.imshow(normals_rgb(n))
+                ax = fig.add_subplot(len(rows), 2 * len(cams), r * 2 * len(cams) + 2 * c + k + 1)
+                if shown[which] is not None:
+                    ax.imshow(spec.image(shown[which][cam], which == "label", style))
                 ax.set_axis_off()
                 if r == 0:
                     ax.set_title(f"cam {cam} {which}", fontsize=7)
                 if c == 0 and k == 0:
-                    ax.text(-0.08, 0.5, head, transform=ax.transAxes, rotation=90, va="center", ha="right", fontsize=8)
+                    ax.text(-0.08, 0.5, spec.name or spec.key, transform=ax.transAxes, rotation=90, va="center", ha="right", fontsize=8)
     fig.subplots_adjust(left=0.03, right=0.995, top=0.9, bottom=0.02, wspace=0.04, hspace=0.08)
     return fig
 
@@ -379,10 +318,20 @@ def predict_and_render(module, sample: dict) -> dict:
     feats, logits = module.net.features(images, K, c2e)
     out = {"pred": logits.argmax(1)[0].cpu()}
     if module.renderer is not None and "label_intrinsics" in sample:
-        h, w = sample["depth"].shape[-2:]
+        specs = head_label_specs(module)
+        present = [sample[s.key] for s in specs if s.key in sample]
+        if not present:
+            raise ValueError(f"sample {sample.get('token')}: none of the heads' labels {[s.key for s in specs]} to render at")
+        h, w = present[0].shape[-2:]
         rendered = module.renderer.render_maps(feats, c2e, sample["label_intrinsics"][None].to(dev), (h, w))
-        out["maps"] = rendered_to_maps({k: v[0].cpu() for k, v in rendered.items()})
+        keys = {name: head.label_key for name, head in module.renderer.heads.items()}
+        out["maps"] = rendered_to_maps({keys[k]: v[0].cpu() for k, v in rendered.items()}, specs)
     return out
+
+
+def head_label_specs(module) -> list:
+    """The ``LabelSpec`` of each auxiliary head of an H3OModule, in the renderer's order."""
+    return [] if module.renderer is None else [head.labels for head in module.renderer.heads.values()]
 
 
 def visualise_sample(module, sample: dict, out_dir, class_names=OCC3D_CLASSES, camera_names=None, free_id: int | None = None) -> list[Path]:
@@ -400,7 +349,8 @@ def visualise_sample(module, sample: dict, out_dir, class_names=OCC3D_CLASSES, c
     proj = project_occupancy(pred, sample["cam2ego"], sample["intrinsics"], (H, W), g.range_min, g.voxel_size, free_id)
     paths.append(save_png(plot_camera_overlay(sample["images"], proj, class_names, camera_names), out / f"{tok}_cameras.png"))
     if "maps" in res:
-        paths.append(save_png(plot_rendered_maps(res["maps"], sample, class_names), out / f"{tok}_rendered.png"))
+        fig = plot_rendered_maps(res["maps"], sample, class_names, specs=head_label_specs(module))
+        paths.append(save_png(fig, out / f"{tok}_rendered.png"))
     return paths
 
 

@@ -10,6 +10,7 @@ Layout (documented for users in ``docs/FORMAT.md``)::
         labels.npz               3D labels, Occ3D layout (may live elsewhere: ``occ_path``; absent when
                                  sample.json's "occ" is null: a sample with 2D labels only)
         labels2d.npz             2D labels of every camera: depth, semantics, normals, label_intrinsics
+                                 (and the label of any further head, under its ``LabelSpec.key``)
         <images>                 one image per camera (may live elsewhere: absolute paths)
 
 Paths inside ``sample.json`` are relative to the sample folder unless absolute, so converters of real
@@ -29,6 +30,7 @@ import torch
 from kornia.enhance import normalize
 from PIL import Image
 
+from h3o.data.aux_labels import DEFAULT_LABELS, DEPTH_LABELS, NORMAL_LABELS, SEMANTIC_LABELS, label_keys
 from h3o.data.classes import IGNORE_INDEX
 from h3o.data.io import atomic_write_json, atomic_write_text, load_npz, save_npz_atomic
 from h3o.geometry import grid_shape
@@ -103,7 +105,7 @@ def is_sample_complete(root: str | Path, token: str) -> bool:
 
 
 def write_labels2d(path: str | Path, depth, semantics, normals, label_intrinsics) -> None:
-    """Write 2D labels of N cameras.
+    """Write the 2D labels of the paper's three heads for N cameras.
 
     Args:
         depth: (N, h, w) float32 camera-z metres, 0 = no label.
@@ -112,13 +114,18 @@ def write_labels2d(path: str | Path, depth, semantics, normals, label_intrinsics
             stored as float16.
         label_intrinsics: (N, 3, 3) intrinsics at the label resolution.
     """
-    save_npz_atomic(
-        path,
-        depth=np.asarray(depth, np.float32),
-        semantics=np.asarray(semantics, np.uint8),
-        normals=np.asarray(normals, np.float16),
-        label_intrinsics=np.asarray(label_intrinsics, np.float32),
-    )
+    save_labels2d(path, {"depth": depth, "semantics": semantics, "normals": normals}, label_intrinsics,
+                  (DEPTH_LABELS, SEMANTIC_LABELS, NORMAL_LABELS))
+
+
+def save_labels2d(path: str | Path, maps: dict, label_intrinsics, labels=DEFAULT_LABELS) -> None:
+    """Write ``labels2d.npz``: each spec's map ``maps[spec.key]`` in its ``stored_dtype`` and the
+    (N, 3, 3) ``label_intrinsics`` (float32), atomically."""
+    keys = label_keys(labels)
+    if set(maps) != set(keys):
+        raise ValueError(f"{path}: label maps {sorted(maps)} do not match the label specs {keys}")
+    arrays = {s.key: s.to_stored(maps[s.key]) for s in labels}
+    save_npz_atomic(path, **arrays, label_intrinsics=np.asarray(label_intrinsics, np.float32))
 
 
 def write_occ_labels(path: str | Path, semantics, mask_lidar, mask_camera) -> None:
@@ -224,12 +231,14 @@ def load_occ_labels(root: str | Path, token: str, meta: DatasetMeta) -> dict[str
     return occ
 
 
-def load_raw_sample(root: str | Path, token: str, meta: DatasetMeta, drop_occ: bool = False) -> dict:
+def load_raw_sample(root: str | Path, token: str, meta: DatasetMeta, drop_occ: bool = False,
+                    labels=DEFAULT_LABELS) -> dict:
     """Read one sample as stored, before any resizing or normalisation.
 
     Returns a dict with ``images`` uint8 (N, H, W, 3) numpy, ``intrinsics`` (N, 3, 3),
     ``cam2ego`` (N, 4, 4), ``occ`` / ``mask_camera`` / ``mask_lidar`` (X, Y, Z), ``has_occ`` bool,
-    the 2D labels (``depth``, ``semantics``, ``normals``, ``label_intrinsics``) and ``token``.
+    the 2D labels (the map of every spec of ``labels`` under its key, e.g. ``depth``, ``semantics``,
+    ``normals``, and ``label_intrinsics``; none when ``labels`` is empty) and ``token``.
     A sample without 3D labels (sample.json "occ" null), or any sample when ``drop_occ`` (a
     3D-label budget), gets ``unlabelled_occ`` and ``has_occ = False``.
     """
@@ -256,28 +265,27 @@ def load_raw_sample(root: str | Path, token: str, meta: DatasetMeta, drop_occ: b
         "mask_camera": occ["mask_camera"],
         "has_occ": has_occ,
     }
-    if sj.get("labels2d"):
-        l2 = load_npz(
-            _resolve(sdir, sj["labels2d"]),
-            ["depth", "semantics", "normals", "label_intrinsics"],
-            f"sample {token}: ",
-        )
+    if sj.get("labels2d") and labels:
+        keys = label_keys(labels)
+        l2 = load_npz(_resolve(sdir, sj["labels2d"]), keys + ["label_intrinsics"], f"sample {token}: ")
         n = len(cams)
-        if l2["depth"].shape[0] != n or l2["normals"].shape[:2] != (n, 3):
-            raise ValueError(
-                f"sample {token}: 2D labels for {l2['depth'].shape[0]} cameras, sample has {n}"
-            )
+        for spec in labels:
+            spec.check(l2[spec.key], n, f"sample {token}: ")
+        sizes = {k: l2[k].shape[-2:] for k in keys}
+        if len(set(sizes.values())) != 1:
+            raise ValueError(f"sample {token}: 2D label maps of different sizes {sizes}")
         out.update(l2)
     return out
 
 
-def to_contract(raw: dict) -> dict:
+def to_contract(raw: dict, labels=DEFAULT_LABELS) -> dict:
     """Turn a raw sample (numpy) into the sample contract (torch, normalised images).
 
     Returns ``images`` float32 (N, 3, H, W) ImageNet-normalised, ``intrinsics`` (N, 3, 3), ``cam2ego``
-    (N, 4, 4), ``occ`` int64 (X, Y, Z), ``mask_camera``/``mask_lidar`` bool (X, Y, Z), ``depth``
-    (N, h, w), ``semantics`` int64 (N, h, w), ``normals`` (N, 3, h, w), ``label_intrinsics`` (N, 3, 3),
-    ``has_occ`` bool scalar (False: no 3D labels, ``occ`` all 255 and masks empty), ``token`` str.
+    (N, 4, 4), ``occ`` int64 (X, Y, Z), ``mask_camera``/``mask_lidar`` bool (X, Y, Z), the map of each
+    spec of ``labels`` in the raw sample (``LabelSpec.to_tensor``: ``depth`` (N, h, w), ``semantics``
+    int64 (N, h, w), ``normals`` (N, 3, h, w), ...) with ``label_intrinsics`` (N, 3, 3), ``has_occ``
+    bool scalar (False: no 3D labels, ``occ`` all 255 and masks empty), ``token`` str.
     """
     img = torch.from_numpy(np.ascontiguousarray(raw["images"])).permute(0, 3, 1, 2).float() / 255.0
     out = {
@@ -290,10 +298,10 @@ def to_contract(raw: dict) -> dict:
         "mask_lidar": torch.as_tensor(np.asarray(raw["mask_lidar"]).astype(bool)),
         "has_occ": torch.tensor(bool(raw.get("has_occ", True))),
     }
-    if "depth" in raw:
-        out["depth"] = torch.as_tensor(np.asarray(raw["depth"], np.float32))
-        out["semantics"] = torch.as_tensor(np.asarray(raw["semantics"]).astype(np.int64))
-        out["normals"] = torch.as_tensor(np.asarray(raw["normals"], np.float32))
+    if "label_intrinsics" in raw:
+        for spec in labels:
+            if spec.key in raw:
+                out[spec.key] = spec.to_tensor(raw[spec.key])
         out["label_intrinsics"] = torch.as_tensor(np.asarray(raw["label_intrinsics"], np.float32))
     return out
 
@@ -311,11 +319,13 @@ class PreparedDataset(torch.utils.data.Dataset):
         occ_tokens: if given, only these tokens keep their 3D labels (a 3D-label budget; the others
             load as samples without 3D labels).
         require_occ: refuse (ValueError naming it) a sample without 3D labels, e.g. in validation.
+        labels: the ``LabelSpec`` of each 2D label map to read (the enabled heads'; default the three
+            of the paper); empty reads no 2D labels.
     """
 
     def __init__(
         self, root: str | Path, split: str, transform: Callable | None = None, limit: int = 0,
-        occ_tokens: set[str] | None = None, require_occ: bool = False,
+        occ_tokens: set[str] | None = None, require_occ: bool = False, labels=DEFAULT_LABELS,
     ):
         self.root = Path(root)
         if not self.root.is_dir():
@@ -330,6 +340,8 @@ class PreparedDataset(torch.utils.data.Dataset):
         self.transform = transform
         self.occ_tokens = None if occ_tokens is None else set(occ_tokens)
         self.require_occ = require_occ
+        self.labels = tuple(labels)
+        label_keys(self.labels)
 
     def __len__(self) -> int:
         return len(self.tokens)
@@ -337,7 +349,7 @@ class PreparedDataset(torch.utils.data.Dataset):
     def raw(self, index: int) -> dict:
         token = self.tokens[index]
         drop = self.occ_tokens is not None and token not in self.occ_tokens
-        raw = load_raw_sample(self.root, token, self.meta, drop_occ=drop)
+        raw = load_raw_sample(self.root, token, self.meta, drop_occ=drop, labels=self.labels)
         if self.require_occ and not raw["has_occ"]:
             raise ValueError(
                 f"sample {token} of split '{self.split}' has no 3D labels (sample.json \"occ\" is null); "
@@ -349,7 +361,7 @@ class PreparedDataset(torch.utils.data.Dataset):
         raw = self.raw(index)
         if self.transform is not None:
             raw = self.transform(raw, index)
-        return to_contract(raw)
+        return to_contract(raw, self.labels)
 
 
 def collate(samples: list[dict]) -> dict:

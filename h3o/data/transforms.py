@@ -2,15 +2,17 @@
 
 Every transform takes and returns a raw sample dict (see ``h3o.data.prepared.load_raw_sample``):
 images (N, H, W, 3) uint8 with ``intrinsics`` (N, 3, 3) at that size, ``cam2ego`` (N, 4, 4), the 3D
-grids ``occ`` / ``mask_camera`` / ``mask_lidar`` (X, Y, Z) and, when present, the 2D labels
-``depth`` / ``semantics`` (N, h, w), ``normals`` (N, 3, h, w) with their own ``label_intrinsics``.
+grids ``occ`` / ``mask_camera`` / ``mask_lidar`` (X, Y, Z) and, when present, the 2D label maps of
+the enabled heads (``depth`` / ``semantics`` (N, h, w), ``normals`` (N, 3, h, w), ...: one per
+``LabelSpec``, see ``h3o.data.aux_labels``) with their own ``label_intrinsics``.
 
 Why resize and crop touch only ``intrinsics``: they change how the image samples the world, not the
 world. The renderer casts rays from the 2D labels' own ``label_intrinsics`` and ``cam2ego``, so the
 labels stay valid as they are. A horizontal flip is different: to stay a true 3D scene it mirrors the
 world in ego y (grids flipped along y, which needs a y range symmetric about 0), every image and label
 map horizontally, ``cam2ego' = Fy @ cam2ego @ Fx`` (Fy = diag(1, -1, 1, 1) in ego, Fx = diag(-1, 1, 1,
-1) in the camera; det stays +1), ``cx' = W - 1 - cx`` (pixel-centre convention) and normal x negated.
+1) in the camera; det stays +1), ``cx' = W - 1 - cx`` (pixel-centre convention) and each label map
+as its spec says (``LabelSpec.flip``: mirrored, camera-x components such as the normals' negated).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from h3o.data.aux_labels import DEFAULT_LABELS, label_keys
 from h3o.geometry import scale_intrinsics
 
 FLIP_EGO = np.diag([1.0, -1.0, 1.0, 1.0]).astype(np.float32)
@@ -112,21 +115,31 @@ def flip_intrinsics(K: np.ndarray, width: int) -> np.ndarray:
     return K
 
 
-def flip_sample(raw: dict) -> dict:
-    """The 3D horizontal flip: mirror the world in ego y and every image / label map horizontally."""
+RAW_KEYS = frozenset({"token", "images", "intrinsics", "cam2ego", "occ", "mask_camera", "mask_lidar", "has_occ", "label_intrinsics"})
+"""The keys of a raw sample other than its 2D label maps."""
+
+
+def flip_sample(raw: dict, labels=DEFAULT_LABELS) -> dict:
+    """The 3D horizontal flip: mirror the world in ego y and every image / label map horizontally.
+
+    ``labels``: the specs of the raw sample's 2D label maps; a map of a key no spec names is refused
+    (it would stay unflipped, out of step with its image)."""
+    specs = {s.key: s for s in labels}
+    unknown = sorted(set(raw) - RAW_KEYS - set(specs))
+    if unknown:
+        raise ValueError(f"flip_sample: sample {raw.get('token')} holds {unknown}, which no LabelSpec of {sorted(specs)} "
+                         f"says how to flip; pass the heads' specs")
     out = dict(raw)
     out["images"] = np.ascontiguousarray(raw["images"][:, :, ::-1])
     out["intrinsics"] = flip_intrinsics(raw["intrinsics"], raw["images"].shape[2])
     out["cam2ego"] = (FLIP_EGO @ np.asarray(raw["cam2ego"], np.float32) @ FLIP_CAM).astype(np.float32)
     for k in ("occ", "mask_camera", "mask_lidar"):
         out[k] = np.ascontiguousarray(np.asarray(raw[k])[:, ::-1, :])
-    if "depth" in raw:
-        out["depth"] = np.ascontiguousarray(raw["depth"][:, :, ::-1])
-        out["semantics"] = np.ascontiguousarray(raw["semantics"][:, :, ::-1])
-        n = np.array(raw["normals"][..., ::-1], copy=True)
-        n[:, 0] = -n[:, 0]
-        out["normals"] = n
-        out["label_intrinsics"] = flip_intrinsics(raw["label_intrinsics"], raw["depth"].shape[2])
+    present = [s for k, s in specs.items() if k in raw]
+    for s in present:
+        out[s.key] = np.ascontiguousarray(s.flip(raw[s.key]))
+    if "label_intrinsics" in raw and present:
+        out["label_intrinsics"] = flip_intrinsics(raw["label_intrinsics"], raw[present[0].key].shape[-1])
     return out
 
 
@@ -148,10 +161,14 @@ class Transform:
         train: apply the random augmentations (evaluation only resizes / crops at ``crop_anchor``).
         grid_range: optional ``(range_min, range_max)`` of the 3D grid; with it, a flip on a grid
             whose y range is not symmetric about 0 is refused (the flip mirrors y about 0).
+        labels: the ``LabelSpec`` of each 2D label map of the samples (the enabled heads'), which
+            say how the flip changes them.
     """
 
-    def __init__(self, cfg: TransformConfig, train: bool, grid_range=None):
+    def __init__(self, cfg: TransformConfig, train: bool, grid_range=None, labels=DEFAULT_LABELS):
         self.cfg = cfg
+        self.labels = tuple(labels)
+        label_keys(self.labels)
         self.train = train
         self.epoch = 0
         if len(cfg.image_size) != 2 or len(cfg.crop_anchor) != 2 or len(cfg.resize_range) != 2:
@@ -208,7 +225,7 @@ class Transform:
         if not self.train:
             return raw
         if c.flip_prob > 0 and rng.random() < c.flip_prob:
-            raw = flip_sample(raw)
+            raw = flip_sample(raw, self.labels)
         if c.brightness or c.contrast or c.saturation:
             def factor(a):
                 return float(rng.uniform(1 - a, 1 + a)) if a else 1.0

@@ -1,4 +1,4 @@
-"""Scores of the rendered 2D maps against their labels (depth, 2D semantics, normals).
+"""Scores of the rendered 2D maps against their labels (depth, 2D semantics, normals; any head may declare its own).
 
 Every score is accumulated per labelled pixel over the whole split (not averaged per image or per
 sample), as sums in the metric state, so that two processes' states summed equal one process over all
@@ -154,59 +154,71 @@ class NormalScores(Metric):
         return {"mean_angle_deg": float(self.angle_sum) / n, "within_30deg": float(self.within_count) / n, "count": int(n)}
 
 
-RECONSTRUCTION_KEYS = {
-    "depth": ("depth_abs_rel", "depth_rmse", "depth_delta1"),
-    "semantics": ("semantics_miou",),
-    "normals": ("normals_mean_angle_deg", "normals_within_30deg"),
-}
-"""The keys each head contributes to ``results.json["reconstruction"]`` (and ``val/<key>``)."""
+# The scores of the three heads of the paper, called by their heads (``h3o.model.heads``): each
+# AuxHead declares its own score (``score_metric``, ``update_score``, ``score_results``).
+
+
+def update_depth(metric: DepthScores, rendered: Tensor, target: Tensor, inside_grid_only: bool = True) -> None:
+    """rendered (..., 2): rendered depth and the camera-z where the ray leaves the grid; target (...)
+    depth labels. ``inside_grid_only``: count only labels no farther than where their ray leaves the
+    grid (the pixels the depth loss supervises with ``DepthHeadConfig.inside_grid_only``)."""
+    d, t_far = rendered[..., 0], rendered[..., 1]
+    metric.update(d, target, (target <= t_far) if inside_grid_only else None)
+
+
+def depth_results(metric: DepthScores) -> dict[str, float]:
+    """AbsRel (fraction), RMSE (m), delta1 (percent)."""
+    d = metric.compute()
+    return {"depth_abs_rel": d["abs_rel"], "depth_rmse": d["rmse"], "depth_delta1": d["delta1"] * 100.0}
+
+
+def semantics_results(metric: SemanticScores2D) -> dict[str, float]:
+    """2D mIoU (percent)."""
+    return {"semantics_miou": metric.compute()["miou"] * 100.0}
+
+
+def update_normals(metric: NormalScores, rendered: Tensor, target: Tensor) -> None:
+    """rendered (B, N, h, w, 3); target (B, N, 3, h, w) normal labels."""
+    metric.update(rendered, target.permute(0, 1, 3, 4, 2))
+
+
+def normals_results(metric: NormalScores) -> dict[str, float]:
+    """Mean angle (degrees) and the share within 30 degrees (percent)."""
+    n = metric.compute()
+    return {"normals_mean_angle_deg": n["mean_angle_deg"], "normals_within_30deg": n["within_30deg"] * 100.0}
 
 
 def build_reconstruction_metrics(heads, num_classes: int, free_id: int) -> torch.nn.ModuleDict:
-    """One metric per enabled head name among ``depth``, ``semantics``, ``normals``."""
+    """One metric per head of ``heads`` ({name: AuxHead}) that declares a score (``score_metric``)."""
     out = torch.nn.ModuleDict()
-    for name in heads:
-        if name == "depth":
-            out[name] = DepthScores()
-        elif name == "semantics":
-            out[name] = SemanticScores2D(num_classes, free_id)
-        elif name == "normals":
-            out[name] = NormalScores()
+    for name, head in heads.items():
+        metric = head.score_metric(num_classes, free_id)
+        if metric is not None:
+            out[name] = metric
     return out
 
 
-def reconstruction_results(metrics) -> dict[str, float]:
-    """The ``reconstruction`` block from updated metrics: AbsRel (fraction), RMSE (m), delta1, mIoU and
-    within-30 (percent, like every other share in results.json) and the mean angle (degrees)."""
+def reconstruction_results(metrics, heads) -> dict[str, float]:
+    """The ``reconstruction`` block from updated metrics, each head's ``score_results`` in turn: AbsRel
+    (fraction), RMSE (m), delta1, mIoU and within-30 (percent, like every other share in
+    results.json) and the mean angle (degrees) for the heads of the paper."""
     out: dict[str, float] = {}
-    if "depth" in metrics:
-        d = metrics["depth"].compute()
-        out.update(depth_abs_rel=d["abs_rel"], depth_rmse=d["rmse"], depth_delta1=d["delta1"] * 100.0)
-    if "semantics" in metrics:
-        out["semantics_miou"] = metrics["semantics"].compute()["miou"] * 100.0
-    if "normals" in metrics:
-        n = metrics["normals"].compute()
-        out.update(normals_mean_angle_deg=n["mean_angle_deg"], normals_within_30deg=n["within_30deg"] * 100.0)
+    for name, metric in metrics.items():
+        out.update(heads[name].score_results(metric))
     return out
 
 
-def update_from_maps(metrics, maps: dict[str, Tensor], batch: dict, depth_inside_grid_only: bool = True) -> None:
+def update_from_maps(metrics, maps: dict[str, Tensor], batch: dict, heads) -> None:
     """Update ``metrics`` with rendered full maps and the batch's 2D labels.
 
     Args:
-        maps: ``VolumeRenderer.render_maps`` output {head: (B, N, h, w, D)}: depth D = 2 (rendered
-            depth, camera-z where the ray leaves the grid), semantics D = K class scores, normals D = 3
-            (camera frame).
-        batch: ``depth`` (B, N, h, w), ``semantics`` (B, N, h, w), ``normals`` (B, N, 3, h, w).
-        depth_inside_grid_only: count only depth labels no farther than where their ray leaves the
-            grid (the pixels the depth loss supervises with ``DepthHeadConfig.inside_grid_only``).
+        maps: ``VolumeRenderer.render_maps`` output {head name: (B, N, h, w, D)} (depth D = 2:
+            rendered depth and camera-z where the ray leaves the grid; semantics D = K class scores;
+            normals D = 3, camera frame).
+        batch: each head's labels under its ``label_key``: (B, N, [D,] h, w).
+        heads: {name: AuxHead}; a head whose map or label is absent is skipped.
     """
-    if "depth" in metrics and "depth" in maps:
-        d, t_far = maps["depth"][..., 0], maps["depth"][..., 1]
-        target = batch["depth"]
-        valid = (target <= t_far) if depth_inside_grid_only else None
-        metrics["depth"].update(d, target, valid)
-    if "semantics" in metrics and "semantics" in maps:
-        metrics["semantics"].update(maps["semantics"], batch["semantics"])
-    if "normals" in metrics and "normals" in maps:
-        metrics["normals"].update(maps["normals"], batch["normals"].permute(0, 1, 3, 4, 2))
+    for name, metric in metrics.items():
+        head = heads[name]
+        if name in maps and head.label_key in batch:
+            head.update_score(metric, maps[name], batch[head.label_key])

@@ -1,8 +1,10 @@
 """Pluggable auxiliary renderers.
 
 ``AuxConfig`` below is the explicit table of heads: one Optional field per head, whose config class
-builds the head. Adding a head = one new file with its config + module, one field here. The model
-and the training loop iterate over whatever heads are enabled and never name them.
+builds the head (``build``) and names its labels' spec (``label_spec``). Adding a head = one new
+file with its config, its ``LabelSpec`` and its module, one field here. The model, the training loop,
+the data pipeline, the pictures and the benchmark iterate over whatever heads are enabled and never
+name them (see docs/MODEL.md, "Adding an auxiliary head").
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from typing import Optional
 
 from torch import nn
 
+from h3o.data.aux_labels import LabelSpec
 from h3o.model.heads.base import AuxHead
 from h3o.model.heads.depth import DepthHead, DepthHeadConfig
 from h3o.model.heads.normals import NormalHead, NormalHeadConfig
@@ -30,14 +33,28 @@ class AuxConfig:
     """Rendered surface normals, angular + L1 against 2D normal maps."""
 
 
-def build_heads(aux, feat_channels: int, num_classes: int) -> nn.ModuleDict:
-    """The enabled heads, in table order, as a ModuleDict {name: AuxHead}."""
-    heads = nn.ModuleDict()
+def enabled_heads(aux) -> dict:
+    """{name: head config} of the enabled heads, in table order."""
+    out = {}
     for f in fields(AuxConfig):
         cfg = getattr(aux, f.name, None)
         if cfg is not None and cfg.enabled:
-            heads[f.name] = cfg.build(feat_channels=feat_channels, num_classes=num_classes)
+            out[f.name] = cfg
+    return out
+
+
+def build_heads(aux, feat_channels: int, num_classes: int) -> nn.ModuleDict:
+    """The enabled heads, in table order, as a ModuleDict {name: AuxHead}."""
+    heads = nn.ModuleDict()
+    for name, cfg in enabled_heads(aux).items():
+        heads[name] = cfg.build(feat_channels=feat_channels, num_classes=num_classes)
     return heads
 
 
-__all__ = ["AuxConfig", "AuxHead", "build_heads", "DepthHead", "SemanticHead", "NormalHead"]
+def label_specs(aux) -> list[LabelSpec]:
+    """The ``LabelSpec`` of each enabled head, in table order, built without any module: what the
+    datamodule gives the reader and the transforms."""
+    return [cfg.label_spec() for cfg in enabled_heads(aux).values()]
+
+
+__all__ = ["AuxConfig", "AuxHead", "LabelSpec", "build_heads", "enabled_heads", "label_specs", "DepthHead", "SemanticHead", "NormalHead"]

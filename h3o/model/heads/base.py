@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from torch import Tensor, nn
 
+from h3o.data.aux_labels import LabelSpec
 from h3o.model.render import RaySamples
 
 
@@ -48,15 +49,23 @@ class RayFields:
 class AuxHead(nn.Module):
     """An auxiliary renderer: renders one value per ray and scores it against a 2D label map.
 
-    Subclasses set ``label_key`` (the batch key of its (B, N, [D,] h, w) label map) and implement
-    ``render`` and ``loss``; ``prepare`` may build a per-voxel volume once per forward pass.
+    Subclasses set ``labels`` (the ``LabelSpec`` of their label map: key, dtypes, "no label", flip,
+    drawing, synthetic label; see ``h3o.data.aux_labels``) and implement ``render`` and ``loss``;
+    ``prepare`` may build a per-voxel volume once per forward pass. ``score_metric``,
+    ``update_score`` and ``score_results`` give the head a reconstruction score at validation (none
+    by default).
     """
 
-    label_key: str = ""
+    labels: LabelSpec = LabelSpec()
 
     def __init__(self, weight: float):
         super().__init__()
         self.weight = weight
+
+    @property
+    def label_key(self) -> str:
+        """The batch key of this head's (B, N, [D,] h, w) label map."""
+        return self.labels.key
 
     def prepare(self, feats: Tensor) -> Tensor | None:
         """Per-voxel volume (B, C, X, Y, Z) computed once from the occupancy features, or None."""
@@ -64,7 +73,7 @@ class AuxHead(nn.Module):
 
     def labelled(self, labels: Tensor) -> Tensor:
         """(B, N, h, w) bool: pixels with a label (whose rays this head needs)."""
-        raise NotImplementedError
+        return self.labels.labelled(labels)
 
     def render(self, fields: RayFields, volume: Tensor | None) -> Tensor:
         """(R, D) rendered values for the chunk's rays; ``volume`` is this head's prepared
@@ -73,6 +82,19 @@ class AuxHead(nn.Module):
 
     def loss(self, rendered: Tensor, target: Tensor) -> Tensor:
         """Scalar loss of (R, D) rendered values against (R, ...) labels gathered at the rays."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ validation scores
+    def score_metric(self, num_classes: int, free_id: int):
+        """A fresh torchmetrics Metric that scores this head's full rendered maps, or None (no score)."""
+        return None
+
+    def update_score(self, metric, rendered: Tensor, labels: Tensor) -> None:
+        """Update ``metric`` with rendered maps (B, N, h, w, D) and the batch's labels (B, N, [D,] h, w)."""
+        raise NotImplementedError
+
+    def score_results(self, metric) -> dict[str, float]:
+        """``metric``'s scores as the flat {key: float} of ``results.json["reconstruction"]``."""
         raise NotImplementedError
 
 

@@ -7,7 +7,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from h3o.data.aux_labels import LabelSpec, DEPTH_LABELS
 from h3o.losses import depth_l1
+from h3o.metrics.reconstruction import DepthScores, depth_results, update_depth
 from h3o.model.heads.base import AuxHead, RayFields
 from h3o.model.render import composite
 
@@ -26,16 +28,17 @@ class DepthHeadConfig:
     def build(self, feat_channels: int, num_classes: int) -> "DepthHead":
         return DepthHead(self)
 
+    def label_spec(self) -> LabelSpec:
+        """The spec of the head's labels, without building it (for the data side)."""
+        return DepthHead.labels
+
 
 class DepthHead(AuxHead):
-    label_key = "depth"
+    labels = DEPTH_LABELS
 
     def __init__(self, cfg: DepthHeadConfig):
         super().__init__(cfg.weight)
         self.cfg = cfg
-
-    def labelled(self, labels: Tensor) -> Tensor:
-        return labels > 0
 
     def render(self, fields: RayFields, volume: Tensor | None) -> Tensor:
         s = fields.samples
@@ -47,3 +50,12 @@ class DepthHead(AuxHead):
         if self.cfg.inside_grid_only:
             valid = valid & (target <= rendered[:, 1])
         return depth_l1(rendered[:, 0], target, valid)
+
+    def score_metric(self, num_classes: int, free_id: int) -> DepthScores:
+        return DepthScores()
+
+    def update_score(self, metric: DepthScores, rendered: Tensor, labels: Tensor) -> None:
+        update_depth(metric, rendered, labels, self.cfg.inside_grid_only)
+
+    def score_results(self, metric: DepthScores) -> dict[str, float]:
+        return depth_results(metric)

@@ -8,7 +8,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from h3o.data.aux_labels import LabelSpec, NORMAL_LABELS
 from h3o.losses import normal_loss
+from h3o.metrics.reconstruction import NormalScores, normals_results, update_normals
 from h3o.model.heads.base import AuxHead, RayFields
 from h3o.model.render import composite
 
@@ -34,9 +36,13 @@ class NormalHeadConfig:
     def build(self, feat_channels: int, num_classes: int) -> "NormalHead":
         return NormalHead(self, feat_channels)
 
+    def label_spec(self) -> LabelSpec:
+        """The spec of the head's labels, without building it (for the data side)."""
+        return NormalHead.labels
+
 
 class NormalHead(AuxHead):
-    label_key = "normals"
+    labels = NORMAL_LABELS
 
     def __init__(self, cfg: NormalHeadConfig, feat_channels: int):
         super().__init__(cfg.weight)
@@ -47,9 +53,6 @@ class NormalHead(AuxHead):
 
     def prepare(self, feats: Tensor) -> Tensor:
         return feats
-
-    def labelled(self, labels: Tensor) -> Tensor:
-        return (labels != 0).any(dim=2)
 
     def render(self, fields: RayFields, volume: Tensor | None) -> Tensor:
         s = fields.samples
@@ -67,3 +70,12 @@ class NormalHead(AuxHead):
     def loss(self, rendered: Tensor, target: Tensor) -> Tensor:
         valid = (target != 0).any(dim=-1)
         return normal_loss(rendered, target, valid, self.cfg.angular_weight, self.cfg.l1_weight)
+
+    def score_metric(self, num_classes: int, free_id: int) -> NormalScores:
+        return NormalScores()
+
+    def update_score(self, metric: NormalScores, rendered: Tensor, labels: Tensor) -> None:
+        update_normals(metric, rendered, labels)
+
+    def score_results(self, metric: NormalScores) -> dict[str, float]:
+        return normals_results(metric)

@@ -7,7 +7,9 @@ from dataclasses import dataclass
 
 from torch import Tensor, nn
 
+from h3o.data.aux_labels import LabelSpec, SEMANTIC_LABELS
 from h3o.losses import semantic_ce
+from h3o.metrics.reconstruction import SemanticScores2D, semantics_results
 from h3o.model.heads.base import AuxHead, RayFields
 
 
@@ -25,9 +27,13 @@ class SemanticHeadConfig:
     def build(self, feat_channels: int, num_classes: int) -> "SemanticHead":
         return SemanticHead(self, feat_channels, num_classes)
 
+    def label_spec(self) -> LabelSpec:
+        """The spec of the head's labels, without building it (for the data side)."""
+        return SemanticHead.labels
+
 
 class SemanticHead(AuxHead):
-    label_key = "semantics"
+    labels = SEMANTIC_LABELS
 
     def __init__(self, cfg: SemanticHeadConfig, feat_channels: int, num_classes: int):
         super().__init__(cfg.weight)
@@ -39,12 +45,18 @@ class SemanticHead(AuxHead):
     def prepare(self, feats: Tensor) -> Tensor:
         return self.head(feats)
 
-    def labelled(self, labels: Tensor) -> Tensor:
-        return labels != 255
-
     def render(self, fields: RayFields, volume: Tensor | None) -> Tensor:
         m = max(1, math.ceil(self.cfg.alpha * fields.samples.t.shape[1]))
         return fields.composite(volume, m)
 
     def loss(self, rendered: Tensor, target: Tensor) -> Tensor:
         return semantic_ce(rendered, target)
+
+    def score_metric(self, num_classes: int, free_id: int) -> SemanticScores2D:
+        return SemanticScores2D(num_classes, free_id)
+
+    def update_score(self, metric: SemanticScores2D, rendered: Tensor, labels: Tensor) -> None:
+        metric.update(rendered, labels)
+
+    def score_results(self, metric: SemanticScores2D) -> dict[str, float]:
+        return semantics_results(metric)
