@@ -38,7 +38,11 @@ class OptimConfig:
 class H3OModule(L.LightningModule):
     """H3O training/evaluation. ``cfg`` is the full config (``h3o.config.Config``) as a plain dict or object."""
 
-    def __init__(self, model: ModelConfig, optim: OptimConfig, free_id: int, class_names: list[str]):
+    def __init__(self, model: ModelConfig, optim: OptimConfig, free_id: int, class_names: list[str],
+                 extra_heads: dict | None = None):
+        """``extra_heads``: {name: AuxHead} trained beside the enabled ``model.aux`` heads, composed in
+        code (they are not in the saved hyper-parameters: a checkpoint of such a module loads only
+        where the same heads are passed again)."""
         super().__init__()
         from dataclasses import asdict
 
@@ -52,12 +56,12 @@ class H3OModule(L.LightningModule):
         self.free_id = free_id
         self.class_names = list(class_names)
         self.net = H3ONet(model)
-        self.renderer = build_renderer(model)
+        self.renderer = build_renderer(model, extra_heads)
         cw = torch.tensor(model.class_weights, dtype=torch.float32) if model.class_weights else None
         self.register_buffer("class_weights", cw, persistent=False)
         self.val_miou = Occ3DMIoU(num_classes=model.num_classes, free_id=free_id)
         # rendered maps of every enabled head scored against their labels at each validation
-        self.val_recon = build_reconstruction_metrics(self.renderer.heads if self.renderer is not None else [], model.num_classes, free_id)
+        self.val_recon = build_reconstruction_metrics(self.renderer.heads if self.renderer is not None else {}, model.num_classes, free_id)
         self.eval_metrics: nn.ModuleDict | None = None
         self.baseline_layers: torch.Tensor | None = None
         self.eval_results: dict | None = None
@@ -133,21 +137,22 @@ class H3OModule(L.LightningModule):
         """Render every pixel of the label maps (renderer in eval mode: samples at step centres, no
         jitter and no ray subsampling) and score the labelled ones. Full maps cost about
         N x h x w rays per sample, more than a training step's ``rays_per_sample``."""
-        h, w = batch["depth"].shape[-2:] if "depth" in batch else batch["semantics"].shape[-2:]
+        present = [batch[hd.label_key] for hd in self.renderer.heads.values() if hd.label_key in batch]
+        if not present:
+            return
+        h, w = present[0].shape[-2:]
         was_training = self.renderer.training
         self.renderer.eval()
         maps = self.renderer.render_maps(feats, batch["cam2ego"], batch["label_intrinsics"], (h, w))
         self.renderer.train(was_training)
-        depth_head = self.renderer.heads["depth"] if "depth" in self.renderer.heads else None
-        inside = bool(getattr(getattr(depth_head, "cfg", None), "inside_grid_only", True))
-        update_from_maps(self.val_recon, maps, batch, depth_inside_grid_only=inside)
+        update_from_maps(self.val_recon, maps, batch, self.renderer.heads)
 
     def on_validation_epoch_end(self):
         recon = {}
         if len(self.val_recon):
             with warnings.catch_warnings():  # no labelled pixel (compute before update): NaN scores
                 warnings.filterwarnings("ignore", message=".*compute.*before.*update")
-                recon = reconstruction_results(self.val_recon)
+                recon = reconstruction_results(self.val_recon, self.renderer.heads)
             for k, v in recon.items():
                 if not math.isnan(v):
                     self.log(f"val/{k}", v, sync_dist=False)  # compute() already summed the states over ranks

@@ -7,6 +7,15 @@ import torch
 
 from h3o.metrics import DepthScores, NormalScores, SemanticScores2D
 from h3o.metrics.reconstruction import build_reconstruction_metrics, reconstruction_results, update_from_maps
+from h3o.model.heads import AuxConfig, build_heads
+from h3o.model.heads.depth import DepthHeadConfig
+
+
+def heads_of(*names, **depth):
+    """The built heads of ``names`` (each head declares its score); ``depth``: DepthHeadConfig options."""
+    aux = AuxConfig(**{f: (DepthHeadConfig(**depth) if f == "depth" else getattr(AuxConfig(), f)) if f in names else None
+                       for f in ("depth", "semantics", "normals")})
+    return build_heads(aux, feat_channels=4, num_classes=4)
 
 
 def test_depth_known_answer():
@@ -91,21 +100,21 @@ def _random_maps(seed, B=2, N=2, h=3, w=4, K=4):
 
 def test_two_instances_summed_equal_one_over_all_data():
     """What DDP does (states summed over ranks) equals one process over all the samples."""
-    heads, K = ["depth", "semantics", "normals"], 4
+    heads, K = heads_of("depth", "semantics", "normals"), 4
     data = [_random_maps(s) for s in range(4)]
     single = build_reconstruction_metrics(heads, K, free_id=3)
     for maps, batch in data:
-        update_from_maps(single, maps, batch)
+        update_from_maps(single, maps, batch, heads)
     ranks = [build_reconstruction_metrics(heads, K, free_id=3) for _ in range(2)]
     for i, (maps, batch) in enumerate(data):
-        update_from_maps(ranks[i % 2], maps, batch)
-    half = reconstruction_results(ranks[0])
+        update_from_maps(ranks[i % 2], maps, batch, heads)
+    half = reconstruction_results(ranks[0], heads)
     merged = build_reconstruction_metrics(heads, K, free_id=3)
     for name, metric in merged.items():
         for state in metric._defaults:
             setattr(metric, state, getattr(ranks[0][name], state) + getattr(ranks[1][name], state))
         metric._update_count = 1
-    want, got = reconstruction_results(single), reconstruction_results(merged)
+    want, got = reconstruction_results(single, heads), reconstruction_results(merged, heads)
     assert set(want) == {"depth_abs_rel", "depth_rmse", "depth_delta1", "semantics_miou", "normals_mean_angle_deg", "normals_within_30deg"}
     for k in want:
         assert got[k] == pytest.approx(want[k], rel=1e-12), k
@@ -115,10 +124,12 @@ def test_two_instances_summed_equal_one_over_all_data():
 def test_depth_inside_grid_only_uses_t_far():
     maps = {"depth": torch.tensor([[[[[5.0, 8.0], [30.0, 8.0]]]]])}  # (1, 1, 1, 2, 2)
     batch = {"depth": torch.tensor([[[[5.0, 20.0]]]])}
-    m = build_reconstruction_metrics(["depth"], 4, 3)
-    update_from_maps(m, maps, batch)
+    heads = heads_of("depth")
+    m = build_reconstruction_metrics(heads, 4, 3)
+    update_from_maps(m, maps, batch, heads)
     assert m["depth"].compute()["count"] == 1  # the label at 20 m lies beyond the grid (t_far 8 m)
-    m2 = build_reconstruction_metrics(["depth"], 4, 3)
-    update_from_maps(m2, maps, batch, depth_inside_grid_only=False)
+    outside = heads_of("depth", inside_grid_only=False)
+    m2 = build_reconstruction_metrics(outside, 4, 3)
+    update_from_maps(m2, maps, batch, outside)
     assert m2["depth"].compute()["count"] == 2
-    assert reconstruction_results(m2)["depth_abs_rel"] == pytest.approx(0.5 * 10 / 20)
+    assert reconstruction_results(m2, outside)["depth_abs_rel"] == pytest.approx(0.5 * 10 / 20)

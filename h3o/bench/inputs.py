@@ -5,7 +5,8 @@ carry labels (one ray each), so the 2D labels come from a simple scene seen by t
 ground at ego z = 0 and a cylindrical wall of radius ``wall_radius`` and height ``wall_height`` round
 the ego car, sky above. Normals are dense (every pixel that hits the ground or the wall, as the
 prepared datasets' rendered normals); depth and semantics are sparse like projected LiDAR: a random
-``lidar_fraction`` of all pixels, drawn among the hit pixels.
+``lidar_fraction`` of all pixels, drawn among the hit pixels. Each head's label comes from the scene
+through its ``LabelSpec.synthetic_label`` (``h3o.data.aux_labels.SceneView``).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from h3o.data.aux_labels import DEFAULT_LABELS, SceneView, label_keys
 from h3o.data.rig import nuscenes_rig
 from h3o.geometry import pixel_rays
 
@@ -39,15 +41,16 @@ def synthetic_inputs(n_cams: int, image_size: tuple[int, int], batch: int = 1, d
     return images, K.expand(batch, -1, -1, -1).clone(), T.expand(batch, -1, -1, -1).clone()
 
 
-def scene_labels(cam2ego: Tensor, label_K: Tensor, label_size: tuple[int, int], wall_radius: float = 30.0,
-                 wall_height: float = 4.0):
-    """Ground + wall scene seen by each camera at ``label_size`` (h, w).
+def scene_view(cam2ego: Tensor, label_K: Tensor, label_size: tuple[int, int], wall_radius: float = 30.0,
+               wall_height: float = 4.0) -> SceneView:
+    """Ground + wall scene seen by each camera at ``label_size`` (h, w), every hit pixel in ``lidar``
+    (``synthetic_train_batch`` thins it).
 
     Args:
         cam2ego: (N, 4, 4); label_K: (N, 3, 3) at ``label_size``.
     Returns:
-        depth (N, h, w) camera z (0 = sky), semantics (N, h, w) (255 = sky), normals (N, 3, h, w)
-        unit, camera frame, facing the camera (0 = sky).
+        a ``SceneView``: depth (N, h, w) camera z (0 = sky), classes (N, h, w) (255 = sky), normals
+        (N, 3, h, w) unit, camera frame, facing the camera (0 = sky), ego points (N, h, w, 3), hit.
     """
     N = cam2ego.shape[0]
     h, w = label_size
@@ -72,28 +75,39 @@ def scene_labels(cam2ego: Tensor, label_K: Tensor, label_size: tuple[int, int], 
     n_cam = torch.einsum("nji,npj->npi", cam2ego[:, :3, :3], n_ego) * hit.unsqueeze(-1)
     depth = torch.where(hit, t, torch.zeros_like(t))
     sem = torch.where(on_ground, GROUND_CLASS, WALL_CLASS).masked_fill(~hit, 255)
-    return depth.view(N, h, w), sem.view(N, h, w).long(), n_cam.permute(0, 2, 1).reshape(N, 3, h, w)
+    hit = hit.view(N, h, w)
+    return SceneView(hit=hit, lidar=hit, depth=depth.view(N, h, w), points=p.view(N, h, w, 3),
+                     normals=n_cam.permute(0, 2, 1).reshape(N, 3, h, w), classes=sem.view(N, h, w).long())
+
+
+def scene_labels(cam2ego: Tensor, label_K: Tensor, label_size: tuple[int, int], wall_radius: float = 30.0,
+                 wall_height: float = 4.0):
+    """The dense labels of ``scene_view``: depth (N, h, w) camera z (0 = sky), semantics (N, h, w)
+    (255 = sky), normals (N, 3, h, w) unit, camera frame, facing the camera (0 = sky)."""
+    v = scene_view(cam2ego, label_K, label_size, wall_radius, wall_height)
+    return v.depth, v.classes, v.normals
 
 
 def synthetic_train_batch(model_cfg, n_cams: int, image_size: tuple[int, int], label_size: tuple[int, int],
-                          lidar_fraction: float = 0.07, device="cpu", seed: int = 0) -> dict:
-    """A batch of 1 of the sample contract with scene-derived 2D labels (see the module docstring)."""
+                          lidar_fraction: float = 0.07, device="cpu", seed: int = 0, labels=DEFAULT_LABELS) -> dict:
+    """A batch of 1 of the sample contract with scene-derived 2D labels (see the module docstring):
+    one map per spec of ``labels`` (``LabelSpec.synthetic_label``), LiDAR-like heads on the random
+    ``lidar`` subset of the hit pixels."""
+    label_keys(labels)
     images, K, T = synthetic_inputs(n_cams, image_size, 1, device, seed)
     label_K, _ = rig_tensors(n_cams, label_size, device)
-    depth, sem, normals = scene_labels(T[0], label_K, label_size)
+    view = scene_view(T[0], label_K, label_size)
     g = torch.Generator().manual_seed(seed + 1)
-    hit = depth > 0
+    hit = view.depth > 0
     p_hit = min(1.0, lidar_fraction * hit.numel() / max(1, int(hit.sum())))
-    lidar = (torch.rand(depth.shape, generator=g) < p_hit).to(device) & hit
+    view.lidar = (torch.rand(hit.shape, generator=g) < p_hit).to(device) & hit
     grid = model_cfg.grid.shape
     return {
         "images": images,
         "intrinsics": K,
         "cam2ego": T,
         "label_intrinsics": label_K[None],
-        "depth": (depth * lidar)[None],
-        "semantics": sem.masked_fill(~lidar, 255)[None],
-        "normals": normals[None],
+        **{s.key: s.synthetic_label(view)[None] for s in labels},
         "occ": torch.randint(0, model_cfg.num_classes, (1, *grid), generator=g).to(device),
         "mask_camera": (torch.rand(1, *grid, generator=g) > 0.3).to(device),
         "mask_lidar": torch.ones(1, *grid, dtype=torch.bool, device=device),
@@ -101,11 +115,11 @@ def synthetic_train_batch(model_cfg, n_cams: int, image_size: tuple[int, int], l
     }
 
 
-def label_stats(batch: dict) -> dict:
-    """Fractions of labelled pixels per label kind."""
-    n = batch["depth"].numel()
-    return {
-        "depth_fraction": float((batch["depth"] > 0).sum()) / n,
-        "semantics_fraction": float((batch["semantics"] != 255).sum()) / n,
-        "normals_fraction": float((batch["normals"] != 0).any(dim=2).sum()) / n,
-    }
+def label_stats(batch: dict, labels=DEFAULT_LABELS) -> dict:
+    """Fractions of labelled pixels per label kind: ``<key>_fraction`` for each spec in the batch."""
+    out = {}
+    for s in labels:
+        if s.key in batch:
+            m = s.labelled(batch[s.key])
+            out[f"{s.key}_fraction"] = float(m.sum()) / m.numel()
+    return out

@@ -274,10 +274,8 @@ def train_job(spec: dict) -> dict:
     has_aux = module.renderer is not None
     rays = 0
     if has_aux:
-        mask = torch.zeros_like(batch["depth"], dtype=torch.bool)
-        for head in module.renderer.heads.values():
-            mask |= head.labelled(batch[head.label_key])
-        rays = int(mask.sum())
+        masks = [head.labelled(batch[head.label_key]) for head in module.renderer.heads.values()]
+        rays = int(torch.stack(masks).any(0).sum())
 
     def step(render: bool):
         module.zero_grad(set_to_none=True)

@@ -78,9 +78,14 @@ class H3ONet(nn.Module):
         return self.features(images, intrinsics, cam2ego)[1]
 
 
-def build_renderer(cfg: ModelConfig) -> VolumeRenderer | None:
-    """The training-only renderer with the enabled heads, or None when no head is enabled."""
+def build_renderer(cfg: ModelConfig, extra_heads: dict | None = None) -> VolumeRenderer | None:
+    """The training-only renderer with the enabled heads of ``cfg.aux`` and then ``extra_heads``
+    ({name: AuxHead} composed in code, e.g. a head not in ``AuxConfig``), or None when there is no head."""
     heads = build_heads(cfg.aux, cfg.occ_head.channels, cfg.num_classes)
+    for name, head in (extra_heads or {}).items():
+        if name in heads:
+            raise ValueError(f"extra head '{name}' clashes with the enabled model.aux.{name}")
+        heads[name] = head
     if len(heads) == 0:
         return None
     g = cfg.grid
