@@ -20,6 +20,7 @@ from matplotlib.patches import Patch
 from h3o.data.aux_labels import DEFAULT_LABELS
 from h3o.data.classes import IGNORE_INDEX, OCC3D_CLASSES
 from h3o.data.colours import IGNORE_RGB, OCC3D_PALETTE, colorize, normals_rgb, palette  # noqa: F401 (re-exported)
+from h3o.data.colours import as_numpy as _np
 from h3o.data.lidar2d import zbuffer
 from h3o.data.prepared import IMAGENET_MEAN, IMAGENET_STD
 from h3o.geometry import project_points, voxel_centres
@@ -27,10 +28,6 @@ from h3o.geometry import project_points, voxel_centres
 ERROR_RGB = np.array([[255, 255, 255], [170, 170, 170], [230, 60, 40], [40, 90, 230], [250, 170, 0]], np.uint8)
 """Colours of the ``bev_errors`` codes: both free, correct, false positive, false negative, wrong class."""
 ERROR_NAMES = ["both free", "correct", "false occupied", "missed", "wrong class"]
-
-
-def _np(x) -> np.ndarray:
-    return x.detach().cpu().numpy() if torch.is_tensor(x) else np.asarray(x)
 
 
 def bev_labels(occ, free_id: int, mask=None) -> np.ndarray:

@@ -41,13 +41,14 @@ def palette(num_classes: int) -> np.ndarray:
     return (np.array([cmap(i % 20)[:3] for i in range(num_classes)]) * 255).astype(np.uint8)
 
 
-def _np(x) -> np.ndarray:
+def as_numpy(x) -> np.ndarray:
+    """A tensor (any device) or array-like as a numpy array."""
     return x.detach().cpu().numpy() if torch.is_tensor(x) else np.asarray(x)
 
 
 def colorize(labels, colours: np.ndarray) -> np.ndarray:
     """Class ids (...) -> RGB (..., 3) uint8; ids outside the palette (255 = no label) are grey."""
-    labels = _np(labels).astype(np.int64)
+    labels = as_numpy(labels).astype(np.int64)
     ok = (labels >= 0) & (labels < len(colours))
     out = np.broadcast_to(IGNORE_RGB, labels.shape + (3,)).copy()
     out[ok] = colours[labels[ok]]
@@ -56,7 +57,7 @@ def colorize(labels, colours: np.ndarray) -> np.ndarray:
 
 def normals_rgb(normals) -> np.ndarray:
     """(..., 3) unit normals -> (..., 3) uint8 RGB as (n + 1) / 2; zero vectors (no label) are black."""
-    n = _np(normals).astype(np.float32)
+    n = as_numpy(normals).astype(np.float32)
     rgb = ((n + 1.0) * 0.5 * 255).clip(0, 255).astype(np.uint8)
     rgb[np.abs(n).sum(-1) == 0] = 0
     return rgb
@@ -68,8 +69,8 @@ def scalar_rgba(values, vmin: float | None = None, vmax: float | None = None, ma
     from matplotlib import colormaps
     from matplotlib.colors import Normalize
 
-    v = _np(values).astype(np.float64)
-    finite = np.isfinite(v) & (True if mask is None else ~_np(mask).astype(bool))
+    v = as_numpy(values).astype(np.float64)
+    finite = np.isfinite(v) & (True if mask is None else ~as_numpy(mask).astype(bool))
     lo = vmin if vmin is not None else float(v[finite].min()) if finite.any() else 0.0
     hi = vmax if vmax is not None else float(v[finite].max()) if finite.any() else 1.0
     rgba = colormaps[cmap](Normalize(lo, hi if hi > lo else lo + 1.0, clip=True)(np.where(finite, v, lo)), bytes=True)
