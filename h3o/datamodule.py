@@ -73,9 +73,10 @@ def prepare_data_root(cfg: DataConfig) -> Path:
 
 
 class H3ODataModule(L.LightningDataModule):
-    """The training and validation sets of ``cfg``. ``labels``: the ``LabelSpec`` of each enabled
-    auxiliary head (``h3o.model.heads.label_specs(model.aux)``), the 2D label maps the reader loads and
-    the transforms flip; the default reads the paper's three."""
+    """The training and validation sets of ``cfg``. ``labels``: the ``LabelSpec`` of each auxiliary head
+    of the model (``H3OModule.label_specs()``, or ``h3o.model.heads.label_specs(model.aux)`` from a
+    config), the 2D label maps the reader loads and the transforms flip; the default reads the paper's
+    three."""
 
     def __init__(self, cfg: DataConfig, labels=DEFAULT_LABELS):
         super().__init__()

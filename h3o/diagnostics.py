@@ -117,7 +117,7 @@ def main(argv=None) -> int:
 
         module = build_module(cfg)
     module.train()
-    dm = H3ODataModule(cfg.data)
+    dm = H3ODataModule(cfg.data, labels=module.label_specs())
     dm.setup("fit")
     per_batch = []
     for i, batch in enumerate(dm.train_dataloader()):

@@ -82,7 +82,7 @@ def evaluate_module_on_split(cfg, ckpt_path: str | Path | None, trainer: L.Train
             precision=tc.precision, logger=False, enable_checkpointing=False, enable_progress_bar=tc.progress_bar,
             enable_model_summary=False, limit_val_batches=tc.limit_val_batches,
         )
-    trainer.validate(module, datamodule=H3ODataModule(cfg.data), verbose=False)
+    trainer.validate(module, datamodule=H3ODataModule(cfg.data, labels=module.label_specs()), verbose=False)
     results = dict(module.eval_results)
     results["split"] = cfg.data.val_split
     results["checkpoint"] = str(ckpt_path) if ckpt_path else None

@@ -23,7 +23,6 @@ from h3o.data.io import atomic_write_json, atomic_write_text
 from h3o.data.prepared import read_meta
 from h3o.datamodule import H3ODataModule, prepare_data_root
 from h3o.lit import H3OModule
-from h3o.model.heads import label_specs
 
 
 def run_dir_of(cfg: Config) -> Path:
@@ -149,7 +148,7 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(dcfg))
     module = build_module(cfg)
-    dm = H3ODataModule(cfg.data, labels=label_specs(cfg.model.aux))  # the enabled heads' 2D labels
+    dm = H3ODataModule(cfg.data, labels=module.label_specs())  # the 2D labels of the module's heads
     t0 = time.time()
     trainer.fit(module, datamodule=dm, ckpt_path=str(ckpt_path) if resume else None)
     train_time = time.time() - t0

@@ -66,6 +66,11 @@ class H3OModule(L.LightningModule):
         self.baseline_layers: torch.Tensor | None = None
         self.eval_results: dict | None = None
 
+    def label_specs(self) -> list:
+        """The ``LabelSpec`` of each auxiliary head, in the renderer's order: the 2D label maps its
+        datamodule must read (``H3ODataModule(data, labels=module.label_specs())``)."""
+        return [] if self.renderer is None else [head.labels for head in self.renderer.heads.values()]
+
     def enable_full_eval(self, rayiou: bool = True, baseline_layers: torch.Tensor | None = None) -> None:
         """Also compute F-score, RayIoU and the height baseline in the next validation run
         (results in ``self.eval_results``, the format of ``h3o.evaluate.score_samples``)."""

@@ -328,7 +328,7 @@ def predict_and_render(module, sample: dict) -> dict:
 
 def head_label_specs(module) -> list:
     """The ``LabelSpec`` of each auxiliary head of an H3OModule, in the renderer's order."""
-    return [] if module.renderer is None else [head.labels for head in module.renderer.heads.values()]
+    return module.label_specs()
 
 
 def visualise_sample(module, sample: dict, out_dir, class_names=OCC3D_CLASSES, camera_names=None, free_id: int | None = None) -> list[Path]:

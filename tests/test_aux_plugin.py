@@ -173,7 +173,8 @@ def test_trains_and_scores_through_the_lightning_module(tmp_path):
                        extra_heads={"height": HeightHead(8)})
     assert list(module.renderer.heads) == ["depth", "semantics", "normals", "height"]
     before = module.renderer.heads["height"].head.weight.detach().clone()
-    dm = H3ODataModule(DataConfig(root=str(tmp_path), transform=TransformConfig(flip_prob=0.5, seed=0)), labels=LABELS)
+    assert module.label_specs() == list(LABELS)  # what h3o.fit gives its datamodule
+    dm = H3ODataModule(DataConfig(root=str(tmp_path), transform=TransformConfig(flip_prob=0.5, seed=0)), labels=module.label_specs())
     trainer = L.Trainer(max_steps=2, accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False,
                         enable_model_summary=False, num_sanity_val_steps=0, limit_val_batches=1)
     trainer.fit(module, datamodule=dm)
