@@ -141,7 +141,7 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(dcfg))
     module = build_module(cfg)
-    dm = H3ODataModule(cfg.data)
+    dm = H3ODataModule(cfg.data, labels=module.label_specs())  # the 2D labels of the module's heads
     # weights_only=True: Lightning's own torch.load of the resumed file unpickles no objects either
     trainer.fit(module, datamodule=dm, ckpt_path=from_ckpt, weights_only=True)
     train_time = module.train_time_s()
