@@ -12,8 +12,8 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from h3o.datamodule import DataConfig
-from h3o.lit import OptimConfig
 from h3o.model.net import ModelConfig
+from h3o.optim import OptimConfig
 
 
 @dataclass

@@ -8,9 +8,11 @@ from typing import Optional
 
 import lightning as L
 import torch
+from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
 
+from h3o.data.io import atomic_write_text
 from h3o.data.prepared import PreparedDataset, collate, occ_budget_tokens, read_meta, read_split
-from h3o.data.synthetic import SyntheticConfig
+from h3o.data.synthetic import SyntheticConfig, ensure_dataset
 from h3o.data.transforms import Transform, TransformConfig
 
 
@@ -60,8 +62,6 @@ def prepare_data_root(cfg: DataConfig) -> Path:
     """Make sure the dataset exists (generating the synthetic one if configured) and return its root."""
     root = Path(cfg.root)
     if cfg.synthetic is not None:
-        from h3o.data.synthetic import ensure_dataset
-
         ensure_dataset(cfg.synthetic, root)
     elif not (root / "meta.json").is_file():
         raise FileNotFoundError(
@@ -153,8 +153,6 @@ class H3ODataModule(L.LightningDataModule):
         print(f"[h3o] 3D-label budget {self.cfg.occ_label_fraction:g}: {len(kept)} of {n} training samples keep their 3D labels (seed {self.cfg.occ_label_seed})", flush=True)
         trainer = getattr(self, "trainer", None)
         if trainer is not None and trainer.is_global_zero and trainer.default_root_dir:
-            from h3o.data.io import atomic_write_text
-
             path = Path(trainer.default_root_dir) / "occ_label_tokens.txt"
             path.parent.mkdir(parents=True, exist_ok=True)
             atomic_write_text(path, "".join(t + "\n" for t in sorted(kept)))
@@ -180,8 +178,6 @@ class H3ODataModule(L.LightningDataModule):
         # count them twice in the metrics; this sampler splits the samples without repeating any.
         sampler = None
         if torch.distributed.is_available() and torch.distributed.is_initialized() and torch.distributed.get_world_size() > 1:
-            from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
-
             sampler = UnrepeatedDistributedSampler(self.val_set, shuffle=False)
         return self._loader(self.val_set, self.cfg.val_batch_size, False, sampler)
 

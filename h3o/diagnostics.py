@@ -16,7 +16,11 @@ import sys
 import torch
 from torch import Tensor
 
+from h3o.config import add_config_args, parse_config_args, to_object
+from h3o.datamodule import H3ODataModule, prepare_data_root
+from h3o.inference import load_module
 from h3o.losses import occupancy_ce
+from h3o.training import build_module
 
 
 def loss_terms_from_features(module, batch: dict, rays_per_sample: int | None = None) -> tuple[Tensor, dict[str, Tensor], dict[str, float]]:
@@ -97,9 +101,6 @@ def format_shares(shares: dict[str, dict[str, float]]) -> str:
 
 
 def main(argv=None) -> int:
-    from h3o.config import add_config_args, parse_config_args, to_object
-    from h3o.datamodule import H3ODataModule, prepare_data_root
-
     p = argparse.ArgumentParser(prog="python -m h3o.diagnostics", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_config_args(p)
     p.add_argument("--ckpt", help="checkpoint to diagnose (default: a freshly initialised model)")
@@ -108,14 +109,7 @@ def main(argv=None) -> int:
     cfg = to_object(dcfg)
     torch.manual_seed(cfg.seed)
     prepare_data_root(cfg.data)
-    if args.ckpt:
-        from h3o.inference import load_module
-
-        module = load_module(args.ckpt)
-    else:
-        from h3o.fit import build_module
-
-        module = build_module(cfg)
+    module = load_module(args.ckpt) if args.ckpt else build_module(cfg)
     module.train()
     dm = H3ODataModule(cfg.data)
     dm.setup("fit")

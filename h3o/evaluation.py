@@ -13,10 +13,15 @@ from pathlib import Path
 
 import lightning as L
 import torch
+import torch.distributed as dist
 
 from h3o.config import one_line
 from h3o.data.prepared import has_occ_labels, load_occ_labels, occ_budget_tokens, read_meta, read_split
+from h3o.datamodule import H3ODataModule
+from h3o.inference import dataset_for, load_module
 from h3o.metrics.baseline import height_baseline_from_histograms, layer_histograms
+from h3o.metrics.report import print_report
+from h3o.runs import build_trainer
 
 
 @functools.lru_cache(maxsize=8)
@@ -68,11 +73,8 @@ def evaluate_module_on_split(cfg, ckpt_path: str | Path | None, trainer: L.Train
     """Score a checkpoint (or ``module``) on ``cfg.data.val_split``; returns the results dict (percent).
 
     ``trainer``: an existing Trainer to reuse (e.g. the one that trained); otherwise one is built from
-    ``cfg.trainer`` without loggers or checkpoints.
+    ``cfg.trainer`` without loggers or checkpoints (``h3o.runs.build_trainer(cfg, None)``).
     """
-    from h3o.datamodule import H3ODataModule
-    from h3o.inference import load_module
-
     if module is None:
         module = load_module(ckpt_path)
     layers = None
@@ -83,18 +85,25 @@ def evaluate_module_on_split(cfg, ckpt_path: str | Path | None, trainer: L.Train
             print(f"[h3o] warning: height baseline skipped (training labels unreadable: {one_line(e)})", file=sys.stderr, flush=True)
     module.enable_full_eval(rayiou=rayiou, baseline_layers=layers)
     if trainer is None:
-        tc = cfg.trainer
-        trainer = L.Trainer(
-            accelerator=tc.accelerator, devices=tc.devices, num_nodes=tc.num_nodes, strategy=tc.strategy,
-            precision=tc.precision, logger=False, enable_checkpointing=False, enable_progress_bar=tc.progress_bar,
-            enable_model_summary=False, limit_val_batches=tc.limit_val_batches,
-        )
+        trainer = build_trainer(cfg, None)
     trainer.validate(module, datamodule=H3ODataModule(cfg.data), verbose=False)
     results = dict(module.eval_results)
     results["split"] = cfg.data.val_split
     results["checkpoint"] = str(ckpt_path) if ckpt_path else None
     if trainer.is_global_zero:
-        from h3o.evaluate import print_report
-
         print_report(results, module.class_names)
     return results
+
+
+def write_viz(cfg, ckpt: Path, n: int, viz_dir: Path | None, results: dict, module=None) -> None:
+    """The ``--viz N`` pictures (h3o.viz.visualise_dataset), written by rank 0 only."""
+    if dist.is_available() and dist.is_initialized() and dist.get_rank() != 0:
+        return
+    # deferred: matplotlib, needed only for --viz
+    from h3o.viz import visualise_dataset
+
+    if viz_dir is None:
+        ckpt = Path(ckpt)
+        viz_dir = (ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent) / "viz"
+    paths = visualise_dataset(module if module is not None else load_module(ckpt), dataset_for(cfg.data), n, viz_dir, results)
+    print(f"wrote {len(paths)} pictures to {viz_dir}")

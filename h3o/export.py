@@ -7,92 +7,22 @@ ONNX GridSample, whose 5D form needs opset 20; the default opset is 20. The dyna
 (``torch.onnx.export(..., dynamo=True)``, needs onnxscript) is tried first; if it fails the legacy
 TorchScript exporter is used, and the result says which. The file is then run with onnxruntime on
 the same input and compared with PyTorch (max abs difference of the logits, equality of the labels).
+This file parses the arguments; the graph, the export and the check are ``h3o.deploy``.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-import warnings
-from pathlib import Path
 
-import numpy as np
 import torch
-from torch import Tensor, nn
 
-from h3o.config import add_config_args, parse_config_args, to_object
-
-
-class OccupancyGraph(nn.Module):
-    """The deployable graph: H3ONet plus the argmax, as one module with two outputs."""
-
-    def __init__(self, net: nn.Module):
-        super().__init__()
-        self.net = net
-
-    def forward(self, images: Tensor, intrinsics: Tensor, cam2ego: Tensor):
-        logits = self.net(images, intrinsics, cam2ego)
-        return logits, logits.argmax(dim=1)
-
-
-INPUT_NAMES = ["images", "intrinsics", "cam2ego"]
-OUTPUT_NAMES = ["logits", "labels"]
-
-
-def export_onnx(net: nn.Module, inputs: tuple, out: str | Path, opset: int = 20, exporter: str = "auto") -> str:
-    """Write ``net`` (an eval-mode H3ONet) to ``out``; returns the exporter used ('dynamo' or 'legacy').
-
-    exporter: 'dynamo', 'legacy' or 'auto' (dynamo, falling back to legacy on failure).
-    """
-    if opset < 20:
-        raise ValueError(f"opset {opset} < 20: ONNX 5D GridSample (and so the lifter) needs opset 20 or newer")
-    graph = OccupancyGraph(net).eval()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
-    errors = []
-    for kind in (["dynamo", "legacy"] if exporter == "auto" else [exporter]):
-        try:
-            with torch.no_grad(), warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                if kind == "dynamo":
-                    prog = torch.onnx.export(graph, inputs, dynamo=True, opset_version=opset,
-                                             input_names=INPUT_NAMES, output_names=OUTPUT_NAMES)
-                    prog.save(str(tmp))  # one self-contained file (weights inline below 2 GB)
-                else:
-                    torch.onnx.export(graph, inputs, str(tmp), dynamo=False, opset_version=opset,
-                                      input_names=INPUT_NAMES, output_names=OUTPUT_NAMES)
-            tmp.replace(out)
-            return kind
-        except Exception as e:  # the fallback's reason is reported
-            errors.append(f"{kind}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
-            if tmp.exists():
-                tmp.unlink()
-    raise RuntimeError("ONNX export failed: " + "; ".join(errors))
-
-
-def check_onnx(path: str | Path, net: nn.Module, inputs: tuple) -> dict:
-    """Run the ONNX file with onnxruntime (CPU) and compare with PyTorch on the same inputs."""
-    import onnxruntime as ort
-
-    with torch.no_grad():
-        ref_logits, ref_labels = OccupancyGraph(net).eval()(*inputs)
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    feed = {i.name: t.detach().cpu().numpy() for i, t in zip(sess.get_inputs(), inputs)}
-    logits, labels = sess.run(None, feed)
-    ref_l, ref_y = ref_logits.cpu().numpy(), ref_labels.cpu().numpy()
-    diff = float(np.abs(logits - ref_l).max())
-    # a near-tie of two logits may flip within the float tolerance; count only confident mismatches
-    mismatch = labels != ref_y
-    top2 = np.sort(ref_l, axis=1)[:, -2:]
-    confident = (top2[:, 1] - top2[:, 0]) > 2 * max(diff, 1e-6)
-    return {
-        "max_abs_diff_logits": diff,
-        "labels_equal_fraction": float(1.0 - mismatch.mean()),
-        "confident_label_mismatches": int((mismatch & confident).sum()),
-        "logits_shape": list(logits.shape),
-        "labels_dtype": str(labels.dtype),
-    }
+from h3o.bench.inputs import synthetic_inputs
+from h3o.bench.run import input_size
+from h3o.config import add_config_args, parse_config_args, to_object, user_errors
+from h3o.deploy import check_onnx, export_onnx
+from h3o.inference import load_module
+from h3o.model.net import H3ONet
 
 
 def main(argv=None) -> dict:
@@ -109,13 +39,7 @@ def main(argv=None) -> dict:
     if not args.conf and not args.ckpt:
         p.error("give --conf FILE (and --ckpt CKPT for trained weights)")
     cfg = to_object(dcfg)
-    from h3o.bench.inputs import synthetic_inputs
-    from h3o.model.net import H3ONet
-
     if args.ckpt:
-        from h3o.config import user_errors
-        from h3o.inference import load_module
-
         with user_errors(p):  # an unsafe, non-finite or unreadable checkpoint: one line, exit 1
             net = load_module(args.ckpt).net.eval()
         net.lifter.cfg.sparse = False  # the graph must not depend on which pairs are visible
@@ -124,8 +48,6 @@ def main(argv=None) -> dict:
         torch.manual_seed(0)
         cfg.model.lifter.sparse = False  # the graph must not depend on which pairs are visible
         net = H3ONet(cfg.model).eval()
-    from h3o.bench.__main__ import input_size
-
     inputs = synthetic_inputs(args.cams, input_size(cfg))
     used = export_onnx(net, inputs, args.out, args.opset, args.exporter)
     res = {"out": str(args.out), "exporter": used, "opset": args.opset, **check_onnx(args.out, net, inputs)}

@@ -5,42 +5,19 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import asdict
 
 import lightning as L
 import torch
-
 from torch import nn
 
+from h3o.checkpoints import nonfinite_tensors
 from h3o.losses import occupancy_ce
 from h3o.metrics import Occ3DMIoU, RayIoU, ReconstructionFScore, SSCMetric, expand_baseline
 from h3o.metrics.reconstruction import build_reconstruction_metrics, reconstruction_results, update_from_maps
+from h3o.metrics.report import results_from_metrics
 from h3o.model.net import H3ONet, ModelConfig, build_renderer
-
-
-@dataclass
-class OptimConfig:
-    """AdamW with cosine decay (paper: lr 2e-4)."""
-
-    lr: float = 2e-4
-    """Peak learning rate."""
-    weight_decay: float = 0.01
-    """AdamW weight decay."""
-    backbone_lr_mult: float = 1.0
-    """Learning-rate multiplier of the image backbone."""
-    warmup_steps: int = 0
-    """Linear warm-up steps."""
-    grad_clip: float = 35.0
-    """Gradient-norm clip (0 = off)."""
-    on_nonfinite: str = "raise"
-    """What a NaN/Inf loss does: 'raise' (stop, naming the term) or 'skip' (skip the step with a warning)."""
-
-    def check(self) -> None:
-        """Value checks run when the config is loaded (``h3o.config.check_values``)."""
-        if self.on_nonfinite not in ("raise", "skip"):
-            raise ValueError(f"on_nonfinite must be 'raise' or 'skip', got {self.on_nonfinite!r}")
-        if not self.lr > 0 or self.weight_decay < 0 or self.backbone_lr_mult < 0 or self.grad_clip < 0 or self.warmup_steps < 0:
-            raise ValueError("lr must be > 0; weight_decay, backbone_lr_mult, grad_clip and warmup_steps >= 0")
+from h3o.optim import OptimConfig
 
 
 class H3OModule(L.LightningModule):
@@ -48,8 +25,6 @@ class H3OModule(L.LightningModule):
 
     def __init__(self, model: ModelConfig, optim: OptimConfig, free_id: int, class_names: list[str]):
         super().__init__()
-        from dataclasses import asdict
-
         self.save_hyperparameters({"model": asdict(model), "optim": asdict(optim), "free_id": free_id, "class_names": list(class_names)})
         if optim.on_nonfinite not in ("raise", "skip"):
             raise ValueError(f"optim.on_nonfinite must be 'raise' or 'skip', got {optim.on_nonfinite!r}")
@@ -72,7 +47,7 @@ class H3OModule(L.LightningModule):
 
     def enable_full_eval(self, rayiou: bool = True, baseline_layers: torch.Tensor | None = None) -> None:
         """Also compute F-score, RayIoU and the height baseline in the next validation run
-        (results in ``self.eval_results``, the format of ``h3o.evaluate.score_samples``)."""
+        (results in ``self.eval_results``, the format of ``h3o.metrics.report.results_from_metrics``)."""
         g = self.model_cfg.grid
         K = self.model_cfg.num_classes
         metrics = nn.ModuleDict({"fscore": ReconstructionFScore(g.voxel_size, g.range_min, free_id=self.free_id)})
@@ -174,8 +149,6 @@ class H3OModule(L.LightningModule):
             for metric in self.val_recon.values():
                 metric.reset()
         if self.eval_metrics is not None:
-            from h3o.evaluate import results_from_metrics
-
             m = self.eval_metrics
             self.eval_results = results_from_metrics(
                 self.val_miou, m["fscore"], m["rayiou"] if "rayiou" in m else None, m["baseline"] if "baseline" in m else None,
@@ -208,8 +181,6 @@ class H3OModule(L.LightningModule):
     def on_save_checkpoint(self, checkpoint):
         # parameters, buffers (BatchNorm statistics) and optimizer moments alike: a checkpoint must
         # stay a state training can resume from
-        from h3o.checkpoints import nonfinite_tensors
-
         bad = nonfinite_tensors(checkpoint.get("state_dict", {})) + nonfinite_tensors(checkpoint.get("optimizer_states", []), "optimizer_states")
         if bad:
             raise FloatingPointError(f"refusing to write a checkpoint: {', '.join(bad[:5])} not finite")

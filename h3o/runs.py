@@ -1,4 +1,8 @@
-"""Run-folder pieces that make a killed run resumable without losing its history.
+"""Run folders and the Trainer that writes them, and the pieces that make a killed run resumable.
+
+- ``run_dir_of``, ``check_against_dataset`` (config vs dataset), ``build_trainer`` (the training
+  Trainer of a run folder, or an evaluation Trainer without loggers and checkpoints) and
+  ``drop_untracked_best`` (resume clean-up): shared by ``h3o.training``, ``h3o.evaluation`` and the commands.
 
 - ``ResumableCSVLogger``: Lightning's CSVLogger deletes ``metrics.csv`` when its folder is not empty
   ("Previous log files in this directory will be deleted"), so a resume lost every row logged before
@@ -12,12 +16,18 @@
 from __future__ import annotations
 
 import csv
+import io
 import os
 from pathlib import Path
 
 import lightning as L
-from lightning.pytorch.loggers import CSVLogger
+import torch
+from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
+from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.loggers.csv_logs import ExperimentWriter
+
+from h3o.config import Config
+from h3o.data.prepared import read_meta
 
 TRAIN_PREFIX = "train/"
 
@@ -102,10 +112,6 @@ class LastCheckpoint(L.Callback):
         self._pending: bytes | None = None
 
     def _dump(self, trainer: L.Trainer) -> None:
-        import io
-
-        import torch
-
         ck = trainer._checkpoint_connector.dump_checkpoint(weights_only=False)
         if trainer.is_global_zero:
             buf = io.BytesIO()
@@ -141,3 +147,89 @@ class LastCheckpoint(L.Callback):
     def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         self._dump(trainer)  # training ended normally: its final state is the one to keep
         self._write(trainer)
+
+
+def run_dir_of(cfg: Config) -> Path:
+    """The run folder ``out_dir/name``."""
+    return Path(cfg.out_dir) / cfg.name
+
+
+def check_against_dataset(cfg: Config) -> None:
+    """The model's grid and class count must equal the dataset's; say which key differs."""
+    meta = read_meta(cfg.data.root)
+    g = cfg.model.grid
+    problems = []
+    if meta.num_classes != cfg.model.num_classes:
+        problems.append(f"model.num_classes={cfg.model.num_classes} but the dataset has {meta.num_classes} classes")
+    for key, mine, theirs in [("range_min", g.range_min, meta.range_min), ("range_max", g.range_max, meta.range_max)]:
+        if any(abs(float(a) - float(b)) > 1e-6 for a, b in zip(mine, theirs)):
+            problems.append(f"model.grid.{key}={list(mine)} but the dataset's is {list(theirs)}")
+    if abs(g.voxel_size - meta.voxel_size) > 1e-9:
+        problems.append(f"model.grid.voxel_size={g.voxel_size} but the dataset's is {meta.voxel_size}")
+    if problems:
+        raise SystemExit(f"error: config does not match dataset {cfg.data.root}: " + "; ".join(problems))
+
+
+def drop_untracked_best(ck: dict, ckpt_dir: Path) -> None:
+    """Remove the best-*.ckpt files that the resumed checkpoint does not know: they were written after
+    it (before a kill), the resume redoes that work, and the best callback would otherwise save its
+    own copy beside them (``best-...-v1.ckpt``)."""
+    if int(os.environ.get("LOCAL_RANK", "0")) != 0 or int(os.environ.get("NODE_RANK", "0")) != 0:
+        return
+    known = set()
+    for key, state in (ck.get("callbacks") or {}).items():
+        if "val/miou" in str(key) and isinstance(state, dict):
+            known |= {Path(p).name for p in (state.get("best_k_models") or {})}
+            known.add(Path(str(state.get("best_model_path") or "")).name)
+    for p in ckpt_dir.glob("best-*.ckpt"):
+        if p.name not in known:
+            p.unlink(missing_ok=True)
+
+
+def build_trainer(cfg: Config, run_dir: Path | None, extra_callbacks=(), resume_step: int | None = None) -> L.Trainer:
+    """The Trainer of a run folder ``run_dir`` (checkpoints, CSV and TensorBoard logs), or with
+    ``run_dir=None`` an evaluation Trainer (no loggers, checkpoints or callbacks). Both take the
+    devices, strategy, precision and validation limit from ``cfg.trainer``.
+
+    ``resume_step``: the global step of the checkpoint being resumed (the CSV history is kept up to it).
+    """
+    tc = cfg.trainer
+    common = dict(
+        accelerator=tc.accelerator,
+        devices=tc.devices,
+        num_nodes=tc.num_nodes,
+        strategy=tc.strategy,
+        precision=tc.precision,
+        limit_val_batches=tc.limit_val_batches,
+        enable_progress_bar=tc.progress_bar,
+        enable_model_summary=False,
+    )
+    if run_dir is None:
+        return L.Trainer(**common, logger=False, enable_checkpointing=False)
+    ckpt_dir = run_dir / "checkpoints"
+    callbacks = [
+        ModelCheckpoint(dirpath=ckpt_dir, filename="best-{epoch:03d}-{step:06d}", monitor="val/miou", mode="max", save_top_k=1),
+        LastCheckpoint(ckpt_dir, tc.ckpt_every_n_steps),  # the only writer of last.ckpt
+        *extra_callbacks,
+    ]
+    if tc.progress_bar:
+        callbacks.append(TQDMProgressBar(refresh_rate=1))
+    loggers = [
+        ResumableCSVLogger(run_dir, name="", version="csv", resume_step=resume_step),
+        TensorBoardLogger(run_dir, name="", version="tb", default_hp_metric=False),
+    ]
+    return L.Trainer(
+        default_root_dir=run_dir,
+        max_epochs=tc.max_epochs,
+        max_steps=tc.max_steps,
+        check_val_every_n_epoch=tc.check_val_every_n_epoch,
+        log_every_n_steps=tc.log_every_n_steps,
+        limit_train_batches=tc.limit_train_batches,
+        accumulate_grad_batches=tc.accumulate_grad_batches,
+        gradient_clip_val=cfg.optim.grad_clip or None,
+        deterministic=tc.deterministic,
+        callbacks=callbacks,
+        logger=loggers,
+        use_distributed_sampler=False,  # the training sampler shards itself (EpochSampler), validation's is set by the datamodule
+        **common,
+    )

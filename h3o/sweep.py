@@ -1,7 +1,7 @@
 """``python -m h3o.sweep conf/sweeps/NAME.yaml [--dry-run] [--out DIR] [--seeds S ...] [--set k=v]``: ablation sweeps.
 
 A sweep file (docs/SWEEPS.md) names base config files, named variants (extra config files and/or
-``key=value`` overrides) and seeds. Every (variant, seed) run goes through ``h3o.fit.fit`` with
+``key=value`` overrides) and seeds. Every (variant, seed) run goes through ``h3o.training.fit`` with
 ``out_dir=<out>/runs`` and ``name=<variant>-seed<k>``; a run whose folder already holds
 ``results.json`` is skipped, one with ``checkpoints/last.ckpt`` but no results is resumed. Every
 variant's config is validated before the first run starts. A run that crashes is recorded as failed
@@ -19,6 +19,7 @@ import csv
 import io
 import json
 import math
+import multiprocessing as mp
 import sys
 import traceback
 from dataclasses import dataclass, field, replace
@@ -26,8 +27,10 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from h3o.config import ConfigError, load_config
+from h3o.config import Config, ConfigError, load_config
+from h3o.data.classes import OCC3D_CLASSES
 from h3o.data.io import atomic_write_text
+from h3o.training import fit
 
 SWEEP_KEYS = {"name", "description", "base", "overrides", "seeds", "out_dir", "variants"}
 VARIANT_KEYS = {"conf", "overrides"}
@@ -229,9 +232,6 @@ _MISSING = object()
 def _child(cfg_yaml: str, resume: bool, error_file: str) -> None:
     """Child-process entry: one fit; a failure leaves its message in ``error_file``."""
     try:
-        from h3o.config import Config
-        from h3o.fit import fit
-
         fit(OmegaConf.merge(OmegaConf.structured(Config), OmegaConf.create(cfg_yaml)), resume=resume, evaluate=True)
     except BaseException as e:  # SystemExit from fit's checks included
         Path(error_file).parent.mkdir(parents=True, exist_ok=True)
@@ -261,8 +261,6 @@ def execute_run(run: Run, isolate: bool = True) -> Run:
     error_file = run.run_dir / "sweep_error.txt"
     error_file.unlink(missing_ok=True)
     if isolate:
-        import multiprocessing as mp
-
         proc = mp.get_context("spawn").Process(target=_child, args=(OmegaConf.to_yaml(run.cfg), resume, str(error_file)))
         proc.start()
         try:
@@ -275,8 +273,6 @@ def execute_run(run: Run, isolate: bool = True) -> Run:
         error = error_file.read_text().split("\n\n")[0] if error_file.is_file() else (
             f"child process killed by signal {-code}" if code and code < 0 else f"child process exited with {code}" if code else "")
     else:
-        from h3o.fit import fit
-
         error = ""
         try:
             fit(run.cfg, resume=resume, evaluate=True)
@@ -357,8 +353,6 @@ def aggregate(runs: list[Run]) -> list[dict]:
 
 def _class_order(names) -> list[str]:
     """Unique class names, in the Occ3D id order when they are all Occ3D classes (results.json sorts keys)."""
-    from h3o.data.classes import OCC3D_CLASSES
-
     names = list(dict.fromkeys(names))
     return [c for c in OCC3D_CLASSES if c in names] if set(names) <= set(OCC3D_CLASSES) else names
 

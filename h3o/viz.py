@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from kornia.enhance import denormalize
+from matplotlib import colormaps
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
@@ -54,8 +55,6 @@ def palette(num_classes: int) -> np.ndarray:
     """(num_classes, 3) uint8 colours: the Occ3D palette for 18 classes, else matplotlib's tab20."""
     if num_classes == len(OCC3D_PALETTE):
         return OCC3D_PALETTE
-    from matplotlib import colormaps
-
     cmap = colormaps["tab20"]
     return (np.array([cmap(i % 20)[:3] for i in range(num_classes)]) * 255).astype(np.uint8)
 

@@ -13,16 +13,9 @@ import torch
 from h3o.data.classes import IGNORE_INDEX
 from h3o.data.convert import ConversionError
 from h3o.data.lidar2d import label_intrinsics_for
-from h3o.data.nuscenes import (
-    CAMERAS,
-    LIDARSEG_INDEX_ORDER,
-    LIDARSEG_TO_OCC3D,
-    convert,
-    main,
-    matrix_to_quat,
-    quat_to_matrix,
-)
+from h3o.data.nuscenes import CAMERAS, convert, main
 from h3o.data.nuscenes_splits import SCENE_SPLITS
+from h3o.data.nuscenes_tables import LIDARSEG_INDEX_ORDER, LIDARSEG_TO_OCC3D, matrix_to_quat, quat_to_matrix
 from h3o.data.prepared import PreparedDataset, sample_dir
 
 import test_nuscenes_tables as nf
@@ -221,7 +214,8 @@ def test_sweeps_move_through_ego_poses(tmp_path):
     key["prev"] = "sd_sweep"
     (tdir / "sample_data.json").write_text(json.dumps(sds + [sweep]))
     (tdir / "ego_pose.json").write_text(json.dumps(poses + [sweep_pose]))
-    from h3o.data.nuscenes import NuScenesConverter, NuScenesTables, pose_matrix
+    from h3o.data.nuscenes import NuScenesConverter
+    from h3o.data.nuscenes_tables import NuScenesTables, pose_matrix
 
     conv = NuScenesConverter(NuScenesTables(root, nf.VERSION), gts, tmp_path / "out",
                              {nf.TOKEN: "scene-0061"}, sweeps=1)

@@ -13,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from h3o.data.nuscenes import CAMERAS, LIDARSEG_INDEX_ORDER, matrix_to_quat
+from h3o.data.nuscenes import CAMERAS
+from h3o.data.nuscenes_tables import LIDARSEG_INDEX_ORDER, matrix_to_quat
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
 NUSC = FIXTURES / "nuscenes_sample"
@@ -98,7 +99,7 @@ def build(tmp: Path, lidarseg: bool = True, occ3d: bool = True, version: str = V
 
 def test_built_tables_reproduce_the_fixture(tmp_path):
     """The quaternion tables give back the fixture's matrices, and the chain to lidar2cam closes."""
-    from h3o.data.nuscenes import NuScenesTables, inv_rigid
+    from h3o.data.nuscenes_tables import NuScenesTables, inv_rigid
 
     fx = fixture_json()
     root, _ = build(tmp_path)

@@ -68,7 +68,7 @@ def setup(tmp_path, monkeypatch):
     monkeypatch.chdir(ROOT)
     make_dataset(tmp_path / "data")
     cfg = to_object(load_config(["conf/synthetic.yaml"], overrides(tmp_path)))
-    from h3o.fit import build_module
+    from h3o.training import build_module
 
     module = build_module(cfg)
     ckpt = tmp_path / "good.ckpt"
@@ -136,14 +136,14 @@ def test_lightning_own_resume_load_is_weights_only(setup, tmp_path, monkeypatch)
     """Even past h3o's own check, Lightning's torch.load of the resumed file unpickles no objects."""
     import pickle
 
-    from h3o import fit
+    from h3o import fit, training
 
     tmp, _, good = setup
     marker = tmp_path / "pwned"
     last = tmp / "runs" / "t" / "checkpoints" / "last.ckpt"
     last.parent.mkdir(parents=True)
     evil_copy(good, last, marker)
-    monkeypatch.setattr(fit, "read_compatible", lambda path, model_cfg: {"global_step": 1})
+    monkeypatch.setattr(training, "read_compatible", lambda path, model_cfg: {"global_step": 1})
     with pytest.raises(pickle.UnpicklingError):
         fit.main(["--conf", "conf/synthetic.yaml", *overrides(tmp), "--resume", "--debug", "trainer.accelerator=cpu", "trainer.devices=1"])
     assert not marker.exists()
@@ -170,7 +170,7 @@ def test_nonfinite_checkpoint_is_refused_naming_the_tensor(setup, tmp_path, caps
 
 
 def _bn_module(cfg):
-    from h3o.fit import build_module
+    from h3o.training import build_module
 
     module = build_module(cfg)
     module.train()
@@ -414,7 +414,7 @@ def test_seeded_augmentation_differs_per_epoch(tmp_path):
 def test_resume_drops_best_checkpoints_written_after_it(tmp_path):
     """A kill between a new best-*.ckpt and the next last.ckpt: the resume removes the untracked best
     (its validation runs again) instead of leaving best-...-v1.ckpt beside it."""
-    from h3o.fit import drop_untracked_best
+    from h3o.runs import drop_untracked_best
 
     for name in ("best-epoch=000-step=000004.ckpt", "best-epoch=001-step=000008.ckpt", "last.ckpt"):
         (tmp_path / name).write_bytes(b"x")

@@ -152,7 +152,7 @@ def test_evaluate_viz_writes_the_pictures_of_n_samples(tmp_path):
     from h3o.config import load_config, to_object
     from h3o.data.synthetic import SyntheticConfig, ensure_dataset
     from h3o.evaluate import main
-    from h3o.fit import build_module
+    from h3o.training import build_module
 
     root = tmp_path / "syn"
     ensure_dataset(SyntheticConfig(train=2, val=2, image_size=[48, 88], label_size=[24, 44]), root)

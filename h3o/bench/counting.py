@@ -15,6 +15,8 @@ from torch import nn
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
+from h3o.model.net import H3ONet
+
 # aten op name -> taps per output value
 _SAMPLING_TAPS = {
     "aten.grid_sampler_2d.default": 4,
@@ -62,8 +64,6 @@ def count_macs(fn: Callable[[], object]) -> dict:
 def model_macs(model_cfg, n_cams: int, image_size: tuple[int, int]) -> dict:
     """MACs of ``H3ONet(model_cfg).features`` at batch 1 for ``n_cams`` images of ``image_size`` (H, W),
     counted on the meta device (the paper-size model costs no memory or time to count)."""
-    from h3o.model.net import H3ONet
-
     H, W = image_size
     with torch.device("meta"):
         net = H3ONet(model_cfg).eval()

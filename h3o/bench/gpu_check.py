@@ -22,9 +22,9 @@ import time
 
 import torch
 
-from h3o.bench.__main__ import input_size
 from h3o.bench.measure import device_info, run_job, spec_for
 from h3o.bench.report import PAPER
+from h3o.bench.run import input_size
 from h3o.config import add_config_args, parse_config_args, to_object
 from h3o.data.io import atomic_write_json
 

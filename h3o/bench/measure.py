@@ -13,6 +13,7 @@ process.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import json
 import os
 import platform
@@ -30,6 +31,10 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from h3o.bench.inputs import label_stats, synthetic_inputs, synthetic_train_batch
+from h3o.deploy import export_onnx
+from h3o.model.net import H3ONet, ModelConfig
+from h3o.optim import OptimConfig
 from h3o.structured import dataclass_from_dict
 
 STAGES = ("backbone", "lifter", "occ_head")
@@ -81,8 +86,6 @@ def release_cpu_heap() -> bool:
     threshold resident and reuses them, which would hide a run's peak. Fix the threshold at 64 KiB
     (larger blocks are mmapped and unmapped on free) and trim what is free now. False if not glibc."""
     try:
-        import ctypes
-
         libc = ctypes.CDLL("libc.so.6")
         M_MMAP_THRESHOLD = -3
         libc.mallopt(M_MMAP_THRESHOLD, 64 * 1024)
@@ -136,8 +139,6 @@ class PeakMemory:
 
 # ---------------------------------------------------------------- building
 def model_config_from(d: dict):
-    from h3o.model.net import ModelConfig
-
     return dataclass_from_dict(ModelConfig, d, "bench spec: model")
 
 
@@ -166,11 +167,10 @@ def build_net(model_cfg, device: str = "cpu", compile: bool = False, compile_bac
     """An eval-mode H3ONet: the seeded random init, or the weights of the ``h3o.fit`` checkpoint
     ``ckpt`` (whose model must be ``model_cfg``); ``compile`` compiles each stage separately, so the
     stage timers (hooks on the stage modules) still see stage boundaries."""
-    from h3o.model.net import H3ONet
-
     torch.manual_seed(0)
     net = H3ONet(model_cfg)
     if ckpt:
+        # deferred: Lightning (seconds to import) only in a job that reads a checkpoint
         from h3o.inference import load_module
 
         net.load_state_dict(load_module(ckpt).net.state_dict())
@@ -212,8 +212,6 @@ def inference_job(spec: dict) -> dict:
     ckpt (optional weights). Under autocast the logits are also compared with the same model's fp32
     logits on the same input (``agreement``).
     """
-    from h3o.bench.inputs import synthetic_inputs
-
     device, amp = spec["device"], spec.get("amp", "none")
     cfg = model_config_from(spec["model"])
     net = build_net(cfg, device, spec.get("compile", False), spec.get("compile_backend", "inductor"), spec.get("ckpt"))
@@ -260,8 +258,8 @@ def train_job(spec: dict) -> dict:
 
     spec: model (dict), n_cams, image_size, label_size, lidar_fraction, device, amp, repeats.
     """
-    from h3o.bench.inputs import label_stats, synthetic_train_batch
-    from h3o.lit import H3OModule, OptimConfig
+    # deferred: Lightning (seconds to import) only in the training jobs' workers
+    from h3o.lit import H3OModule
 
     device, amp = spec["device"], spec.get("amp", "none")
     cfg = model_config_from(spec["model"])
@@ -313,8 +311,8 @@ def train_steps_job(spec: dict) -> dict:
     """``steps`` optimiser steps (AdamW) with all auxiliary heads on every labelled pixel of one batch:
     median time per step after the first (warm-up) step, and the peak memory increase over all of them
     (optimiser state included). spec: as ``train_job`` plus steps."""
-    from h3o.bench.inputs import synthetic_train_batch
-    from h3o.lit import H3OModule, OptimConfig
+    # deferred: Lightning (seconds to import) only in the training jobs' workers
+    from h3o.lit import H3OModule
 
     device, amp = spec["device"], spec.get("amp", "none")
     cfg = model_config_from(spec["model"])
@@ -346,13 +344,11 @@ def train_steps_job(spec: dict) -> dict:
 
 
 def onnxruntime_job(spec: dict) -> dict:
-    """The model exported by ``h3o.export.export_onnx`` (dense lifter, fp32) run by ONNX Runtime on the
+    """The model exported by ``h3o.deploy.export_onnx`` (dense lifter, fp32) run by ONNX Runtime on the
     CPU on the same input as ``inference_job``: latency (median after warm-up), peak memory, and
     agreement with PyTorch's fp32 logits. spec: as ``inference_job`` (device must be cpu)."""
+    # deferred: optional and heavy, needed only by this job
     import onnxruntime as ort
-
-    from h3o.bench.inputs import synthetic_inputs
-    from h3o.export import export_onnx
 
     cfg = model_config_from(spec["model"])
     cfg.lifter.sparse = False  # the exported graph's shapes must not depend on the data

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
+
+from h3o.data.io import atomic_write_bytes
 
 # The paper's Table (A100, fp32, 6 x 352x704, 200x200x16) and the project's targets (issue 7).
 PAPER = {"macs": 0.77e12, "latency_s": 0.12, "peak_mem_bytes": 4.9e9}
@@ -106,14 +109,11 @@ def side_by_side_markdown(rows: list[dict]) -> str:
 
 def plot_scaling(res: dict, path: str | Path) -> None:
     """Latency and peak memory against grid size and input size (two panels), written atomically."""
-    import io
-
+    # deferred: matplotlib (heavy) is needed only for --plot; Agg, as no display is assumed
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from h3o.data.io import atomic_write_bytes
+    import matplotlib.pyplot as plt  # deferred: as matplotlib, after choosing the backend
 
     rows = res.get("scaling") or []
     base_img, base_grid = tuple(res["image_size"]), tuple(res["grid_shape"])

@@ -5,16 +5,15 @@ from __future__ import annotations
 import json
 import sys
 
+from h3o.bench.measure import JOBS
+from h3o.data.io import atomic_write_json
+
 
 def main(argv=None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     src, dst = argv
-    from h3o.bench.measure import JOBS
-
     job = json.loads(open(src).read())
     result = JOBS[job["kind"]](job["spec"])
-    from h3o.data.io import atomic_write_json
-
     atomic_write_json(dst, result)
 
 

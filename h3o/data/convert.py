@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+import torch
 from PIL import Image
 from tqdm import tqdm
 
@@ -87,8 +88,6 @@ _WORKER_FN: Callable[[str], list[str]] | None = None
 
 def _init_worker(fn) -> None:
     global _WORKER_FN
-    import torch
-
     torch.set_num_threads(1)
     _WORKER_FN = fn
 

@@ -31,7 +31,7 @@ from PIL import Image
 
 from h3o.data.classes import IGNORE_INDEX
 from h3o.data.io import atomic_write_json, atomic_write_text, load_npz, save_npz_atomic
-from h3o.geometry import grid_shape
+from h3o.geometry import check_cam2ego, grid_shape
 
 FORMAT_VERSION = 1
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -260,8 +260,6 @@ def _check_labels2d(l2: dict, n: int, path: Path, token: str) -> None:
 
 def _check_calibration(cams: list[dict], token: str) -> None:
     """Every camera's cam2ego must be a finite rigid transform and cam2img a finite pinhole matrix."""
-    from h3o.geometry import check_cam2ego
-
     for c in cams:
         name = c.get("name", "?")
         try:

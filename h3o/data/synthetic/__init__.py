@@ -8,14 +8,18 @@ rig (six cameras, a 32-beam LiDAR at LIDAR_TOP); labels follow Occ3D-nuScenes.
 from __future__ import annotations
 
 import json
-import os
 import multiprocessing as mp
+import os
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
+
+import torch
+from tqdm import tqdm
 
 from h3o.data.classes import OCC3D_CLASSES, OCC3D_FREE
 from h3o.data.prepared import DatasetMeta, is_sample_complete, write_meta, write_split
 from h3o.data.rig import nuscenes_rig
+from h3o.data.synthetic.sample import simulate, token_of, write_sample
 from h3o.geometry import GridConfig
 
 GRID_PRESETS = {
@@ -78,8 +82,6 @@ def validate(cfg: SyntheticConfig) -> None:
 
 
 def tokens(cfg: SyntheticConfig) -> dict[str, list[str]]:
-    from h3o.data.synthetic.sample import token_of
-
     return {"train": [token_of("train", i) for i in range(cfg.train)],
             "val": [token_of("val", i) for i in range(cfg.val)]}
 
@@ -115,8 +117,6 @@ def differing_fields(root: str | Path, cfg: SyntheticConfig) -> list[str] | None
 
 
 def _work(args):
-    from h3o.data.synthetic.sample import simulate, write_sample
-
     cfg, root, split, index, token = args
     write_sample(Path(root), token, simulate(cfg, split, index, grid_preset(cfg.grid)))
     return token
@@ -151,8 +151,6 @@ def generate(cfg: SyntheticConfig, out: str | Path, progress: bool = True, worke
             if not is_sample_complete(root, t)]
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=cfg.train + cfg.val, initial=cfg.train + cfg.val - len(todo), unit="scene",
                    desc="synthetic")
     try:
@@ -172,8 +170,6 @@ def generate(cfg: SyntheticConfig, out: str | Path, progress: bool = True, worke
 
 
 def _init_worker():
-    import torch
-
     torch.set_num_threads(1)
 
 

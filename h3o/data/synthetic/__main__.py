@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from h3o.data.synthetic import SyntheticConfig, differing_fields, generate, validate
+from h3o.data.synthetic.preview import write_previews
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -63,8 +64,6 @@ def main(argv=None) -> int:
     dt = time.perf_counter() - t0
     print(f"wrote {n} scenes to {out} in {dt:.1f} s ({n / max(dt, 1e-9):.2f} scenes/s, {a.workers} worker(s))")
     if a.preview:
-        from h3o.data.synthetic.preview import write_previews
-
         paths = write_previews(out)
         print(f"previews: {out / 'preview'} ({len(paths)} files)")
     return 0

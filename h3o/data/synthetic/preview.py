@@ -8,6 +8,7 @@ import numpy as np
 
 from h3o.data.io import atomic_write_bytes
 from h3o.data.prepared import PreparedDataset
+from h3o.data.synthetic.sample import png_bytes
 
 PALETTE = np.array([
     [0, 0, 0], [255, 120, 50], [255, 192, 203], [255, 255, 0], [0, 150, 245], [0, 255, 255], [200, 180, 0],
@@ -49,8 +50,6 @@ def mosaic(raw: dict, max_depth: float = 50.0) -> np.ndarray:
 
 def write_previews(root: str | Path, count: int = 4) -> list[Path]:
     """Write ``root/preview/<token>.png`` for the first ``count`` samples of each split; returns the paths."""
-    from h3o.data.synthetic.sample import png_bytes
-
     root = Path(root)
     out = []
     for split in ("train", "val"):

@@ -1,0 +1,149 @@
+"""The efficiency benchmark as a function: ``run_bench`` measures a configured model (the numbers of
+``python -m h3o.bench``); ``input_size`` is the model's input size of a config (also used by
+``h3o.bench.gpu_check`` and ``h3o.export``).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+
+from h3o.bench.counting import count_params, model_macs
+from h3o.bench.measure import amp_dtype, device_info, matmul_rate, run_job, spec_for
+from h3o.bench.report import check_targets
+from h3o.inference import load_module
+from h3o.model.net import H3ONet
+
+
+def scaled_model(model_cfg, grid_factor: float):
+    """The model on the same range with ``grid_factor`` x the voxels per axis."""
+    m = copy.deepcopy(model_cfg)
+    m.grid.voxel_size = model_cfg.grid.voxel_size / grid_factor
+    m.grid.shape  # raises naming the axis if the range is not a whole number of voxels
+    return m
+
+
+def scaled_size(size, factor: float) -> tuple[int, int]:
+    return tuple(max(32, int(round(s * factor / 16)) * 16) for s in size)
+
+
+def input_size(cfg) -> tuple[int, int]:
+    """The model's input (H, W): the transform's resize target, else the synthetic dataset's image size."""
+    size = tuple(cfg.data.transform.image_size)
+    if size[0] <= 0:
+        syn = getattr(cfg.data, "synthetic", None)
+        size = tuple(getattr(syn, "image_size", (0, 0)) or (0, 0))
+    if len(size) != 2 or size[0] <= 0:
+        raise ValueError("the config sets no input size: set data.transform.image_size=[H,W]")
+    return size
+
+
+RUNTIMES = {"none": "PyTorch fp32", "bf16": "PyTorch bf16 autocast", "fp16": "PyTorch fp16 autocast"}
+
+
+def side_table(rows: dict, res: dict) -> list[dict]:
+    """One row per runtime measured on the same input: PyTorch in fp32 / bf16 (``rows``: amp ->
+    inference result) and ONNX Runtime (from ``res``), in that order."""
+    out = [{"runtime": RUNTIMES[a], "latency_s": r["latency_s"], "peak_mem_bytes": r["peak_mem_bytes"],
+            "agreement_vs_fp32": r["agreement_vs_fp32"], "max_abs_logit_diff_vs_fp32": r["max_abs_logit_diff_vs_fp32"]}
+           for a, r in sorted(rows.items(), key=lambda kv: list(RUNTIMES).index(kv[0]))]
+    if res.get("onnxruntime_latency_s") is not None:
+        out.append({"runtime": f"ONNX Runtime {res['onnxruntime_version']} fp32 (CPU, dense lifter)",
+                    "latency_s": res["onnxruntime_latency_s"], "peak_mem_bytes": res["onnxruntime_peak_mem_bytes"],
+                    "agreement_vs_fp32": res["onnxruntime_agreement_vs_fp32"],
+                    "max_abs_logit_diff_vs_fp32": res["onnxruntime_max_abs_logit_diff_vs_fp32"]})
+    return out
+
+
+def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, amp: str = "none",
+              compile: bool = False, isolate: bool = True, label_size=None, train: bool = True,
+              scaling: bool = True, log=print, ckpt: str | None = None, onnx: bool = True,
+              side_by_side: bool = False) -> dict:
+    """Measure everything for ``cfg`` (a full ``h3o.config.Config``); returns the result dict.
+
+    ckpt: weights of an ``h3o.fit`` checkpoint (its own model config replaces ``cfg.model``).
+    onnx: also time the exported model under ONNX Runtime (CPU only). side_by_side: also measure
+    inference in the other of fp32 / bf16 (``side_by_side`` rows: fp32, bf16, ONNX Runtime).
+    """
+    model = cfg.model
+    if ckpt:
+        model = load_module(ckpt).net.cfg
+    image_size = input_size(cfg)
+    n_cams = 6
+    label_size = tuple(label_size) if label_size else (image_size[0] // 4, image_size[1] // 4)
+    if quick:
+        repeats = 1
+    common = {"n_cams": n_cams, "device": device, "amp": amp, "compile": compile, "repeats": repeats, "warmup": 1,
+              "ckpt": ckpt}
+
+    log(f"[bench] {cfg.name}: counting MACs on the meta device")
+    macs = model_macs(model, n_cams, image_size)
+    with torch.device("meta"):
+        params = count_params(H3ONet(model))
+    mm_dtype = amp_dtype(amp)
+    log(f"[bench] machine matmul rate on {device} in {mm_dtype}")
+    mm_n = 1024 if quick else 2048
+    peak_mm = matmul_rate(device, n=mm_n, repeats=3 if quick else 5, dtype=mm_dtype)
+    log("[bench] inference latency / memory")
+    inf = run_job("inference", spec_for(model, image_size=list(image_size), **common), isolate)
+    res = {
+        "name": cfg.name,
+        "backbone": model.backbone.name,
+        "n_cams": n_cams,
+        "image_size": list(image_size),
+        "grid_shape": list(model.grid.shape),
+        "channels": model.backbone.channels,
+        **macs,
+        "params": params,
+        **inf,
+        "lifter_share": inf["stage_share"]["lifter"],
+        "peak_matmul_macs_per_s": peak_mm,
+        "matmul_size": mm_n,
+        "matmul_dtype": str(mm_dtype).removeprefix("torch."),
+        "weights": ckpt or "seeded random init (torch.manual_seed(0))",
+        "achieved_macs_per_s": macs["macs_conv"] / inf["latency_s"],
+        "device": device_info(device),
+        "device_kind": device,
+        "threads": torch.get_num_threads(),
+        "amp": amp,
+        "compile": compile,
+        "repeats": repeats,
+        "quick": quick,
+    }
+    res["achieved_fraction_of_matmul"] = res["achieved_macs_per_s"] / peak_mm
+    rows = {amp: inf}
+    if side_by_side and amp in ("none", "bf16"):
+        other = "bf16" if amp == "none" else "none"
+        log(f"[bench] inference latency / memory, amp={other} (side by side)")
+        rows[other] = run_job("inference", spec_for(model, image_size=list(image_size), **(common | {"amp": other})), isolate)
+    res["onnxruntime_latency_s"] = None
+    if onnx and device == "cpu":
+        log("[bench] ONNX export and ONNX Runtime latency (CPU, dense lifter)")
+        ort_res = run_job("onnxruntime", spec_for(model, image_size=list(image_size), **common), isolate)
+        res.update(ort_res)
+    res["side_by_side"] = side_table(rows, res)
+    res["train"], res["train_step_ratio_aux_vs_3d"] = None, None
+    if train:
+        log(f"[bench] training steps (aux on every labelled pixel vs 3D only), labels {label_size}")
+        tr = run_job("train", spec_for(model, image_size=list(image_size), label_size=list(label_size),
+                                        lidar_fraction=0.07, **common), isolate)
+        res["train"] = tr
+        res["train_step_ratio_aux_vs_3d"] = tr["train_step_ratio_aux_vs_3d"]
+        res["train_peak_mem_bytes_aux"] = tr.get("train_peak_mem_bytes_aux")
+    res["scaling"] = []
+    if scaling:
+        points = [(1.0, 1.0)] + ([(0.5, 1.0), (1.0, 0.5)] if quick else [(0.5, 1.0), (0.75, 1.0), (1.0, 0.5), (1.0, 0.75)])
+        for gf, imf in points:
+            m = scaled_model(model, gf)
+            img = scaled_size(image_size, imf) if imf != 1.0 else image_size
+            log(f"[bench] scaling: grid {m.grid.shape}, input {img}")
+            if (gf, imf) == (1.0, 1.0):
+                r = inf
+            else:
+                r = run_job("inference", spec_for(m, image_size=list(img), **(common | {"repeats": 1})), isolate)
+            res["scaling"].append({"grid_shape": list(m.grid.shape), "image_size": list(img), "n_cams": n_cams,
+                                   "macs_conv": model_macs(m, n_cams, img)["macs_conv"],
+                                   "latency_s": r["latency_s"], "peak_mem_bytes": r["peak_mem_bytes"]})
+    res["targets"] = check_targets(res)
+    return res

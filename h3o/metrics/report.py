@@ -1,0 +1,131 @@
+"""Results dicts of the Occ3D metrics (values in percent), their printed report and their JSON file.
+
+``results_from_metrics`` is shared by the two evaluation modes: the saved-prediction scoring
+(``h3o.scoring.score_samples``) and the model-based evaluation, whose metrics live in the
+LightningModule (``h3o.lit.H3OModule``).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+
+from h3o.data.classes import OCC3D_CLASSES
+from h3o.data.io import atomic_write_json
+
+RAY_ORIGIN_TEXT = {
+    "sparseocc_keyframes": "SparseOcc's origins (LiDAR positions of up to 8 keyframes of the scene, "
+    "from the nuScenes ego poses)",
+    "one_origin": "one-origin variant (the current keyframe's LiDAR only; --nusc-root gives SparseOcc's origins)",
+    "given": "origins given per sample",
+    "mixed": "some samples from the one-origin variant, some from given origins",
+}
+"""Report text of ``results["rayiou_origins"]``."""
+
+
+def _pct(x) -> float:
+    return float(x) * 100.0
+
+
+def results_from_metrics(miou, fscore, rayiou, base, class_names, free_id: int, baseline_layers, num_samples: int) -> dict:
+    """The results dict (percent) of ``score_samples`` from updated metric objects (any may be None
+    except ``miou``); shared with the model-based evaluation, whose metrics live in the LightningModule."""
+    num_classes = len(class_names)
+    keep = [c for c in range(num_classes) if c != free_id]
+    m = miou.compute()
+    results = {
+        "miou": _pct(m["miou"]),
+        "per_class_iou": {class_names[c]: _pct(v) for c, v in zip(keep, m["per_class_iou"])},
+        "num_samples": int(num_samples),
+    }
+    if fscore is not None:
+        f = fscore.compute()
+        results.update(precision=_pct(f["precision"]), recall=_pct(f["recall"]), fscore=_pct(f["fscore"]))
+    if rayiou is not None:
+        r = rayiou.compute()
+        results["rayiou"] = _pct(r["rayiou"])
+        results["rayiou_at"] = {f"{t:g}": _pct(v) for t, v in zip(rayiou.thresholds, r["rayiou_at"])}
+        results["rayiou_origins"] = rayiou.origins_used()
+    if base is not None:
+        b = base.compute()
+        results["baseline"] = {
+            "miou": _pct(b["miou"]),
+            "per_class_iou": {class_names[c]: _pct(v) for c, v in zip(keep, b["per_class_iou"])},
+            "layer_classes": [class_names[int(c)] for c in baseline_layers],
+        }
+    return results
+
+
+def _fmt(v) -> str:
+    return "   -" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:6.2f}"
+
+
+def print_report(results: dict, class_names=OCC3D_CLASSES, file=None) -> None:
+    """Print the per-class IoU table (one class per row, percent, 2 decimals) and the summary metrics.
+
+    Classes absent from both prediction and GT show ``-`` and are left out of the mIoU.
+    """
+    file = file or sys.stdout
+    base = results.get("baseline")
+    names = [c for c in class_names if c in results["per_class_iou"]]
+    width = max(len(c) for c in names + ["mIoU"]) + 2
+    head = f"{'class':<{width}}{'IoU (%)':>8}" + (f"{'baseline':>10}" if base else "")
+    lines = [f"Occ3D evaluation, {results['num_samples']} samples (IoU inside mask_camera)", head, "-" * len(head)]
+    for c in names:
+        row = f"{c:<{width}}{_fmt(results['per_class_iou'][c]):>8}"
+        if base:
+            row += f"{_fmt(base['per_class_iou'].get(c)):>10}"
+        lines.append(row)
+    lines.append("-" * len(head))
+    row = f"{'mIoU':<{width}}{_fmt(results['miou']):>8}"
+    if base:
+        row += f"{_fmt(base['miou']):>10}"
+    lines.append(row)
+    lines.append(
+        f"precision {_fmt(results['precision']).strip()}  recall {_fmt(results['recall']).strip()}  "
+        f"F-score {_fmt(results['fscore']).strip()}"
+    )
+    if "rayiou" in results:
+        at = "  ".join(f"@{k}m {_fmt(v).strip()}" for k, v in results.get("rayiou_at", {}).items())
+        lines.append(f"RayIoU {_fmt(results['rayiou']).strip()}  ({at})")
+        if "rayiou_origins" in results:
+            lines.append("RayIoU rays: " + RAY_ORIGIN_TEXT.get(results["rayiou_origins"], results["rayiou_origins"]))
+    if base:
+        lines.append("baseline: one class per height: " + ", ".join(base["layer_classes"]))
+    lines += reconstruction_lines(results.get("reconstruction"))
+    print("\n".join(lines), file=file)
+
+
+def reconstruction_lines(rec: dict | None) -> list[str]:
+    """Report lines of the rendered maps' scores (``results["reconstruction"]``), one per head."""
+    if not rec:
+        return []
+    out = ["rendered 2D maps vs their labels (labelled pixels of the split):"]
+    if "depth_abs_rel" in rec:
+        out.append(
+            f"  depth     AbsRel {rec['depth_abs_rel']:.3f}  RMSE {_fmt(rec['depth_rmse']).strip()} m  "
+            f"delta<1.25 {_fmt(rec['depth_delta1']).strip()} %  (labels inside the grid)"
+        )
+    if "semantics_miou" in rec:
+        out.append(f"  semantics mIoU {_fmt(rec['semantics_miou']).strip()} %")
+    if "normals_mean_angle_deg" in rec:
+        out.append(
+            f"  normals   mean angle {_fmt(rec['normals_mean_angle_deg']).strip()} deg  "
+            f"within 30 deg {_fmt(rec['normals_within_30deg']).strip()} %"
+        )
+    return out
+
+
+def _json_safe(obj):
+    if isinstance(obj, float):
+        return None if math.isnan(obj) else obj
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
+def write_json(results: dict, path) -> None:
+    """Write ``results`` atomically as JSON; NaN (absent class) becomes null."""
+    atomic_write_json(path, _json_safe(results))

@@ -1,0 +1,217 @@
+"""Scoring saved Occ3D predictions: ``score_samples`` (sample dicts -> results dict, percent) and the
+readers of prediction and ground-truth folders it is fed from (``python -m h3o.evaluate --pred-dir``).
+
+All inputs are scanned and their array headers checked before any scoring starts (``scan_pred_dir``),
+so a wrong shape, a missing token or a corrupt file fails at once, naming the file or token.
+"""
+
+from __future__ import annotations
+
+import sys
+import zipfile
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from h3o.data.classes import OCC3D_CLASSES, OCC3D_FREE
+from h3o.data.io import load_npz
+from h3o.data.nuscenes_poses import KeyframeOrigins
+from h3o.metrics import Occ3DMIoU, RayIoU, ReconstructionFScore, expand_baseline, height_baseline
+from h3o.metrics.report import results_from_metrics
+
+PRED_KEYS = ("semantics", "arr_0")
+GT_KEYS = ("semantics", "mask_camera")
+
+
+class EvaluationInputError(ValueError):
+    """Bad evaluation input (missing folder or token, wrong shape or dtype, corrupt file)."""
+
+
+def score_samples(
+    samples: Iterable[dict],
+    *,
+    class_names=OCC3D_CLASSES,
+    free_id: int = OCC3D_FREE,
+    voxel_size: float = 0.4,
+    range_min=(-40.0, -40.0, -1.0),
+    compute_rayiou: bool = True,
+    baseline_layers=None,
+    progress: bool = False,
+) -> dict:
+    """Score samples with all Occ3D metrics.
+
+    Args:
+        samples: dicts with ``pred`` (X, Y, Z) int, ``gt`` (X, Y, Z) int, ``mask_camera`` (X, Y, Z) bool
+            or None, ``token``; optionally ``ray_origins`` (T, 3) metres for RayIoU.
+        class_names: all class names, free included (``len`` = number of classes).
+        baseline_layers: (Z,) class per height from ``height_baseline``; if given, the baseline is
+            scored on the same GT and reported under ``baseline``.
+    Returns:
+        dict, values in percent: ``miou``, ``per_class_iou`` {name: IoU or NaN for an absent class}
+        (free excluded), ``precision``, ``recall``, ``fscore``, ``num_samples``, and when computed
+        ``rayiou``, ``rayiou_at`` {"1": ..., "2": ..., "4": ...}, ``baseline`` {``miou``,
+        ``per_class_iou``, ``layer_classes``}.
+    """
+    num_classes = len(class_names)
+    miou = Occ3DMIoU(num_classes, free_id)
+    fscore = ReconstructionFScore(voxel_size, range_min, free_id=free_id)
+    rayiou = RayIoU(num_classes, free_id, voxel_size, range_min) if compute_rayiou else None
+    base = Occ3DMIoU(num_classes, free_id) if baseline_layers is not None else None
+    n = 0
+    it = samples
+    if progress:
+        it = tqdm(samples, desc="evaluate", unit="sample", file=sys.stderr)
+    for s in it:
+        pred = torch.as_tensor(np.asarray(s["pred"])).long()[None]
+        gt = torch.as_tensor(np.asarray(s["gt"])).long()[None]
+        mask = s.get("mask_camera")
+        mask = None if mask is None else torch.as_tensor(np.asarray(mask)).bool()[None]
+        try:
+            miou.update(pred, gt, mask)
+            fscore.update(pred, gt, mask)
+            if rayiou is not None:
+                rayiou.update(pred, gt, s.get("ray_origins"))
+            if base is not None:
+                base.update(expand_baseline(baseline_layers, gt.shape[1:])[None], gt, mask)
+        except ValueError as e:
+            raise EvaluationInputError(f"sample {s.get('token', n)}: {e}") from e
+        n += 1
+    if n == 0:
+        raise EvaluationInputError("no samples to evaluate")
+    return results_from_metrics(miou, fscore, rayiou, base, class_names, free_id, baseline_layers, n)
+
+
+def npz_header(path: Path, keys) -> tuple[str, tuple, np.dtype]:
+    """(key, shape, dtype) of the first of ``keys`` in an .npz, reading only the array header."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            members = set(zf.namelist())
+            for key in keys:
+                if f"{key}.npy" in members:
+                    with zf.open(f"{key}.npy") as f:
+                        version = np.lib.format.read_magic(f)
+                        reader = (
+                            np.lib.format.read_array_header_1_0
+                            if version == (1, 0)
+                            else np.lib.format.read_array_header_2_0
+                        )
+                        shape, _, dtype = reader(f)
+                    return key, shape, dtype
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
+        raise EvaluationInputError(f"{path}: corrupt or unreadable npz ({e})") from e
+    raise EvaluationInputError(f"{path}: no array named {' or '.join(keys)} (has {sorted(members)})")
+
+
+def _listing(items, n: int = 5) -> str:
+    items = sorted(items)
+    more = f" and {len(items) - n} more" if len(items) > n else ""
+    return ", ".join(items[:n]) + more
+
+
+def scan_pred_dir(pred_dir, gt_dir, shape, limit: int | None = None) -> list[tuple[str, Path, str, Path]]:
+    """Match and validate prediction and GT files; returns sorted (token, pred_path, pred_key, gt_path).
+
+    Raises EvaluationInputError for a missing folder, an empty prediction folder, a prediction token
+    without GT, a GT token without prediction (unless ``limit`` is set), duplicate GT tokens, or a file
+    with a wrong shape, a non-integer dtype or a corrupt archive; every problem found is listed.
+    """
+    pred_dir, gt_dir = Path(pred_dir), Path(gt_dir)
+    for what, d in (("prediction", pred_dir), ("ground-truth", gt_dir)):
+        if not d.is_dir():
+            raise EvaluationInputError(f"{what} folder {d} does not exist")
+    preds = {p.stem: p for p in sorted(pred_dir.glob("*.npz"))}
+    if not preds:
+        raise EvaluationInputError(f"prediction folder {pred_dir} holds no <token>.npz file")
+    gts: dict[str, Path] = {}
+    for g in sorted(gt_dir.rglob("labels.npz")):
+        tok = g.parent.name
+        if tok in gts:
+            raise EvaluationInputError(f"GT token {tok} appears twice: {gts[tok]} and {g}")
+        gts[tok] = g
+    no_gt = preds.keys() - gts.keys()
+    if no_gt:
+        raise EvaluationInputError(
+            f"{len(no_gt)} prediction token(s) have no {gt_dir}/**/<token>/labels.npz: {_listing(no_gt)}"
+        )
+    tokens = sorted(preds)
+    if limit is not None:
+        tokens = tokens[:limit]
+    else:
+        no_pred = gts.keys() - preds.keys()
+        if no_pred:
+            raise EvaluationInputError(
+                f"{len(no_pred)} GT token(s) under {gt_dir} have no prediction {pred_dir}/<token>.npz: "
+                f"{_listing(no_pred)}"
+            )
+    problems, out = [], []
+    shape = tuple(shape)
+    for tok in tokens:
+        try:
+            key, s, dt = npz_header(preds[tok], PRED_KEYS)
+            if tuple(s) != shape or dt.kind not in "ui":
+                problems.append(f"{preds[tok]}: '{key}' is {dt} {tuple(s)}, expected uint8 {shape}")
+            for gkey in GT_KEYS:
+                _, gs, _ = npz_header(gts[tok], (gkey,))
+                if tuple(gs) != shape:
+                    problems.append(f"{gts[tok]}: '{gkey}' has shape {tuple(gs)}, expected {shape}")
+            out.append((tok, preds[tok], key, gts[tok]))
+        except EvaluationInputError as e:
+            problems.append(str(e))
+    if problems:
+        more = f"\n  ... and {len(problems) - 10} more" if len(problems) > 10 else ""
+        raise EvaluationInputError(
+            f"{len(problems)} bad input file(s):\n  " + "\n  ".join(problems[:10]) + more
+        )
+    return out
+
+
+def load_pred_dir_samples(pairs, num_classes: int, ray_origins: dict | None = None) -> Iterator[dict]:
+    """Yield the sample dicts of ``score_samples`` for the validated (token, pred, key, gt) tuples;
+    ``ray_origins``: token -> (T, 3) RayIoU origins (metres), or None for the one-origin variant."""
+    for tok, pred_path, key, gt_path in pairs:
+        try:
+            pred = load_npz(pred_path, [key])[key]
+            gt = load_npz(gt_path, list(GT_KEYS))
+        except (KeyError, ValueError, FileNotFoundError) as e:
+            raise EvaluationInputError(str(e)) from e
+        if pred.size and (pred.min() < 0 or pred.max() >= num_classes):
+            raise EvaluationInputError(
+                f"{pred_path}: labels must be in [0, {num_classes}), got [{pred.min()}, {pred.max()}]"
+            )
+        sample = {"token": tok, "pred": pred, "gt": gt["semantics"], "mask_camera": gt["mask_camera"].astype(bool)}
+        if ray_origins is not None:
+            sample["ray_origins"] = torch.as_tensor(ray_origins[tok], dtype=torch.float64)
+        yield sample
+
+
+def keyframe_ray_origins(nusc_root, version, tokens) -> dict:
+    """token -> SparseOcc's RayIoU origins (T, 3) from the nuScenes tables, all computed before scoring."""
+    try:
+        origins_of = KeyframeOrigins.from_root(nusc_root, version)
+        return {tok: origins_of(tok) for tok in tokens}
+    except (FileNotFoundError, ValueError) as e:
+        raise EvaluationInputError(f"--nusc-root: {e}") from e
+    except KeyError as e:
+        raise EvaluationInputError(f"--nusc-root {nusc_root}: a table record lacks the key {e}") from e
+
+
+def baseline_from_gt_dir(gt_dir, shape, num_classes: int, free_id: int):
+    """Height-baseline layer classes from every ``labels.npz`` under a training GT folder."""
+    files = sorted(Path(gt_dir).rglob("labels.npz"))
+    if not files:
+        raise EvaluationInputError(f"baseline GT folder {gt_dir} holds no **/labels.npz")
+
+    def pairs():
+        for f in files:
+            try:
+                g = load_npz(f, list(GT_KEYS))
+            except (KeyError, ValueError, FileNotFoundError) as e:
+                raise EvaluationInputError(str(e)) from e
+            if g["semantics"].shape != tuple(shape):
+                raise EvaluationInputError(f"{f}: semantics has shape {g['semantics'].shape}, expected {shape}")
+            yield g["semantics"], g["mask_camera"].astype(bool)
+
+    return height_baseline(pairs(), num_classes, free_id)

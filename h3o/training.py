@@ -1,0 +1,88 @@
+"""Training a run: ``fit`` trains (or resumes) the run a config describes and evaluates its best
+checkpoint. Called by the ``h3o.fit`` and ``h3o.sweep`` commands and the notebooks.
+
+The run folder ``out_dir/name`` receives the resolved ``config.yaml``, CSV and TensorBoard logs,
+``checkpoints/last.ckpt`` and ``checkpoints/best-*.ckpt`` (by val mIoU) and ``results.json``.
+"""
+
+from __future__ import annotations
+
+import resource
+from pathlib import Path
+
+import lightning as L
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from h3o.checkpoints import read_compatible
+from h3o.config import Config, to_object
+from h3o.data.io import atomic_write_json, atomic_write_text
+from h3o.data.prepared import read_meta
+from h3o.datamodule import H3ODataModule, prepare_data_root
+from h3o.evaluation import class_frequencies, evaluate_module_on_split, log_inverse_weights
+from h3o.lit import H3OModule
+from h3o.runs import build_trainer, check_against_dataset, drop_untracked_best, run_dir_of
+
+
+def build_module(cfg: Config) -> H3OModule:
+    """A freshly initialised module for ``cfg``, with the dataset's free id and class names."""
+    meta = read_meta(cfg.data.root)
+    return H3OModule(cfg.model, cfg.optim, free_id=meta.free_id, class_names=meta.class_names)
+
+
+def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
+    """Train (or resume) the run described by ``dcfg`` and evaluate its best checkpoint.
+
+    Returns the evaluation results (see ``h3o.metrics.report``), also written to ``results.json``.
+    """
+    cfg = to_object(dcfg)
+    run_dir = run_dir_of(cfg)
+    ckpt_path = run_dir / "checkpoints" / "last.ckpt"
+    if resume and not ckpt_path.is_file():
+        raise SystemExit(f"error: --resume: no checkpoint at {ckpt_path}")
+    if not resume and ckpt_path.is_file():
+        raise SystemExit(f"error: run folder {run_dir} already has a checkpoint; pass --resume to continue it or choose another name=...")
+    ck = read_compatible(ckpt_path, cfg.model) if resume else None  # before any work: refuse an unsafe or foreign file
+    L.seed_everything(cfg.seed, workers=True, verbose=False)
+    prepare_data_root(cfg.data)
+    check_against_dataset(cfg)
+    if cfg.model.class_weighting == "log_inverse" and not cfg.model.class_weights:
+        cfg.model.class_weights = log_inverse_weights(class_frequencies(cfg.data))
+        print(f"[h3o] class weights (log_inverse): {[round(w, 2) for w in cfg.model.class_weights]}", flush=True)
+    resume_step = int(ck["global_step"]) if ck else None
+    if ck is not None:
+        drop_untracked_best(ck, ckpt_path.parent)
+    del ck
+    # A step-0 last.ckpt is the initial state (written before the first step, see LastCheckpoint):
+    # the seed rebuilds it, and Lightning's loop restore assumes a checkpoint written after a step
+    # (it would number the steps from 1), so such a resume starts afresh.
+    from_ckpt = str(ckpt_path) if resume and resume_step else None
+    trainer = build_trainer(cfg, run_dir, resume_step=resume_step)
+    if trainer.is_global_zero:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(dcfg))
+    module = build_module(cfg)
+    dm = H3ODataModule(cfg.data)
+    # weights_only=True: Lightning's own torch.load of the resumed file unpickles no objects either
+    trainer.fit(module, datamodule=dm, ckpt_path=from_ckpt, weights_only=True)
+    train_time = module.train_time_s()
+    if not evaluate:
+        return {}
+    best = trainer.checkpoint_callback.best_model_path
+    if not best or not Path(best).is_file():
+        # a kill between writing a new best-*.ckpt (removing the old one) and last.ckpt leaves a
+        # last.ckpt that names the removed file: take the newest best on disk instead
+        on_disk = sorted(ckpt_path.parent.glob("best-*.ckpt"), key=lambda p: p.stat().st_mtime)
+        best = str(on_disk[-1] if on_disk else ckpt_path)
+    results = evaluate_module_on_split(cfg, best, trainer=trainer)
+    results["train_time_s"] = train_time
+    results["peak_mem_bytes"] = _peak_memory_bytes()
+    if trainer.is_global_zero:
+        atomic_write_json(run_dir / "results.json", results)
+    return results
+
+
+def _peak_memory_bytes() -> int:
+    if torch.cuda.is_available():
+        return int(torch.cuda.max_memory_allocated())
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
