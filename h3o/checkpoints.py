@@ -15,6 +15,8 @@ from pathlib import Path
 
 import torch
 
+from h3o.structured import MISSING, config_differences
+
 SAFE_GLOBALS: list = []
 """Classes allowed in checkpoints beyond torch's weights-only defaults (none needed with Lightning 2.6)."""
 
@@ -88,13 +90,7 @@ def check_compatible(ck: dict, path: str | Path, model_cfg) -> None:
 
 
 def config_diff(a, b, prefix: str) -> list[str]:
-    """Differences between config dicts ``a`` (now) and ``b`` (checkpoint). A key the checkpoint
-    lacks was added to h3o after it was written: its default is what that checkpoint used."""
-    if isinstance(a, dict) and isinstance(b, dict):
-        out = []
-        for k in sorted(b):
-            out += config_diff(a.get(k), b[k], f"{prefix}.{k}")
-        return out
-    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
-        a, b = list(a), list(b)
-    return [] if a == b else [f"{prefix}: {b!r} in checkpoint, {a!r} now"]
+    """Differences between config dicts ``a`` (now) and ``b`` (checkpoint), sorted by key, as
+    ``"<key>: <value> in checkpoint, <value> now"`` (``h3o.structured.config_differences``)."""
+    diffs = [(key, old, None if new is MISSING else new) for key, old, new in config_differences(b, a, prefix)]
+    return [f"{key}: {old!r} in checkpoint, {new!r} now" for key, old, new in sorted(diffs, key=lambda d: d[0]) if old != new]

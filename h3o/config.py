@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-from dataclasses import dataclass, field, fields, is_dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +14,7 @@ from omegaconf.errors import OmegaConfBaseException
 from h3o.datamodule import DataConfig
 from h3o.model.net import ModelConfig
 from h3o.optim import OptimConfig
+from h3o.structured import ConfigError, check_values, describe_config_error
 
 
 @dataclass
@@ -79,10 +80,6 @@ class Config:
             raise ValueError(f"data.transform.flip_prob > 0 needs a grid y range symmetric about 0 (model.grid: [{lo}, {hi}])")
 
 
-class ConfigError(ValueError):
-    """A config file or override is invalid; the message names the key or file."""
-
-
 def load_config(conf_files: list[str] | None = None, overrides: list[str] | None = None) -> DictConfig:
     """Merge the schema, YAML files (in order) and ``key=value`` overrides; validate types and keys.
 
@@ -101,37 +98,20 @@ def load_config(conf_files: list[str] | None = None, overrides: list[str] | None
         try:
             cfg = OmegaConf.merge(cfg, loaded)
         except OmegaConfBaseException as e:
-            raise ConfigError(f"config file {f}: {_describe(e)}") from e
+            raise ConfigError(f"config file {f}: {describe_config_error(e)}") from e
     bad = [o for o in overrides or [] if "=" not in o]
     if bad:
         raise ConfigError(f"override(s) {bad} are not of the form key=value")
     try:
         cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides or [])))
     except OmegaConfBaseException as e:
-        raise ConfigError(f"override: {_describe(e)}") from e
+        raise ConfigError(f"override: {describe_config_error(e)}") from e
     try:
         obj = OmegaConf.to_object(cfg)  # resolves interpolations and runs every type check
     except OmegaConfBaseException as e:
-        raise ConfigError(_describe(e)) from e
+        raise ConfigError(describe_config_error(e)) from e
     check_values(obj)
     return cfg
-
-
-def check_values(obj, key: str = "") -> None:
-    """Run the ``check()`` of every config dataclass in ``obj`` (ranges, enumerations, grid consistency).
-
-    Each ``check()`` sits next to its dataclass and raises ValueError starting with the field name;
-    this prefixes the full key, so the user reads e.g. ``model.renderer.step_ratio must be > 0``.
-    """
-    if not is_dataclass(obj):
-        return
-    if hasattr(obj, "check"):
-        try:
-            obj.check()
-        except ValueError as e:
-            raise ConfigError(f"{key}.{e}" if key else str(e)) from None
-    for f in fields(obj):
-        check_values(getattr(obj, f.name), f"{key}.{f.name}" if key else f.name)
 
 
 @contextlib.contextmanager
@@ -157,12 +137,6 @@ def one_line(e: BaseException) -> str:
         msg = last.split(": ", 1)[1] if ": " in last else last
     lines = msg.splitlines()
     return lines[0] if lines else type(e).__name__
-
-
-def _describe(e: OmegaConfBaseException) -> str:
-    msg = str(e).strip().splitlines()[0]
-    key = getattr(e, "full_key", None)
-    return f"{msg} (key: {key})" if key and str(key) not in msg else msg
 
 
 def to_object(cfg: DictConfig) -> Config:

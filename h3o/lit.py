@@ -18,6 +18,7 @@ from h3o.metrics.reconstruction import build_reconstruction_metrics, reconstruct
 from h3o.metrics.report import results_from_metrics
 from h3o.model.net import H3ONet, ModelConfig, build_renderer
 from h3o.optim import OptimConfig
+from h3o.structured import check_values
 
 
 class H3OModule(L.LightningModule):
@@ -26,10 +27,10 @@ class H3OModule(L.LightningModule):
     def __init__(self, model: ModelConfig, optim: OptimConfig, free_id: int, class_names: list[str]):
         super().__init__()
         self.save_hyperparameters({"model": asdict(model), "optim": asdict(optim), "free_id": free_id, "class_names": list(class_names)})
-        if optim.on_nonfinite not in ("raise", "skip"):
-            raise ValueError(f"optim.on_nonfinite must be 'raise' or 'skip', got {optim.on_nonfinite!r}")
-        if model.occ_mask not in ("camera", "lidar", "none"):
-            raise ValueError(f"model.occ_mask must be 'camera', 'lidar' or 'none', got {model.occ_mask!r}")
+        # the checks of a loaded config, so a module built from dataclasses directly (tests, notebooks,
+        # a checkpoint's saved config) fails the same way, naming the key (ConfigError, a ValueError)
+        check_values(model, "model")
+        check_values(optim, "optim")
         self.model_cfg = model
         self.optim_cfg = optim
         self.free_id = free_id

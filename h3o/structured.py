@@ -1,4 +1,5 @@
-"""Plain dicts (checkpoint hyper-parameters, stored YAML/JSON) back into typed config dataclasses.
+"""Plain dicts (checkpoint hyper-parameters, stored YAML/JSON) back into typed config dataclasses, their
+differences, and the value checks of config dataclasses (``check_values``).
 
 One helper instead of an ``OmegaConf.merge(OmegaConf.structured(Cls), d)`` at every reader, so every
 reader fills missing fields with the defaults of today's schema (an older checkpoint still loads) and
@@ -9,6 +10,7 @@ the key.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import fields, is_dataclass
 from typing import Any, TypeVar
 
 from omegaconf import DictConfig, OmegaConf
@@ -17,11 +19,36 @@ from omegaconf.errors import OmegaConfBaseException
 T = TypeVar("T")
 
 
+class ConfigError(ValueError):
+    """A config file or override is invalid; the message names the key or file."""
+
+
+MISSING = object()
+"""``config_differences``' value for a key that the newer of the two dicts lacks."""
+
+
 def describe_config_error(e: OmegaConfBaseException) -> str:
     """First line of an OmegaConf error, with the full key appended when the message lacks it."""
     msg = str(e).strip().splitlines()[0]
     key = getattr(e, "full_key", None)
     return f"{msg} (key: {key})" if key and str(key) not in msg else msg
+
+
+def config_differences(stored: Any, now: Any, prefix: str = "") -> list[tuple[str, Any, Any]]:
+    """``(dotted key, stored value, current value)`` of every leaf of ``stored`` whose value in ``now``
+    differs, in ``stored``'s key order (lists and tuples compare by their items).
+
+    Only ``stored``'s keys are visited: a key added to the schema since ``stored`` was written holds
+    its default, which is what ``stored`` used. A key ``now`` lacks gives ``MISSING`` as its value.
+    """
+    if isinstance(stored, Mapping) and isinstance(now, Mapping):
+        out = []
+        for k in stored:
+            out += config_differences(stored[k], now.get(k, MISSING), f"{prefix}.{k}" if prefix else str(k))
+        return out
+    if isinstance(stored, (list, tuple)) and isinstance(now, (list, tuple)):
+        stored, now = list(stored), list(now)
+    return [] if stored == now else [(prefix, stored, now)]
 
 
 def dataclass_from_dict(cls: type[T], data: Any, what: str) -> T:
@@ -38,3 +65,21 @@ def dataclass_from_dict(cls: type[T], data: Any, what: str) -> T:
         return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(cls), data or {}))  # type: ignore[return-value]
     except OmegaConfBaseException as e:
         raise ValueError(f"{what}: {describe_config_error(e)}") from e
+
+
+def check_values(obj, key: str = "") -> None:
+    """Run the ``check()`` of every config dataclass in ``obj`` (ranges, enumerations, grid consistency).
+
+    Each ``check()`` sits next to its dataclass and raises ValueError starting with the field name;
+    this prefixes the full key, so the user reads e.g. ``model.renderer.step_ratio must be > 0``.
+    Run by ``h3o.config.load_config`` and by constructors given a config directly (``H3OModule``).
+    """
+    if not is_dataclass(obj):
+        return
+    if hasattr(obj, "check"):
+        try:
+            obj.check()
+        except ValueError as e:
+            raise ConfigError(f"{key}.{e}" if key else str(e)) from None
+    for f in fields(obj):
+        check_values(getattr(obj, f.name), f"{key}.{f.name}" if key else f.name)

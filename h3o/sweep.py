@@ -30,6 +30,7 @@ from omegaconf import DictConfig, OmegaConf
 from h3o.config import Config, ConfigError, load_config
 from h3o.data.classes import OCC3D_CLASSES
 from h3o.data.io import atomic_write_text
+from h3o.structured import MISSING, config_differences
 from h3o.training import fit
 
 SWEEP_KEYS = {"name", "description", "base", "overrides", "seeds", "out_dir", "variants"}
@@ -217,16 +218,7 @@ def stale_keys(run_dir: Path, cfg: DictConfig) -> list[str]:
         return []
     stored = OmegaConf.to_container(OmegaConf.load(p), resolve=True)
     planned = OmegaConf.to_container(cfg, resolve=True)
-
-    def diff(a, b, prefix):
-        if isinstance(a, dict) and isinstance(b, dict):
-            return [k for key in a for k in diff(a[key], b.get(key, _MISSING), f"{prefix}{key}.")]
-        return [] if b is _MISSING or a == b else [prefix.rstrip(".")]
-
-    return diff(stored, planned, "")
-
-
-_MISSING = object()
+    return [key for key, _, now in config_differences(stored, planned) if now is not MISSING]
 
 
 def _child(cfg_yaml: str, resume: bool, error_file: str) -> None:

@@ -1,4 +1,4 @@
-"""dataclass_from_dict: the one way h3o turns stored dicts back into config dataclasses."""
+"""h3o.structured: stored dicts back into config dataclasses, their differences, and the config checks."""
 
 from __future__ import annotations
 
@@ -59,3 +59,25 @@ def test_model_config_roundtrip_matches_the_old_expression():
 def test_errors_name_the_source_and_the_key(data, match):
     with pytest.raises(ValueError, match=match):
         dataclass_from_dict(Outer, data, "ckpt a.ckpt")
+
+
+def test_config_differences_visit_the_stored_keys_only():
+    from h3o.structured import MISSING, config_differences
+
+    stored = {"a": 1, "b": {"c": [1, 2], "d": "x", "gone": 3}, "e": (0.5,)}
+    now = {"a": 2, "b": {"c": (1, 2), "d": "y", "new": 4}, "e": [0.5], "f": 1}
+    assert config_differences(stored, now) == [("a", 1, 2), ("b.d", "x", "y"), ("b.gone", 3, MISSING)]
+    assert config_differences(stored, now, "model")[0] == ("model.a", 1, 2)
+    assert config_differences(stored, stored) == []
+
+
+def test_module_built_directly_runs_the_config_checks():
+    from h3o.lit import H3OModule
+    from h3o.model.net import ModelConfig
+    from h3o.optim import OptimConfig
+
+    names = [str(i) for i in range(18)]
+    with pytest.raises(ValueError, match=r"^model\.occ_mask must be 'camera', 'lidar' or 'none', got 'x'$"):
+        H3OModule(ModelConfig(occ_mask="x"), OptimConfig(), 17, names)
+    with pytest.raises(ValueError, match=r"^optim\.lr must be > 0"):
+        H3OModule(ModelConfig(), OptimConfig(lr=0.0), 17, names)
