@@ -143,7 +143,7 @@ def test_checkpoint_refuses_nan_weights():
     with torch.no_grad():
         module.net.occ_head.classifier.weight[0, 0] = float("nan")
     with pytest.raises(FloatingPointError, match="classifier"):
-        module.on_save_checkpoint({})
+        module.on_save_checkpoint({"state_dict": module.state_dict()})
 
 
 def test_paper_preset_macs_budget():
