@@ -252,16 +252,13 @@ def inference_job(spec: dict) -> dict:
     }
 
 
-def train_job(spec: dict) -> dict:
-    """One training step (losses + backward) with all auxiliary heads on every labelled pixel, against
-    one with the 3D loss only, same module and batch; medians over ``repeats`` after one warm-up each.
-
-    spec: model (dict), n_cams, image_size, label_size, lidar_fraction, device, amp, repeats.
-    """
+def _training_setup(spec: dict):
+    """The seeded training module of ``spec["model"]`` (all auxiliary heads on every labelled pixel, as
+    the paper) and one synthetic batch, on ``spec["device"]``: what both training jobs measure."""
     # deferred: Lightning (seconds to import) only in the training jobs' workers
     from h3o.lit import H3OModule
 
-    device, amp = spec["device"], spec.get("amp", "none")
+    device = spec["device"]
     cfg = model_config_from(spec["model"])
     cfg.renderer.rays_per_sample = 0  # every labelled pixel, as the paper
     torch.manual_seed(0)
@@ -269,6 +266,17 @@ def train_job(spec: dict) -> dict:
                        class_names=[str(i) for i in range(cfg.num_classes)]).to(device).train()
     batch = synthetic_train_batch(cfg, spec["n_cams"], tuple(spec["image_size"]), tuple(spec["label_size"]),
                                   spec.get("lidar_fraction", 0.07), device)
+    return module, batch
+
+
+def train_job(spec: dict) -> dict:
+    """One training step (losses + backward) with all auxiliary heads on every labelled pixel, against
+    one with the 3D loss only, same module and batch; medians over ``repeats`` after one warm-up each.
+
+    spec: model (dict), n_cams, image_size, label_size, lidar_fraction, device, amp, repeats.
+    """
+    module, batch = _training_setup(spec)
+    device, amp = spec["device"], spec.get("amp", "none")
     has_aux = module.renderer is not None
     rays = 0
     if has_aux:
@@ -311,17 +319,8 @@ def train_steps_job(spec: dict) -> dict:
     """``steps`` optimiser steps (AdamW) with all auxiliary heads on every labelled pixel of one batch:
     median time per step after the first (warm-up) step, and the peak memory increase over all of them
     (optimiser state included). spec: as ``train_job`` plus steps."""
-    # deferred: Lightning (seconds to import) only in the training jobs' workers
-    from h3o.lit import H3OModule
-
+    module, batch = _training_setup(spec)
     device, amp = spec["device"], spec.get("amp", "none")
-    cfg = model_config_from(spec["model"])
-    cfg.renderer.rays_per_sample = 0  # every labelled pixel, as the paper
-    torch.manual_seed(0)
-    module = H3OModule(cfg, OptimConfig(), free_id=cfg.num_classes - 1,
-                       class_names=[str(i) for i in range(cfg.num_classes)]).to(device).train()
-    batch = synthetic_train_batch(cfg, spec["n_cams"], tuple(spec["image_size"]), tuple(spec["label_size"]),
-                                  spec.get("lidar_fraction", 0.07), device)
     opt = torch.optim.AdamW([p for p in module.parameters() if p.requires_grad], lr=1e-4)
     if not device.startswith("cuda"):
         release_cpu_heap()
