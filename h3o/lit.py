@@ -15,7 +15,7 @@ from h3o.checkpoints import nonfinite_tensors
 from h3o.losses import occupancy_ce
 from h3o.metrics import Occ3DMIoU, RayIoU, ReconstructionFScore, SSCMetric, expand_baseline
 from h3o.metrics.reconstruction import build_reconstruction_metrics, reconstruction_results, update_from_maps
-from h3o.metrics.report import results_from_metrics
+from h3o.metrics.report import results_from_metrics, ssc_results
 from h3o.model.net import H3ONet, ModelConfig, build_renderer
 from h3o.optim import OptimConfig
 from h3o.structured import check_values
@@ -156,13 +156,7 @@ class H3OModule(L.LightningModule):
                 self.class_names, self.free_id, self.baseline_layers, int(m["fscore"].compute()["num_samples"]),
             )
             if "ssc" in m:
-                s = m["ssc"].compute()
-                self.eval_results["ssc"] = {
-                    "miou": float(s["miou"]) * 100.0,
-                    "completion_iou": float(s["completion_iou"]) * 100.0,
-                    "completion_precision": float(s["completion_precision"]) * 100.0,
-                    "completion_recall": float(s["completion_recall"]) * 100.0,
-                }
+                self.eval_results["ssc"] = ssc_results(m["ssc"])
             if recon:
                 self.eval_results["reconstruction"] = recon
             for metric in m.values():

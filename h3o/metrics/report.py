@@ -56,6 +56,12 @@ def results_from_metrics(miou, fscore, rayiou, base, class_names, free_id: int, 
     return results
 
 
+def ssc_results(ssc) -> dict:
+    """The ``ssc`` block of the results (percent) from an updated ``SSCMetric`` (SemanticKITTI-style labels)."""
+    s = ssc.compute()
+    return {k: _pct(s[k]) for k in ("miou", "completion_iou", "completion_precision", "completion_recall")}
+
+
 def _fmt(v) -> str:
     return "   -" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:6.2f}"
 
