@@ -10,8 +10,9 @@ import torch
 from h3o.checkpoints import read_checkpoint
 from h3o.data.prepared import PreparedDataset, collate
 from h3o.data.transforms import Transform
-from h3o.lit import H3OModule, OptimConfig
+from h3o.lit import H3OModule
 from h3o.model.net import ModelConfig
+from h3o.optim import OptimConfig
 from h3o.structured import dataclass_from_dict
 
 
