@@ -34,6 +34,8 @@ DEFERRED = {
     ("h3o.bench.measure", "onnxruntime"): "optional, only in the ONNX Runtime job",
     ("h3o.bench.report", "matplotlib"): "only for --plot",
     ("h3o.bench.report", "matplotlib.pyplot"): "only for --plot (after matplotlib.use('Agg'))",
+    ("h3o.data.colours", "matplotlib"): "only to draw (the label specs that data workers load use none of it)",
+    ("h3o.data.colours", "matplotlib.colors"): "only to draw a scalar map",
     ("h3o.deploy", "onnxruntime"): "optional, only to check an exported file",
     ("h3o.evaluation", "h3o.viz"): "matplotlib, only for evaluate --viz",
 }

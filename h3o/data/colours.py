@@ -31,10 +31,13 @@ OCC3D_PALETTE = np.array([
 """(18, 3) RGB of the Occ3D-nuScenes classes (the colours of the Occ3D / FB-Occ visualisers)."""
 IGNORE_RGB = np.array([128, 128, 128], np.uint8)
 """Colour of "no label" (255) pixels and voxels."""
+
+
 def palette(num_classes: int) -> np.ndarray:
     """(num_classes, 3) uint8 colours: the Occ3D palette for 18 classes, else matplotlib's tab20."""
     if num_classes == len(OCC3D_PALETTE):
         return OCC3D_PALETTE
+    # deferred: matplotlib, only when a palette beyond Occ3D's is drawn (data workers never import it)
     from matplotlib import colormaps
 
     cmap = colormaps["tab20"]
@@ -66,6 +69,7 @@ def normals_rgb(normals) -> np.ndarray:
 def scalar_rgba(values, vmin: float | None = None, vmax: float | None = None, mask=None, cmap: str = "turbo") -> np.ndarray:
     """(h, w) values -> (h, w, 4) uint8 RGBA through a matplotlib colour map over [vmin, vmax]
     (None: the map's own min / max; values outside are clipped); ``mask`` (h, w) True = transparent."""
+    # deferred: matplotlib, only when a scalar map is drawn (data workers never import it)
     from matplotlib import colormaps
     from matplotlib.colors import Normalize
 
