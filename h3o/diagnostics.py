@@ -27,7 +27,7 @@ def loss_terms_from_features(module, batch: dict, rays_per_sample: int | None = 
     terms = {"occ": occupancy_ce(logits, batch["occ"], mask, module.class_weights)}
     weights = {"occ": 1.0}
     if module.renderer is not None:
-        aux, _ = module.renderer(feats, batch, rays_per_sample)
+        aux, _ = module.renderer(feats, batch, rays_per_sample, class_weights=module.class_weights)
         terms.update(aux)
         weights.update(module.renderer.loss_weights())
     return feats, terms, weights

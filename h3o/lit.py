@@ -88,7 +88,7 @@ class H3OModule(L.LightningModule):
         terms = {"occ": occupancy_ce(logits, batch["occ"], mask, self.class_weights)}
         total = terms["occ"]
         if render and self.renderer is not None:
-            aux, info = self.renderer(feats, batch)
+            aux, info = self.renderer(feats, batch, class_weights=self.class_weights)
             weights = self.renderer.loss_weights()
             for name, value in aux.items():
                 terms[name] = value

@@ -122,7 +122,7 @@ def set_density(r: VolumeRenderer, field: torch.Tensor):
         r.density_head.weight[0, 0] = 1.0
         r.density_head.bias.zero_()
     inv = torch.where(field > 20, field, torch.log(torch.expm1(field.clamp(min=1e-6))))
-    return inv
+    return inv - r.cfg.density_shift
 
 
 def labels(B=1, N=1, depth=1.0):

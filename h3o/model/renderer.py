@@ -11,7 +11,7 @@ from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from h3o.geometry import pixel_rays
-from h3o.model.heads.base import RayFields, pixels_last
+from h3o.model.heads.base import LossContext, RayFields, pixels_last
 from h3o.model.render import (
     RaySamples,
     distortion_loss,
@@ -46,6 +46,22 @@ class RendererConfig:
     min_weight: float = 1e-4
     """Heads that composite a per-voxel volume (semantics) skip samples whose weight is below this;
     their contribution is below min_weight x value. 0 = composite every sample (exact)."""
+    density_shift: float = -5.0
+    """Density ``tau = softplus(conv1x1(feats) + density_shift)`` (per metre). 0 starts the volume as
+    fog (softplus(0) = 0.69/m: a 0.4 m sample absorbs 24% of the light, an untrained model renders
+    every depth at about 1.4 m); -5 starts it nearly empty (0.0067/m, a 25 m ray keeps 85% of its
+    light), so depth, semantics and normals are rendered from where density grows, as in RenderOcc
+    (softplus with a large negative shift). The paper does not give its activation."""
+    beyond_grid: str = "ignore"
+    """Labels of pixels whose LiDAR depth lies beyond where the ray leaves the grid: 'ignore' (no
+    head supervises them: the volume cannot explain a point outside it; the depth head also has its
+    own ``inside_grid_only``) or 'supervise' (semantics and normals still use them). Needs the
+    batch's ``depth`` map; pixels without a depth label are always kept."""
+    ray_draw: str = "most_labelled"
+    """How ``rays_per_sample`` rays are drawn from the labelled pixels: 'most_labelled' (at random
+    among the pixels labelled by the most heads first, then by fewer: on the synthetic and nuScenes
+    data about half of the normal-labelled pixels carry no LiDAR label, so a uniform draw spends half
+    the rays on normals alone) or 'uniform' (at random among pixels labelled by any head)."""
 
 
 def at_least_fp32(x: Tensor) -> Tensor:
@@ -53,8 +69,29 @@ def at_least_fp32(x: Tensor) -> Tensor:
     return x.to(torch.promote_types(x.dtype, torch.float32))
 
 
-def softplus_density(x: Tensor) -> Tensor:
-    return F.softplus(x)
+def softplus_density(x: Tensor, shift: float = 0.0) -> Tensor:
+    """Non-negative density ``softplus(x + shift)``."""
+    return F.softplus(x + shift)
+
+
+def draw_rays(count: Tensor, k: int, priority: bool, generator: torch.Generator | None = None) -> Tensor:
+    """Indices of at most ``k`` pixels drawn at random among those with ``count > 0``.
+
+    Args:
+        count: (P,) number of heads that label each pixel.
+        k: rays to draw (0 = every labelled pixel).
+        priority: draw pixels with the largest count first (random within a count), else uniformly.
+    Returns:
+        (min(k, labelled),) int64 pixel indices (all labelled pixels, in index order, when k = 0 or
+        there are at most k of them).
+    """
+    idx = (count > 0).nonzero().squeeze(1)
+    if not k or idx.numel() <= k:
+        return idx
+    key = torch.rand(idx.numel(), device=idx.device, generator=generator)
+    if priority:
+        key = key - count[idx].to(key.dtype)  # a larger count always sorts first; ties at random
+    return idx[key.argsort()[:k]]
 
 
 class VolumeRenderer(nn.Module):
@@ -64,6 +101,10 @@ class VolumeRenderer(nn.Module):
         super().__init__()
         if cfg.step_ratio <= 0:
             raise ValueError(f"model.renderer.step_ratio must be > 0, got {cfg.step_ratio}")
+        if cfg.beyond_grid not in ("ignore", "supervise"):
+            raise ValueError(f"model.renderer.beyond_grid must be 'ignore' or 'supervise', got {cfg.beyond_grid!r}")
+        if cfg.ray_draw not in ("most_labelled", "uniform"):
+            raise ValueError(f"model.renderer.ray_draw must be 'most_labelled' or 'uniform', got {cfg.ray_draw!r}")
         self.cfg = cfg
         self.heads = heads
         self.range_min = [float(v) for v in range_min]
@@ -111,7 +152,7 @@ class VolumeRenderer(nn.Module):
 
     def _volumes(self, feats: Tensor):
         """Per-forward set-up: density (B, 1, X, Y, Z) and each head's prepared volume (or None)."""
-        density = softplus_density(self.density_head(feats))
+        density = softplus_density(self.density_head(feats), self.cfg.density_shift)
         return density, [head.prepare(feats) for head in self.heads.values()]
 
     def _rays(self, cam2ego: Tensor, intrinsics: Tensor, size: tuple[int, int], idx: Tensor | None, jitter: bool):
@@ -138,13 +179,16 @@ class VolumeRenderer(nn.Module):
         offsets = torch.rand_like(idx, dtype=dirs.dtype) if jitter else torch.full_like(idx, 0.5, dtype=dirs.dtype)
         return idx, origins, dirs, cam_rot, offsets
 
-    def forward(self, feats: Tensor, batch: dict, rays_per_sample: int | None = None):
+    def forward(self, feats: Tensor, batch: dict, rays_per_sample: int | None = None, class_weights: Tensor | None = None):
         """Render the labelled pixels of a batch and return the unweighted losses.
 
         Args:
             feats: (B, C, X, Y, Z) occupancy-head features.
             batch: the sample contract: ``cam2ego`` (B, N, 4, 4), ``label_intrinsics`` (B, N, 3, 3) and
-                each head's label map (B, N, [D,] h, w).
+                each head's label map (B, N, [D,] h, w); ``depth`` (B, N, h, w) also for
+                ``beyond_grid: ignore``.
+            rays_per_sample: overrides ``cfg.rays_per_sample``.
+            class_weights: (K,) per-class weights of the 3D loss, for heads that weight their classes.
         Returns:
             {head name: loss, "distortion": loss (if its weight > 0)}, {"num_rays": int}.
         """
@@ -155,22 +199,26 @@ class VolumeRenderer(nn.Module):
         for name, lab in labels.items():
             if lab.shape[:2] != (B, N) or lab.shape[-2:] != (h, w):
                 raise ValueError(f"renderer: label '{self.heads[name].label_key}' has shape {tuple(lab.shape)}, expected (B={B}, N={N}, ..., {h}, {w})")
-        mask = torch.zeros(B, N, h, w, dtype=torch.bool, device=feats.device)
+        count = torch.zeros(B, N, h, w, dtype=torch.int64, device=feats.device)
         for name, head in self.heads.items():
-            mask |= head.labelled(labels[name])
+            count += head.labelled(labels[name])
         k = self.cfg.rays_per_sample if rays_per_sample is None else rays_per_sample
+        lidar_depth = batch.get("depth") if self.cfg.beyond_grid == "ignore" else None
         outs = {name: [] for name in self.heads}
         targets = {name: [] for name in self.heads}
+        keep = []
         dist = []
         use_ckpt = self.cfg.checkpoint and torch.is_grad_enabled()
         for b in range(B):
-            idx = mask[b].flatten().nonzero().squeeze(1)
-            if k and idx.numel() > k:
-                idx = idx[torch.randperm(idx.numel(), device=idx.device)[:k]]
+            idx = draw_rays(count[b].flatten(), k, self.cfg.ray_draw == "most_labelled")
             if idx.numel() == 0:
                 continue
             idx, origins, dirs, cam_rot, jitter = self._rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w), idx,
                                                         jitter=self.cfg.jitter and self.training)
+            if lidar_depth is not None:
+                _, t_far = ray_box_intersect(origins, dirs, self.range_min, self.range_max, self.cfg.near)
+                d = lidar_depth[b].reshape(-1)[idx].to(t_far.dtype)
+                keep.append((d <= 0) | (d <= t_far))  # no LiDAR label, or its point inside the grid
             for name in self.heads:
                 lab = pixels_last(labels[name])[b]
                 targets[name].append(lab.reshape(N * h * w, *lab.shape[3:])[idx])
@@ -182,9 +230,10 @@ class VolumeRenderer(nn.Module):
         if not dist:
             zero = feats.sum() * 0.0
             return {name: zero for name in self.heads} | ({"distortion": zero} if self.cfg.distortion_weight > 0 else {}), {"num_rays": 0}
+        ctx = LossContext(keep=torch.cat(keep) if keep else None, class_weights=class_weights)
         for name, head in self.heads.items():
             # losses in fp32: under autocast a head's MLP output is bf16
-            losses[name] = head.loss(at_least_fp32(torch.cat(outs[name])), torch.cat(targets[name]))
+            losses[name] = head.loss(at_least_fp32(torch.cat(outs[name])), torch.cat(targets[name]), ctx)
         if self.cfg.distortion_weight > 0:
             losses["distortion"] = at_least_fp32(torch.cat(dist)).mean()
         return losses, {"num_rays": int(sum(d.numel() for d in dist))}

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 from torch import Tensor, nn
 
 from h3o.model.render import RaySamples
@@ -45,6 +47,25 @@ class RayFields:
         return out.index_add(0, r, w[r, i].unsqueeze(1) * values)
 
 
+@dataclass
+class LossContext:
+    """What a head's loss may use besides its rendered values and labels, for the R rays of a batch.
+
+    Attributes:
+        keep: (R,) bool or None: rays whose labels may be supervised; False where the pixel's LiDAR
+            depth says its labelled point lies beyond where the ray leaves the grid (the volume
+            cannot explain such a label; see ``RendererConfig.beyond_grid``). None = every ray.
+        class_weights: (K,) or None: the 3D loss's per-class weights (``model.class_weights``).
+    """
+
+    keep: Tensor | None = None
+    class_weights: Tensor | None = None
+
+    def mask(self, valid: Tensor) -> Tensor:
+        """``valid`` (R,) bool restricted to the kept rays."""
+        return valid if self.keep is None else valid & self.keep
+
+
 class AuxHead(nn.Module):
     """An auxiliary renderer: renders one value per ray and scores it against a 2D label map.
 
@@ -71,8 +92,9 @@ class AuxHead(nn.Module):
         (1, C, X, Y, Z) volume of the current batch element (or None)."""
         raise NotImplementedError
 
-    def loss(self, rendered: Tensor, target: Tensor) -> Tensor:
-        """Scalar loss of (R, D) rendered values against (R, ...) labels gathered at the rays."""
+    def loss(self, rendered: Tensor, target: Tensor, ctx: LossContext | None = None) -> Tensor:
+        """Scalar loss of (R, D) rendered values against (R, ...) labels gathered at the rays;
+        ``ctx`` says which rays count and carries the class weights."""
         raise NotImplementedError
 
 

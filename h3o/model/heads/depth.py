@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from h3o.losses import depth_l1
-from h3o.model.heads.base import AuxHead, RayFields
+from h3o.model.heads.base import AuxHead, LossContext, RayFields
 from h3o.model.render import composite
 
 
@@ -42,8 +42,8 @@ class DepthHead(AuxHead):
         depth = composite(s.weights, s.t.unsqueeze(-1)).squeeze(-1)
         return torch.stack([depth, s.t_far], dim=-1)
 
-    def loss(self, rendered: Tensor, target: Tensor) -> Tensor:
-        valid = target > 0
+    def loss(self, rendered: Tensor, target: Tensor, ctx: LossContext | None = None) -> Tensor:
+        valid = target > 0 if ctx is None else ctx.mask(target > 0)
         if self.cfg.inside_grid_only:
             valid = valid & (target <= rendered[:, 1])
         return depth_l1(rendered[:, 0], target, valid)

@@ -9,7 +9,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from h3o.losses import normal_loss
-from h3o.model.heads.base import AuxHead, RayFields
+from h3o.model.heads.base import AuxHead, LossContext, RayFields
 from h3o.model.render import composite
 
 
@@ -64,6 +64,8 @@ class NormalHead(AuxHead):
         n_ego = F.normalize(composite(w, n), dim=-1, eps=1e-6)
         return torch.einsum("rji,rj->ri", fields.cam_rot, n_ego)  # R^T n: ego -> camera frame
 
-    def loss(self, rendered: Tensor, target: Tensor) -> Tensor:
+    def loss(self, rendered: Tensor, target: Tensor, ctx: LossContext | None = None) -> Tensor:
         valid = (target != 0).any(dim=-1)
+        if ctx is not None:
+            valid = ctx.mask(valid)
         return normal_loss(rendered, target, valid, self.cfg.angular_weight, self.cfg.l1_weight)

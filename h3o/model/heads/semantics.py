@@ -7,8 +7,9 @@ from dataclasses import dataclass
 
 from torch import Tensor, nn
 
+from h3o.data.classes import IGNORE_INDEX
 from h3o.losses import semantic_ce
-from h3o.model.heads.base import AuxHead, RayFields
+from h3o.model.heads.base import AuxHead, LossContext, RayFields
 
 
 @dataclass
@@ -21,6 +22,11 @@ class SemanticHeadConfig:
     """Loss weight lambda_s (paper: 0.05)."""
     alpha: float = 1.0
     """Fraction of the M ray samples composited (paper: M_s = alpha * M, alpha in (0, 1])."""
+    class_weighted: bool = True
+    """Weight the 2D cross-entropy with the 3D loss's class weights (``model.class_weights``, e.g.
+    ``class_weighting: log_inverse``), as the 3D cross-entropy is: objects are a few percent of the
+    2D labels each, and unweighted the rendered semantics learn road, vegetation and buildings only.
+    No effect when the model has no class weights."""
 
     def build(self, feat_channels: int, num_classes: int) -> "SemanticHead":
         return SemanticHead(self, feat_channels, num_classes)
@@ -46,5 +52,9 @@ class SemanticHead(AuxHead):
         m = max(1, math.ceil(self.cfg.alpha * fields.samples.t.shape[1]))
         return fields.composite(volume, m)
 
-    def loss(self, rendered: Tensor, target: Tensor) -> Tensor:
-        return semantic_ce(rendered, target)
+    def loss(self, rendered: Tensor, target: Tensor, ctx: LossContext | None = None) -> Tensor:
+        if ctx is None:
+            return semantic_ce(rendered, target)
+        if ctx.keep is not None:
+            target = target.masked_fill(~ctx.keep, IGNORE_INDEX)
+        return semantic_ce(rendered, target, ctx.class_weights if self.cfg.class_weighted else None)
