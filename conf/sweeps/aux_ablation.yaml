@@ -1,13 +1,13 @@
 # Which 2D supervision helps? (paper, Occ3D-nuScenes: 3D only 26.04 mIoU, 3D + depth/semantics/normals 28.45)
 #   python -m h3o.sweep conf/sweeps/aux_ablation.yaml [--dry-run] [--out DIR] [--seeds 0] [--set key=value]
-# Sized for the CPU demo config: 5 variants x 3 seeds, each ~3 min on 2 idle cores (aux_ablation seed 0: 5 runs in 14.7 min) (measured, docs/SWEEPS.md).
+# Sized for the CPU demo config (its recipe: 12 epochs, bf16, one validation at the end): 5 variants x 3 seeds;
+# the time per run is the demo's (target <= 6 min on 2 idle cores; to be measured, docs/SWEEPS.md).
 name: aux_ablation
 description: >
   Auxiliary rendered supervision on the synthetic benchmark (the CPU demo:
-  conf/synthetic.yaml, 64 train / 16 val scenes at 96x176, ResNet18 with 32 channels, 6 epochs).
+  conf/synthetic.yaml, 64 train / 16 val scenes at 96x176, ResNet18 with 32 channels, 12 epochs).
 base: [conf/synthetic.yaml]
 overrides:
-  - trainer.check_val_every_n_epoch=6
   - trainer.log_every_n_steps=8
   - trainer.progress_bar=false
 seeds: [0, 1, 2]

@@ -5,15 +5,15 @@
 # and variant, occ_label_seed 0) and corrupted labels (label_noise 0.5, its own generated copy of the
 # same scenes). Validation labels are complete and exact in every regime.
 #   python -m h3o.sweep conf/sweeps/heterogeneous.yaml [--dry-run] [--out DIR] [--seeds 0] [--set key=value]
-# Sized for the CPU demo config: 6 variants x 3 seeds (plus generating the noisy copy); the run time
-# per variant is that of the demo recipe (measure on an idle machine before quoting it).
+# Sized for the CPU demo config (its recipe: 12 epochs, bf16, one validation at the end): 6 variants x
+# 3 seeds (plus generating the noisy copy); the time per run is the demo's (target <= 6 min on 2 idle
+# cores; measure on an idle machine before quoting it).
 name: heterogeneous
 description: >
   3D-label regimes (complete / 0.2 budget / label noise 0.5) x (3D only / all three 2D heads) on the
   synthetic benchmark (the CPU demo, conf/synthetic.yaml).
 base: [conf/synthetic.yaml]
 overrides:
-  - trainer.check_val_every_n_epoch=6
   - trainer.log_every_n_steps=8
   - trainer.progress_bar=false
 seeds: [0, 1, 2]

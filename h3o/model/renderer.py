@@ -46,12 +46,14 @@ class RendererConfig:
     min_weight: float = 1e-4
     """Heads that composite a per-voxel volume (semantics) skip samples whose weight is below this;
     their contribution is below min_weight x value. 0 = composite every sample (exact)."""
-    density_shift: float = -5.0
-    """Density ``tau = softplus(conv1x1(feats) + density_shift)`` (per metre). 0 starts the volume as
-    fog (softplus(0) = 0.69/m: a 0.4 m sample absorbs 24% of the light, an untrained model renders
-    every depth at about 1.4 m); -5 starts it nearly empty (0.0067/m, a 25 m ray keeps 85% of its
-    light), so depth, semantics and normals are rendered from where density grows, as in RenderOcc
-    (softplus with a large negative shift). The paper does not give its activation."""
+    density_shift: float = 0.0
+    """Density ``tau = softplus(conv1x1(feats) + density_shift)`` (per metre). 0 (the paper gives no
+    activation; checkpoints written before this key rendered with 0) starts the volume as fog:
+    softplus(0) = 0.69/m, a 0.4 m sample absorbs 24% of the light and an untrained demo model renders
+    depth 1.4 m against labels of 10.8 m on average. A negative shift starts it nearly empty, as
+    RenderOcc does (-5: 0.0067/m, a 25 m ray keeps 85% of its light) but also scales the density's
+    gradient by sigmoid(shift) (0.0067 at -5). Measured on the demo (docs/SWEEPS.md, findings): -5
+    with the other fixes learned worse depth and normals by step 96 than 0, at equal mIoU."""
     beyond_grid: str = "ignore"
     """Labels of pixels whose LiDAR depth lies beyond where the ray leaves the grid: 'ignore' (no
     head supervises them: the volume cannot explain a point outside it; the depth head also has its
