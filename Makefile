@@ -15,6 +15,7 @@ demo: $(STAMP)
 	$(PY) -m h3o.fit --conf conf/synthetic.yaml
 
 test: $(STAMP)
+	$(PY) -m ruff check h3o tests
 	$(PY) -m pytest -q
 
 bench: $(STAMP)

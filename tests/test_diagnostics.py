@@ -4,10 +4,10 @@ import math
 
 import pytest
 import torch
+from test_lit_reconstruction import batch, tiny_cfg
 
 from h3o.diagnostics import feature_gradient_shares, format_shares, loss_terms_from_features, term_gradients
 from h3o.lit import H3OModule, OptimConfig
-from test_lit_reconstruction import batch, tiny_cfg
 
 
 def make(enabled=("depth", "semantics", "normals"), weights=None):

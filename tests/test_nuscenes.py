@@ -8,6 +8,7 @@ import shutil
 
 import numpy as np
 import pytest
+import test_nuscenes_tables as nf
 import torch
 
 from h3o.data.classes import IGNORE_INDEX
@@ -17,8 +18,6 @@ from h3o.data.nuscenes import CAMERAS, convert, main
 from h3o.data.nuscenes_splits import SCENE_SPLITS
 from h3o.data.nuscenes_tables import LIDARSEG_INDEX_ORDER, LIDARSEG_TO_OCC3D, matrix_to_quat, quat_to_matrix
 from h3o.data.prepared import PreparedDataset, sample_dir
-
-import test_nuscenes_tables as nf
 
 LABEL = (225, 400)
 

@@ -188,7 +188,7 @@ def test_voxel_targets_equal_evaluate_completion(tmp_path):
     assert _LUT[[0, 1, 52, 99]].tolist() == [0, 255, 255, 255]
     rng = np.random.default_rng(5)
     root = tmp_path / "dataset"
-    data = write_sequence(root, "08", ["000000"], rng)["000000"]
+    write_sequence(root, "08", ["000000"], rng)
     vdir = root / "sequences" / "08" / "voxels"
     raw = np.zeros(GRID_SHAPE, np.uint16)
     ids = np.array([0, 1, 52, 99, 10, 40, 50, 70], np.uint16)

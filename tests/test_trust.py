@@ -4,8 +4,6 @@ hand-written prepared dataset of 2 samples (no data generation, no training)."""
 
 import csv
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +14,13 @@ from PIL import Image
 from h3o.config import ConfigError, load_config, to_object
 from h3o.data.classes import OCC3D_CLASSES, OCC3D_FREE
 from h3o.data.prepared import (
-    DatasetMeta, load_raw_sample, write_labels2d, write_meta, write_occ_labels, write_sample_json, write_split,
+    DatasetMeta,
+    load_raw_sample,
+    write_labels2d,
+    write_meta,
+    write_occ_labels,
+    write_sample_json,
+    write_split,
 )
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -71,6 +71,7 @@ def scalar_rgba(values, vmin: float | None = None, vmax: float | None = None, ma
     (None: the map's own min / max; values outside are clipped); ``mask`` (h, w) True = transparent."""
     # deferred: matplotlib, only when a scalar map is drawn (data workers never import it)
     from matplotlib import colormaps
+
     # deferred: as above
     from matplotlib.colors import Normalize
 

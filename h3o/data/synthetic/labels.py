@@ -19,10 +19,24 @@ import numpy as np
 
 from h3o.data.synthetic.raycast import _expand, prim_corners
 from h3o.data.synthetic.scene import (
-    BARRIER, BICYCLE, BOX, BUS, CAR, CONE, CONSTRUCTION, CYL, MANMADE, MOTORCYCLE, OTHERS, PEDESTRIAN,
-    SIDEWALK, TRAILER, TRUCK, VEGETATION, Scene,
+    BARRIER,
+    BICYCLE,
+    BOX,
+    BUS,
+    CAR,
+    CONE,
+    CONSTRUCTION,
+    CYL,
+    MANMADE,
+    MOTORCYCLE,
+    OTHERS,
+    PEDESTRIAN,
+    SIDEWALK,
+    TRAILER,
+    TRUCK,
+    VEGETATION,
+    Scene,
 )
-
 from h3o.geometry import GridConfig
 
 FREE = 17

@@ -5,8 +5,19 @@ from __future__ import annotations
 import numpy as np
 
 from h3o.data.synthetic.scene import (
-    DRIVEABLE, OTHER_FLAT, SIDEWALK, TERRAIN, T_BARK, T_BUS, T_FACADE, T_FOLIAGE, T_GLASS, T_PAVING,
-    T_STRIPES, T_VEHICLE, Scene,
+    DRIVEABLE,
+    OTHER_FLAT,
+    SIDEWALK,
+    T_BARK,
+    T_BUS,
+    T_FACADE,
+    T_FOLIAGE,
+    T_GLASS,
+    T_PAVING,
+    T_STRIPES,
+    T_VEHICLE,
+    TERRAIN,
+    Scene,
 )
 
 

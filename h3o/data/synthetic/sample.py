@@ -9,8 +9,8 @@ import numpy as np
 import torch
 from PIL import Image
 
-from h3o.data.prepared import sample_dir, write_labels2d, write_occ_labels, write_sample_json
 from h3o.data.io import atomic_write_bytes
+from h3o.data.prepared import sample_dir, write_labels2d, write_occ_labels, write_sample_json
 from h3o.data.rig import Rig, nuscenes_rig
 from h3o.data.synthetic.labels import point_voxels, visibility_mask, voxelise
 from h3o.data.synthetic.noise import corrupt

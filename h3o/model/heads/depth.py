@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from h3o.data.aux_labels import LabelSpec, DEPTH_LABELS
+from h3o.data.aux_labels import DEPTH_LABELS, LabelSpec
 from h3o.losses import depth_l1
 from h3o.metrics.reconstruction import DepthScores, depth_results, update_depth
 from h3o.model.heads.base import AuxHead, LossContext, RayFields

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 from torch import Tensor, nn
 
-from h3o.data.aux_labels import LabelSpec, SEMANTIC_LABELS
+from h3o.data.aux_labels import SEMANTIC_LABELS, LabelSpec
 from h3o.data.classes import IGNORE_INDEX
 from h3o.losses import semantic_ce
 from h3o.metrics.reconstruction import SemanticScores2D, semantics_results
