@@ -71,8 +71,10 @@ class HeightHead(AuxHead):
     def render(self, fields, volume):
         return fields.composite(volume)  # (R, 1)
 
-    def loss(self, rendered, target):
-        ok = ~torch.isnan(target)
+    def loss(self, rendered, target, ctx=None):  # rendered, target: (R, 1)
+        ok = ~torch.isnan(target[:, 0])
+        if ctx is not None:
+            ok = ctx.mask(ok)  # the renderer's rays that may be supervised
         return (rendered[ok] - target[ok]).abs().mean() if ok.any() else rendered.sum() * 0.0
 
     def score_metric(self, num_classes, free_id):
