@@ -22,6 +22,7 @@ from h3o.model.render import (
     render_weights,
     sample_grid,
 )
+from h3o.structured import check_values
 
 
 @dataclass
@@ -73,6 +74,10 @@ class RendererConfig:
             raise ValueError(f"distortion_weight, min_weight and near must be >= 0, got {self.distortion_weight}, {self.min_weight}, {self.near}")
         if self.rays_per_sample < 0 or self.ray_chunk < 1:
             raise ValueError(f"rays_per_sample must be >= 0 and ray_chunk >= 1, got {self.rays_per_sample}, {self.ray_chunk}")
+        if self.beyond_grid not in ("ignore", "supervise"):
+            raise ValueError(f"beyond_grid must be 'ignore' or 'supervise', got {self.beyond_grid!r}")
+        if self.ray_draw not in ("most_labelled", "uniform"):
+            raise ValueError(f"ray_draw must be 'most_labelled' or 'uniform', got {self.ray_draw!r}")
 
 
 def at_least_fp32(x: Tensor) -> Tensor:
@@ -110,12 +115,7 @@ class VolumeRenderer(nn.Module):
 
     def __init__(self, cfg: RendererConfig, heads: nn.ModuleDict, feat_channels: int, range_min, range_max, voxel_size: float):
         super().__init__()
-        if cfg.step_ratio <= 0:
-            raise ValueError(f"model.renderer.step_ratio must be > 0, got {cfg.step_ratio}")
-        if cfg.beyond_grid not in ("ignore", "supervise"):
-            raise ValueError(f"model.renderer.beyond_grid must be 'ignore' or 'supervise', got {cfg.beyond_grid!r}")
-        if cfg.ray_draw not in ("most_labelled", "uniform"):
-            raise ValueError(f"model.renderer.ray_draw must be 'most_labelled' or 'uniform', got {cfg.ray_draw!r}")
+        check_values(cfg, "model.renderer")  # the checks load_config runs, for direct use too
         self.cfg = cfg
         self.heads = heads
         self.range_min = [float(v) for v in range_min]

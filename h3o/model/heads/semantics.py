@@ -12,6 +12,7 @@ from h3o.data.classes import IGNORE_INDEX
 from h3o.losses import semantic_ce
 from h3o.metrics.reconstruction import SemanticScores2D, semantics_results
 from h3o.model.heads.base import AuxHead, LossContext, RayFields
+from h3o.structured import check_values
 
 
 @dataclass
@@ -50,8 +51,7 @@ class SemanticHead(AuxHead):
 
     def __init__(self, cfg: SemanticHeadConfig, feat_channels: int, num_classes: int):
         super().__init__(cfg.weight)
-        if not 0.0 < cfg.alpha <= 1.0:
-            raise ValueError(f"model.aux.semantics.alpha must be in (0, 1], got {cfg.alpha}")
+        check_values(cfg, "model.aux.semantics")  # the checks load_config runs, for direct use too
         self.cfg = cfg
         self.head = nn.Conv3d(feat_channels, num_classes, 1)
 
