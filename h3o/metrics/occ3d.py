@@ -64,17 +64,11 @@ def iou_from_confusion(confmat: Tensor) -> Tensor:
     return iou_from_counts(confmat.diagonal(), confmat.sum(1), confmat.sum(0))
 
 
-class Occ3DMIoU(Metric):
-    """Occ3D mIoU over the voxels inside ``mask_camera``.
-
-    ``compute()`` returns a dict:
-        ``per_class_iou``: (num_classes - 1,) float64 IoU of every non-free class in [0, 1], NaN for a
-        class absent from prediction and GT; ``miou``: nan-mean of it (NaN if every class is absent);
-        ``confusion``: (num_classes, num_classes) int64, rows = GT, columns = prediction, free included.
-    """
+class ConfusionMIoU(Metric):
+    """A summed ``confusion`` state (num_classes, num_classes) int64, rows = label, columns = prediction,
+    and the per-class IoU of the non-free classes from it; subclasses define ``update``."""
 
     full_state_update = False
-    higher_is_better = True
     is_differentiable = False
 
     def __init__(self, num_classes: int = 18, free_id: int = 17, **kwargs) -> None:
@@ -83,9 +77,24 @@ class Occ3DMIoU(Metric):
             raise ValueError(f"free_id {free_id} not in [0, {num_classes})")
         self.num_classes = num_classes
         self.free_id = free_id
-        self.add_state(
-            "confusion", torch.zeros(num_classes, num_classes, dtype=torch.long), dist_reduce_fx="sum"
-        )
+        self.add_state("confusion", torch.zeros(num_classes, num_classes, dtype=torch.long), dist_reduce_fx="sum")
+
+    def per_class_iou(self) -> Tensor:
+        """(num_classes - 1,) float64 IoU of every non-free class, NaN for a class absent from both."""
+        iou = iou_from_confusion(self.confusion)
+        return iou[[c for c in range(self.num_classes) if c != self.free_id]]
+
+
+class Occ3DMIoU(ConfusionMIoU):
+    """Occ3D mIoU over the voxels inside ``mask_camera``.
+
+    ``compute()`` returns a dict:
+        ``per_class_iou``: (num_classes - 1,) float64 IoU of every non-free class in [0, 1], NaN for a
+        class absent from prediction and GT; ``miou``: nan-mean of it (NaN if every class is absent);
+        ``confusion``: (num_classes, num_classes) int64, rows = GT, columns = prediction, free included.
+    """
+
+    higher_is_better = True
 
     def update(self, pred: Tensor, target: Tensor, mask: Tensor | None = None) -> None:
         """pred, target: (B, X, Y, Z) integer labels; mask: (B, X, Y, Z) bool (``mask_camera``) or None.
@@ -99,7 +108,5 @@ class Occ3DMIoU(Metric):
         self.confusion += confusion_matrix(pred, target, self.num_classes, valid).to(self.confusion.device)
 
     def compute(self) -> dict[str, Tensor]:
-        iou = iou_from_confusion(self.confusion)
-        keep = [c for c in range(self.num_classes) if c != self.free_id]
-        per_class = iou[keep]
+        per_class = self.per_class_iou()
         return {"per_class_iou": per_class, "miou": per_class.nanmean(), "confusion": self.confusion.clone()}

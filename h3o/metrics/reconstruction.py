@@ -30,7 +30,7 @@ from torch import Tensor
 from torchmetrics import Metric
 
 from h3o.data.classes import IGNORE_INDEX
-from h3o.metrics.occ3d import confusion_matrix, iou_from_confusion
+from h3o.metrics.occ3d import ConfusionMIoU, confusion_matrix
 
 
 def _flat_valid(valid: Tensor | None, n: int, device) -> Tensor:
@@ -82,23 +82,12 @@ class DepthScores(Metric):
         }
 
 
-class SemanticScores2D(Metric):
+class SemanticScores2D(ConfusionMIoU):
     """2D semantic mIoU over labelled pixels (confusion matrix over all classes, summed over the split).
 
     ``compute()``: ``miou`` (fraction, mean over the non-free classes present in label or prediction),
     ``per_class_iou`` (num_classes - 1,) NaN for an absent class, ``confusion`` (rows = label).
     """
-
-    full_state_update = False
-    is_differentiable = False
-
-    def __init__(self, num_classes: int = 18, free_id: int = 17, **kwargs) -> None:
-        super().__init__(**kwargs)
-        if not 0 <= free_id < num_classes:
-            raise ValueError(f"free_id {free_id} not in [0, {num_classes})")
-        self.num_classes = num_classes
-        self.free_id = free_id
-        self.add_state("confusion", torch.zeros(num_classes, num_classes, dtype=torch.long), dist_reduce_fx="sum")
 
     def update(self, pred: Tensor, target: Tensor) -> None:
         """pred: (..., K) class scores (logits or probabilities) or (...) integer labels;
@@ -113,9 +102,7 @@ class SemanticScores2D(Metric):
         self.confusion += confusion_matrix(pred, target, self.num_classes, valid).to(self.confusion.device)
 
     def compute(self) -> dict:
-        iou = iou_from_confusion(self.confusion)
-        keep = [c for c in range(self.num_classes) if c != self.free_id]
-        per_class = iou[keep]
+        per_class = self.per_class_iou()
         return {"miou": float(per_class.nanmean()), "per_class_iou": per_class, "confusion": self.confusion.clone()}
 
 
