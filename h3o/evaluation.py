@@ -16,7 +16,8 @@ import torch
 import torch.distributed as dist
 
 from h3o.config import one_line
-from h3o.data.prepared import has_occ_labels, load_occ_labels, occ_budget_tokens, read_meta, read_split
+from h3o.data.dataset import occ_budget_tokens
+from h3o.data.prepared import has_occ_labels, load_occ_labels, read_meta, read_split
 from h3o.datamodule import H3ODataModule
 from h3o.inference import dataset_for, load_module
 from h3o.metrics.baseline import height_baseline_from_histograms, layer_histograms
@@ -96,11 +97,11 @@ def evaluate_module_on_split(cfg, ckpt_path: str | Path | None, trainer: L.Train
 
 
 def write_viz(cfg, ckpt: Path, n: int, viz_dir: Path | None, results: dict, module=None) -> None:
-    """The ``--viz N`` pictures (h3o.viz.visualise_dataset), written by rank 0 only."""
+    """The ``--viz N`` pictures (h3o.pictures.visualise_dataset), written by rank 0 only."""
     if dist.is_available() and dist.is_initialized() and dist.get_rank() != 0:
         return
     # deferred: matplotlib, needed only for --viz
-    from h3o.viz import visualise_dataset
+    from h3o.pictures import visualise_dataset
 
     if viz_dir is None:
         ckpt = Path(ckpt)

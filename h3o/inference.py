@@ -8,7 +8,8 @@ from typing import Iterator
 import torch
 
 from h3o.checkpoints import read_checkpoint
-from h3o.data.prepared import PreparedDataset, collate
+from h3o.data.contract import collate
+from h3o.data.dataset import PreparedDataset
 from h3o.data.transforms import Transform
 from h3o.lit import H3OModule
 from h3o.model.net import ModelConfig

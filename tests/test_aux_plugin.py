@@ -14,13 +14,13 @@ from PIL import Image
 from torch import nn
 from torchmetrics.aggregation import MeanMetric
 
-from h3o import viz
+from h3o import pictures, viz
 from h3o.bench.inputs import label_stats, synthetic_train_batch
 from h3o.data.aux_labels import DEFAULT_LABELS, LabelSpec
+from h3o.data.contract import collate
+from h3o.data.dataset import PreparedDataset
 from h3o.data.prepared import (
     DatasetMeta,
-    PreparedDataset,
-    collate,
     sample_dir,
     save_labels2d,
     write_meta,
@@ -187,9 +187,9 @@ def test_trains_and_scores_through_the_lightning_module(tmp_path):
 
     # and the pictures: the rendered height beside its label
     sample = dm.val_set[0]
-    out = viz.predict_and_render(module, sample)
+    out = pictures.predict_and_render(module, sample)
     assert out["maps"]["height"].shape == (1, 4, 6)
-    fig = viz.plot_rendered_maps(out["maps"], sample, specs=viz.head_label_specs(module))
+    fig = viz.plot_rendered_maps(out["maps"], sample, specs=pictures.head_label_specs(module))
     assert len(fig.axes) == 4 * 2 and "height" in [t.get_text() for ax in fig.axes for t in ax.texts]
 
 

@@ -6,13 +6,12 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
+from h3o.data.contract import collate
+from h3o.data.dataset import PreparedDataset, occ_budget_tokens
 from h3o.data.prepared import (
     DatasetMeta,
-    PreparedDataset,
-    collate,
     has_occ_labels,
     load_occ_labels,
-    occ_budget_tokens,
     sample_dir,
     write_labels2d,
     write_meta,

@@ -37,7 +37,7 @@ DEFERRED = {
     ("h3o.data.colours", "matplotlib"): "only to draw (the label specs that data workers load use none of it)",
     ("h3o.data.colours", "matplotlib.colors"): "only to draw a scalar map",
     ("h3o.deploy", "onnxruntime"): "optional, only to check an exported file",
-    ("h3o.evaluation", "h3o.viz"): "matplotlib, only for evaluate --viz",
+    ("h3o.evaluation", "h3o.pictures"): "matplotlib, only for evaluate --viz",
 }
 """(module, imported module) -> why the import waits until a function runs."""
 

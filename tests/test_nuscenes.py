@@ -13,11 +13,12 @@ import torch
 
 from h3o.data.classes import IGNORE_INDEX
 from h3o.data.convert import ConversionError
+from h3o.data.dataset import PreparedDataset
 from h3o.data.lidar2d import label_intrinsics_for
 from h3o.data.nuscenes import CAMERAS, convert, main
 from h3o.data.nuscenes_splits import SCENE_SPLITS
 from h3o.data.nuscenes_tables import LIDARSEG_INDEX_ORDER, LIDARSEG_TO_OCC3D, matrix_to_quat, quat_to_matrix
-from h3o.data.prepared import PreparedDataset, sample_dir
+from h3o.data.prepared import sample_dir
 
 LABEL = (225, 400)
 

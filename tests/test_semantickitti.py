@@ -11,7 +11,8 @@ from PIL import Image
 
 from h3o.data.classes import IGNORE_INDEX, SEMANTICKITTI_CLASSES
 from h3o.data.convert import ConversionError
-from h3o.data.prepared import PreparedDataset, sample_dir
+from h3o.data.dataset import PreparedDataset
+from h3o.data.prepared import sample_dir
 from h3o.data.semantickitti import (
     GRID_SHAPE,
     LEARNING_MAP,

@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from h3o.data.classes import OCC3D_CLASSES
-from h3o.data.prepared import PreparedDataset, read_meta
+from h3o.data.dataset import PreparedDataset
+from h3o.data.prepared import read_meta
 from h3o.data.rig import nuscenes_rig
 from h3o.data.synthetic import SyntheticConfig, ensure_dataset, generate, grid_preset
 from h3o.data.synthetic.__main__ import main as cli_main

@@ -404,7 +404,7 @@ def test_workers_see_the_epoch(persistent):
 
 
 def test_seeded_augmentation_differs_per_epoch(tmp_path):
-    from h3o.data.prepared import PreparedDataset
+    from h3o.data.dataset import PreparedDataset
     from h3o.data.transforms import Transform, TransformConfig
     from h3o.datamodule import EpochDataset
 

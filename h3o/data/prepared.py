@@ -16,6 +16,9 @@ Layout (documented for users in ``docs/FORMAT.md``)::
 Paths inside ``sample.json`` are relative to the sample folder unless absolute, so converters of real
 datasets can point at the user's own copies instead of duplicating them. A sample folder is complete
 once its ``sample.json`` exists: it is written last and atomically, which makes converters resumable.
+
+Reading a split as tensors: ``h3o.data.dataset.PreparedDataset``, which returns ``load_raw_sample``'s
+samples through ``h3o.data.contract.to_contract``.
 """
 
 from __future__ import annotations
@@ -23,11 +26,9 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
-from kornia.enhance import normalize
 from PIL import Image
 
 from h3o.data.aux_labels import DEFAULT_LABELS, DEPTH_LABELS, NORMAL_LABELS, SEMANTIC_LABELS, label_keys
@@ -36,8 +37,6 @@ from h3o.data.io import atomic_write_json, atomic_write_text, load_npz, save_npz
 from h3o.geometry import check_cam2ego, grid_shape
 
 FORMAT_VERSION = 1
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 @dataclass
@@ -205,18 +204,6 @@ def unlabelled_occ(meta: DatasetMeta) -> dict[str, np.ndarray]:
     }
 
 
-def occ_budget_tokens(tokens: list[str], fraction: float, seed: int = 0) -> set[str]:
-    """The tokens that keep their 3D labels under a 3D-label budget: ``round(fraction * n)`` of the
-    ``n`` tokens, drawn without replacement by a seeded permutation of the sorted tokens (so the
-    choice depends only on the set of tokens, the fraction and the seed, not on the split's order)."""
-    if not 0.0 <= float(fraction) <= 1.0:
-        raise ValueError(f"data.occ_label_fraction must lie in [0, 1], got {fraction!r}")
-    ordered = sorted(set(tokens))
-    k = int(round(float(fraction) * len(ordered)))
-    perm = np.random.default_rng(int(seed)).permutation(len(ordered))
-    return {ordered[i] for i in perm[:k]}
-
-
 def load_occ_labels(root: str | Path, token: str, meta: DatasetMeta) -> dict[str, np.ndarray]:
     """The 3D labels of one sample: ``semantics``, ``mask_lidar``, ``mask_camera`` uint8 (X, Y, Z).
     Raises ValueError naming the sample if it has none (see ``has_occ_labels``)."""
@@ -317,97 +304,3 @@ def load_raw_sample(root: str | Path, token: str, meta: DatasetMeta, drop_occ: b
         out.update(l2)
     return out
 
-
-def to_contract(raw: dict, labels=DEFAULT_LABELS) -> dict:
-    """Turn a raw sample (numpy) into the sample contract (torch, normalised images).
-
-    Returns ``images`` float32 (N, 3, H, W) ImageNet-normalised, ``intrinsics`` (N, 3, 3), ``cam2ego``
-    (N, 4, 4), ``occ`` int64 (X, Y, Z), ``mask_camera``/``mask_lidar`` bool (X, Y, Z), the map of each
-    spec of ``labels`` in the raw sample (``LabelSpec.to_tensor``: ``depth`` (N, h, w), ``semantics``
-    int64 (N, h, w), ``normals`` (N, 3, h, w), ...) with ``label_intrinsics`` (N, 3, 3), ``has_occ``
-    bool scalar (False: no 3D labels, ``occ`` all 255 and masks empty), ``token`` str.
-    """
-    img = torch.from_numpy(np.ascontiguousarray(raw["images"])).permute(0, 3, 1, 2).float() / 255.0
-    out = {
-        "token": raw["token"],
-        "images": normalize(img, torch.tensor(IMAGENET_MEAN), torch.tensor(IMAGENET_STD)),
-        "intrinsics": torch.as_tensor(np.asarray(raw["intrinsics"], np.float32)),
-        "cam2ego": torch.as_tensor(np.asarray(raw["cam2ego"], np.float32)),
-        "occ": torch.as_tensor(np.asarray(raw["occ"]).astype(np.int64)),
-        "mask_camera": torch.as_tensor(np.asarray(raw["mask_camera"]).astype(bool)),
-        "mask_lidar": torch.as_tensor(np.asarray(raw["mask_lidar"]).astype(bool)),
-        "has_occ": torch.tensor(bool(raw.get("has_occ", True))),
-    }
-    if "label_intrinsics" in raw:
-        for spec in labels:
-            if spec.key in raw:
-                out[spec.key] = spec.to_tensor(raw[spec.key])
-        out["label_intrinsics"] = torch.as_tensor(np.asarray(raw["label_intrinsics"], np.float32))
-    return out
-
-
-class PreparedDataset(torch.utils.data.Dataset):
-    """Reads a prepared dataset split and returns samples in the sample contract.
-
-    Args:
-        root: prepared-dataset folder.
-        split: split name (``splits/<split>.txt``).
-        transform: optional ``f(raw_sample, index) -> raw_sample`` applied before conversion to tensors
-            (resize, crop, flip, colour jitter: see ``h3o.data.transforms``); it must keep images,
-            intrinsics, extrinsics and labels consistent.
-        limit: keep only the first ``limit`` samples (0 = all).
-        occ_tokens: if given, only these tokens keep their 3D labels (a 3D-label budget; the others
-            load as samples without 3D labels).
-        require_occ: refuse (ValueError naming it) a sample without 3D labels, e.g. in validation.
-        labels: the ``LabelSpec`` of each 2D label map to read (the enabled heads'; default the three
-            of the paper); empty reads no 2D labels.
-    """
-
-    def __init__(
-        self, root: str | Path, split: str, transform: Callable | None = None, limit: int = 0,
-        occ_tokens: set[str] | None = None, require_occ: bool = False, labels=DEFAULT_LABELS,
-    ):
-        self.root = Path(root)
-        if not self.root.is_dir():
-            raise FileNotFoundError(f"dataset folder {self.root} does not exist")
-        self.meta = read_meta(self.root)
-        self.split = split
-        self.tokens = read_split(self.root, split)
-        if limit:
-            self.tokens = self.tokens[:limit]
-        if not self.tokens:
-            raise ValueError(f"{self.root}: split '{split}' is empty")
-        self.transform = transform
-        self.occ_tokens = None if occ_tokens is None else set(occ_tokens)
-        self.require_occ = require_occ
-        self.labels = tuple(labels)
-        label_keys(self.labels)
-
-    def __len__(self) -> int:
-        return len(self.tokens)
-
-    def raw(self, index: int) -> dict:
-        token = self.tokens[index]
-        drop = self.occ_tokens is not None and token not in self.occ_tokens
-        raw = load_raw_sample(self.root, token, self.meta, drop_occ=drop, labels=self.labels)
-        if self.require_occ and not raw["has_occ"]:
-            raise ValueError(
-                f"sample {token} of split '{self.split}' has no 3D labels (sample.json \"occ\" is null); "
-                f"the {self.split} split must be fully labelled"
-            )
-        return raw
-
-    def __getitem__(self, index: int) -> dict:
-        raw = self.raw(index)
-        if self.transform is not None:
-            raw = self.transform(raw, index)
-        return to_contract(raw, self.labels)
-
-
-def collate(samples: list[dict]) -> dict:
-    """Stack samples of the contract into a batch (leading B); ``token`` becomes a list."""
-    out = {}
-    for k in samples[0]:
-        vals = [s[k] for s in samples]
-        out[k] = torch.stack(vals) if torch.is_tensor(vals[0]) else vals
-    return out

@@ -1,0 +1,85 @@
+"""The Dataset of a prepared split: samples read from disk (``h3o.data.prepared``), transformed
+(``h3o.data.transforms``) and returned in the sample contract (``h3o.data.contract``); and the seeded
+choice of the samples that keep their 3D labels under a 3D-label budget."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from h3o.data.aux_labels import DEFAULT_LABELS, label_keys
+from h3o.data.contract import to_contract
+from h3o.data.prepared import load_raw_sample, read_meta, read_split
+
+
+def occ_budget_tokens(tokens: list[str], fraction: float, seed: int = 0) -> set[str]:
+    """The tokens that keep their 3D labels under a 3D-label budget: ``round(fraction * n)`` of the
+    ``n`` tokens, drawn without replacement by a seeded permutation of the sorted tokens (so the
+    choice depends only on the set of tokens, the fraction and the seed, not on the split's order)."""
+    if not 0.0 <= float(fraction) <= 1.0:
+        raise ValueError(f"data.occ_label_fraction must lie in [0, 1], got {fraction!r}")
+    ordered = sorted(set(tokens))
+    k = int(round(float(fraction) * len(ordered)))
+    perm = np.random.default_rng(int(seed)).permutation(len(ordered))
+    return {ordered[i] for i in perm[:k]}
+
+
+class PreparedDataset(torch.utils.data.Dataset):
+    """Reads a prepared dataset split and returns samples in the sample contract.
+
+    Args:
+        root: prepared-dataset folder.
+        split: split name (``splits/<split>.txt``).
+        transform: optional ``f(raw_sample, index) -> raw_sample`` applied before conversion to tensors
+            (resize, crop, flip, colour jitter: see ``h3o.data.transforms``); it must keep images,
+            intrinsics, extrinsics and labels consistent.
+        limit: keep only the first ``limit`` samples (0 = all).
+        occ_tokens: if given, only these tokens keep their 3D labels (a 3D-label budget; the others
+            load as samples without 3D labels).
+        require_occ: refuse (ValueError naming it) a sample without 3D labels, e.g. in validation.
+        labels: the ``LabelSpec`` of each 2D label map to read (the enabled heads'; default the three
+            of the paper); empty reads no 2D labels.
+    """
+
+    def __init__(
+        self, root: str | Path, split: str, transform: Callable | None = None, limit: int = 0,
+        occ_tokens: set[str] | None = None, require_occ: bool = False, labels=DEFAULT_LABELS,
+    ):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"dataset folder {self.root} does not exist")
+        self.meta = read_meta(self.root)
+        self.split = split
+        self.tokens = read_split(self.root, split)
+        if limit:
+            self.tokens = self.tokens[:limit]
+        if not self.tokens:
+            raise ValueError(f"{self.root}: split '{split}' is empty")
+        self.transform = transform
+        self.occ_tokens = None if occ_tokens is None else set(occ_tokens)
+        self.require_occ = require_occ
+        self.labels = tuple(labels)
+        label_keys(self.labels)
+
+    def __len__(self) -> int:
+        return len(self.tokens)
+
+    def raw(self, index: int) -> dict:
+        token = self.tokens[index]
+        drop = self.occ_tokens is not None and token not in self.occ_tokens
+        raw = load_raw_sample(self.root, token, self.meta, drop_occ=drop, labels=self.labels)
+        if self.require_occ and not raw["has_occ"]:
+            raise ValueError(
+                f"sample {token} of split '{self.split}' has no 3D labels (sample.json \"occ\" is null); "
+                f"the {self.split} split must be fully labelled"
+            )
+        return raw
+
+    def __getitem__(self, index: int) -> dict:
+        raw = self.raw(index)
+        if self.transform is not None:
+            raw = self.transform(raw, index)
+        return to_contract(raw, self.labels)
