@@ -242,3 +242,19 @@ def test_gpu_check_runs_on_cpu_at_a_tiny_setting(tmp_path, capsys):
     out = capsys.readouterr().out
     assert out.count("| inference, batch 1") == 2 and out.count("| training step") == 2 and "0.12 s, 4.9 GB" in out
     assert json.loads((tmp_path / "g.json").read_text())["rows"][3]["amp"] == "bf16"
+
+
+@pytest.mark.parametrize("command", ["h3o.bench.__main__", "h3o.bench.gpu_check"])
+@pytest.mark.parametrize("bad, message", [
+    (["--repeats", "0"], "--repeats must be >= 1"),
+    (["--label-size", "0", "8"], "--label-size must be two positive sizes"),
+])
+def test_bench_commands_share_their_argument_checks(command, bad, message, tmp_path, capsys):
+    """Both measuring commands refuse the same bad options with the same one-line error, before any work."""
+    import importlib
+
+    conf = tmp_path / "tiny.yaml"
+    conf.write_text(OmegaConf.to_yaml({"name": "tiny", "model": TINY}))
+    with pytest.raises(SystemExit) as e:
+        importlib.import_module(command).main(["--conf", str(conf), "--device", "cpu", *bad])
+    assert e.value.code == 2 and message in capsys.readouterr().err

@@ -10,45 +10,32 @@ everything (for tests and smoke runs).
 
 from __future__ import annotations
 
-import argparse
 import sys
 
-import torch
-
+from h3o.bench.options import check_measurement_args, measurement_parser
 from h3o.bench.report import markdown, plot_scaling
 from h3o.bench.run import run_bench
-from h3o.config import add_config_args, parse_config_args, to_object
+from h3o.config import parse_config_args, to_object
 from h3o.data.io import atomic_write_json, atomic_write_text
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m h3o.bench", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_config_args(p)
-    p.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
-    p.add_argument("--json", metavar="OUT", help="write the result as JSON")
+    p = measurement_parser("python -m h3o.bench", __doc__, "cpu", "cpu or cuda[:i]", 3, "timed runs after one warm-up (median reported)",
+                           "1 repeat, small matmul, 3-point scaling sweep", "measure in this process (faster; peak memory less reliable)")
     p.add_argument("--md", metavar="OUT", help="write the markdown report")
     p.add_argument("--plot", metavar="OUT.png", help="write the scaling plot")
-    p.add_argument("--repeats", type=int, default=3, help="timed runs after one warm-up (median reported)")
-    p.add_argument("--quick", action="store_true", help="1 repeat, small matmul, 3-point scaling sweep")
     p.add_argument("--amp", choices=["none", "bf16", "fp16"], default="none", help="autocast dtype (default fp32)")
     p.add_argument("--compile", action="store_true", help="torch.compile each stage (meant for GPU)")
-    p.add_argument("--label-size", type=int, nargs=2, metavar=("H", "W"), help="2D label resolution (default image/4)")
     p.add_argument("--no-train", action="store_true", help="skip the training-step ratio")
     p.add_argument("--no-scaling", action="store_true", help="skip the scaling sweep")
     p.add_argument("--ckpt", help="h3o.fit checkpoint: its weights and model config (default: seeded random init)")
     p.add_argument("--side-by-side", action="store_true",
                    help="also measure inference in the other of fp32 / bf16: one table of fp32, bf16, ONNX Runtime")
     p.add_argument("--no-onnx", action="store_true", help="skip the ONNX export and ONNX Runtime latency")
-    p.add_argument("--no-isolate", action="store_true",
-                   help="measure in this process (faster; peak memory less reliable)")
     args, dcfg = parse_config_args(p, argv)
     if not args.conf:
         p.error("give at least one --conf FILE")
-    if args.device.startswith("cuda") and not torch.cuda.is_available():
-        p.exit(2, "error: --device cuda but torch sees no GPU\n")
-    if args.repeats < 1:
-        p.error("--repeats must be >= 1")
+    check_measurement_args(p, args)
     cfg = to_object(dcfg)
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     res = run_bench(cfg, args.device, args.repeats, args.quick, args.amp, args.compile, not args.no_isolate,

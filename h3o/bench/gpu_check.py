@@ -16,16 +16,14 @@ written); ``--quick`` and a tiny config run it on a CPU in seconds (the test doe
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 
-import torch
-
 from h3o.bench.measure import device_info, run_job, spec_for
+from h3o.bench.options import check_measurement_args, measurement_parser
 from h3o.bench.report import PAPER
 from h3o.bench.run import input_size
-from h3o.config import add_config_args, parse_config_args, to_object
+from h3o.config import parse_config_args, to_object
 from h3o.data.io import atomic_write_json
 
 AMPS = {"none": "fp32", "bf16": "bf16 autocast"}
@@ -81,22 +79,14 @@ def table(res: dict) -> str:
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m h3o.bench.gpu_check", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_config_args(p)
-    p.add_argument("--device", default="cuda", help="cuda[:i] (or cpu, for a smoke run)")
+    p = measurement_parser("python -m h3o.bench.gpu_check", __doc__, "cuda", "cuda[:i] (or cpu, for a smoke run)", 5,
+                           "timed inference runs after one warm-up", "1 timed inference run (smoke runs)", "measure in this process")
     p.add_argument("--steps", type=int, default=30, help="training steps per precision (>= 2)")
-    p.add_argument("--repeats", type=int, default=5, help="timed inference runs after one warm-up")
-    p.add_argument("--label-size", type=int, nargs=2, metavar=("H", "W"), help="2D label resolution (default image/4)")
-    p.add_argument("--quick", action="store_true", help="1 timed inference run (smoke runs)")
-    p.add_argument("--no-isolate", action="store_true", help="measure in this process")
-    p.add_argument("--json", metavar="OUT", help="write the result as JSON")
     argv = list(sys.argv[1:] if argv is None else argv)
     if not any(a == "--conf" or a.startswith("--conf=") for a in argv):
         argv = ["--conf", "conf/occ3d_nuscenes.yaml", *argv]
     args, dcfg = parse_config_args(p, argv)
-    if args.device.startswith("cuda") and not torch.cuda.is_available():
-        p.exit(2, "error: --device cuda but torch sees no GPU (use --device cpu for a smoke run)\n")
+    check_measurement_args(p, args, " (use --device cpu for a smoke run)")
     if args.steps < 2:
         p.error("--steps must be >= 2 (the first step is a warm-up)")
     cfg = to_object(dcfg)

@@ -225,9 +225,11 @@ def read_json_table(path: Path) -> list[dict]:
     return data
 
 
-def run_cli(run) -> int:
-    """Run a converter's ``run() -> Summary`` and print the summary; the exit code of its CLI:
-    0 done, 1 a bad sample stopped the run (summary printed first), 2 bad input (missing table/folder)."""
+def run_cli(run, verbose: bool = False) -> int:
+    """Set up logging (``verbose``: debug), run a converter's ``run() -> Summary`` and print the summary;
+    the exit code of its CLI: 0 done, 1 a bad sample stopped the run (summary printed first), 2 bad
+    input (missing table/folder)."""
+    setup_logging(verbose)
     try:
         summary = run()
     except ConversionError as e:

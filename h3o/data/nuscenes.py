@@ -28,7 +28,6 @@ from h3o.data.convert import (
     convert_splits,
     image_size,
     run_cli,
-    setup_logging,
 )
 from h3o.data.io import load_npz
 from h3o.data.lidar2d import (
@@ -263,9 +262,8 @@ def main(argv=None) -> int:
     p.add_argument("--sweeps", type=int, default=0, help="also project K previous LiDAR sweeps (depth only)")
     add_conversion_args(p, DEFAULT_LABEL_SIZE, "precomputed normal maps (see docs/DATASETS.md)")
     a = p.parse_args(argv)
-    setup_logging(a.verbose)
     return run_cli(lambda: convert(a.nusc_root, a.occ3d_gts, a.version, a.out, tuple(a.label_size),
-                                   a.normals_dir, a.sweeps, a.skip_bad, a.workers, a.limit))
+                                   a.normals_dir, a.sweeps, a.skip_bad, a.workers, a.limit), a.verbose)
 
 
 if __name__ == "__main__":

@@ -30,7 +30,6 @@ from h3o.data.convert import (
     convert_splits,
     image_size,
     run_cli,
-    setup_logging,
 )
 from h3o.data.lidar2d import estimate_normals, label_intrinsics_for, load_normal_map, project_lidar_labels
 from h3o.data.prepared import (
@@ -281,8 +280,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True)
     add_conversion_args(p, DEFAULT_LABEL_SIZE, "D/sequences/XX/image_2/NNNNNN.npy|png")
     a = p.parse_args(argv)
-    setup_logging(a.verbose)
-    return run_cli(lambda: convert(a.root, a.out, tuple(a.label_size), a.normals_dir, a.skip_bad, a.workers, a.limit))
+    return run_cli(lambda: convert(a.root, a.out, tuple(a.label_size), a.normals_dir, a.skip_bad, a.workers, a.limit), a.verbose)
 
 
 if __name__ == "__main__":
