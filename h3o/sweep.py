@@ -35,7 +35,7 @@ from h3o.training import fit
 
 SWEEP_KEYS = {"name", "description", "base", "overrides", "seeds", "out_dir", "variants"}
 VARIANT_KEYS = {"conf", "overrides"}
-SUMMARY_METRICS = [  # (results.json key, column title)
+SUMMARY_METRICS = [  # (results.json key, column title); then the heads' reconstruction scores (``_metric_keys``)
     ("miou", "mIoU"),
     ("fscore", "F-score"),
     ("precision", "precision"),
@@ -44,11 +44,8 @@ SUMMARY_METRICS = [  # (results.json key, column title)
     ("train_time_s", "train time (s)"),
     ("peak_mem_mib", "peak mem (MiB)"),
     ("baseline_miou", "baseline mIoU"),
-    ("depth_abs_rel", "depth AbsRel"),  # the rendered maps' scores (results.json "reconstruction")
-    ("depth_delta1", "depth d<1.25"),
-    ("semantics_miou", "2D sem. mIoU"),
-    ("normals_mean_angle_deg", "normal err (deg)"),
 ]
+SUMMARY_TITLES = dict(SUMMARY_METRICS)
 
 
 class SweepError(ValueError):
@@ -316,9 +313,24 @@ def _flat_metrics(results: dict) -> dict[str, float]:
         out["peak_mem_mib"] = results["peak_mem_bytes"] / 2**20
     if isinstance(results.get("baseline"), dict):
         out["baseline_miou"] = results["baseline"].get("miou")
+    # the rendered maps' scores: whatever keys the enabled heads' score_results gave (results.json
+    # "reconstruction"), a column each, titled by its key
     rec = results.get("reconstruction") or {}
-    out.update({k: rec[k] for k, _ in SUMMARY_METRICS if k in rec})
+    out.update({k: v for k, v in rec.items() if k not in SUMMARY_TITLES and (v is None or isinstance(v, (int, float)))})
     return {k: (math.nan if v is None else float(v)) for k, v in out.items()}
+
+
+def _metric_keys(dicts) -> list[str]:
+    """The summary keys present in any of ``dicts``: ``SUMMARY_METRICS``' in its order, then the
+    reconstruction scores in the order they first appear."""
+    present = list(dict.fromkeys(k for d in dicts for k in d))
+    return [k for k, _ in SUMMARY_METRICS if k in present] + [k for k in present if k not in SUMMARY_TITLES]
+
+
+def _digits(key: str) -> int:
+    """Decimals of a summary column: 1 for seconds and MiB, 3 for the reconstruction scores (AbsRel
+    is a fraction near 0.1), 2 for the percentages."""
+    return 1 if key in ("train_time_s", "peak_mem_mib") else 2 if key in SUMMARY_TITLES else 3
 
 
 def aggregate(runs: list[Run]) -> list[dict]:
@@ -329,7 +341,7 @@ def aggregate(runs: list[Run]) -> list[dict]:
         mine = [r for r in runs if r.variant == vname]
         ok = [r.results for r in mine if r.results is not None]
         flat = [_flat_metrics(res) for res in ok]
-        keys = [k for k, _ in SUMMARY_METRICS if any(k in f for f in flat)]
+        keys = _metric_keys(flat)
         classes = _class_order(c for res in ok for c in (res.get("per_class_iou") or {}))
         rows.append({
             "variant": vname,
@@ -364,11 +376,11 @@ def markdown_table(sweep: Sweep, rows: list[dict]) -> str:
     lines += [f"Seeds {sweep.seeds}; mean ± sample std over the seeds that finished (percent unless noted).", "",
               "Base config(s): " + ", ".join(f"`{b}`" for b in sweep.base) + "; common overrides: "
               + (" ".join(f"`{o}`" for o in sweep.overrides) or "none") + ".", ""]
-    cols = [(k, t) for k, t in SUMMARY_METRICS if any(k in r["metrics"] for r in rows)]
+    cols = [(k, SUMMARY_TITLES.get(k, k)) for k in _metric_keys(r["metrics"] for r in rows)]
     lines.append("| variant | seeds ok | " + " | ".join(t for _, t in cols) + " |")
     lines.append("|---|---|" + "---|" * len(cols))
     for r in rows:
-        cells = [fmt_mean_std(r["metrics"].get(k, (math.nan, math.nan, 0)), 1 if k in ("train_time_s", "peak_mem_mib") else 3 if k == "depth_abs_rel" else 2) for k, _ in cols]
+        cells = [fmt_mean_std(r["metrics"].get(k, (math.nan, math.nan, 0)), _digits(k)) for k, _ in cols]
         pending = f" ({r['pending']} pending)" if r.get("pending") else ""
         lines.append(f"| {r['variant']} | {r['seeds_ok']}/{r['seeds_total']}{pending} | " + " | ".join(cells) + " |")
     classes = _class_order(c for r in rows for c in r["per_class"])
@@ -389,7 +401,7 @@ def _num(x: float) -> str:
 
 def csv_table(rows: list[dict]) -> str:
     """results.csv: one row per variant; ``<metric>_mean``, ``<metric>_std`` and ``iou_<class>_mean/std``."""
-    keys = [k for k, _ in SUMMARY_METRICS if any(k in r["metrics"] for r in rows)]
+    keys = _metric_keys(r["metrics"] for r in rows)
     classes = _class_order(c for r in rows for c in r["per_class"])
     head = ["variant", "seeds_ok", "seeds_total"]
     head += [f"{k}_{s}" for k in keys for s in ("mean", "std")]
@@ -410,12 +422,12 @@ def csv_table(rows: list[dict]) -> str:
 
 def runs_csv(runs: list[Run]) -> str:
     """runs.csv: one row per run (variant, seed, status, error, summary metrics, run folder)."""
-    keys = [k for k, _ in SUMMARY_METRICS]
+    flats = [_flat_metrics(r.results) if r.results else {} for r in runs]
+    keys = list(SUMMARY_TITLES) + [k for k in _metric_keys(flats) if k not in SUMMARY_TITLES]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["variant", "seed", "status", "error", *keys, "run_dir"])
-    for r in runs:
-        flat = _flat_metrics(r.results) if r.results else {}
+    for r, flat in zip(runs, flats):
         w.writerow([r.variant, r.seed, r.status, r.error, *[_num(flat.get(k, math.nan)) for k in keys], str(r.run_dir)])
     return buf.getvalue()
 

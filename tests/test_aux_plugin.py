@@ -1,9 +1,12 @@
 """The auxiliary-head plugin is closed: a fourth head defined in this file alone is read, flipped,
-trained, scored, drawn and benched without any other file knowing it.
+trained, scored, reported (printed report, sweep tables), drawn and benched without any other file
+knowing it.
 
 The toy head renders a per-voxel scalar, "height": the ego z of the surface a pixel sees, a
 (N, 1, h, w) map with NaN for "no label" (unlike the built-in heads' 0 / 255), stored as float16.
 """
+
+import io
 
 import lightning as L
 import numpy as np
@@ -31,8 +34,10 @@ from h3o.data.prepared import (
 from h3o.data.transforms import Transform, TransformConfig, flip_sample
 from h3o.datamodule import DataConfig, H3ODataModule
 from h3o.lit import H3OModule, OptimConfig
+from h3o.metrics.report import print_report
 from h3o.model.heads.base import AuxHead
 from h3o.model.net import ModelConfig
+from h3o.sweep import Run, Sweep, aggregate, csv_table, markdown_table, runs_csv
 
 # ----------------------------------------------------------------------------- the toy head
 
@@ -184,6 +189,28 @@ def test_trains_and_scores_through_the_lightning_module(tmp_path):
     assert torch.isfinite(metrics["train/height"]) and float(metrics["train/height"]) > 0
     assert not torch.equal(module.renderer.heads["height"].head.weight, before)  # its loss reached its parameters
     assert "val/height_mae" in metrics and torch.isfinite(metrics["val/height_mae"])
+
+    # the evaluation's results, the printed report and a sweep's tables carry its score as they carry the paper's
+    module.enable_full_eval(rayiou=False)
+    trainer.validate(module, datamodule=dm, verbose=False)
+    results = module.eval_results
+    mae = results["reconstruction"]["height_mae"]
+    assert mae == pytest.approx(float(trainer.callback_metrics["val/height_mae"])) and mae > 0
+    report = io.StringIO()
+    print_report(results, module.class_names, file=report)
+    line = next(ln for ln in report.getvalue().splitlines() if ln.strip().startswith("height"))
+    assert f"mae {mae:.3f}" in line or f"mae {mae:.2f}" in line
+    assert any(ln.strip().startswith("depth") and "abs_rel" in ln for ln in report.getvalue().splitlines())
+    runs = [Run("all", seed, tmp_path / f"r{seed}", None, "done", results=results | {"reconstruction": {**results["reconstruction"], "height_mae": v}})
+            for seed, v in ((0, 1.0), (1, 3.0))]
+    rows = aggregate(runs)
+    assert rows[0]["metrics"]["height_mae"][:2] == pytest.approx((2.0, 2.0 ** 0.5))
+    md = markdown_table(Sweep("s", [], [], [0, 1], str(tmp_path), []), rows)
+    def cells(prefix):
+        return [c.strip() for c in next(ln for ln in md.splitlines() if ln.startswith(prefix)).strip("|").split("|")]
+    cells = dict(zip(cells("| variant"), cells("| all")))
+    assert cells["height_mae"] == "2.000 ± 1.414" and "depth_abs_rel" in cells
+    assert "height_mae_mean" in csv_table(rows).splitlines()[0] and "height_mae" in runs_csv(runs).splitlines()[0]
 
     # and the pictures: the rendered height beside its label
     sample = dm.val_set[0]

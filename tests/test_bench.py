@@ -101,6 +101,10 @@ def test_bench_quick_writes_json_markdown_and_plot(tmp_path):
     assert {t["key"] for t in d["targets"]} >= {"macs_conv", "lifter_share", "train_step_ratio_aux_vs_3d"}
     md = (out / "b.md").read_text()
     assert "| resnet18 |" in md and "Ratio aux / 3D-only" in md and "| 8x8x2 |" in md
+    # the aux row and the label shares name the enabled heads, from what the training job reports
+    assert d["train"]["heads"] == ["depth", "semantics", "normals"] and set(d["train"]["labels"]) == {"depth_fraction", "semantics_fraction", "normals_fraction"}
+    assert "| + depth, semantics, normals on every labelled pixel" in md
+    assert f"normals {100 * d['train']['labels']['normals_fraction']:.1f}%" in md
     assert (out / "b.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert res["macs_conv"] == d["macs_conv"]
 

@@ -115,7 +115,12 @@ def test_only_enabled_heads_and_none_for_3d_only(capsys):
     assert set(m.eval_results["reconstruction"]) == {"depth_abs_rel", "depth_rmse", "depth_delta1"}
     print_report(m.eval_results, m.class_names)
     out = capsys.readouterr().out
-    assert "AbsRel" in out and "semantics mIoU" not in out
+    lines = out.splitlines()[out.splitlines().index(next(ln for ln in out.splitlines() if ln.startswith("rendered 2D maps"))) + 1:]
+    assert [ln.split()[0] for ln in lines] == ["depth"]  # one line, the enabled head's
+    rec = m.eval_results["reconstruction"]
+    def fmt(v):  # 3 decimals below 1, else 2
+        return f"{v:.3f}" if abs(v) < 1 else f"{v:.2f}"
+    assert lines[0].split()[1:] == ["abs_rel", fmt(rec["depth_abs_rel"]), "rmse", fmt(rec["depth_rmse"]), "delta1", fmt(rec["depth_delta1"])]
     m3, logged3 = module([])
     m3.enable_full_eval(rayiou=False)
     with torch.no_grad():

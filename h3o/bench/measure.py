@@ -265,7 +265,7 @@ def _training_setup(spec: dict):
     module = H3OModule(cfg, OptimConfig(), free_id=cfg.num_classes - 1,
                        class_names=[str(i) for i in range(cfg.num_classes)]).to(device).train()
     batch = synthetic_train_batch(cfg, spec["n_cams"], tuple(spec["image_size"]), tuple(spec["label_size"]),
-                                  spec.get("lidar_fraction", 0.07), device)
+                                  spec.get("lidar_fraction", 0.07), device, labels=module.label_specs())
     return module, batch
 
 
@@ -291,7 +291,8 @@ def train_job(spec: dict) -> dict:
         sync(device)
 
     modes = {"3d": False} | ({"aux": True} if has_aux else {})
-    out = {"num_rays": rays, "labels": label_stats(batch), "label_size": list(spec["label_size"])}
+    out = {"num_rays": rays, "heads": list(module.renderer.heads) if has_aux else [],
+           "labels": label_stats(batch, module.label_specs()), "label_size": list(spec["label_size"])}
     times = {m: [] for m in modes}
     for render in modes.values():
         step(render)  # warm-up

@@ -66,7 +66,8 @@ def markdown(res: dict) -> str:
     if res.get("side_by_side"):
         lines += [side_by_side_markdown(res["side_by_side"]), ""]
     if tr:
-        lab = tr.get("labels", {})
+        lab = tr.get("labels", {})  # {<label key>_fraction: share of pixels} of each head's labels
+        heads = tr.get("heads") or [k.removesuffix("_fraction") for k in lab]  # results written before "heads"
         lines += [
             "| Training step (batch 1, losses + backward) | Time (s) | Peak memory increase (GB) |",
             "|---|---|---|",
@@ -74,13 +75,12 @@ def markdown(res: dict) -> str:
         ]
         if tr.get("train_step_ratio_aux_vs_3d") is not None:
             lines += [
-                f"| + depth, semantics, normals on every labelled pixel ({tr['num_rays']} rays) | "
+                f"| + {', '.join(heads)} on every labelled pixel ({tr['num_rays']} rays) | "
                 f"{tr['train_step_s_aux']:.2f} | {_g(tr.get('train_peak_mem_bytes_aux'), fmt='{:.2f}')} |",
                 "",
                 f"Ratio aux / 3D-only: **{tr['train_step_ratio_aux_vs_3d']:.2f}x**. Labels at "
-                f"{tr['label_size'][0]}x{tr['label_size'][1]} per camera: depth/semantics on "
-                f"{100 * lab.get('depth_fraction', 0):.1f}% of pixels (LiDAR-like), normals on "
-                f"{100 * lab.get('normals_fraction', 0):.1f}% (dense, all but sky).",
+                f"{tr['label_size'][0]}x{tr['label_size'][1]} per camera, labelled pixels: "
+                + ", ".join(f"{k.removesuffix('_fraction')} {100 * v:.1f}%" for k, v in lab.items()) + ".",
             ]
         lines.append("")
     if res.get("scaling"):

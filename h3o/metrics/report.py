@@ -103,23 +103,27 @@ def print_report(results: dict, class_names=OCC3D_CLASSES, file=None) -> None:
 
 
 def reconstruction_lines(rec: dict | None) -> list[str]:
-    """Report lines of the rendered maps' scores (``results["reconstruction"]``), one per head."""
+    """Report lines of the rendered maps' scores (``results["reconstruction"]``): whatever keys the
+    heads' ``score_results`` gave, one line per head, the keys grouped by their head's prefix (the
+    text before the first ``_``: ``depth_abs_rel`` -> ``depth``), in the block's order."""
     if not rec:
         return []
-    out = ["rendered 2D maps vs their labels (labelled pixels of the split):"]
-    if "depth_abs_rel" in rec:
-        out.append(
-            f"  depth     AbsRel {rec['depth_abs_rel']:.3f}  RMSE {_fmt(rec['depth_rmse']).strip()} m  "
-            f"delta<1.25 {_fmt(rec['depth_delta1']).strip()} %  (labels inside the grid)"
-        )
-    if "semantics_miou" in rec:
-        out.append(f"  semantics mIoU {_fmt(rec['semantics_miou']).strip()} %")
-    if "normals_mean_angle_deg" in rec:
-        out.append(
-            f"  normals   mean angle {_fmt(rec['normals_mean_angle_deg']).strip()} deg  "
-            f"within 30 deg {_fmt(rec['normals_within_30deg']).strip()} %"
-        )
+    groups: dict[str, list[tuple[str, float]]] = {}
+    for key, value in rec.items():
+        head, _, score = key.partition("_")
+        groups.setdefault(head, []).append((score or key, value))
+    width = max(len(h) for h in groups) + 2
+    out = ["rendered 2D maps vs their labels (labelled pixels of the split; as in results.json, shares in percent):"]
+    for head, scores in groups.items():
+        out.append(f"  {head:<{width}}" + "  ".join(f"{name} {_score(v)}" for name, v in scores))
     return out
+
+
+def _score(v) -> str:
+    """A reconstruction score: 3 decimals below 1 (AbsRel-like fractions), else 2; ``-`` for none."""
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    return f"{v:.3f}" if abs(v) < 1 else f"{v:.2f}"
 
 
 def _json_safe(obj):
