@@ -262,3 +262,33 @@ def test_bench_commands_share_their_argument_checks(command, bad, message, tmp_p
     with pytest.raises(SystemExit) as e:
         importlib.import_module(command).main(["--conf", str(conf), "--device", "cpu", *bad])
     assert e.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_onnxruntime_peak_memory_is_the_sessions_real_peak(tmp_path):
+    """Issue 11: ONNX Runtime's peak used to be read around one run after the warm-up, which its arena
+    serves from what the first run kept (about 2 MB). Measured from before the session is created, in
+    a process of its own, it holds at least the weights the session reads (the .onnx file)."""
+    from h3o.bench.ort_session import run_session
+
+    big = nn.Sequential(nn.Linear(2048, 4096), nn.ReLU(), nn.Linear(4096, 2048)).eval()  # 16.8 M weights, 67 MB
+    x = torch.randn(4, 2048)
+    path = tmp_path / "mlp.onnx"
+    torch.onnx.export(big, (x,), str(path), input_names=["x"], output_names=["y"], dynamo=False)
+    weights = sum(p.numel() * 4 for p in big.parameters())
+    assert path.stat().st_size >= weights
+    res, out = run_session(str(path), [x.numpy()], threads=1, warmup=1, repeats=2)
+    assert torch.allclose(torch.from_numpy(out[0]), big(x).detach(), atol=1e-4)
+    assert res["onnx_file_bytes"] == path.stat().st_size and len(res["latency_runs_s"]) == 2
+    # every weight is resident in the session; ONNX Runtime may keep a second copy while it builds
+    assert weights < res["peak_mem_bytes"] < 3 * weights + 300 * 2**20, res
+
+
+def test_bench_onnxruntime_job_reports_the_sessions_peak():
+    """The bench's ONNX Runtime job on the tiny model: the session in its own process, its peak above
+    the exported weights' file size, the method named."""
+    spec = spec_for(tiny_cfg(), n_cams=6, image_size=[32, 64], device="cpu", amp="none", repeats=1, warmup=1)
+    r = run_job("onnxruntime", spec, isolate=False)
+    assert r["onnx_file_bytes"] > 2**20  # the tiny model's weights: a few MB
+    assert r["onnx_file_bytes"] < r["onnxruntime_peak_mem_bytes"] < 2 * 2**30, r
+    assert "before the session is created" in r["onnxruntime_peak_mem_method"]
+    assert r["onnxruntime_max_abs_logit_diff_vs_fp32"] < 1e-4

@@ -22,7 +22,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parent.parent / "h3o"
 
 COMMANDS = {
-    "h3o.bench.__main__", "h3o.bench.gpu_check", "h3o.bench.worker", "h3o.data.nuscenes", "h3o.data.semantickitti",
+    "h3o.bench.__main__", "h3o.bench.gpu_check", "h3o.bench.ort_session", "h3o.bench.worker", "h3o.data.nuscenes", "h3o.data.semantickitti",
     "h3o.data.synthetic.__main__", "h3o.diagnostics", "h3o.evaluate", "h3o.export", "h3o.fit", "h3o.predict",
     "h3o.sweep",
 }
@@ -31,7 +31,6 @@ COMMANDS = {
 DEFERRED = {
     ("h3o.bench.measure", "h3o.inference"): "Lightning, only in a bench worker that reads a checkpoint",
     ("h3o.bench.measure", "h3o.lit"): "Lightning, only in the workers of the training-step jobs",
-    ("h3o.bench.measure", "onnxruntime"): "optional, only in the ONNX Runtime job",
     ("h3o.bench.report", "matplotlib"): "only for --plot",
     ("h3o.bench.report", "matplotlib.pyplot"): "only for --plot (after matplotlib.use('Agg'))",
     ("h3o.data.colours", "matplotlib"): "only to draw (the label specs that data workers load use none of it)",

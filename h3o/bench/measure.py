@@ -7,18 +7,16 @@ process's resident set: Linux's peak-RSS counter (VmHWM) is reset to the current
 measured job runs in a fresh subprocess (``isolate=True``), after one warm-up run, so memory freed by
 other configurations cannot be reused and hide the peak (tracemalloc does not see torch's buffers).
 Where clear_refs is not writable the fallback is the ru_maxrss increase of the first run in that fresh
-process.
+process (the CPU counter: ``h3o.bench.peak_rss``). ONNX Runtime runs in a process of its own
+(``h3o.bench.ort_session``), its peak counted from before its session is created.
 """
 
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import json
 import os
 import platform
-import re
-import resource
 import statistics
 import subprocess
 import sys
@@ -28,10 +26,12 @@ from contextlib import contextmanager, nullcontext
 from dataclasses import asdict
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from h3o.bench.inputs import label_stats, synthetic_inputs, synthetic_train_batch
+from h3o.bench.peak_rss import PeakRSS, release_cpu_heap
 from h3o.deploy import export_onnx
 from h3o.model.net import H3ONet, ModelConfig
 from h3o.optim import OptimConfig
@@ -81,27 +81,6 @@ def matmul_rate(device: str = "cpu", n: int = 2048, repeats: int = 5, dtype=torc
 
 
 # ---------------------------------------------------------------- memory
-def release_cpu_heap() -> bool:
-    """Make RSS follow live tensors from here on: glibc keeps freed chunks below its (dynamic) mmap
-    threshold resident and reuses them, which would hide a run's peak. Fix the threshold at 64 KiB
-    (larger blocks are mmapped and unmapped on free) and trim what is free now. False if not glibc."""
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        M_MMAP_THRESHOLD = -3
-        libc.mallopt(M_MMAP_THRESHOLD, 64 * 1024)
-        libc.malloc_trim(0)
-        return True
-    except (OSError, AttributeError):
-        return False
-
-
-def _proc_status_kib(key: str) -> int:
-    m = re.search(rf"^{key}:\s+(\d+)\s+kB", Path("/proc/self/status").read_text(), re.M)
-    if m is None:
-        raise OSError(f"/proc/self/status has no {key}")
-    return int(m.group(1))
-
-
 class PeakMemory:
     """``with PeakMemory(device) as pm: run()`` -> ``pm.peak_bytes`` (peak increase) and ``pm.method``."""
 
@@ -117,23 +96,17 @@ class PeakMemory:
             self._base = torch.cuda.memory_allocated()
             self.method = "cuda max_memory_allocated increase"
             return self
-        try:
-            Path("/proc/self/clear_refs").write_text("5")
-            self._base = _proc_status_kib("VmRSS") * 1024
-            self.method = "peak RSS increase (VmHWM reset via /proc/self/clear_refs, fresh process)"
-        except OSError:
-            self._base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-            self.method = "ru_maxrss increase (fresh process, first run)"
+        self._rss = PeakRSS().__enter__()
+        self.method = self._rss.method
         return self
 
     def __exit__(self, *exc):
         if self.device.startswith("cuda"):
             torch.cuda.synchronize()
             self.peak_bytes = int(torch.cuda.max_memory_allocated() - self._base)
-        elif self.method.startswith("peak RSS"):
-            self.peak_bytes = int(_proc_status_kib("VmHWM") * 1024 - self._base)
         else:
-            self.peak_bytes = int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - self._base)
+            self._rss.__exit__(*exc)
+            self.peak_bytes = self._rss.peak_bytes
         return False
 
 
@@ -344,10 +317,12 @@ def train_steps_job(spec: dict) -> dict:
 def onnxruntime_job(spec: dict) -> dict:
     """The model exported by ``h3o.deploy.export_onnx`` (dense lifter, fp32) run by ONNX Runtime on the
     CPU on the same input as ``inference_job``: latency (median after warm-up), peak memory, and
-    agreement with PyTorch's fp32 logits. spec: as ``inference_job`` (device must be cpu)."""
-    # deferred: optional and heavy, needed only by this job
-    import onnxruntime as ort
+    agreement with PyTorch's fp32 logits. spec: as ``inference_job`` (device must be cpu).
 
+    The session runs in a process of its own (``python -m h3o.bench.ort_session``, which loads no
+    torch): its peak memory is that process's peak RSS increase from before the session is created
+    (the weights read, the graph optimised, the arena grown) through every run, so it includes the
+    session's weights, unlike PyTorch's ``peak_mem_bytes`` (one run, model loaded before)."""
     cfg = model_config_from(spec["model"])
     cfg.lifter.sparse = False  # the exported graph's shapes must not depend on the data
     net = build_net(cfg, "cpu", ckpt=spec.get("ckpt"))
@@ -359,28 +334,21 @@ def onnxruntime_job(spec: dict) -> dict:
         with contextlib.redirect_stdout(sys.stderr):  # the exporter's progress lines; stdout is the report
             exporter = export_onnx(net, inputs, path, exporter=spec.get("exporter", "auto"))
         del net
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = torch.get_num_threads()
-        sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-    feed = {i.name: t.numpy() for i, t in zip(sess.get_inputs(), inputs)}
-    for _ in range(max(1, spec.get("warmup", 1))):
-        sess.run(None, feed)
-    times = []
-    for _ in range(max(1, spec["repeats"])):
-        t = time.perf_counter()
-        sess.run(None, feed)
-        times.append(time.perf_counter() - t)
-    release_cpu_heap()
-    with PeakMemory("cpu") as pm:
-        logits = sess.run(None, feed)[0]
-    agree = agreement(torch.from_numpy(logits), ref)
+        np.savez(Path(tmp) / "inputs.npz", *[t.numpy() for t in inputs])
+        session = {"onnx": str(path), "inputs": str(Path(tmp) / "inputs.npz"), "threads": torch.get_num_threads(),
+                   "warmup": spec.get("warmup", 1), "repeats": spec["repeats"], "logits": str(Path(tmp) / "logits.npy")}
+        r = run_worker("h3o.bench.ort_session", session, tmp)
+        logits = torch.from_numpy(np.load(session["logits"]))
+    agree = agreement(logits, ref)
     return {
-        "onnxruntime_latency_s": statistics.median(times),
-        "onnxruntime_latency_runs_s": times,
-        "onnxruntime_peak_mem_bytes": pm.peak_bytes,
+        "onnxruntime_latency_s": statistics.median(r["latency_runs_s"]),
+        "onnxruntime_latency_runs_s": r["latency_runs_s"],
+        "onnxruntime_peak_mem_bytes": r["peak_mem_bytes"],
+        "onnxruntime_peak_mem_method": r["peak_mem_method"] + ", from before the session is created",
+        "onnx_file_bytes": r["onnx_file_bytes"],
         "onnxruntime_agreement_vs_fp32": agree["agreement_vs_fp32"],
         "onnxruntime_max_abs_logit_diff_vs_fp32": agree["max_abs_logit_diff_vs_fp32"],
-        "onnxruntime_version": ort.__version__,
+        "onnxruntime_version": r["version"],
         "onnx_exporter": exporter,
     }
 
@@ -394,14 +362,20 @@ def run_job(kind: str, spec: dict, isolate: bool = True, timeout: float | None =
     if not isolate:
         return JOBS[kind](spec)
     with tempfile.TemporaryDirectory(prefix="h3o_bench_") as tmp:
-        src, dst = Path(tmp) / "spec.json", Path(tmp) / "result.json"
-        src.write_text(json.dumps({"kind": kind, "spec": spec}))
-        env = dict(os.environ, OMP_NUM_THREADS=str(torch.get_num_threads()))
-        proc = subprocess.run([sys.executable, "-m", "h3o.bench.worker", str(src), str(dst)], env=env,
-                              capture_output=True, text=True, timeout=timeout)
-        if proc.returncode != 0:
-            raise RuntimeError(f"bench worker ({kind}) failed with code {proc.returncode}:\n{proc.stderr[-4000:]}")
-        return json.loads(dst.read_text())
+        return run_worker("h3o.bench.worker", {"kind": kind, "spec": spec}, tmp, timeout, kind)
+
+
+def run_worker(module: str, spec: dict, tmp: str | Path, timeout: float | None = None, what: str = "") -> dict:
+    """``python -m <module> SPEC.json RESULT.json`` in a fresh process (files under ``tmp``), with as
+    many OpenMP threads as torch here; its result. RuntimeError with its stderr's tail if it fails."""
+    src, dst = Path(tmp) / "spec.json", Path(tmp) / "result.json"
+    src.write_text(json.dumps(spec))
+    env = dict(os.environ, OMP_NUM_THREADS=str(torch.get_num_threads()))
+    proc = subprocess.run([sys.executable, "-m", module, str(src), str(dst)], env=env,
+                          capture_output=True, text=True, timeout=timeout)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{module} ({what or 'job'}) failed with code {proc.returncode}:\n{proc.stderr[-4000:]}")
+    return json.loads(dst.read_text())
 
 
 def spec_for(model_cfg, **kw) -> dict:
