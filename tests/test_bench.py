@@ -291,4 +291,9 @@ def test_bench_onnxruntime_job_reports_the_sessions_peak():
     assert r["onnx_file_bytes"] > 2**20  # the tiny model's weights: a few MB
     assert r["onnx_file_bytes"] < r["onnxruntime_peak_mem_bytes"] < 2 * 2**30, r
     assert "before the session is created" in r["onnxruntime_peak_mem_method"]
+    # the session's process loads no torch (whose import would also sit in its memory)
+    import subprocess
+    import sys
+    code = "import sys, h3o.bench.ort_session; print('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "False"
     assert r["onnxruntime_max_abs_logit_diff_vs_fp32"] < 1e-4
