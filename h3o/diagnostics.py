@@ -19,7 +19,6 @@ from torch import Tensor
 from h3o.config import add_config_args, parse_config_args, to_object
 from h3o.datamodule import H3ODataModule, prepare_data_root
 from h3o.inference import load_module
-from h3o.losses import occupancy_ce
 from h3o.training import build_module
 
 
@@ -27,11 +26,9 @@ def loss_terms_from_features(module, batch: dict, rays_per_sample: int | None = 
     """The occupancy features (B, C, X, Y, Z) and every unweighted loss term computed from them,
     as ``H3OModule.compute_losses`` does, and the terms' weights ({"occ": 1, head: lambda, ...})."""
     feats, logits = module.net.features(batch["images"], batch["intrinsics"], batch["cam2ego"])
-    mask = {"camera": batch.get("mask_camera"), "lidar": batch.get("mask_lidar"), "none": None}[module.model_cfg.occ_mask]
-    terms = {"occ": occupancy_ce(logits, batch["occ"], mask, module.class_weights)}
-    weights = {"occ": 1.0}
+    terms, weights = module.occupancy_terms(logits, batch)
     if module.renderer is not None:
-        aux, _ = module.renderer(feats, batch, rays_per_sample, class_weights=module.class_weights)
+        aux, _ = module.renderer(feats, batch, rays_per_sample, class_weights=module.class_weights, logits=logits)
         terms.update(aux)
         weights.update(module.renderer.loss_weights())
     return feats, terms, weights

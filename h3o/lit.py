@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from h3o.checkpoints import nonfinite_tensors
-from h3o.losses import occupancy_ce
+from h3o.losses import lovasz_softmax, occupancy_ce
 from h3o.metrics import Occ3DMIoU, RayIoU, ReconstructionFScore, SSCMetric, expand_baseline
 from h3o.metrics.reconstruction import build_reconstruction_metrics, reconstruction_results, update_from_maps
 from h3o.metrics.report import results_from_metrics, ssc_results
@@ -40,7 +40,7 @@ class H3OModule(L.LightningModule):
         self.free_id = free_id
         self.class_names = list(class_names)
         self.net = H3ONet(model)
-        self.renderer = build_renderer(model, extra_heads)
+        self.renderer = build_renderer(model, extra_heads, free_id)
         cw = torch.tensor(model.class_weights, dtype=torch.float32) if model.class_weights else None
         self.register_buffer("class_weights", cw, persistent=False)
         self.val_miou = Occ3DMIoU(num_classes=model.num_classes, free_id=free_id)
@@ -74,14 +74,24 @@ class H3OModule(L.LightningModule):
     def forward(self, images, intrinsics, cam2ego):
         return self.net(images, intrinsics, cam2ego)
 
+    def occupancy_terms(self, logits: torch.Tensor, batch: dict) -> tuple[dict[str, torch.Tensor], dict[str, float]]:
+        """The 3D loss terms of logits (B, K, X, Y, Z) against ``batch["occ"]`` and their weights:
+        {"occ": cross-entropy [, "lovasz": Lovasz-softmax if ``model.lovasz_weight`` > 0]}."""
+        mask = {"camera": batch.get("mask_camera"), "lidar": batch.get("mask_lidar"), "none": None}[self.model_cfg.occ_mask]
+        terms = {"occ": occupancy_ce(logits, batch["occ"], mask, self.class_weights)}
+        weights = {"occ": 1.0}
+        if self.model_cfg.lovasz_weight > 0:
+            terms["lovasz"] = lovasz_softmax(logits, batch["occ"], mask)
+            weights["lovasz"] = float(self.model_cfg.lovasz_weight)
+        return terms, weights
+
     def compute_losses(self, batch: dict, render: bool = True) -> dict[str, torch.Tensor]:
         """Unweighted loss terms and the weighted total: {"occ": ..., head: ..., "total": ...}."""
         feats, logits = self.net.features(batch["images"], batch["intrinsics"], batch["cam2ego"])
-        mask = {"camera": batch.get("mask_camera"), "lidar": batch.get("mask_lidar"), "none": None}[self.model_cfg.occ_mask]
-        terms = {"occ": occupancy_ce(logits, batch["occ"], mask, self.class_weights)}
-        total = terms["occ"]
+        terms, weights3d = self.occupancy_terms(logits, batch)
+        total = sum(weights3d[k] * v for k, v in terms.items())
         if render and self.renderer is not None:
-            aux, info = self.renderer(feats, batch, class_weights=self.class_weights)
+            aux, info = self.renderer(feats, batch, class_weights=self.class_weights, logits=logits)
             weights = self.renderer.loss_weights()
             for name, value in aux.items():
                 terms[name] = value
@@ -121,7 +131,7 @@ class H3OModule(L.LightningModule):
             raise ValueError(f"validation sample(s) {bad} have no 3D labels; the validation split must be fully labelled")
         feats, logits = self.net.features(batch["images"], batch["intrinsics"], batch["cam2ego"])
         if len(self.val_recon) and "label_intrinsics" in batch:
-            self._update_reconstruction(feats, batch)
+            self._update_reconstruction(feats, batch, logits)
         pred, gt, mask = logits.argmax(1), batch["occ"], batch.get("mask_camera")
         self.val_miou.update(pred, gt, mask)
         if self.eval_metrics is not None:
@@ -134,7 +144,7 @@ class H3OModule(L.LightningModule):
                 base = expand_baseline(self.baseline_layers, gt.shape[1:]).to(gt.device)
                 self.eval_metrics["baseline"].update(base.expand_as(gt), gt, mask)
 
-    def _update_reconstruction(self, feats, batch) -> None:
+    def _update_reconstruction(self, feats, batch, logits=None) -> None:
         """Render every pixel of the label maps (renderer in eval mode: samples at step centres, no
         jitter and no ray subsampling) and score the labelled ones. Full maps cost about
         N x h x w rays per sample, more than a training step's ``rays_per_sample``."""
@@ -144,7 +154,7 @@ class H3OModule(L.LightningModule):
         h, w = present[0].shape[-2:]
         was_training = self.renderer.training
         self.renderer.eval()
-        maps = self.renderer.render_maps(feats, batch["cam2ego"], batch["label_intrinsics"], (h, w))
+        maps = self.renderer.render_maps(feats, batch["cam2ego"], batch["label_intrinsics"], (h, w), logits)
         self.renderer.train(was_training)
         update_from_maps(self.val_recon, maps, batch, self.renderer.heads)
 

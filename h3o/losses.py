@@ -56,3 +56,47 @@ def normal_loss(pred: Tensor, target: Tensor, valid: Tensor, angular_weight: flo
     l1 = (p - t).abs().sum(dim=-1).mean()
     ang = (1.0 - (p * t).sum(dim=-1)).mean()
     return l1_weight * l1 + angular_weight * ang
+
+
+def lovasz_grad(gt_sorted: Tensor) -> Tensor:
+    """Gradient of the Lovasz extension of the Jaccard loss w.r.t. errors sorted in decreasing order.
+
+    Args:
+        gt_sorted: (P, ...) float, 1 where the sorted element belongs to the class (sorted along dim 0;
+            trailing dims are independent classes).
+    Returns:
+        (P, ...) with ``sum(grad * errors_sorted, 0)`` the Lovasz extension (Berman et al., CVPR 2018).
+    """
+    gts = gt_sorted.sum(0, keepdim=True)
+    intersection = gts - gt_sorted.cumsum(0)
+    union = gts + (1.0 - gt_sorted).cumsum(0)
+    jaccard = 1.0 - intersection / union
+    return torch.cat([jaccard[:1], jaccard[1:] - jaccard[:-1]])
+
+
+def lovasz_softmax(logits: Tensor, target: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Lovasz-softmax loss (a convex surrogate of 1 - IoU), averaged over the classes present.
+
+    For hard one-hot probabilities it equals ``mean_c (1 - IoU_c)`` over the classes present in
+    the target (the test checks it): it optimises the mIoU the benchmark reports and weights every
+    present class equally whatever its voxel count (small objects).
+
+    Args:
+        logits: (B, K, X, Y, Z); target: (B, X, Y, Z) int64 (255 = ignore); mask: optional
+            (B, X, Y, Z) bool of the voxels that count.
+    Returns:
+        scalar (fp32), 0 with a zero gradient when no voxel counts.
+    """
+    valid = target != IGNORE_INDEX
+    if mask is not None:
+        valid = valid & mask
+    if not valid.any():
+        return logits.sum() * 0.0
+    labels = target[valid]
+    present = torch.bincount(labels, minlength=logits.shape[1]).nonzero().squeeze(1)  # (Kp,)
+    probs = logits.float().movedim(1, -1)[valid].softmax(dim=-1)[:, present]  # (P, Kp)
+    fg = (labels[:, None] == present[None, :]).float()
+    errors = (fg - probs).abs()
+    errors_sorted, perm = errors.sort(dim=0, descending=True)
+    grad = lovasz_grad(fg.gather(0, perm))
+    return (errors_sorted * grad).sum(0).mean()

@@ -145,6 +145,11 @@ class LifterConfig:
     """Voxels per projection chunk; bounds memory at B x N x C x chunk floats (0 = no chunking)."""
     append_count: bool = False
     """Append the fraction of cameras seeing each voxel as an extra channel."""
+    append_coords: bool = False
+    """Append each voxel centre's position, scaled to [-1, 1] over the grid (x, y, z), as three
+    channels. The lifted feature is the same at every voxel along a camera ray, and 3x3x3
+    convolutions see only their neighbourhood: the position tells the head the height above the
+    ground and the distance from the ego vehicle, which the image feature alone does not."""
     sparse: bool = True
     """Sample only visible (camera, voxel) pairs (faster; same values). The ONNX export uses the
     dense path, whose shapes do not depend on the data."""
@@ -160,18 +165,24 @@ class Lifter(nn.Module):
         self.register_buffer(
             "points", voxel_centres(range_min, voxel_size, grid_shape).reshape(-1, 3), persistent=False
         )
+        # voxel centres scaled to [-1, 1] over the grid's extent: (P, 3)
+        lo = torch.as_tensor(range_min, dtype=torch.float32)
+        span = voxel_size * torch.as_tensor(self.grid_shape, dtype=torch.float32)
+        self.register_buffer("coords", (self.points - lo) / span * 2.0 - 1.0, persistent=False)
 
     @property
     def extra_channels(self) -> int:
-        return 1 if self.cfg.append_count else 0
+        return (1 if self.cfg.append_count else 0) + (3 if self.cfg.append_coords else 0)
 
     def forward(self, features: Tensor, cam2ego: Tensor, intrinsics: Tensor) -> Tensor:
         """features (B, N, C, h, w), cam2ego (B, N, 4, 4), intrinsics at feature scale (B, N, 3, 3)
-        -> volume (B, C [+1], X, Y, Z)."""
+        -> volume (B, C [+1 count] [+3 coords], X, Y, Z)."""
         B, N, C = features.shape[:3]
         vol, count = lift_features(features, cam2ego, intrinsics, self.points.to(torch.promote_types(features.dtype, torch.float32)), self.cfg.chunk, self.cfg.sparse)
         if self.cfg.append_count:
             vol = torch.cat([vol, (count / N).unsqueeze(1)], dim=1)
+        if self.cfg.append_coords:
+            vol = torch.cat([vol, self.coords.to(vol.dtype).T.unsqueeze(0).expand(B, -1, -1)], dim=1)
         X, Y, Z = self.grid_shape
         # (B, C, P) -> (B, C, X, Y, Z) in channels_last_3d memory (free when vol is a (B, P, C) view)
         return vol.transpose(1, 2).reshape(B, X, Y, Z, -1).permute(0, 4, 1, 2, 3)

@@ -36,6 +36,10 @@ class ModelConfig:
     class_weighting: str = "none"
     """'none', or 'log_inverse': w_c = 1 / ln(1.02 + f_c) from the class frequencies f_c inside
     mask_camera of (up to 200) training samples, as ENet; counters the dominance of free space."""
+    lovasz_weight: float = 0.0
+    """Weight of a Lovasz-softmax term added to the occupancy cross-entropy (0 = off, the paper's
+    loss). It is a surrogate of 1 - mIoU that weights every present class equally, so it lifts the
+    small object classes (SurroundOcc, FB-Occ and others add it); logged as ``train/lovasz``."""
 
     def check(self) -> None:
         """Value checks run when the config is loaded (``h3o.config.check_values``)."""
@@ -43,6 +47,8 @@ class ModelConfig:
             raise ValueError(f"occ_mask must be 'camera', 'lidar' or 'none', got {self.occ_mask!r}")
         if self.class_weighting not in ("none", "log_inverse"):
             raise ValueError(f"class_weighting must be 'none' or 'log_inverse', got {self.class_weighting!r}")
+        if self.lovasz_weight < 0:
+            raise ValueError(f"lovasz_weight must be >= 0, got {self.lovasz_weight}")
         if self.num_classes < 2:
             raise ValueError(f"num_classes must be >= 2, got {self.num_classes}")
         if self.class_weights is not None and len(self.class_weights) != self.num_classes:
@@ -89,7 +95,7 @@ class H3ONet(nn.Module):
         return self.features(images, intrinsics, cam2ego)[1]
 
 
-def build_renderer(cfg: ModelConfig, extra_heads: dict | None = None) -> VolumeRenderer | None:
+def build_renderer(cfg: ModelConfig, extra_heads: dict | None = None, free_id: int | None = None) -> VolumeRenderer | None:
     """The training-only renderer with the enabled heads of ``cfg.aux`` and then ``extra_heads``
     ({name: AuxHead} composed in code, e.g. a head not in ``AuxConfig``), or None when there is no head."""
     heads = build_heads(cfg.aux, cfg.occ_head.channels, cfg.num_classes)
@@ -100,4 +106,4 @@ def build_renderer(cfg: ModelConfig, extra_heads: dict | None = None) -> VolumeR
     if len(heads) == 0:
         return None
     g = cfg.grid
-    return VolumeRenderer(cfg.renderer, heads, cfg.occ_head.channels, g.range_min, g.range_max, g.voxel_size)
+    return VolumeRenderer(cfg.renderer, heads, cfg.occ_head.channels, g.range_min, g.range_max, g.voxel_size, free_id)

@@ -16,6 +16,11 @@ class OccHeadConfig:
     """Width of the 3D trunk."""
     num_blocks: int = 2
     """Residual blocks (each two 3x3x3 convolutions)."""
+    coarse_blocks: int = 0
+    """Residual blocks of a second, half-resolution level (0 = none, a single-level trunk): a
+    stride-2 convolution to 2C channels, these blocks, a stride-2 transposed convolution back, added
+    to the full-resolution features. It doubles the receptive field at little cost, the context that
+    tells where along a camera ray the surface is. Needs even grid dimensions."""
     channels_last: bool = True
     """Run the 3D convolutions in channels_last_3d (faster on CPU and on tensor cores)."""
 
@@ -43,6 +48,13 @@ class OccHead(nn.Module):
         c = cfg.channels
         self.stem = nn.Sequential(nn.Conv3d(in_channels, c, 1, bias=False), nn.BatchNorm3d(c), nn.ReLU(inplace=True))
         self.blocks = nn.Sequential(*[ResBlock3d(c) for _ in range(cfg.num_blocks)])
+        self.coarse = None
+        if cfg.coarse_blocks > 0:
+            self.coarse = nn.Sequential(
+                nn.Conv3d(c, 2 * c, 3, stride=2, padding=1, bias=False), nn.BatchNorm3d(2 * c), nn.ReLU(inplace=True),
+                *[ResBlock3d(2 * c) for _ in range(cfg.coarse_blocks)],
+                nn.ConvTranspose3d(2 * c, c, 2, stride=2, bias=False), nn.BatchNorm3d(c),
+            )
         self.classifier = nn.Conv3d(c, num_classes, 1)
         if cfg.channels_last:
             # weights in the same layout as the activations: no reorder inside every oneDNN call
@@ -52,4 +64,8 @@ class OccHead(nn.Module):
         if self.cfg.channels_last:
             volume = volume.contiguous(memory_format=torch.channels_last_3d)
         feats = self.blocks(self.stem(volume))
+        if self.coarse is not None:
+            if any(n % 2 for n in feats.shape[2:]):
+                raise ValueError(f"model.occ_head.coarse_blocks needs even grid dimensions, got {tuple(feats.shape[2:])}")
+            feats = torch.relu(feats + self.coarse(feats))
         return feats, self.classifier(feats)

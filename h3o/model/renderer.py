@@ -55,6 +55,13 @@ class RendererConfig:
     RenderOcc does (-5: 0.0067/m, a 25 m ray keeps 85% of its light) but also scales the density's
     gradient by sigmoid(shift) (0.0067 at -5). Measured on the demo (docs/SWEEPS.md, findings): -5
     with the other fixes learned worse depth and normals by step 96 than 0, at equal mIoU."""
+    density_from: str = "features"
+    """Where the density comes from: 'features' (its own 1x1x1 convolution of the occupancy
+    features, as the paper: the rendered losses reach the 3D prediction only through the shared
+    features) or 'occupancy' (the occupancy head's own logits, ``tau = -ln p_free / voxel_size``, so
+    that a voxel the head calls occupied with probability p absorbs a fraction p of a ray crossing
+    it: rendered depth then trains the 3D classifier's free-vs-occupied decision directly, also on
+    samples without 3D labels). ``density_shift`` applies to 'features' only."""
     beyond_grid: str = "ignore"
     """Labels of pixels whose LiDAR depth lies beyond where the ray leaves the grid: 'ignore' (no
     head supervises them: the volume cannot explain a point outside it; the depth head also has its
@@ -76,6 +83,8 @@ class RendererConfig:
             raise ValueError(f"rays_per_sample must be >= 0 and ray_chunk >= 1, got {self.rays_per_sample}, {self.ray_chunk}")
         if self.beyond_grid not in ("ignore", "supervise"):
             raise ValueError(f"beyond_grid must be 'ignore' or 'supervise', got {self.beyond_grid!r}")
+        if self.density_from not in ("features", "occupancy"):
+            raise ValueError(f"density_from must be 'features' or 'occupancy', got {self.density_from!r}")
         if self.ray_draw not in ("most_labelled", "uniform"):
             raise ValueError(f"ray_draw must be 'most_labelled' or 'uniform', got {self.ray_draw!r}")
 
@@ -88,6 +97,19 @@ def at_least_fp32(x: Tensor) -> Tensor:
 def softplus_density(x: Tensor, shift: float = 0.0) -> Tensor:
     """Non-negative density ``softplus(x + shift)``."""
     return F.softplus(x + shift)
+
+
+def occupancy_density(logits: Tensor, free_id: int, voxel_size: float) -> Tensor:
+    """Density from occupancy logits: ``tau = -ln softmax(logits)[free] / voxel_size`` (per metre).
+
+    A ray crossing one voxel (length ``voxel_size``) keeps ``exp(-tau * voxel_size) = p_free`` of its
+    light: the voxel's opacity is its occupied probability.
+
+    Args:
+        logits: (B, K, X, Y, Z). Returns: (B, 1, X, Y, Z) in fp32 or wider.
+    """
+    lg = at_least_fp32(logits)
+    return (lg.logsumexp(dim=1, keepdim=True) - lg[:, free_id : free_id + 1]) / voxel_size
 
 
 def draw_rays(count: Tensor, k: int, priority: bool, generator: torch.Generator | None = None) -> Tensor:
@@ -113,7 +135,8 @@ def draw_rays(count: Tensor, k: int, priority: bool, generator: torch.Generator 
 class VolumeRenderer(nn.Module):
     """Owns the density head and the enabled auxiliary heads; renders and scores them."""
 
-    def __init__(self, cfg: RendererConfig, heads: nn.ModuleDict, feat_channels: int, range_min, range_max, voxel_size: float):
+    def __init__(self, cfg: RendererConfig, heads: nn.ModuleDict, feat_channels: int, range_min, range_max, voxel_size: float,
+                 free_id: int | None = None):
         super().__init__()
         check_values(cfg, "model.renderer")  # the checks load_config runs, for direct use too
         self.cfg = cfg
@@ -121,7 +144,11 @@ class VolumeRenderer(nn.Module):
         self.range_min = [float(v) for v in range_min]
         self.range_max = [float(v) for v in range_max]
         self.step = cfg.step_ratio * voxel_size
-        self.density_head = nn.Conv3d(feat_channels, 1, 1)
+        self.voxel_size = float(voxel_size)
+        self.free_id = free_id
+        if cfg.density_from == "occupancy" and free_id is None:
+            raise ValueError("model.renderer.density_from=occupancy needs the dataset's free class id")
+        self.density_head = nn.Conv3d(feat_channels, 1, 1) if cfg.density_from == "features" else None
 
     @staticmethod
     def _sampler(volume: Tensor, grid: Tensor) -> Tensor:
@@ -161,10 +188,20 @@ class VolumeRenderer(nn.Module):
             t_near, t_far = ray_box_intersect(origins, dirs, self.range_min, self.range_max, self.cfg.near)
             return ((t_far - t_near) * dirs.norm(dim=-1)).argsort()
 
-    def _volumes(self, feats: Tensor):
+    def _volumes(self, feats: Tensor, logits: Tensor | None = None):
         """Per-forward set-up: density (B, 1, X, Y, Z) and each head's prepared volume (or None)."""
-        density = softplus_density(self.density_head(feats), self.cfg.density_shift)
-        return density, [head.prepare(feats) for head in self.heads.values()]
+        if self.density_head is not None:
+            density = softplus_density(self.density_head(feats), self.cfg.density_shift)
+        elif logits is None:
+            raise ValueError("renderer: model.renderer.density_from=occupancy needs the occupancy logits")
+        else:
+            density = occupancy_density(logits, self.free_id, self.voxel_size)
+        volumes = []
+        for name, head in self.heads.items():
+            if head.input == "occupancy_logits" and logits is None:
+                raise ValueError(f"renderer: head '{name}' renders the occupancy logits, and none were given")
+            volumes.append(head.prepare(logits if head.input == "occupancy_logits" else feats))
+        return density, volumes
 
     def _rays(self, cam2ego: Tensor, intrinsics: Tensor, size: tuple[int, int], idx: Tensor | None, jitter: bool):
         """The rays of one batch element's pixels, ordered by their length inside the grid so that
@@ -190,7 +227,8 @@ class VolumeRenderer(nn.Module):
         offsets = torch.rand_like(idx, dtype=dirs.dtype) if jitter else torch.full_like(idx, 0.5, dtype=dirs.dtype)
         return idx, origins, dirs, cam_rot, offsets
 
-    def forward(self, feats: Tensor, batch: dict, rays_per_sample: int | None = None, class_weights: Tensor | None = None):
+    def forward(self, feats: Tensor, batch: dict, rays_per_sample: int | None = None, class_weights: Tensor | None = None,
+                logits: Tensor | None = None):
         """Render the labelled pixels of a batch and return the unweighted losses.
 
         Args:
@@ -200,10 +238,11 @@ class VolumeRenderer(nn.Module):
                 ``beyond_grid: ignore``.
             rays_per_sample: overrides ``cfg.rays_per_sample``.
             class_weights: (K,) per-class weights of the 3D loss, for heads that weight their classes.
+            logits: (B, K, X, Y, Z) occupancy logits (needed by ``density_from: occupancy``).
         Returns:
             {head name: loss, "distortion": loss (if its weight > 0)}, {"num_rays": int}.
         """
-        density, volumes = self._volumes(feats)
+        density, volumes = self._volumes(feats, logits)
         labels = {name: batch[head.label_key] for name, head in self.heads.items()}
         B, N = batch["cam2ego"].shape[:2]
         h, w = next(iter(labels.values())).shape[-2:]
@@ -256,9 +295,10 @@ class VolumeRenderer(nn.Module):
         return w
 
     @torch.no_grad()
-    def render_maps(self, feats: Tensor, cam2ego: Tensor, label_intrinsics: Tensor, size: tuple[int, int]) -> dict:
-        """Render full maps of every head (for visualisation): {name: (B, N, h, w, D)}."""
-        density, volumes = self._volumes(feats)
+    def render_maps(self, feats: Tensor, cam2ego: Tensor, label_intrinsics: Tensor, size: tuple[int, int],
+                    logits: Tensor | None = None) -> dict:
+        """Render full maps of every head (for visualisation): {name: (B, N, h, w, D)}; ``logits`` as in ``forward``."""
+        density, volumes = self._volumes(feats, logits)
         B, N = cam2ego.shape[:2]
         h, w = size
         out = {name: [] for name in self.heads}

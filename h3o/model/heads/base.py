@@ -78,6 +78,9 @@ class AuxHead(nn.Module):
     """
 
     labels: LabelSpec = LabelSpec()
+    input: str = "features"
+    """What ``prepare`` receives: 'features' (the occupancy features (B, C, X, Y, Z)) or
+    'occupancy_logits' (the occupancy head's logits (B, K, X, Y, Z))."""
 
     def __init__(self, weight: float):
         super().__init__()
@@ -89,7 +92,8 @@ class AuxHead(nn.Module):
         return self.labels.key
 
     def prepare(self, feats: Tensor) -> Tensor | None:
-        """Per-voxel volume (B, C, X, Y, Z) computed once from the occupancy features, or None."""
+        """Per-voxel volume (B, C, X, Y, Z) computed once per forward pass from the occupancy
+        features (or from the occupancy logits, when ``input`` says so), or None."""
         return None
 
     def labelled(self, labels: Tensor) -> Tensor:

@@ -1,4 +1,4 @@
-"""Rendered 2D semantics from a separate per-voxel semantic head, composited over the first alpha*M samples."""
+"""Rendered 2D semantics from a per-voxel semantic head (or the occupancy logits), composited over the first alpha*M samples."""
 
 from __future__ import annotations
 
@@ -30,6 +30,10 @@ class SemanticHeadConfig:
     ``class_weighting: log_inverse``), as the 3D cross-entropy is: objects are a few percent of the
     2D labels each, and unweighted the rendered semantics learn road, vegetation and buildings only.
     No effect when the model has no class weights."""
+    from_occupancy: bool = False
+    """Render the occupancy head's own logits instead of a separate per-voxel semantic head's (the
+    paper's): the 2D semantic labels then train the 3D classifier directly, also on samples without
+    3D labels. Pairs with ``model.renderer.density_from: occupancy``."""
 
     def check(self) -> None:
         """Value checks run when the config is loaded (``h3o.config.check_values``)."""
@@ -53,10 +57,13 @@ class SemanticHead(AuxHead):
         super().__init__(cfg.weight)
         check_values(cfg, "model.aux.semantics")  # the checks load_config runs, for direct use too
         self.cfg = cfg
-        self.head = nn.Conv3d(feat_channels, num_classes, 1)
+        self.head = None if cfg.from_occupancy else nn.Conv3d(feat_channels, num_classes, 1)
+        self.input = "occupancy_logits" if cfg.from_occupancy else "features"
 
     def prepare(self, feats: Tensor) -> Tensor:
-        return self.head(feats)
+        """feats (B, C, X, Y, Z) -> (B, K, X, Y, Z) per-voxel logits; with ``from_occupancy`` the
+        input is already the occupancy logits (B, K, X, Y, Z) and is returned as it is."""
+        return feats if self.head is None else self.head(feats)
 
     def render(self, fields: RayFields, volume: Tensor | None) -> Tensor:
         m = max(1, math.ceil(self.cfg.alpha * fields.samples.t.shape[1]))
