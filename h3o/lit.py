@@ -154,7 +154,7 @@ class H3OModule(L.LightningModule):
         h, w = present[0].shape[-2:]
         was_training = self.renderer.training
         self.renderer.eval()
-        maps = self.renderer.render_maps(feats, batch["cam2ego"], batch["label_intrinsics"], (h, w), logits)
+        maps = self.renderer.render_maps(feats, batch["cam2ego"], batch["label_intrinsics"], (h, w), logits, self.class_weights)
         self.renderer.train(was_training)
         update_from_maps(self.val_recon, maps, batch, self.renderer.heads)
 

@@ -40,7 +40,7 @@ def predict_and_render(module, sample: dict) -> dict:
         if not present:
             raise ValueError(f"sample {sample.get('token')}: none of the heads' labels {[s.key for s in specs]} to render at")
         h, w = present[0].shape[-2:]
-        rendered = module.renderer.render_maps(feats, c2e, sample["label_intrinsics"][None].to(dev), (h, w), logits)
+        rendered = module.renderer.render_maps(feats, c2e, sample["label_intrinsics"][None].to(dev), (h, w), logits, module.class_weights)
         keys = {name: head.label_key for name, head in module.renderer.heads.items()}
         out["maps"] = rendered_to_maps({keys[k]: v[0].cpu() for k, v in rendered.items()}, specs)
     return out

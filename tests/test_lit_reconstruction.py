@@ -68,7 +68,7 @@ def test_perfect_maps_score_perfectly(monkeypatch):
     K = 18
     sem_scores = torch.nn.functional.one_hot(b["semantics"].clamp(max=K - 1), K).float()
 
-    def fake_maps(feats, cam2ego, label_intrinsics, size, logits=None):
+    def fake_maps(feats, cam2ego, label_intrinsics, size, logits=None, class_weights=None):
         assert tuple(size) == (4, 6) and not m.renderer.training
         t_far = torch.full_like(b["depth"], 100.0)
         return {"depth": torch.stack([b["depth"], t_far], -1), "semantics": sem_scores, "normals": b["normals"].permute(0, 1, 3, 4, 2)}

@@ -174,3 +174,15 @@ def test_semantics_from_occupancy_composites_the_occupancy_logits():
     assert torch.allclose(centre[:4], torch.tensor([0.0, 0.0, 10.0, 0.0], dtype=torch.float64), atol=1e-6)
     with pytest.raises(ValueError, match="needs the occupancy logits"):
         r.render_maps(torch.zeros(1, 4, 40, 40, 10, dtype=torch.float64), T.double(), Kc.double(), (5, 5))
+
+
+def test_occupancy_density_undoes_the_class_weights_tilt():
+    from h3o.model.renderer import occupancy_density
+
+    # true posterior (free 0.9, a 0.1); a CE weighted (1, 9) is minimised by the tilted softmax
+    # p_w(c) = w_c p(c) / sum = (0.5, 0.5): the adjusted density must give back p_free = 0.9
+    w = torch.tensor([1.0, 9.0])
+    tilted = torch.log(torch.tensor([0.5, 0.5])).view(1, 2, 1, 1, 1)
+    tau = occupancy_density(tilted, 0, 0.5, w)
+    assert torch.exp(-tau * 0.5).item() == pytest.approx(0.9, abs=1e-6)
+    assert torch.exp(-occupancy_density(tilted, 0, 0.5) * 0.5).item() == pytest.approx(0.5, abs=1e-6)

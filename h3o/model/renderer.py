@@ -61,7 +61,10 @@ class RendererConfig:
     features) or 'occupancy' (the occupancy head's own logits, ``tau = -ln p_free / voxel_size``, so
     that a voxel the head calls occupied with probability p absorbs a fraction p of a ray crossing
     it: rendered depth then trains the 3D classifier's free-vs-occupied decision directly, also on
-    samples without 3D labels). ``density_shift`` applies to 'features' only."""
+    samples without 3D labels). With class weights in the 3D loss the logits first lose ``ln w_c``
+    (logit adjustment): a class-weighted cross-entropy tilts the softmax toward the rare, heavily
+    weighted classes, and unadjusted free space would render as fog. ``density_shift`` applies to
+    'features' only."""
     beyond_grid: str = "ignore"
     """Labels of pixels whose LiDAR depth lies beyond where the ray leaves the grid: 'ignore' (no
     head supervises them: the volume cannot explain a point outside it; the depth head also has its
@@ -99,16 +102,22 @@ def softplus_density(x: Tensor, shift: float = 0.0) -> Tensor:
     return F.softplus(x + shift)
 
 
-def occupancy_density(logits: Tensor, free_id: int, voxel_size: float) -> Tensor:
+def occupancy_density(logits: Tensor, free_id: int, voxel_size: float, class_weights: Tensor | None = None) -> Tensor:
     """Density from occupancy logits: ``tau = -ln softmax(logits)[free] / voxel_size`` (per metre).
 
     A ray crossing one voxel (length ``voxel_size``) keeps ``exp(-tau * voxel_size) = p_free`` of its
     light: the voxel's opacity is its occupied probability.
 
     Args:
-        logits: (B, K, X, Y, Z). Returns: (B, 1, X, Y, Z) in fp32 or wider.
+        logits: (B, K, X, Y, Z).
+        class_weights: optional (K,) weights the logits were trained with (class-weighted CE): the
+            softmax is taken of ``logits - ln w``, which undoes the weights' tilt of the posterior.
+    Returns:
+        (B, 1, X, Y, Z) in fp32 or wider.
     """
     lg = at_least_fp32(logits)
+    if class_weights is not None:
+        lg = lg - class_weights.to(lg).log().view(1, -1, *([1] * (lg.dim() - 2)))
     return (lg.logsumexp(dim=1, keepdim=True) - lg[:, free_id : free_id + 1]) / voxel_size
 
 
@@ -188,14 +197,14 @@ class VolumeRenderer(nn.Module):
             t_near, t_far = ray_box_intersect(origins, dirs, self.range_min, self.range_max, self.cfg.near)
             return ((t_far - t_near) * dirs.norm(dim=-1)).argsort()
 
-    def _volumes(self, feats: Tensor, logits: Tensor | None = None):
+    def _volumes(self, feats: Tensor, logits: Tensor | None = None, class_weights: Tensor | None = None):
         """Per-forward set-up: density (B, 1, X, Y, Z) and each head's prepared volume (or None)."""
         if self.density_head is not None:
             density = softplus_density(self.density_head(feats), self.cfg.density_shift)
         elif logits is None:
             raise ValueError("renderer: model.renderer.density_from=occupancy needs the occupancy logits")
         else:
-            density = occupancy_density(logits, self.free_id, self.voxel_size)
+            density = occupancy_density(logits, self.free_id, self.voxel_size, class_weights)
         volumes = []
         for name, head in self.heads.items():
             if head.input == "occupancy_logits" and logits is None:
@@ -242,7 +251,7 @@ class VolumeRenderer(nn.Module):
         Returns:
             {head name: loss, "distortion": loss (if its weight > 0)}, {"num_rays": int}.
         """
-        density, volumes = self._volumes(feats, logits)
+        density, volumes = self._volumes(feats, logits, class_weights)
         labels = {name: batch[head.label_key] for name, head in self.heads.items()}
         B, N = batch["cam2ego"].shape[:2]
         h, w = next(iter(labels.values())).shape[-2:]
@@ -296,9 +305,10 @@ class VolumeRenderer(nn.Module):
 
     @torch.no_grad()
     def render_maps(self, feats: Tensor, cam2ego: Tensor, label_intrinsics: Tensor, size: tuple[int, int],
-                    logits: Tensor | None = None) -> dict:
-        """Render full maps of every head (for visualisation): {name: (B, N, h, w, D)}; ``logits`` as in ``forward``."""
-        density, volumes = self._volumes(feats, logits)
+                    logits: Tensor | None = None, class_weights: Tensor | None = None) -> dict:
+        """Render full maps of every head (for visualisation): {name: (B, N, h, w, D)}; ``logits`` and
+        ``class_weights`` as in ``forward``."""
+        density, volumes = self._volumes(feats, logits, class_weights)
         B, N = cam2ego.shape[:2]
         h, w = size
         out = {name: [] for name in self.heads}
