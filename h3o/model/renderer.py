@@ -14,6 +14,7 @@ from h3o.geometry import pixel_rays
 from h3o.model.heads.base import LossContext, RayFields, pixels_last
 from h3o.model.render import (
     RaySamples,
+    batch_entries,
     distortion_loss,
     fixed_step_samples,
     ray_box_intersect,
@@ -21,6 +22,7 @@ from h3o.model.render import (
     rays_to_grid_coords,
     render_weights,
     sample_grid,
+    sample_stencil,
 )
 from h3o.structured import check_values
 
@@ -65,6 +67,13 @@ class RendererConfig:
     among the pixels labelled by the most heads first, then by fewer: on the synthetic and nuScenes
     data about half of the normal-labelled pixels carry no LiDAR label, so a uniform draw spends half
     the rays on normals alone) or 'uniform' (at random among pixels labelled by any head)."""
+    sampler: str = "auto"
+    """How the volumes are read at the ray samples (the same trilinear values either way):
+    'stencil' (``h3o.model.render.sample_stencil``: the 8 corner rows of each volume laid out
+    channels-last in fp32 once per forward pass, gathered by a sparse product and scattered back with
+    ``index_add_``; several times cheaper than grid_sample on CPU, whose 3D backward pass is a
+    single-threaded scalar loop), 'grid_sample' (``F.grid_sample``; fast on CUDA), or 'auto'
+    (grid_sample on CUDA, stencil elsewhere)."""
 
     def check(self) -> None:
         """Value checks run when the config is loaded (``h3o.config.check_values``)."""
@@ -78,6 +87,8 @@ class RendererConfig:
             raise ValueError(f"beyond_grid must be 'ignore' or 'supervise', got {self.beyond_grid!r}")
         if self.ray_draw not in ("most_labelled", "uniform"):
             raise ValueError(f"ray_draw must be 'most_labelled' or 'uniform', got {self.ray_draw!r}")
+        if self.sampler not in ("auto", "stencil", "grid_sample"):
+            raise ValueError(f"sampler must be 'auto', 'stencil' or 'grid_sample', got {self.sampler!r}")
 
 
 def at_least_fp32(x: Tensor) -> Tensor:
@@ -123,9 +134,11 @@ class VolumeRenderer(nn.Module):
         self.step = cfg.step_ratio * voxel_size
         self.density_head = nn.Conv3d(feat_channels, 1, 1)
 
-    @staticmethod
-    def _sampler(volume: Tensor, grid: Tensor) -> Tensor:
-        return sample_grid(volume, grid)
+    def _uses_stencil(self, device: torch.device) -> bool:
+        return self.cfg.sampler == "stencil" or (self.cfg.sampler == "auto" and device.type != "cuda")
+
+    def _sampler(self, volume: Tensor, grid: Tensor) -> Tensor:
+        return sample_stencil(volume, grid) if self._uses_stencil(volume.device) else sample_grid(volume, grid)
 
     def _render_chunk(self, origins, dirs, cam_rot, jitter, density, *volumes):
         """Render one chunk of rays of one batch element.
@@ -148,12 +161,12 @@ class VolumeRenderer(nn.Module):
         outs = [head.render(fields, vol if vol.numel() else None) for head, vol in zip(self.heads.values(), volumes)]
         return (*outs, distortion_loss(weights, t, delta_t))
 
-    def _render_rays(self, origins, dirs, cam_rot, jitter, density, volumes, b: int, use_ckpt: bool):
-        """Yield ``_render_chunk``'s outputs for consecutive chunks of the rays of batch element ``b``."""
-        vols_b = [v[b : b + 1] if v is not None else density.new_empty(0) for v in volumes]
+    def _render_rays(self, origins, dirs, cam_rot, jitter, density, volumes, use_ckpt: bool):
+        """Yield ``_render_chunk``'s outputs for consecutive chunks of the rays of one batch element,
+        whose (1, ...) density and volumes (or empty tensors) are given."""
         for s in range(0, origins.shape[0], self.cfg.ray_chunk):
             sl = slice(s, s + self.cfg.ray_chunk)
-            args = (origins[sl], dirs[sl], cam_rot[sl], jitter[sl], density[b : b + 1], *vols_b)
+            args = (origins[sl], dirs[sl], cam_rot[sl], jitter[sl], density, *volumes)
             yield checkpoint(self._render_chunk, *args, use_reentrant=False) if use_ckpt else self._render_chunk(*args)
 
     def _span_order(self, origins: Tensor, dirs: Tensor) -> Tensor:
@@ -162,9 +175,25 @@ class VolumeRenderer(nn.Module):
             return ((t_far - t_near) * dirs.norm(dim=-1)).argsort()
 
     def _volumes(self, feats: Tensor):
-        """Per-forward set-up: density (B, 1, X, Y, Z) and each head's prepared volume (or None)."""
+        """Per-forward set-up: for each batch element, its density (1, 1, X, Y, Z) and each head's
+        prepared volume (1, C, X, Y, Z) (an empty tensor for a head without one).
+
+        For the stencil sampler every volume is laid out once here as that sampler reads it:
+        channels-last (a volume is then a table of rows, ``volume_table``) and in fp32, the
+        precision grid_sample computes in under autocast, instead of at every chunk; the batch
+        entries' gradients come back as one tensor in that layout (``batch_entries``).
+        """
         density = softplus_density(self.density_head(feats), self.cfg.density_shift)
-        return density, [head.prepare(feats) for head in self.heads.values()]
+        volumes = [head.prepare(feats) for head in self.heads.values()]
+        B = feats.shape[0]
+        if self._uses_stencil(feats.device):
+            def entries(v):
+                return batch_entries(at_least_fp32(v).contiguous(memory_format=torch.channels_last_3d))
+        else:
+            def entries(v):
+                return [v[b : b + 1] for b in range(B)]
+        per_volume = [entries(density)] + [entries(v) if v is not None else [density.new_empty(0)] * B for v in volumes]
+        return [(d, list(vs)) for d, *vs in zip(*per_volume)]
 
     def _rays(self, cam2ego: Tensor, intrinsics: Tensor, size: tuple[int, int], idx: Tensor | None, jitter: bool):
         """The rays of one batch element's pixels, ordered by their length inside the grid so that
@@ -203,7 +232,7 @@ class VolumeRenderer(nn.Module):
         Returns:
             {head name: loss, "distortion": loss (if its weight > 0)}, {"num_rays": int}.
         """
-        density, volumes = self._volumes(feats)
+        volumes = self._volumes(feats)
         labels = {name: batch[head.label_key] for name, head in self.heads.items()}
         B, N = batch["cam2ego"].shape[:2]
         h, w = next(iter(labels.values())).shape[-2:]
@@ -233,7 +262,7 @@ class VolumeRenderer(nn.Module):
             for name in self.heads:
                 lab = pixels_last(labels[name])[b]
                 targets[name].append(lab.reshape(N * h * w, *lab.shape[3:])[idx])
-            for res in self._render_rays(origins, dirs, cam_rot, jitter, density, volumes, b, use_ckpt):
+            for res in self._render_rays(origins, dirs, cam_rot, jitter, *volumes[b], use_ckpt):
                 for name, r in zip(self.heads, res[:-1]):
                     outs[name].append(r)
                 dist.append(res[-1])
@@ -258,14 +287,14 @@ class VolumeRenderer(nn.Module):
     @torch.no_grad()
     def render_maps(self, feats: Tensor, cam2ego: Tensor, label_intrinsics: Tensor, size: tuple[int, int]) -> dict:
         """Render full maps of every head (for visualisation): {name: (B, N, h, w, D)}."""
-        density, volumes = self._volumes(feats)
+        volumes = self._volumes(feats)
         B, N = cam2ego.shape[:2]
         h, w = size
         out = {name: [] for name in self.heads}
         for b in range(B):
             idx, origins, dirs, cam_rot, jitter = self._rays(cam2ego[b], label_intrinsics[b], (h, w), None, jitter=False)
             parts = {name: [] for name in self.heads}
-            for res in self._render_rays(origins, dirs, cam_rot, jitter, density, volumes, b, use_ckpt=False):
+            for res in self._render_rays(origins, dirs, cam_rot, jitter, *volumes[b], use_ckpt=False):
                 for name, r in zip(self.heads, res[:-1]):
                     parts[name].append(r)
             for name in self.heads:
