@@ -258,6 +258,12 @@ def volume_table(volume: Tensor) -> Tensor:
     return volume.permute(0, 2, 3, 4, 1).reshape(-1, volume.shape[1])
 
 
+def stencil_gather(volume: Tensor, index: Tensor, weight: Tensor) -> Tensor:
+    """Trilinear reads of ``volume`` (1, C, X, Y, Z) through a ``trilinear_stencil`` (8, P) computed
+    for its size: (P, C). Reading several volumes at the same points shares one stencil."""
+    return _StencilGather.apply(volume_table(volume), index, weight)
+
+
 def sample_stencil(volume: Tensor, grid: Tensor) -> Tensor:
     """``sample_grid`` (trilinear, border padding, align_corners=False) computed as a gather of the 8
     corner rows of the channels-last table (``trilinear_stencil``, ``volume_table``) instead of
@@ -276,8 +282,7 @@ def sample_stencil(volume: Tensor, grid: Tensor) -> Tensor:
     """
     if volume.shape[0] != 1 or grid.shape[0] != 1:
         raise ValueError(f"sample_stencil: one volume and one point set, got volume {tuple(volume.shape)} and grid {tuple(grid.shape)}")
-    index, weight = trilinear_stencil(grid[0], volume.shape[2:])
-    return _StencilGather.apply(volume_table(volume), index, weight).unsqueeze(0)
+    return stencil_gather(volume, *trilinear_stencil(grid[0], volume.shape[2:])).unsqueeze(0)
 
 
 def sample_volume(volume: Tensor, points: Tensor, range_min, range_max) -> Tensor:

@@ -23,6 +23,8 @@ from h3o.model.render import (
     render_weights,
     sample_grid,
     sample_stencil,
+    stencil_gather,
+    trilinear_stencil,
 )
 from h3o.structured import check_values
 
@@ -154,10 +156,18 @@ class VolumeRenderer(nn.Module):
         M = max(1, int(math.ceil(float(span.max()))))
         t, delta_t, valid = fixed_step_samples(t_near, t_far, step_t, M, jitter)
         points = ray_points(*rays_to_grid_coords(origins, dirs, self.range_min, self.range_max), t)
-        tau = self._sampler(density, points.reshape(1, -1, 3)).view(t.shape) * valid
+        if self._uses_stencil(density.device):
+            # one stencil of every sample: the density reads all of them, the heads' volumes (same
+            # grid) read subsets of them through it (RayFields.sample_at)
+            stencil = trilinear_stencil(points.reshape(-1, 3), density.shape[2:])
+            tau = stencil_gather(density, *stencil)
+        else:
+            stencil = None
+            tau = self._sampler(density, points.reshape(1, -1, 3))
+        tau = tau.view(t.shape) * valid
         weights, t_end = render_weights(tau, delta_t * dnorm[:, None])
         rs = RaySamples(t=t, delta=delta_t, valid=valid, points=points, weights=weights, transmittance_end=t_end, t_far=t_far)
-        fields = RayFields(rs, cam_rot, self._sampler, self.cfg.min_weight)
+        fields = RayFields(rs, cam_rot, self._sampler, self.cfg.min_weight, stencil, density.shape[2:])
         outs = [head.render(fields, vol if vol.numel() else None) for head, vol in zip(self.heads.values(), volumes)]
         return (*outs, distortion_loss(weights, t, delta_t))
 

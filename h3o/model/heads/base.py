@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from torch import Tensor, nn
 
 from h3o.data.aux_labels import LabelSpec
-from h3o.model.render import RaySamples
+from h3o.model.render import RaySamples, stencil_gather
 
 
 class RayFields:
@@ -19,17 +19,35 @@ class RayFields:
         sample: ``sample(volume (1, C, X, Y, Z), points (R, S, 3)) -> (R, S, C)`` trilinear reader of
             points given like ``samples.points`` (grid_sample coordinates).
         min_weight: samples whose rendering weight is below it may be skipped by ``composite``.
+        stencil: optional ``trilinear_stencil`` (index, weight) of every sample of ``samples.points``
+            for volumes of spatial size ``stencil_size``: ``sample_at`` and ``composite`` then read
+            such volumes through it (the stencil sampler) instead of locating the points again.
     """
 
-    def __init__(self, samples: RaySamples, cam_rot: Tensor, sampler, min_weight: float = 0.0):
+    def __init__(self, samples: RaySamples, cam_rot: Tensor, sampler, min_weight: float = 0.0,
+                 stencil: tuple[Tensor, Tensor] | None = None, stencil_size: tuple[int, ...] | None = None):
         self.samples = samples
         self.cam_rot = cam_rot
         self._sampler = sampler
         self.min_weight = min_weight
+        self.stencil = stencil
+        self.stencil_size = tuple(stencil_size) if stencil_size is not None else None
 
     def sample(self, volume: Tensor, points: Tensor) -> Tensor:
+        """Trilinear reads at any points (R, S, 3) given like ``samples.points``: (R, S, C)."""
         R, S, _ = points.shape
         return self._sampler(volume, points.reshape(1, R * S, 3)).view(R, S, -1)
+
+    def sample_at(self, volume: Tensor, r: Tensor, i: Tensor) -> Tensor:
+        """Trilinear reads at the samples ``(r, i)`` (ray, sample index tensors of one shape S):
+        (*S, C); the same values as ``sample(volume, samples.points[r, i])``."""
+        if self.stencil is not None and tuple(volume.shape[2:]) == self.stencil_size:
+            flat = (r * self.samples.t.shape[1] + i).reshape(-1)
+            index, weight = self.stencil
+            values = stencil_gather(volume, index[:, flat], weight[:, flat])
+        else:
+            values = self._sampler(volume, self.samples.points[r, i].reshape(1, -1, 3))[0]
+        return values.view(*r.shape, -1)
 
     def composite(self, volume: Tensor, num_samples: int | None = None) -> Tensor:
         """``sum_i w_i V(p_i)`` over the first ``num_samples`` samples of every ray: (R, C).
@@ -43,7 +61,7 @@ class RayFields:
         w = s.weights[:, :num_samples] if num_samples else s.weights
         keep = (w.detach() >= self.min_weight) & s.valid[:, : w.shape[1]] if self.min_weight > 0 else s.valid[:, : w.shape[1]]
         r, i = keep.nonzero(as_tuple=True)
-        values = self._sampler(volume, s.points[r, i].unsqueeze(0))[0]  # (Q, C)
+        values = self.sample_at(volume, r, i)  # (Q, C)
         out = values.new_zeros(w.shape[0], values.shape[1])
         return out.index_add(0, r, w[r, i].unsqueeze(1) * values)
 

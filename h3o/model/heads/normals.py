@@ -55,14 +55,15 @@ class NormalHead(AuxHead):
         return feats
 
     def render(self, fields: RayFields, volume: Tensor | None) -> Tensor:
-        s = fields.samples
-        w, pts = s.weights, s.points
+        w = fields.samples.weights
+        R, M = w.shape
         k = self.cfg.top_k
-        if 0 < k < w.shape[1]:
+        if 0 < k < M:
             idx = w.detach().topk(k, dim=-1).indices  # (R, k)
             w = w.gather(1, idx)
-            pts = pts.gather(1, idx.unsqueeze(-1).expand(-1, -1, 3))
-        feats = fields.sample(volume, pts)  # (R, S, C)
+        else:
+            idx = torch.arange(M, device=w.device).expand(R, M)
+        feats = fields.sample_at(volume, torch.arange(R, device=w.device)[:, None].expand_as(idx), idx)  # (R, S, C)
         n = F.normalize(self.mlp(feats), dim=-1)
         n_ego = F.normalize(composite(w, n), dim=-1, eps=1e-6)
         return torch.einsum("rji,rj->ri", fields.cam_rot, n_ego)  # R^T n: ego -> camera frame
