@@ -183,3 +183,20 @@ def test_sampler_choice_is_checked():
     r = make_renderer("auto")
     assert r._uses_stencil(torch.device("cpu")) and not r._uses_stencil(torch.device("cuda"))
     assert not make_renderer("grid_sample")._uses_stencil(torch.device("cpu"))
+
+
+@pytest.mark.parametrize("sampler", ["grid_sample", "stencil"])
+def test_no_kept_sample_and_non_finite_features(sampler):
+    """A chunk where no sample reaches min_weight (an empty volume) composites zeros, and non-finite
+    features give non-finite losses (the training step's check reports them) rather than an error."""
+    batch = random_batch(B=1)
+    r = make_renderer(sampler).train()
+    with torch.no_grad():
+        r.density_head.weight.zero_()
+        r.density_head.bias.fill_(-30.0)  # softplus(-30): no light absorbed, every weight ~0
+    losses, info = r(torch.zeros(1, 4, 40, 40, 10), batch)
+    assert info["num_rays"] == 50 and all(torch.isfinite(v) for v in losses.values())
+    bad = torch.zeros(1, 4, 40, 40, 10)
+    bad[0, :, 20] = float("nan")
+    losses, _ = r(bad, batch)
+    assert not all(torch.isfinite(v) for v in losses.values())

@@ -47,7 +47,7 @@ class RayFields:
             values = stencil_gather(volume, index[:, flat], weight[:, flat])
         else:
             values = self._sampler(volume, self.samples.points[r, i].reshape(1, -1, 3))[0]
-        return values.view(*r.shape, -1)
+        return values.view(*r.shape, values.shape[-1])  # (not -1: no sample kept is (0, C))
 
     def composite(self, volume: Tensor, num_samples: int | None = None) -> Tensor:
         """``sum_i w_i V(p_i)`` over the first ``num_samples`` samples of every ray: (R, C).
