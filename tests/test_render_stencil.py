@@ -200,3 +200,19 @@ def test_no_kept_sample_and_non_finite_features(sampler):
     bad[0, :, 20] = float("nan")
     losses, _ = r(bad, batch)
     assert not all(torch.isfinite(v) for v in losses.values())
+
+
+def test_stencil_with_chunk_checkpointing_equals_without():
+    """``renderer.checkpoint`` (recompute each chunk in the backward pass, the paper setting's memory
+    bound) gives the same losses and gradients with the stencil sampler."""
+    batch = random_batch()
+    feats = (torch.randn(2, 4, 40, 40, 10, generator=torch.Generator().manual_seed(9)) * 0.5).contiguous(memory_format=torch.channels_last_3d)
+    plain = render_and_grad("stencil", feats, batch)
+    r = make_renderer("stencil").train()
+    r.cfg.checkpoint = True
+    f = feats.clone().requires_grad_(True)
+    losses, _ = r(f, batch, class_weights=torch.rand(5, generator=torch.Generator().manual_seed(7)) + 0.5)
+    sum(losses.values()).backward()
+    for k, v in plain[0].items():
+        assert abs(losses[k].item() - v) <= 1e-6 * max(1.0, abs(v)), k
+    assert torch.allclose(f.grad, plain[1], atol=1e-7, rtol=1e-5)
