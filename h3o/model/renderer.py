@@ -71,11 +71,12 @@ class RendererConfig:
     the rays on normals alone) or 'uniform' (at random among pixels labelled by any head)."""
     sampler: str = "auto"
     """How the volumes are read at the ray samples (the same trilinear values either way):
-    'stencil' (``h3o.model.render.sample_stencil``: the 8 corner rows of each volume laid out
-    channels-last in fp32 once per forward pass, gathered by a sparse product and scattered back with
-    ``index_add_``; several times cheaper than grid_sample on CPU, whose 3D backward pass is a
-    single-threaded scalar loop), 'grid_sample' (``F.grid_sample``; fast on CUDA), or 'auto'
-    (grid_sample on CUDA, stencil elsewhere)."""
+    'stencil' (``h3o.model.render.trilinear_stencil``: the 8 corner rows of each volume laid out
+    channels-last in fp32 once per forward pass, one stencil per chunk for the density and every
+    head; read by a gather / sparse product, scattered back by ``index_add_`` / scipy's transposed
+    product: much cheaper on CPU than grid_sample, whose 3D backward pass is a single-threaded scalar
+    loop), 'grid_sample' (``F.grid_sample``, the old path; fast on CUDA), or 'auto' (grid_sample on
+    CUDA, stencil elsewhere)."""
 
     def check(self) -> None:
         """Value checks run when the config is loaded (``h3o.config.check_values``)."""
