@@ -14,6 +14,7 @@ from h3o.geometry import pixel_rays
 from h3o.model.heads.base import LossContext, RayFields, pixels_last
 from h3o.model.render import (
     RaySamples,
+    batch_entries,
     distortion_loss,
     fixed_step_samples,
     ray_box_intersect,
@@ -21,6 +22,9 @@ from h3o.model.render import (
     rays_to_grid_coords,
     render_weights,
     sample_grid,
+    sample_stencil,
+    stencil_gather,
+    trilinear_stencil,
 )
 from h3o.structured import check_values
 
@@ -75,6 +79,14 @@ class RendererConfig:
     among the pixels labelled by the most heads first, then by fewer: on the synthetic and nuScenes
     data about half of the normal-labelled pixels carry no LiDAR label, so a uniform draw spends half
     the rays on normals alone) or 'uniform' (at random among pixels labelled by any head)."""
+    sampler: str = "auto"
+    """How the volumes are read at the ray samples (the same trilinear values either way):
+    'stencil' (``h3o.model.render.trilinear_stencil``: the 8 corner rows of each volume laid out
+    channels-last in fp32 once per forward pass, one stencil per chunk for the density and every
+    head; read by a gather / sparse product, scattered back by ``index_add_`` / scipy's transposed
+    product: much cheaper on CPU than grid_sample, whose 3D backward pass is a single-threaded scalar
+    loop), 'grid_sample' (``F.grid_sample``, the old path; fast on CUDA), or 'auto' (grid_sample on
+    CUDA, stencil elsewhere)."""
 
     def check(self) -> None:
         """Value checks run when the config is loaded (``h3o.config.check_values``)."""
@@ -90,6 +102,8 @@ class RendererConfig:
             raise ValueError(f"density_from must be 'features' or 'occupancy', got {self.density_from!r}")
         if self.ray_draw not in ("most_labelled", "uniform"):
             raise ValueError(f"ray_draw must be 'most_labelled' or 'uniform', got {self.ray_draw!r}")
+        if self.sampler not in ("auto", "stencil", "grid_sample"):
+            raise ValueError(f"sampler must be 'auto', 'stencil' or 'grid_sample', got {self.sampler!r}")
 
 
 def at_least_fp32(x: Tensor) -> Tensor:
@@ -159,9 +173,11 @@ class VolumeRenderer(nn.Module):
             raise ValueError("model.renderer.density_from=occupancy needs the dataset's free class id")
         self.density_head = nn.Conv3d(feat_channels, 1, 1) if cfg.density_from == "features" else None
 
-    @staticmethod
-    def _sampler(volume: Tensor, grid: Tensor) -> Tensor:
-        return sample_grid(volume, grid)
+    def _uses_stencil(self, device: torch.device) -> bool:
+        return self.cfg.sampler == "stencil" or (self.cfg.sampler == "auto" and device.type != "cuda")
+
+    def _sampler(self, volume: Tensor, grid: Tensor) -> Tensor:
+        return sample_stencil(volume, grid) if self._uses_stencil(volume.device) else sample_grid(volume, grid)
 
     def _render_chunk(self, origins, dirs, cam_rot, jitter, density, *volumes):
         """Render one chunk of rays of one batch element.
@@ -177,19 +193,27 @@ class VolumeRenderer(nn.Module):
         M = max(1, int(math.ceil(float(span.max()))))
         t, delta_t, valid = fixed_step_samples(t_near, t_far, step_t, M, jitter)
         points = ray_points(*rays_to_grid_coords(origins, dirs, self.range_min, self.range_max), t)
-        tau = self._sampler(density, points.reshape(1, -1, 3)).view(t.shape) * valid
+        if self._uses_stencil(density.device):
+            # one stencil of every sample: the density reads all of them, the heads' volumes (same
+            # grid) read subsets of them through it (RayFields.sample_at)
+            stencil = trilinear_stencil(points.reshape(-1, 3), density.shape[2:])
+            tau = stencil_gather(density, *stencil)
+        else:
+            stencil = None
+            tau = self._sampler(density, points.reshape(1, -1, 3))
+        tau = tau.view(t.shape) * valid
         weights, t_end = render_weights(tau, delta_t * dnorm[:, None])
         rs = RaySamples(t=t, delta=delta_t, valid=valid, points=points, weights=weights, transmittance_end=t_end, t_far=t_far)
-        fields = RayFields(rs, cam_rot, self._sampler, self.cfg.min_weight)
+        fields = RayFields(rs, cam_rot, self._sampler, self.cfg.min_weight, stencil, density.shape[2:])
         outs = [head.render(fields, vol if vol.numel() else None) for head, vol in zip(self.heads.values(), volumes)]
         return (*outs, distortion_loss(weights, t, delta_t))
 
-    def _render_rays(self, origins, dirs, cam_rot, jitter, density, volumes, b: int, use_ckpt: bool):
-        """Yield ``_render_chunk``'s outputs for consecutive chunks of the rays of batch element ``b``."""
-        vols_b = [v[b : b + 1] if v is not None else density.new_empty(0) for v in volumes]
+    def _render_rays(self, origins, dirs, cam_rot, jitter, density, volumes, use_ckpt: bool):
+        """Yield ``_render_chunk``'s outputs for consecutive chunks of the rays of one batch element,
+        whose (1, ...) density and volumes (or empty tensors) are given."""
         for s in range(0, origins.shape[0], self.cfg.ray_chunk):
             sl = slice(s, s + self.cfg.ray_chunk)
-            args = (origins[sl], dirs[sl], cam_rot[sl], jitter[sl], density[b : b + 1], *vols_b)
+            args = (origins[sl], dirs[sl], cam_rot[sl], jitter[sl], density, *volumes)
             yield checkpoint(self._render_chunk, *args, use_reentrant=False) if use_ckpt else self._render_chunk(*args)
 
     def _span_order(self, origins: Tensor, dirs: Tensor) -> Tensor:
@@ -198,7 +222,16 @@ class VolumeRenderer(nn.Module):
             return ((t_far - t_near) * dirs.norm(dim=-1)).argsort()
 
     def _volumes(self, feats: Tensor, logits: Tensor | None = None, class_weights: Tensor | None = None):
-        """Per-forward set-up: density (B, 1, X, Y, Z) and each head's prepared volume (or None)."""
+        """Per-forward set-up: for each batch element, its density (1, 1, X, Y, Z) and each head's
+        prepared volume (1, C, X, Y, Z) (an empty tensor for a head without one). The density comes
+        from the features' density head or from the occupancy logits (``density_from``); a head whose
+        ``input`` is 'occupancy_logits' prepares its volume from the logits.
+
+        For the stencil sampler every volume is laid out once here as that sampler reads it:
+        channels-last (a volume is then a table of rows, ``volume_table``) and in fp32, the
+        precision grid_sample computes in under autocast, instead of at every chunk; the batch
+        entries' gradients come back as one tensor in that layout (``batch_entries``).
+        """
         if self.density_head is not None:
             density = softplus_density(self.density_head(feats), self.cfg.density_shift)
         elif logits is None:
@@ -210,7 +243,15 @@ class VolumeRenderer(nn.Module):
             if head.input == "occupancy_logits" and logits is None:
                 raise ValueError(f"renderer: head '{name}' renders the occupancy logits, and none were given")
             volumes.append(head.prepare(logits if head.input == "occupancy_logits" else feats))
-        return density, volumes
+        B = feats.shape[0]
+        if self._uses_stencil(feats.device):
+            def entries(v):
+                return batch_entries(at_least_fp32(v).contiguous(memory_format=torch.channels_last_3d))
+        else:
+            def entries(v):
+                return [v[b : b + 1] for b in range(B)]
+        per_volume = [entries(density)] + [entries(v) if v is not None else [density.new_empty(0)] * B for v in volumes]
+        return [(d, list(vs)) for d, *vs in zip(*per_volume)]
 
     def _rays(self, cam2ego: Tensor, intrinsics: Tensor, size: tuple[int, int], idx: Tensor | None, jitter: bool):
         """The rays of one batch element's pixels, ordered by their length inside the grid so that
@@ -251,7 +292,7 @@ class VolumeRenderer(nn.Module):
         Returns:
             {head name: loss, "distortion": loss (if its weight > 0)}, {"num_rays": int}.
         """
-        density, volumes = self._volumes(feats, logits, class_weights)
+        volumes = self._volumes(feats, logits, class_weights)
         labels = {name: batch[head.label_key] for name, head in self.heads.items()}
         B, N = batch["cam2ego"].shape[:2]
         h, w = next(iter(labels.values())).shape[-2:]
@@ -281,7 +322,7 @@ class VolumeRenderer(nn.Module):
             for name in self.heads:
                 lab = pixels_last(labels[name])[b]
                 targets[name].append(lab.reshape(N * h * w, *lab.shape[3:])[idx])
-            for res in self._render_rays(origins, dirs, cam_rot, jitter, density, volumes, b, use_ckpt):
+            for res in self._render_rays(origins, dirs, cam_rot, jitter, *volumes[b], use_ckpt):
                 for name, r in zip(self.heads, res[:-1]):
                     outs[name].append(r)
                 dist.append(res[-1])
@@ -308,14 +349,14 @@ class VolumeRenderer(nn.Module):
                     logits: Tensor | None = None, class_weights: Tensor | None = None) -> dict:
         """Render full maps of every head (for visualisation): {name: (B, N, h, w, D)}; ``logits`` and
         ``class_weights`` as in ``forward``."""
-        density, volumes = self._volumes(feats, logits, class_weights)
+        volumes = self._volumes(feats, logits, class_weights)
         B, N = cam2ego.shape[:2]
         h, w = size
         out = {name: [] for name in self.heads}
         for b in range(B):
             idx, origins, dirs, cam_rot, jitter = self._rays(cam2ego[b], label_intrinsics[b], (h, w), None, jitter=False)
             parts = {name: [] for name in self.heads}
-            for res in self._render_rays(origins, dirs, cam_rot, jitter, density, volumes, b, use_ckpt=False):
+            for res in self._render_rays(origins, dirs, cam_rot, jitter, *volumes[b], use_ckpt=False):
                 for name, r in zip(self.heads, res[:-1]):
                     parts[name].append(r)
             for name in self.heads:
