@@ -327,8 +327,14 @@ def _render_weights(density: Tensor, delta: Tensor):
 
 
 def composite(weights: Tensor, values: Tensor) -> Tensor:
-    """Weighted sum over samples: (R, M) weights, (R, M, C) values -> (R, C)."""
-    return torch.einsum("rm,rmc->rc", weights, values)
+    """Weighted sum over samples: (R, M) weights, (R, M, C) values -> (R, C).
+
+    In fp32 or wider under autocast too: in bf16 the rendered depth (a sum of ~100 weights times
+    depths of up to ~40 m) would be off by about 0.2 %, the size of what the depth loss resolves.
+    """
+    with torch.autocast(weights.device.type, enabled=False):
+        wide = torch.promote_types(torch.promote_types(weights.dtype, values.dtype), torch.float32)
+        return torch.einsum("rm,rmc->rc", weights.to(wide), values.to(wide))
 
 
 def distortion_loss(weights: Tensor, t: Tensor, delta: Tensor) -> Tensor:
