@@ -100,6 +100,10 @@ class H3OModule(L.LightningModule):
         return terms
 
     def training_step(self, batch, batch_idx):
+        if self.renderer is None and "has_occ" in batch and not bool(batch["has_occ"].any()):
+            # nothing supervises this batch (3D only, no sample with 3D labels): no optimiser step,
+            # which momentum and weight decay alone would otherwise still take (3D-label budgets)
+            return None
         # BatchNorm running statistics change in the forward pass, before the loss is known: keep a
         # copy so that a rejected step leaves them (and so every later checkpoint) as they were
         saved = {k: b.detach().clone() for k, b in self.named_buffers() if b is not None}

@@ -159,3 +159,20 @@ def test_semantic_ce_class_weights_by_hand():
     want = (1.0 * nll[0, 0] + 3.0 * nll[1, 1]) / 4.0
     assert torch.allclose(semantic_ce(logits, target, w), want)
     assert torch.allclose(semantic_ce(logits, target), (nll[0, 0] + nll[1, 1]) / 2)
+
+
+def test_3d_only_takes_no_optimiser_step_on_a_batch_without_3d_labels(monkeypatch):
+    from test_lit_reconstruction import batch, tiny_cfg
+
+    from h3o.lit import H3OModule, OptimConfig
+
+    cfg = tiny_cfg()
+    cfg.aux.depth = cfg.aux.semantics = cfg.aux.normals = None
+    m = H3OModule(cfg, OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)])
+    assert m.renderer is None
+    monkeypatch.setattr(m, "log", lambda *a, **k: None)
+    b = batch(B=2)
+    b["has_occ"][1] = False
+    assert torch.is_tensor(m.training_step(b, 0))  # one labelled sample: a step
+    b["has_occ"][0] = False
+    assert m.training_step(b, 0) is None  # none: Lightning skips the optimiser step
