@@ -94,9 +94,9 @@ def lovasz_softmax(logits: Tensor, target: Tensor, mask: Tensor | None = None) -
         return logits.sum() * 0.0
     labels = target[valid]
     present = torch.bincount(labels, minlength=logits.shape[1]).nonzero().squeeze(1)  # (Kp,)
-    probs = logits.float().movedim(1, -1)[valid].softmax(dim=-1)[:, present]  # (P, Kp)
-    fg = (labels[:, None] == present[None, :]).float()
+    probs = logits.float().movedim(1, -1)[valid].softmax(dim=-1)[:, present].T  # (Kp, P)
+    fg = (labels[None, :] == present[:, None]).float()
     errors = (fg - probs).abs()
-    errors_sorted, perm = errors.sort(dim=0, descending=True)
-    grad = lovasz_grad(fg.gather(0, perm))
-    return (errors_sorted * grad).sum(0).mean()
+    errors_sorted, perm = errors.sort(dim=1, descending=True)  # along the contiguous dim: faster on CPU
+    grad = lovasz_grad(fg.gather(1, perm).T).T
+    return (errors_sorted * grad).sum(1).mean()
