@@ -1,15 +1,16 @@
 # The CPU demo: the built-in synthetic benchmark (generated on first use) and a small H3O with all
 # three auxiliary renderers. `python -m h3o.fit --conf conf/synthetic.yaml` trains and evaluates it
-# in minutes on 2 CPU cores. Recipe (issue 10): bf16 autocast (the CPU's AMX), 12 epochs = 384 steps
-# of batch 2, 1024 rays per sample drawn from the most-labelled pixels first, one validation at the
-# end (rendering the full reconstruction maps costs about as much as 100 training steps' rays).
-# Its mIoU and idle wall time are to be measured (docs/SWEEPS.md, "Findings").
+# in under 10 minutes on 2 CPU cores. Recipe (issue 10; docs/SWEEPS.md, "Findings"): 128 training
+# scenes, bf16 autocast (the CPU's AMX), 16 epochs = 1024 steps of batch 2, 1024 rays per sample drawn
+# from the most-labelled pixels first, one validation at the end (it renders the full reconstruction
+# maps), and four options beyond the paper (docs/MODEL.md): density and 2D semantics rendered from the
+# occupancy logits, a Lovasz-softmax term, voxel coordinates and a half-resolution level in the 3D head.
 name: synthetic_demo
 seed: 0
 data:
   root: data/synthetic_cpu
   synthetic:
-    train: 64
+    train: 128
     val: 16
     seed: 0
     grid: cpu
@@ -21,21 +22,23 @@ model:
   num_classes: 18
   grid: {range_min: [-25.6, -25.6, -1.0], range_max: [25.6, 25.6, 5.4], voxel_size: 0.8}
   backbone: {name: resnet18, out_indices: [1, 2, 3], channels: 32, stride: 8}
-  occ_head: {channels: 32, num_blocks: 2}
+  occ_head: {channels: 32, num_blocks: 2, coarse_blocks: 2}
   class_weighting: log_inverse
-  renderer: {step_ratio: 0.5, rays_per_sample: 1024, ray_chunk: 1024, checkpoint: false}
+  lovasz_weight: 1.0
+  lifter: {append_coords: true}
+  renderer: {step_ratio: 0.5, rays_per_sample: 1024, ray_chunk: 1024, checkpoint: false, density_from: occupancy}
   aux:
     depth: {weight: 0.05}
-    semantics: {weight: 0.05}
+    semantics: {weight: 0.05, from_occupancy: true}
     normals: {weight: 0.05}
 optim:
   lr: 2.0e-3
   weight_decay: 0.01
-  warmup_steps: 20
+  warmup_steps: 40
 trainer:
-  max_epochs: 12
+  max_epochs: 16
   precision: bf16-mixed
   accelerator: cpu
   devices: 1
-  check_val_every_n_epoch: 12
+  check_val_every_n_epoch: 16
   log_every_n_steps: 10

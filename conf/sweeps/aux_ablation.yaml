@@ -1,13 +1,15 @@
 # Which 2D supervision helps? (paper, Occ3D-nuScenes: 3D only 26.04 mIoU, 3D + depth/semantics/normals 28.45)
 #   python -m h3o.sweep conf/sweeps/aux_ablation.yaml [--dry-run] [--out DIR] [--seeds 0] [--set key=value]
-# Sized for the CPU demo config (its recipe: 12 epochs, bf16, one validation at the end): 5 variants x 3 seeds;
+# Sized to about 5 minutes a run on 2 idle cores: the CPU demo config at 8 epochs instead of 14: 5 variants x 3 seeds;
 # the time per run is the demo's (target <= 6 min on 2 idle cores; to be measured, docs/SWEEPS.md).
 name: aux_ablation
 description: >
   Auxiliary rendered supervision on the synthetic benchmark (the CPU demo:
-  conf/synthetic.yaml, 64 train / 16 val scenes at 96x176, ResNet18 with 32 channels, 12 epochs).
+  conf/synthetic.yaml, 128 train / 16 val scenes at 96x176, ResNet18 with 32 channels, 8 epochs).
 base: [conf/synthetic.yaml]
 overrides:
+  - trainer.max_epochs=8
+  - trainer.check_val_every_n_epoch=8
   - trainer.log_every_n_steps=8
   - trainer.progress_bar=false
 seeds: [0, 1, 2]

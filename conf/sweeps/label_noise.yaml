@@ -2,14 +2,16 @@
 # 3D only vs all heads, trained on clean vs corrupted (label_noise 0.5) 3D labels; validation labels
 # are exact in both datasets (same scenes, same seeds).
 #   python -m h3o.sweep conf/sweeps/label_noise.yaml [--dry-run] [--out DIR] [--seeds 0] [--set key=value]
-# Sized for the CPU demo config (its recipe: 12 epochs, bf16, one validation at the end): 4 variants x 3 seeds
-# (plus generating the noisy copy); the time per run is the demo's (target <= 6 min on 2 idle cores; to be measured).
+# Sized to about 5 minutes a run on 2 idle cores: the CPU demo config at 8 epochs instead of 14: 4 variants x 3 seeds
+# (plus generating the noisy copy).
 name: label_noise
 description: >
   Clean vs corrupted training 3D labels, 3D-only vs all 2D heads (the CPU demo:
-  conf/synthetic.yaml, 64 train / 16 val scenes at 96x176, ResNet18 with 32 channels, 12 epochs).
+  conf/synthetic.yaml, 128 train / 16 val scenes at 96x176, ResNet18 with 32 channels, 8 epochs).
 base: [conf/synthetic.yaml]
 overrides:
+  - trainer.max_epochs=8
+  - trainer.check_val_every_n_epoch=8
   - trainer.log_every_n_steps=8
   - trainer.progress_bar=false
 seeds: [0, 1, 2]
