@@ -16,7 +16,7 @@ EXPERIMENTS = sorted(str(p.relative_to(ROOT)) for p in (ROOT / "conf" / "experim
 def build_on_meta(cfg):
     with torch.device("meta"):
         net = H3ONet(cfg.model)
-        renderer = build_renderer(cfg.model)
+        renderer = build_renderer(cfg.model, free_id=0)  # any id: building reads no data
     return net, renderer
 
 

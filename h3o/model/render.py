@@ -212,6 +212,7 @@ def _stencil_transpose_product(index: Tensor, weight: Tensor, grad: Tensor, rows
     if use_scipy is None:
         use_scipy = grad.device.type == "cpu" and grad.dtype in (torch.float32, torch.float64)
     if use_scipy:
+        # deferred: scipy, only for the CPU backward of the stencil sampler
         import scipy.sparse
 
         crow = np.arange(0, 8 * P + 1, 8, dtype=np.int32)
