@@ -179,10 +179,14 @@ class Lifter(nn.Module):
         -> volume (B, C [+1 count] [+3 coords], X, Y, Z)."""
         B, N, C = features.shape[:3]
         vol, count = lift_features(features, cam2ego, intrinsics, self.points.to(torch.promote_types(features.dtype, torch.float32)), self.cfg.chunk, self.cfg.sparse)
+        rows = vol.transpose(1, 2)  # (B, P, C), a view of lift_features' (B, P, C) memory
+        extra = []
         if self.cfg.append_count:
-            vol = torch.cat([vol, (count / N).unsqueeze(1)], dim=1)
+            extra.append((count / N).unsqueeze(-1))
         if self.cfg.append_coords:
-            vol = torch.cat([vol, self.coords.to(vol.dtype).T.unsqueeze(0).expand(B, -1, -1)], dim=1)
+            extra.append(self.coords.to(rows.dtype).unsqueeze(0).expand(B, -1, -1))
+        if extra:
+            rows = torch.cat([rows, *extra], dim=-1)  # one copy, still (B, P, C') rows
         X, Y, Z = self.grid_shape
-        # (B, C, P) -> (B, C, X, Y, Z) in channels_last_3d memory (free when vol is a (B, P, C) view)
-        return vol.transpose(1, 2).reshape(B, X, Y, Z, -1).permute(0, 4, 1, 2, 3)
+        # (B, P, C) -> (B, C, X, Y, Z) in channels_last_3d memory (free for contiguous rows)
+        return rows.reshape(B, X, Y, Z, -1).permute(0, 4, 1, 2, 3)
