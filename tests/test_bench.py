@@ -178,6 +178,24 @@ def test_agreement_known_answer():
     assert a["agreement_vs_fp32"] == 0.75 and a["max_abs_logit_diff_vs_fp32"] == 2.0
 
 
+def test_bf16_targets_come_from_the_bf16_row_not_the_fp32_run():
+    """An fp32 run's own agreement is 1 by construction: the bf16 targets read the bf16 row (the
+    run's own under --amp bf16, its side-by-side row otherwise) and are n/a without one."""
+    from h3o.bench.report import bf16_summary, check_targets
+
+    fp = {"latency_s": 6.0, "peak_mem_bytes": 1.1e9, "agreement_vs_fp32": 1.0}
+    bf = {"latency_s": 2.0, "peak_mem_bytes": 0.8e9, "agreement_vs_fp32": 0.98}
+    both = bf16_summary({"none": fp, "bf16": bf})
+    assert both == {"bf16_agreement_vs_fp32": 0.98, "bf16_peak_mem_bytes": 0.8e9, "bf16_speedup_vs_fp32": 3.0}
+    met = {t["key"]: t["met"] for t in check_targets({"agreement_vs_fp32": 1.0, **both})}
+    assert met["bf16_agreement_vs_fp32"] is False and met["bf16_speedup_vs_fp32"] is True
+    assert met["bf16_peak_mem_bytes"] is True
+    alone = bf16_summary({"none": fp})
+    assert alone == dict.fromkeys(both)
+    assert {t["key"]: t["met"] for t in check_targets(alone)}["bf16_agreement_vs_fp32"] is None
+    assert bf16_summary({"bf16": bf})["bf16_speedup_vs_fp32"] is None
+
+
 def test_build_net_loads_checkpoint_weights(tmp_path):
     """--ckpt: the bench's network carries the checkpoint's weights, not the seeded init."""
     from dataclasses import asdict
@@ -225,6 +243,8 @@ def test_bench_bf16_side_by_side_with_onnxruntime(tmp_path):
     assert [r["runtime"].split(" (")[0] for r in rows] == ["PyTorch fp32", "PyTorch bf16 autocast",
                                                            f"ONNX Runtime {res['onnxruntime_version']} fp32"]
     assert rows[0]["agreement_vs_fp32"] == 1.0 and rows[1]["agreement_vs_fp32"] == res["agreement_vs_fp32"]
+    assert res["bf16_agreement_vs_fp32"] == res["agreement_vs_fp32"]
+    assert res["bf16_speedup_vs_fp32"] == pytest.approx(rows[0]["latency_s"] / rows[1]["latency_s"])
     assert res["onnxruntime_latency_s"] > 0 and res["onnxruntime_max_abs_logit_diff_vs_fp32"] < 1e-4
     assert res["onnxruntime_agreement_vs_fp32"] > 0.999
     md = (tmp_path / "b.md").read_text()

@@ -16,8 +16,21 @@ TARGETS = [
     ("train_step_ratio_aux_vs_3d", "<=", 1.5, "aux training step <= 1.5x the 3D-only step"),
     ("train_peak_mem_bytes_aux", "<=", 16e9, "training step (batch 1, all heads) fits in 16 GB"),
     ("achieved_fraction_of_matmul", ">=", 0.60, "achieved MAC/s >= 60% of the matmul rate in the run's dtype (CPU)"),
-    ("agreement_vs_fp32", ">=", 0.995, "argmax agreement with the fp32 model >= 99.5% (meant for a trained --ckpt)"),
+    # the bf16 rows: from the run itself under --amp bf16, or from its --side-by-side row (``bf16_summary``)
+    ("bf16_agreement_vs_fp32", ">=", 0.995, "bf16 argmax agreement with the fp32 model >= 99.5% (meant for a trained --ckpt)"),
+    ("bf16_speedup_vs_fp32", ">=", 2.5, "bf16 inference >= 2.5x faster than fp32 in the same run (--side-by-side)"),
+    ("bf16_peak_mem_bytes", "<=", 1e9, "peak inference memory in bf16 <= 1 GB"),
 ]
+
+
+def bf16_summary(rows: dict) -> dict:
+    """The bf16 target keys from the inference results of one run (``rows``: amp -> result):
+    ``bf16_agreement_vs_fp32`` and ``bf16_peak_mem_bytes`` when bf16 was measured, and
+    ``bf16_speedup_vs_fp32`` (fp32 latency / bf16 latency) when both were; None where not measured."""
+    bf, fp = rows.get("bf16"), rows.get("none")
+    return {"bf16_agreement_vs_fp32": bf["agreement_vs_fp32"] if bf else None,
+            "bf16_peak_mem_bytes": bf["peak_mem_bytes"] if bf else None,
+            "bf16_speedup_vs_fp32": fp["latency_s"] / bf["latency_s"] if bf and fp else None}
 
 
 def check_targets(res: dict) -> list[dict]:

@@ -11,7 +11,7 @@ import torch
 
 from h3o.bench.counting import count_params, model_macs
 from h3o.bench.measure import amp_dtype, device_info, matmul_rate, run_job, spec_for
-from h3o.bench.report import check_targets
+from h3o.bench.report import bf16_summary, check_targets
 from h3o.inference import load_module
 from h3o.model.net import H3ONet
 
@@ -123,6 +123,7 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
         ort_res = run_job("onnxruntime", spec_for(model, image_size=list(image_size), **common), isolate)
         res.update(ort_res)
     res["side_by_side"] = side_table(rows, res)
+    res.update(bf16_summary(rows))
     res["train"], res["train_step_ratio_aux_vs_3d"] = None, None
     if train:
         log(f"[bench] training steps (aux on every labelled pixel vs 3D only), labels {label_size}")
