@@ -22,7 +22,8 @@ def masked_view_mean(samples: Tensor, valid: Tensor):
     """
     w = valid.to(samples.dtype)
     count = w.sum(dim=1)
-    total = torch.einsum("bncp,bnp->bcp", samples, w)
+    with _full_precision(samples.device.type):  # autocast would run the einsum (a bmm) in bf16
+        total = torch.einsum("bncp,bnp->bcp", samples, w)
     return total / count.clamp(min=1.0).unsqueeze(1), count
 
 
@@ -75,9 +76,12 @@ def lift_features(
     count = features.new_zeros(B, P)
     for s in range(0, P, step):
         uv, valid = _project(points[s : s + step], cam2ego, intrinsics, (h, w))  # (B, N, p, 2), (B, N, p)
-        grid = pixel_to_grid_sample(uv, (h, w)).to(flat.dtype).reshape(B * N, 1, -1, 2)
+        # the sampling positions stay in the projection's precision (fp32 for bf16 features: in bf16 a
+        # normalised coordinate is only good to 1/128 of the half-width); grid_sample then reads the
+        # features in that precision, as autocast runs it
+        grid = pixel_to_grid_sample(uv, (h, w)).reshape(B * N, 1, -1, 2)
         # border padding: a point inside the valid half-pixel margin reads the edge pixel, not a blend with 0
-        samp = F.grid_sample(flat, grid, mode="bilinear", padding_mode="border", align_corners=False)
+        samp = F.grid_sample(flat.to(grid.dtype), grid, mode="bilinear", padding_mode="border", align_corners=False)
         mean, cnt = masked_view_mean(samp.view(B, N, C, -1), valid)
         if step == P:
             return mean, cnt
@@ -122,12 +126,14 @@ def sample_visible_pairs(features: Tensor, b: Tensor, n: Tensor, p: Tensor, pix:
         mean: (B, C, P) (a transposed view of a (B, P, C) buffer); count: (B, P).
     """
     B, N, C, h, w = features.shape
-    pix = pix.to(features.dtype)
+    # positions in the projection's precision (at least fp32), never the features': in bf16 the tiled
+    # x coordinate (up to B*N*w) would be good to only 1-2 pixels
+    pix = pix.to(torch.promote_types(pix.dtype, features.dtype))
     W = B * N * w
-    x = (pix[:, 0].clamp(0, w - 1) + ((b * N + n) * w).to(features.dtype) + 0.5) * (2.0 / W) - 1.0
+    x = (pix[:, 0].clamp(0, w - 1) + ((b * N + n) * w).to(pix.dtype) + 0.5) * (2.0 / W) - 1.0
     y = (pix[:, 1].clamp(0, h - 1) + 0.5) * (2.0 / h) - 1.0
     grid = torch.stack([x, y], dim=-1).view(1, 1, -1, 2)
-    tiled = features.permute(2, 3, 0, 1, 4).reshape(1, C, h, W)  # (C, h, [B, N, w])
+    tiled = features.permute(2, 3, 0, 1, 4).reshape(1, C, h, W).to(pix.dtype)  # (C, h, [B, N, w])
     samp = F.grid_sample(tiled, grid, mode="bilinear", padding_mode="border", align_corners=False).view(C, -1)
     target = b * num_points + p
     # samp's dtype, not the features': autocast runs grid_sample in fp32
