@@ -170,7 +170,9 @@ def load_sweep(path: str | Path) -> Sweep:
 
 
 def plan_runs(sweep: Sweep, out_dir: str | Path | None = None) -> list[Run]:
-    """Every (variant, seed) run with its validated config, in variant-major order.
+    """Every (variant, seed) run with its validated config, in seed-major order (every variant at
+    the first seed, then at the next, ...): a sweep stopped part-way has compared every variant at
+    the same seeds.
 
     Every config is loaded before any run starts; all problems are reported together.
 
@@ -191,7 +193,7 @@ def plan_runs(sweep: Sweep, out_dir: str | Path | None = None) -> list[Run]:
             runs.append(Run(v.name, seed, out / "runs" / name, cfg))
     if problems:
         raise SweepError("invalid sweep, no run started:\n  " + "\n  ".join(problems))
-    return runs
+    return sorted(runs, key=lambda r: sweep.seeds.index(r.seed))  # stable: variants keep their order
 
 
 # ------------------------------------------------------------------------------------------ running

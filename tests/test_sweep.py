@@ -36,6 +36,15 @@ def test_every_shipped_sweep_file_validates(tmp_path):
         assert len({r.run_dir for r in runs}) == len(runs)
 
 
+def test_runs_are_planned_seed_major(tmp_path):
+    """Every variant at the first seed before any at the next: a sweep stopped part-way has compared
+    all variants at the same seeds."""
+    runs = plan_runs(tiny_sweep(tmp_path / "data", {"a": [], "b": ["model.aux.depth.weight=0.1"]}, seeds=(3, 1)),
+                     tmp_path / "out")
+    assert [(r.variant, r.seed) for r in runs] == [("a", 3), ("b", 3), ("a", 1), ("b", 1)]
+    assert [r.cfg.seed for r in runs] == [3, 3, 1, 1] and runs[1].run_dir.name == "b-seed3"
+
+
 def test_unknown_key_fails_before_any_run_naming_variant_and_key(tmp_path):
     sweep = tiny_sweep(tmp_path / "data", {"good": [], "typo": ["model.aux.dpeth.weight=0.1"]})
     with pytest.raises(SweepError) as e:
