@@ -209,15 +209,21 @@ def read_results(run_dir: Path) -> dict | None:
         return None
 
 
+# where a run's files go, not what it trains: a finished run folder copied from another sweep (the
+# same variant at the same seed under another name) counts as done
+RUN_PLACE_KEYS = ("name", "out_dir")
+
+
 def stale_keys(run_dir: Path, cfg: DictConfig) -> list[str]:
     """Dotted keys whose value in ``run_dir/config.yaml`` differs from ``cfg`` (keys that the stored
-    config lacks, added to the schema since, are not counted)."""
+    config lacks, added to the schema since, and ``RUN_PLACE_KEYS`` are not counted)."""
     p = run_dir / "config.yaml"
     if not p.is_file():
         return []
     stored = OmegaConf.to_container(OmegaConf.load(p), resolve=True)
     planned = OmegaConf.to_container(cfg, resolve=True)
-    return [key for key, _, now in config_differences(stored, planned) if now is not MISSING]
+    return [key for key, _, now in config_differences(stored, planned)
+            if now is not MISSING and key not in RUN_PLACE_KEYS]
 
 
 def _child(cfg_yaml: str, resume: bool, error_file: str) -> None:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from h3o.sweep import Run, Sweep, SweepError, aggregate, load_sweep, main, markdown_table, mean_std, parse_sweep, plan_runs, run_sweep
+from h3o.sweep import Run, Sweep, SweepError, aggregate, load_sweep, main, markdown_table, mean_std, parse_sweep, plan_runs, run_sweep, stale_keys
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -43,6 +43,20 @@ def test_runs_are_planned_seed_major(tmp_path):
                      tmp_path / "out")
     assert [(r.variant, r.seed) for r in runs] == [("a", 3), ("b", 3), ("a", 1), ("b", 1)]
     assert [r.cfg.seed for r in runs] == [3, 3, 1, 1] and runs[1].run_dir.name == "b-seed3"
+
+
+def test_a_run_copied_under_another_name_is_not_stale(tmp_path):
+    """Name and out_dir only say where a run's files go: the same training config under another
+    sweep's name counts as done; any training key that differs is named."""
+    from omegaconf import OmegaConf
+
+    a, b = plan_runs(tiny_sweep(tmp_path / "data", {"a": [], "b": ["model.aux.depth.weight=0.1"]}), tmp_path / "out")
+    run_dir = tmp_path / "copied"
+    run_dir.mkdir()
+    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(a.cfg))
+    renamed = OmegaConf.merge(a.cfg, {"name": "elsewhere-seed0", "out_dir": str(tmp_path / "other")})
+    assert stale_keys(run_dir, renamed) == []
+    assert stale_keys(run_dir, b.cfg) == ["model.aux.depth.weight"]
 
 
 def test_unknown_key_fails_before_any_run_naming_variant_and_key(tmp_path):
