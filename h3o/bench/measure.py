@@ -31,7 +31,7 @@ import torch
 from torch import Tensor
 
 from h3o.bench.inputs import label_stats, synthetic_inputs, synthetic_train_batch
-from h3o.bench.peak_rss import PeakRSS, release_cpu_heap
+from h3o.bench.peak_rss import PeakRSS, release_cpu_heap, trim_cpu_heap
 from h3o.deploy import export_onnx
 from h3o.model.net import H3ONet, ModelConfig
 from h3o.optim import OptimConfig
@@ -278,6 +278,11 @@ def train_job(spec: dict) -> dict:
         release_cpu_heap()
     for m, render in modes.items():
         module.zero_grad(set_to_none=True)
+        if not device.startswith("cuda"):
+            # what the previous step freed goes back to the system first; else the second step's
+            # increase starts from a resident heap and reads low (at the paper setting the all-heads
+            # step read 5.4 GB against 6.8 GB for the 3D-only step it contains)
+            trim_cpu_heap()
         with PeakMemory(device) as pm:
             step(render)
         out[f"train_peak_mem_bytes_{m}"] = pm.peak_bytes
