@@ -12,6 +12,7 @@ Conventions (used everywhere in h3o):
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import torch
@@ -179,6 +180,17 @@ def scale_intrinsics(K: Tensor, sx: float, sy: float) -> Tensor:
     return K
 
 
+@contextmanager
+def full_precision(device_type: str):
+    """Autocast off inside (when it is on) for coordinate arithmetic: autocast runs einsum / matmul in
+    bf16, where a 40 m coordinate is only good to 0.25 m and a ray direction to about 0.4 %."""
+    if device_type in ("cpu", "cuda") and torch.is_autocast_enabled(device_type):
+        with torch.autocast(device_type, enabled=False):
+            yield
+    else:
+        yield
+
+
 def pixel_rays(cam2ego: Tensor, intrinsics: Tensor, image_size: tuple[int, int]):
     """One ray per pixel centre of every camera, in the ego frame.
 
@@ -197,8 +209,9 @@ def pixel_rays(cam2ego: Tensor, intrinsics: Tensor, image_size: tuple[int, int])
         torch.arange(h, device=dev, dtype=dt), torch.arange(w, device=dev, dtype=dt), indexing="ij"
     )
     pix = torch.stack([u, v, torch.ones_like(u)], dim=-1).reshape(-1, 3)  # (hw, 3)
-    dirs_cam = torch.einsum("nij,pj->npi", torch.linalg.inv(intrinsics), pix)  # z = 1
-    R = cam2ego[:, :3, :3]
-    dirs = torch.einsum("nij,npj->npi", R, dirs_cam)
+    with full_precision(dev.type):  # in the cameras' precision, autocast or not (the renderer's rays)
+        dirs_cam = torch.einsum("nij,pj->npi", torch.linalg.inv(intrinsics), pix)  # z = 1
+        R = cam2ego[:, :3, :3]
+        dirs = torch.einsum("nij,npj->npi", R, dirs_cam)
     origins = cam2ego[:, :3, 3].unsqueeze(1).expand_as(dirs)
     return origins, dirs

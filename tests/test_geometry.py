@@ -109,6 +109,21 @@ def test_pixel_rays_reproject():
     assert torch.allclose(z[0], torch.full((80,), t))
 
 
+def test_pixel_rays_stay_fp32_under_bf16_autocast(nusc_sample):
+    """The renderer builds its rays inside the training step's autocast: the directions must come out
+    as in fp32 (autocast would run the einsums in bf16: directions off by ~0.4 %, sample points 40 m
+    out off by ~0.3 m)."""
+    meta, _ = nusc_sample
+    names = ["CAM_FRONT", "CAM_BACK_LEFT"]
+    T = torch.tensor([meta["cameras"][c]["cam2ego"] for c in names])
+    K = torch.tensor([meta["cameras"][c]["cam2img"] for c in names])
+    ref = pixel_rays(T, K, (900, 1600))
+    with torch.autocast("cpu", torch.bfloat16):
+        got = pixel_rays(T, K, (900, 1600))
+    assert got[1].dtype == torch.float32
+    assert torch.equal(got[0], ref[0]) and torch.equal(got[1], ref[1])
+
+
 def test_voxel_centres_and_grid_shape():
     assert grid_shape([-40, -40, -1], [40, 40, 5.4], 0.4) == (200, 200, 16)
     with pytest.raises(ValueError, match="axis z"):

@@ -55,12 +55,13 @@ def test_bilinear_sampling_known_value():
     assert torch.allclose(vol[0, 0], uv[0, :, 0].clamp(0, w - 1), atol=1e-4)
 
 
-@pytest.mark.parametrize("sparse", [True, False])
+@pytest.mark.parametrize("sparse,chunk", [(True, 0), (False, 0), (False, 1000)])
 @pytest.mark.parametrize("autocast", [True, False])
-def test_bf16_features_are_sampled_at_fp32_positions(nusc_sample, sparse, autocast):
+def test_bf16_features_are_sampled_at_fp32_positions(nusc_sample, sparse, chunk, autocast):
     """bf16 features (the backbone's output under bf16 autocast) are read at the projection's fp32
     pixel positions: a feature map equal to its column index u lifts to the projected u. The sparse
-    path tiles B*N maps side by side (x up to 264 here), where bf16 positions were off by 1-2 pixels."""
+    path tiles B*N maps side by side (x up to 264 here), where bf16 positions were off by 1-2 pixels;
+    the chunked dense path writes into buffers that must not be bf16 either."""
     meta, _ = nusc_sample
     b, n, h, w = 2, 6, 12, 22
     T, K = rig(meta, n, h, w)
@@ -68,7 +69,7 @@ def test_bf16_features_are_sampled_at_fp32_positions(nusc_sample, sparse, autoca
     u = torch.arange(w, dtype=torch.bfloat16).view(1, 1, 1, 1, w).expand(b, n, 1, h, w).contiguous()  # exact in bf16
     pts = torch.rand(3000, 3) * torch.tensor([80.0, 80.0, 6.4]) - torch.tensor([40.0, 40.0, 1.0])
     with torch.autocast("cpu", torch.bfloat16, enabled=autocast):
-        vol, count = lift_features(u, T, K, pts, sparse=sparse)
+        vol, count = lift_features(u, T, K, pts, chunk=chunk, sparse=sparse)
     uv, valid = project_points(pts.expand(b, -1, -1), T, K, (h, w))  # (B, N, P, 2), (B, N, P)
     ucl = uv[..., 0].clamp(0, w - 1)
     expect = (ucl * valid).sum(1) / valid.sum(1).clamp(min=1)  # mean over the seeing cameras: (B, P)
@@ -76,6 +77,17 @@ def test_bf16_features_are_sampled_at_fp32_positions(nusc_sample, sparse, autoca
     assert seen.sum() > 1000
     assert vol.dtype == torch.float32
     assert (vol[:, 0][seen] - expect[seen]).abs().max() < 1e-3
+
+
+@pytest.mark.parametrize("sparse", [True, False])
+def test_float64_features_stay_float64_with_float32_cameras(nusc_sample, sparse):
+    meta, _ = nusc_sample
+    T, K = rig(meta, 6, 9, 16)
+    feats = torch.randn(1, 6, 3, 9, 16, dtype=torch.float64)
+    pts = torch.rand(2000, 3) * torch.tensor([80.0, 80.0, 6.4]) - torch.tensor([40.0, 40.0, 1.0])
+    vol, _ = lift_features(feats, T[None], K[None], pts, chunk=700, sparse=sparse)
+    ref, _ = lift_features(feats.float(), T[None], K[None], pts, chunk=700, sparse=sparse)
+    assert vol.dtype == torch.float64 and torch.allclose(vol.float(), ref, atol=1e-4)  # ref: fp32 rounding
 
 
 def test_chunking_is_exact(nusc_sample):

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from h3o.geometry import pixel_to_grid_sample, project_points, voxel_centres
+from h3o.geometry import full_precision, pixel_to_grid_sample, project_points, voxel_centres
 
 
 def masked_view_mean(samples: Tensor, valid: Tensor):
@@ -22,19 +21,9 @@ def masked_view_mean(samples: Tensor, valid: Tensor):
     """
     w = valid.to(samples.dtype)
     count = w.sum(dim=1)
-    with _full_precision(samples.device.type):  # autocast would run the einsum (a bmm) in bf16
+    with full_precision(samples.device.type):  # autocast would run the einsum (a bmm) in bf16
         total = torch.einsum("bncp,bnp->bcp", samples, w)
     return total / count.clamp(min=1.0).unsqueeze(1), count
-
-
-@contextmanager
-def _full_precision(device_type: str):
-    """Autocast off for the projection: in bf16 a 40 m coordinate is only good to 0.25 m."""
-    if device_type in ("cpu", "cuda") and torch.is_autocast_enabled(device_type):
-        with torch.autocast(device_type, enabled=False):
-            yield
-    else:
-        yield
 
 
 def lift_features(
@@ -71,17 +60,19 @@ def lift_features(
         pairs = [visible_pairs(points[s : s + step], cam2ego, intrinsics, (h, w), offset=s) for s in range(0, P, step)]
         b, n, p, pix = (torch.cat(x) for x in zip(*pairs))
         return sample_visible_pairs(features, b, n, p, pix, P)
-    # dense: (B, P, C) buffers written chunk by chunk (no concatenation), returned as (B, C, P) views
-    total = features.new_zeros(B, P, C)
-    count = features.new_zeros(B, P)
+    # dense: (B, P, C) buffers written chunk by chunk (no concatenation), returned as (B, C, P) views.
+    # Positions, features and buffers in the wider of the features' and the points' precision (fp32
+    # for bf16 features: in bf16 a normalised coordinate is only good to 1/512 of the half-width);
+    # grid_sample reads the features in that precision, as autocast runs it anyway
+    dt = torch.promote_types(features.dtype, points.dtype)
+    flat = flat.to(dt)
+    total = features.new_zeros(B, P, C, dtype=dt)
+    count = features.new_zeros(B, P, dtype=dt)
     for s in range(0, P, step):
         uv, valid = _project(points[s : s + step], cam2ego, intrinsics, (h, w))  # (B, N, p, 2), (B, N, p)
-        # the sampling positions stay in the projection's precision (fp32 for bf16 features: in bf16 a
-        # normalised coordinate is only good to 1/128 of the half-width); grid_sample then reads the
-        # features in that precision, as autocast runs it
-        grid = pixel_to_grid_sample(uv, (h, w)).reshape(B * N, 1, -1, 2)
+        grid = pixel_to_grid_sample(uv, (h, w)).to(dt).reshape(B * N, 1, -1, 2)
         # border padding: a point inside the valid half-pixel margin reads the edge pixel, not a blend with 0
-        samp = F.grid_sample(flat.to(grid.dtype), grid, mode="bilinear", padding_mode="border", align_corners=False)
+        samp = F.grid_sample(flat, grid, mode="bilinear", padding_mode="border", align_corners=False)
         mean, cnt = masked_view_mean(samp.view(B, N, C, -1), valid)
         if step == P:
             return mean, cnt
@@ -94,7 +85,7 @@ def _project(points: Tensor, cam2ego: Tensor, intrinsics: Tensor, size):
     B = cam2ego.shape[0]
     # (B, p, 3), not (p, 3): the same values, but batch dims that match cam2ego's in the einsums,
     # which ONNX Einsum needs (it does not broadcast an ellipsis of different rank)
-    with _full_precision(cam2ego.device.type):
+    with full_precision(cam2ego.device.type):
         return project_points(points.expand(B, -1, -1), cam2ego, intrinsics, size)
 
 

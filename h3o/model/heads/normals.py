@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from h3o.data.aux_labels import NORMAL_LABELS, LabelSpec
+from h3o.geometry import full_precision
 from h3o.losses import normal_loss
 from h3o.metrics.reconstruction import NormalScores, normals_results, update_normals
 from h3o.model.heads.base import AuxHead, LossContext, RayFields
@@ -66,7 +67,8 @@ class NormalHead(AuxHead):
         feats = fields.sample_at(volume, torch.arange(R, device=w.device)[:, None].expand_as(idx), idx)  # (R, S, C)
         n = F.normalize(self.mlp(feats), dim=-1)
         n_ego = F.normalize(composite(w, n), dim=-1, eps=1e-6)
-        return torch.einsum("rji,rj->ri", fields.cam_rot, n_ego)  # R^T n: ego -> camera frame
+        with full_precision(n_ego.device.type):  # the composite's fp32, not autocast's bf16 einsum
+            return torch.einsum("rji,rj->ri", fields.cam_rot, n_ego)  # R^T n: ego -> camera frame
 
     def loss(self, rendered: Tensor, target: Tensor, ctx: LossContext | None = None) -> Tensor:
         valid = (target != 0).any(dim=-1)
