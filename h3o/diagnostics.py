@@ -16,9 +16,9 @@ import sys
 import torch
 from torch import Tensor
 
-from h3o.config import add_config_args, parse_config_args, to_object
+from h3o.config import add_config_args, parse_config_args, to_object, user_errors
 from h3o.datamodule import H3ODataModule, prepare_data_root
-from h3o.inference import load_module
+from h3o.inference import load_weights_into
 from h3o.training import build_module
 
 
@@ -100,21 +100,26 @@ def format_shares(shares: dict[str, dict[str, float]]) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m h3o.diagnostics", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_config_args(p)
-    p.add_argument("--ckpt", help="checkpoint to diagnose (default: a freshly initialised model)")
+    p.add_argument("--ckpt", help="checkpoint whose weights to diagnose, under this command's config and key=value overrides "
+                   "(loss weights, renderer, heads; the network itself must match); default: a freshly initialised model")
     p.add_argument("--batches", type=int, default=4, help="training batches to average over")
     args, dcfg = parse_config_args(p, argv)
     cfg = to_object(dcfg)
     torch.manual_seed(cfg.seed)
-    prepare_data_root(cfg.data)
-    module = load_module(args.ckpt) if args.ckpt else build_module(cfg)
-    module.train()
-    dm = H3ODataModule(cfg.data, labels=module.label_specs())
-    dm.setup("fit")
-    per_batch = []
-    for i, batch in enumerate(dm.train_dataloader()):
-        if i >= args.batches:
-            break
-        per_batch.append(feature_gradient_shares(module, batch))
+    with user_errors(p):
+        prepare_data_root(cfg.data)
+        module = build_module(cfg)
+        if args.ckpt:
+            for d in load_weights_into(module, args.ckpt):
+                print(f"[h3o] as configured now, not as trained: {d}")
+        module.train()
+        dm = H3ODataModule(cfg.data, labels=module.label_specs())
+        dm.setup("fit")
+        per_batch = []
+        for i, batch in enumerate(dm.train_dataloader()):
+            if i >= args.batches:
+                break
+            per_batch.append(feature_gradient_shares(module, batch))
     print(f"gradient of each weighted loss term on the occupancy features, mean over {len(per_batch)} training batches")
     print(format_shares(average_shares(per_batch)))
     return 0

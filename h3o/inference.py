@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from pathlib import Path
 from typing import Iterator
 
 import torch
 
-from h3o.checkpoints import read_checkpoint
+from h3o.checkpoints import CheckpointError, TRAINING_ONLY_KEYS, config_diff, read_compatible, read_checkpoint
 from h3o.data.contract import collate
 from h3o.data.dataset import PreparedDataset
 from h3o.data.transforms import Transform
@@ -32,6 +33,24 @@ def load_module(ckpt: str | Path | dict, map_location: str = "cpu") -> H3OModule
     module = H3OModule(model, optim, free_id=hp["free_id"], class_names=hp["class_names"])
     module.load_state_dict(ck["state_dict"])
     return module.eval()
+
+
+def load_weights_into(module: H3OModule, ckpt: str | Path) -> list[str]:
+    """Load a checkpoint's weights into ``module`` built from another config that differs from the
+    checkpoint's only in training-only keys (``h3o.checkpoints.TRAINING_ONLY_KEYS``: loss weights,
+    renderer settings, which auxiliary heads are on), e.g. to diagnose a trained model under other
+    loss weights. A head enabled in ``module`` but absent from the checkpoint is refused (its weights
+    would stay random); a head of the checkpoint that ``module`` lacks is dropped.
+
+    Returns the training-only differences, ``"<key>: <value> in checkpoint, <value> now"``.
+    Raises ``CheckpointError`` for a structural difference or missing weights, naming them.
+    """
+    ck = read_compatible(ckpt, module.model_cfg)
+    missing, _ = module.load_state_dict(ck["state_dict"], strict=False)
+    if missing:
+        raise CheckpointError(f"checkpoint {ckpt} has no weights for {len(missing)} parameter(s) of this config, e.g. "
+                              f"{', '.join(missing[:4])} (a head or density head enabled now that was off when it was trained?)")
+    return [d for d in config_diff(asdict(module.model_cfg), ck["hyper_parameters"]["model"], "model") if d.startswith(TRAINING_ONLY_KEYS)]
 
 
 @torch.no_grad()

@@ -50,3 +50,28 @@ def test_3d_only_has_all_the_share():
     m = H3OModule(tiny_cfg([]), OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)])
     s = feature_gradient_shares(m, batch())
     assert list(s) == ["occ"] and s["occ"]["share"] == 1.0 and math.isfinite(s["occ"]["grad_norm"])
+
+
+def _saved(module, path):
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams), "global_step": 0}, path)
+    return path
+
+
+def test_a_checkpoint_is_diagnosed_under_the_commands_loss_weights(tmp_path):
+    """``--ckpt`` loads the weights into the command's config: its loss weights apply (they did not)."""
+    from h3o.checkpoints import CheckpointError
+    from h3o.inference import load_weights_into
+
+    torch.manual_seed(0)
+    trained = make()
+    ckpt = _saved(trained, tmp_path / "m.ckpt")
+    now = make(weights={"depth": 0.5})
+    diffs = load_weights_into(now, ckpt)
+    assert diffs == ["model.aux.depth.weight: 0.05 in checkpoint, 0.5 now"]
+    assert all(torch.equal(a, b) for a, b in zip(now.state_dict().values(), trained.state_dict().values()))
+    assert now.renderer.loss_weights()["depth"] == 0.5
+    # a head the checkpoint has and the command turns off is dropped; one it lacks is refused
+    fewer = make(enabled=("depth", "semantics"))
+    assert any(d.startswith("model.aux.normals") for d in load_weights_into(fewer, ckpt))
+    with pytest.raises(CheckpointError, match="no weights for"):
+        load_weights_into(make(), _saved(make(enabled=("depth",)), tmp_path / "depth_only.ckpt"))
