@@ -9,6 +9,8 @@
   the kill. This one keeps the rows up to the checkpoint's step and appends; rows of steps after the
   checkpoint (logged before the kill, run again after the resume) are dropped, so every logged step
   appears once. Rows are flushed as they are logged, so a kill loses none that a checkpoint covers.
+- ``code_version``: a fingerprint of the h3o sources a run trained with (in its ``results.json``), so
+  a sweep can tell a result trained on other code from a current one.
 - ``LastCheckpoint``: the single callback writing ``last.ckpt`` (so two ``save_last`` callbacks no
   longer leave a stale ``last-v1.ckpt``), and only with states that trained (see its docstring).
 """
@@ -16,6 +18,8 @@
 from __future__ import annotations
 
 import csv
+import functools
+import hashlib
 import io
 import os
 from pathlib import Path
@@ -30,6 +34,17 @@ from h3o.config import Config
 from h3o.data.prepared import read_meta
 
 TRAIN_PREFIX = "train/"
+
+
+@functools.lru_cache(maxsize=1)
+def code_version() -> str:
+    """12 hex digits of the SHA-256 of the h3o package's Python sources (their paths and contents):
+    it changes with any code change and with nothing else (docs, configs, git history)."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for f in sorted(root.rglob("*.py")):
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()[:12]
 
 
 class _ResumingWriter(ExperimentWriter):

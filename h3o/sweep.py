@@ -30,6 +30,7 @@ from omegaconf import DictConfig, OmegaConf
 from h3o.config import Config, ConfigError, load_config
 from h3o.data.classes import OCC3D_CLASSES
 from h3o.data.io import atomic_write_text
+from h3o.runs import code_version
 from h3o.structured import MISSING, config_differences
 from h3o.training import fit
 
@@ -95,6 +96,7 @@ class Run:
     status: str = "pending"
     """'pending', 'done' (trained now), 'skipped' (finished earlier), 'failed'."""
     error: str = ""
+    """Why it failed; for a skipped run trained on other code, that note (``other_code``)."""
     results: dict | None = None
 
 
@@ -226,6 +228,15 @@ def stale_keys(run_dir: Path, cfg: DictConfig) -> list[str]:
             if now is not MISSING and key not in RUN_PLACE_KEYS]
 
 
+def other_code(results: dict) -> str:
+    """'' when a finished run's ``results.json`` was written by the code installed now, else a note
+    naming both versions (``h3o.runs.code_version``; 'unknown' for results older than that key)."""
+    stored = results.get("code_version")
+    if stored == code_version():
+        return ""
+    return f"trained on code {stored or 'unknown'}, now {code_version()}"
+
+
 def _child(cfg_yaml: str, resume: bool, error_file: str) -> None:
     """Child-process entry: one fit; a failure leaves its message in ``error_file``."""
     try:
@@ -253,6 +264,9 @@ def execute_run(run: Run, isolate: bool = True) -> Run:
                          f"delete that folder or choose another --out")
             return run
         run.status, run.results = "skipped", done
+        # reused all the same (configs decide what a run is): a fix that changes results needs the
+        # folder moved aside, which this note prompts
+        run.error = other_code(done)
         return run
     resume = (run.run_dir / "checkpoints" / "last.ckpt").is_file()
     error_file = run.run_dir / "sweep_error.txt"
@@ -359,6 +373,7 @@ def aggregate(runs: list[Run]) -> list[dict]:
             "failed": [(r.seed, r.error) for r in mine if r.status == "failed"],
             "metrics": {k: mean_std(f.get(k) for f in flat) for k in keys},
             "per_class": {c: mean_std((res.get("per_class_iou") or {}).get(c) for res in ok) for c in classes},
+            "code_versions": sorted({res.get("code_version") or "unknown" for res in ok}),
         })
     return rows
 
@@ -397,6 +412,12 @@ def markdown_table(sweep: Sweep, rows: list[dict]) -> str:
                   "|---|" + "---|" * len(rows)]
         for c in classes:
             lines.append(f"| {c} | " + " | ".join(fmt_mean_std(r["per_class"].get(c, (math.nan, math.nan, 0))) for r in rows) + " |")
+    versions = sorted({v for r in rows for v in r.get("code_versions", ())})
+    if versions:
+        now = code_version()
+        lines += ["", "Code versions of the finished runs (`h3o.runs.code_version`): "
+                  + ", ".join(f"`{v}`" + (" (now)" if v == now else "") for v in versions)
+                  + ("" if versions == [now] else f"; the code now is `{now}`") + "."]
     failures = [(r["variant"], s, e) for r in rows for s, e in r["failed"]]
     if failures:
         lines += ["", "Failed runs:", ""] + [f"- {v} seed {s}: {e.replace('|', '/')}" for v, s, e in failures]
@@ -434,9 +455,10 @@ def runs_csv(runs: list[Run]) -> str:
     keys = list(SUMMARY_TITLES) + [k for k in _metric_keys(flats) if k not in SUMMARY_TITLES]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["variant", "seed", "status", "error", *keys, "run_dir"])
+    w.writerow(["variant", "seed", "status", "error", *keys, "code_version", "run_dir"])
     for r, flat in zip(runs, flats):
-        w.writerow([r.variant, r.seed, r.status, r.error, *[_num(flat.get(k, math.nan)) for k in keys], str(r.run_dir)])
+        code = (r.results or {}).get("code_version", "")
+        w.writerow([r.variant, r.seed, r.status, r.error, *[_num(flat.get(k, math.nan)) for k in keys], code, str(r.run_dir)])
     return buf.getvalue()
 
 
@@ -469,8 +491,10 @@ def main(argv=None) -> int:
         if args.dry_run:
             runs = plan_runs(sweep, args.out)
             for r in runs:
-                state = "finished" if read_results(r.run_dir) else "resume" if (r.run_dir / "checkpoints" / "last.ckpt").is_file() else "new"
-                print(f"{r.variant:<20} seed {r.seed:<4} {state:<9} {r.run_dir}")
+                done = read_results(r.run_dir)
+                state = "finished" if done else "resume" if (r.run_dir / "checkpoints" / "last.ckpt").is_file() else "new"
+                note = f"  ({other_code(done)})" if done and other_code(done) else ""
+                print(f"{r.variant:<20} seed {r.seed:<4} {state:<9} {r.run_dir}{note}")
             print(f"{len(runs)} runs, all configs valid")
             return 0
         runs = run_sweep(sweep, args.out, isolate=not args.in_process)

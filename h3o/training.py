@@ -21,7 +21,7 @@ from h3o.data.prepared import read_meta
 from h3o.datamodule import H3ODataModule, prepare_data_root
 from h3o.evaluation import class_frequencies, evaluate_module_on_split, log_inverse_weights
 from h3o.lit import H3OModule
-from h3o.runs import build_trainer, check_against_dataset, drop_untracked_best, run_dir_of
+from h3o.runs import build_trainer, check_against_dataset, code_version, drop_untracked_best, run_dir_of
 
 
 def build_module(cfg: Config) -> H3OModule:
@@ -77,6 +77,7 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
     results = evaluate_module_on_split(cfg, best, trainer=trainer)
     results["train_time_s"] = train_time
     results["peak_mem_bytes"] = _peak_memory_bytes()
+    results["code_version"] = code_version()  # of the code that finished it (a resumed run may have started on older code)
     if trainer.is_global_zero:
         atomic_write_json(run_dir / "results.json", results)
     return results

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+from h3o.runs import code_version
 from h3o.sweep import Run, Sweep, SweepError, aggregate, load_sweep, main, markdown_table, mean_std, parse_sweep, plan_runs, run_sweep, stale_keys
 
 REPO = Path(__file__).resolve().parents[1]
@@ -59,6 +60,53 @@ def test_a_run_copied_under_another_name_is_not_stale(tmp_path):
     assert stale_keys(run_dir, b.cfg) == ["model.aux.depth.weight"]
 
 
+def test_a_finished_run_of_other_code_is_reused_with_a_note(tmp_path):
+    """Configs decide what a run is; a result written by other code (or before results.json named its
+    code) is still reused, but the sweep says so in its log, runs.csv and results.md."""
+    import json
+
+    from omegaconf import OmegaConf
+
+    from h3o.sweep import execute_run, runs_csv
+
+    sweep = tiny_sweep(tmp_path / "data", {"a": [], "b": []})
+    runs = plan_runs(sweep, tmp_path / "out")
+    for run, code in zip(runs, ("0123456789ab", None)):
+        run.run_dir.mkdir(parents=True)
+        (run.run_dir / "config.yaml").write_text(OmegaConf.to_yaml(run.cfg))
+        (run.run_dir / "results.json").write_text(json.dumps({"miou": 10.0} | ({"code_version": code} if code else {})))
+        execute_run(run, isolate=False)
+    assert [r.status for r in runs] == ["skipped", "skipped"]
+    assert runs[0].error == f"trained on code 0123456789ab, now {code_version()}"
+    assert runs[1].error == f"trained on code unknown, now {code_version()}"
+    assert "0123456789ab" in runs_csv(runs)
+    md = markdown_table(sweep, aggregate(runs))
+    assert f"`0123456789ab`, `unknown`; the code now is `{code_version()}`" in md
+
+
+def test_code_version_follows_the_sources(tmp_path, monkeypatch):
+    import h3o.runs
+
+    v = code_version()
+    assert len(v) == 12 and int(v, 16) >= 0 and code_version() == v
+    fake = tmp_path / "h3o"
+    (fake / "sub").mkdir(parents=True)
+    (fake / "runs.py").write_text("a = 1\n")
+    (fake / "sub" / "m.py").write_text("b = 2\n")
+    monkeypatch.setattr(h3o.runs, "__file__", str(fake / "runs.py"))
+    h3o.runs.code_version.cache_clear()
+    try:
+        first = h3o.runs.code_version()
+        (fake / "notes.md").write_text("docs do not count")
+        h3o.runs.code_version.cache_clear()
+        assert h3o.runs.code_version() == first
+        (fake / "sub" / "m.py").write_text("b = 3\n")
+        h3o.runs.code_version.cache_clear()
+        assert h3o.runs.code_version() != first
+    finally:
+        h3o.runs.code_version.cache_clear()
+
+
 def test_unknown_key_fails_before_any_run_naming_variant_and_key(tmp_path):
     sweep = tiny_sweep(tmp_path / "data", {"good": [], "typo": ["model.aux.dpeth.weight=0.1"]})
     with pytest.raises(SweepError) as e:
@@ -109,6 +157,7 @@ def test_sweep_records_failure_goes_on_skips_finished_and_resumes(tmp_path, tiny
     rows = {r["variant"]: r for r in csv.DictReader((out / "results.csv").open())}
     assert rows["ok"]["seeds_ok"] == "1" and rows["crash"]["seeds_ok"] == "0" and "num_classes" in rows["crash"]["failed"]
     assert float(rows["ok"]["miou_mean"]) == pytest.approx(status["ok"].results["miou"], rel=1e-5)
+    assert status["ok"].results["code_version"] == code_version() and f"`{code_version()}` (now)" in md
 
     # Rerun: the finished run is skipped without retraining (its files stay untouched).
     ckpt = ok_dir / "checkpoints" / "last.ckpt"
