@@ -8,6 +8,7 @@ The run folder ``out_dir/name`` receives the resolved ``config.yaml``, CSV and T
 from __future__ import annotations
 
 import resource
+import warnings
 from pathlib import Path
 
 import lightning as L
@@ -63,8 +64,12 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
         atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(dcfg))
     module = build_module(cfg)
     dm = H3ODataModule(cfg.data, labels=module.label_specs())  # the 2D labels of the module's heads
-    # weights_only=True: Lightning's own torch.load of the resumed file unpickles no objects either
-    trainer.fit(module, datamodule=dm, ckpt_path=from_ckpt, weights_only=True)
+    with warnings.catch_warnings():
+        # H3OModule.training_step returns None on purpose (a 3D-only batch without 3D labels, or a
+        # non-finite loss it warns about itself); Lightning's generic warning about it would mislead
+        warnings.filterwarnings("ignore", message="`training_step` returned `None`")
+        # weights_only=True: Lightning's own torch.load of the resumed file unpickles no objects either
+        trainer.fit(module, datamodule=dm, ckpt_path=from_ckpt, weights_only=True)
     train_time = module.train_time_s()
     if not evaluate:
         return {}

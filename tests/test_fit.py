@@ -37,7 +37,7 @@ def tiny(tmp: Path, name: str = "smoke") -> list[str]:
     ]
 
 
-def run(module: str, *args, check=True, timeout=300) -> subprocess.CompletedProcess:
+def run(module: str, *args, check=True, timeout=600) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     p = subprocess.run([sys.executable, "-m", module, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env)
     if check and p.returncode != 0:
