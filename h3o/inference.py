@@ -8,7 +8,7 @@ from typing import Iterator
 
 import torch
 
-from h3o.checkpoints import CheckpointError, TRAINING_ONLY_KEYS, config_diff, read_compatible, read_checkpoint
+from h3o.checkpoints import TRAINING_ONLY_KEYS, CheckpointError, config_diff, read_checkpoint, read_compatible
 from h3o.data.contract import collate
 from h3o.data.dataset import PreparedDataset
 from h3o.data.transforms import Transform
