@@ -107,6 +107,16 @@ def test_bench_quick_writes_json_markdown_and_plot(tmp_path):
     assert f"normals {100 * d['train']['labels']['normals_fraction']:.1f}%" in md
     assert (out / "b.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert res["macs_conv"] == d["macs_conv"]
+    assert d["fold_bn"] is True and "batch norms folded into the convolutions" in md
+
+
+def test_build_net_folds_the_norms_only_when_asked():
+    from torch import nn
+
+    def norms(net):
+        return sum(isinstance(m, (nn.BatchNorm2d, nn.BatchNorm3d)) for m in net.modules())
+
+    assert norms(build_net(tiny_cfg())) > 0 and norms(build_net(tiny_cfg(), fold_bn=True)) == 0
 
 
 def test_isolated_memory_covers_the_live_tensors():

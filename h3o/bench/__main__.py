@@ -32,6 +32,8 @@ def main(argv=None) -> dict:
     p.add_argument("--side-by-side", action="store_true",
                    help="also measure inference in the other of fp32 / bf16: one table of fp32, bf16, ONNX Runtime")
     p.add_argument("--no-onnx", action="store_true", help="skip the ONNX export and ONNX Runtime latency")
+    p.add_argument("--no-fold-bn", action="store_true",
+                   help="time PyTorch inference with its batch norms unfolded (default: folded into the convolutions)")
     args, dcfg = parse_config_args(p, argv)
     if not args.conf:
         p.error("give at least one --conf FILE")
@@ -40,7 +42,7 @@ def main(argv=None) -> dict:
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     res = run_bench(cfg, args.device, args.repeats, args.quick, args.amp, args.compile, not args.no_isolate,
                     args.label_size, not args.no_train, not args.no_scaling, log, ckpt=args.ckpt,
-                    onnx=not args.no_onnx, side_by_side=args.side_by_side)
+                    onnx=not args.no_onnx, side_by_side=args.side_by_side, fold_bn=not args.no_fold_bn)
     res["command"] = "python -m h3o.bench " + " ".join(sys.argv[1:] if argv is None else argv)
     md = markdown(res)
     print(md)

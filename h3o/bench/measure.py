@@ -33,6 +33,7 @@ from torch import Tensor
 from h3o.bench.inputs import label_stats, synthetic_inputs, synthetic_train_batch
 from h3o.bench.peak_rss import PeakRSS, release_cpu_heap, trim_cpu_heap
 from h3o.deploy import export_onnx
+from h3o.model.fold import fold_batchnorm
 from h3o.model.net import H3ONet, ModelConfig
 from h3o.optim import OptimConfig
 from h3o.structured import dataclass_from_dict
@@ -136,10 +137,11 @@ def autocast_ctx(device: str, amp: str):
 
 
 def build_net(model_cfg, device: str = "cpu", compile: bool = False, compile_backend: str = "inductor",
-              ckpt: str | None = None):
+              ckpt: str | None = None, fold_bn: bool = False):
     """An eval-mode H3ONet: the seeded random init, or the weights of the ``h3o.fit`` checkpoint
-    ``ckpt`` (whose model must be ``model_cfg``); ``compile`` compiles each stage separately, so the
-    stage timers (hooks on the stage modules) still see stage boundaries."""
+    ``ckpt`` (whose model must be ``model_cfg``); ``fold_bn`` folds its batch norms into the
+    convolutions (``h3o.model.fold``, inference only); ``compile`` compiles each stage separately, so
+    the stage timers (hooks on the stage modules) still see stage boundaries."""
     torch.manual_seed(0)
     net = H3ONet(model_cfg)
     if ckpt:
@@ -148,6 +150,8 @@ def build_net(model_cfg, device: str = "cpu", compile: bool = False, compile_bac
 
         net.load_state_dict(load_module(ckpt).net.state_dict())
     net = net.to(device).eval()
+    if fold_bn:
+        fold_batchnorm(net)
     if compile:
         for name in STAGES:
             setattr(net, name, torch.compile(getattr(net, name), backend=compile_backend))
@@ -187,7 +191,8 @@ def inference_job(spec: dict) -> dict:
     """
     device, amp = spec["device"], spec.get("amp", "none")
     cfg = model_config_from(spec["model"])
-    net = build_net(cfg, device, spec.get("compile", False), spec.get("compile_backend", "inductor"), spec.get("ckpt"))
+    net = build_net(cfg, device, spec.get("compile", False), spec.get("compile_backend", "inductor"), spec.get("ckpt"),
+                    spec.get("fold_bn", False))
     inputs = synthetic_inputs(spec["n_cams"], tuple(spec["image_size"]), 1, device)
 
     def run():

@@ -54,6 +54,7 @@ def markdown(res: dict) -> str:
         "",
         f"Device: {res['device']}. Batch 1, inference only, {res['n_cams']} x {res['image_size'][0]}x{res['image_size'][1]} "
         f"images, {'x'.join(map(str, res['grid_shape']))} grid, amp={res['amp']}, compile={res['compile']}, "
+        f"batch norms {'folded into the convolutions' if res.get('fold_bn') else 'unfolded'}, "
         f"median of {res['repeats']} runs after warm-up.",
         "",
         "| Backbone | MACs conv+matmul (T) | MACs sampling (G) | Params (M) | Latency (s) | Peak memory (GB) |",

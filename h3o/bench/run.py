@@ -59,12 +59,14 @@ def side_table(rows: dict, res: dict) -> list[dict]:
 def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, amp: str = "none",
               compile: bool = False, isolate: bool = True, label_size=None, train: bool = True,
               scaling: bool = True, log=print, ckpt: str | None = None, onnx: bool = True,
-              side_by_side: bool = False) -> dict:
+              side_by_side: bool = False, fold_bn: bool = True) -> dict:
     """Measure everything for ``cfg`` (a full ``h3o.config.Config``); returns the result dict.
 
     ckpt: weights of an ``h3o.fit`` checkpoint (its own model config replaces ``cfg.model``).
     onnx: also time the exported model under ONNX Runtime (CPU only). side_by_side: also measure
     inference in the other of fp32 / bf16 (``side_by_side`` rows: fp32, bf16, ONNX Runtime).
+    fold_bn: PyTorch inference with the batch norms folded into the convolutions (``h3o.model.fold``;
+    ONNX Runtime folds them itself).
     """
     model = cfg.model
     if ckpt:
@@ -75,7 +77,7 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
     if quick:
         repeats = 1
     common = {"n_cams": n_cams, "device": device, "amp": amp, "compile": compile, "repeats": repeats, "warmup": 1,
-              "ckpt": ckpt}
+              "ckpt": ckpt, "fold_bn": fold_bn}
 
     log(f"[bench] {cfg.name}: counting MACs on the meta device")
     macs = model_macs(model, n_cams, image_size)
@@ -108,6 +110,7 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
         "threads": torch.get_num_threads(),
         "amp": amp,
         "compile": compile,
+        "fold_bn": fold_bn,
         "repeats": repeats,
         "quick": quick,
     }
