@@ -176,6 +176,19 @@ def test_compiled_stages_equal_eager():
         assert torch.allclose(comp(*x), net(*x), atol=1e-5)
 
 
+def test_only_the_named_stages_are_compiled():
+    from torch._dynamo.eval_frame import OptimizedModule
+
+    net = build_net(tiny_cfg(), compile=["backbone"], compile_backend="eager")
+    assert isinstance(net.backbone, OptimizedModule)
+    assert not isinstance(net.lifter, OptimizedModule) and not isinstance(net.occ_head, OptimizedModule)
+    x = synthetic_inputs(1, (32, 64))
+    with torch.no_grad():
+        assert torch.allclose(net(*x), build_net(tiny_cfg())(*x), atol=1e-5)
+    with pytest.raises(ValueError, match="unknown stage"):
+        build_net(tiny_cfg(), compile=["neck"])
+
+
 # ------------------------------------------------------------------ dtype-matched peak, agreement, ONNX Runtime
 def test_agreement_known_answer():
     from h3o.bench.measure import agreement

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import sys
 
+from h3o.bench.measure import STAGES
 from h3o.bench.options import check_measurement_args, measurement_parser
 from h3o.bench.report import markdown, plot_scaling
 from h3o.bench.run import run_bench
@@ -26,6 +27,8 @@ def main(argv=None) -> dict:
     p.add_argument("--plot", metavar="OUT.png", help="write the scaling plot")
     p.add_argument("--amp", choices=["none", "bf16", "fp16"], default="none", help="autocast dtype (default fp32)")
     p.add_argument("--compile", action="store_true", help="torch.compile each stage (meant for GPU)")
+    p.add_argument("--compile-stages", nargs="+", choices=list(STAGES), metavar="STAGE",
+                   help=f"torch.compile only these stages ({', '.join(STAGES)}); on CPU the backbone gains, the lifter and 3D head lose")
     p.add_argument("--no-train", action="store_true", help="skip the training-step ratio")
     p.add_argument("--no-scaling", action="store_true", help="skip the scaling sweep")
     p.add_argument("--ckpt", help="h3o.fit checkpoint: its weights and model config (default: seeded random init)")
@@ -40,7 +43,9 @@ def main(argv=None) -> dict:
     check_measurement_args(p, args)
     cfg = to_object(dcfg)
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
-    res = run_bench(cfg, args.device, args.repeats, args.quick, args.amp, args.compile, not args.no_isolate,
+    if args.compile and args.compile_stages:
+        p.error("give --compile (every stage) or --compile-stages, not both")
+    res = run_bench(cfg, args.device, args.repeats, args.quick, args.amp, args.compile_stages or args.compile, not args.no_isolate,
                     args.label_size, not args.no_train, not args.no_scaling, log, ckpt=args.ckpt,
                     onnx=not args.no_onnx, side_by_side=args.side_by_side, fold_bn=not args.no_fold_bn)
     res["command"] = "python -m h3o.bench " + " ".join(sys.argv[1:] if argv is None else argv)

@@ -136,12 +136,13 @@ def autocast_ctx(device: str, amp: str):
     return torch.autocast(device_type="cuda" if device.startswith("cuda") else "cpu", dtype=dtype)
 
 
-def build_net(model_cfg, device: str = "cpu", compile: bool = False, compile_backend: str = "inductor",
+def build_net(model_cfg, device: str = "cpu", compile: bool | list[str] = False, compile_backend: str = "inductor",
               ckpt: str | None = None, fold_bn: bool = False):
     """An eval-mode H3ONet: the seeded random init, or the weights of the ``h3o.fit`` checkpoint
     ``ckpt`` (whose model must be ``model_cfg``); ``fold_bn`` folds its batch norms into the
-    convolutions (``h3o.model.fold``, inference only); ``compile`` compiles each stage separately, so
-    the stage timers (hooks on the stage modules) still see stage boundaries."""
+    convolutions (``h3o.model.fold``, inference only); ``compile`` (True = every stage, or a list of
+    stage names) compiles each stage separately, so the stage timers (hooks on the stage modules)
+    still see stage boundaries."""
     torch.manual_seed(0)
     net = H3ONet(model_cfg)
     if ckpt:
@@ -153,7 +154,10 @@ def build_net(model_cfg, device: str = "cpu", compile: bool = False, compile_bac
     if fold_bn:
         fold_batchnorm(net)
     if compile:
-        for name in STAGES:
+        unknown = set(compile) - set(STAGES) if not isinstance(compile, bool) else set()
+        if unknown:
+            raise ValueError(f"compile: unknown stage(s) {sorted(unknown)}; the stages are {list(STAGES)}")
+        for name in STAGES if compile is True else [s for s in STAGES if s in compile]:
             setattr(net, name, torch.compile(getattr(net, name), backend=compile_backend))
     return net
 
