@@ -81,12 +81,14 @@ def nonfinite_tensors(tree, prefix: str = "") -> list[str]:
     return out
 
 
-def check_compatible(ck: dict, path: str | Path, model_cfg) -> None:
-    """Refuse a checkpoint whose network config differs from ``model_cfg`` (a ModelConfig); names the keys."""
+def check_compatible(ck: dict, path: str | Path, model_cfg) -> list[str]:
+    """Refuse a checkpoint whose network config differs from ``model_cfg`` (a ModelConfig); names the keys.
+    Returns the differences in ``TRAINING_ONLY_KEYS``, which are allowed (``config_diff``'s format)."""
     diffs = config_diff(asdict(model_cfg), ck["hyper_parameters"]["model"], "model")
     structural = [d for d in diffs if not d.startswith(TRAINING_ONLY_KEYS)]
     if structural:
         raise CheckpointError(f"checkpoint {path} was trained with another model config: " + "; ".join(structural[:8]))
+    return [d for d in diffs if d.startswith(TRAINING_ONLY_KEYS)]
 
 
 def config_diff(a, b, prefix: str) -> list[str]:

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict
 from pathlib import Path
 from typing import Iterator
 
 import torch
 
-from h3o.checkpoints import TRAINING_ONLY_KEYS, CheckpointError, config_diff, read_checkpoint, read_compatible
+from h3o.checkpoints import CheckpointError, check_compatible, read_checkpoint
 from h3o.data.contract import collate
 from h3o.data.dataset import PreparedDataset
 from h3o.data.transforms import Transform
@@ -45,12 +44,13 @@ def load_weights_into(module: H3OModule, ckpt: str | Path) -> list[str]:
     Returns the training-only differences, ``"<key>: <value> in checkpoint, <value> now"``.
     Raises ``CheckpointError`` for a structural difference or missing weights, naming them.
     """
-    ck = read_compatible(ckpt, module.model_cfg)
+    ck = read_checkpoint(ckpt)
+    training_only = check_compatible(ck, ckpt, module.model_cfg)
     missing, _ = module.load_state_dict(ck["state_dict"], strict=False)
     if missing:
         raise CheckpointError(f"checkpoint {ckpt} has no weights for {len(missing)} parameter(s) of this config, e.g. "
                               f"{', '.join(missing[:4])} (a head or density head enabled now that was off when it was trained?)")
-    return [d for d in config_diff(asdict(module.model_cfg), ck["hyper_parameters"]["model"], "model") if d.startswith(TRAINING_ONLY_KEYS)]
+    return training_only
 
 
 @torch.no_grad()

@@ -493,7 +493,8 @@ def main(argv=None) -> int:
             for r in runs:
                 done = read_results(r.run_dir)
                 state = "finished" if done else "resume" if (r.run_dir / "checkpoints" / "last.ckpt").is_file() else "new"
-                note = f"  ({other_code(done)})" if done and other_code(done) else ""
+                note = other_code(done) if done else ""
+                note = f"  ({note})" if note else ""
                 print(f"{r.variant:<20} seed {r.seed:<4} {state:<9} {r.run_dir}{note}")
             print(f"{len(runs)} runs, all configs valid")
             return 0

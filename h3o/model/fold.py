@@ -37,9 +37,9 @@ def _fold(conv: nn.Module, bn: nn.Module) -> nn.Module:
     fused = fuse_conv_bn_eval(conv, bn, transpose=isinstance(conv, (nn.ConvTranspose2d, nn.ConvTranspose3d)))
     # the folded weight in the convolution's own memory format (channels-last stays channels-last)
     w = conv.weight
-    for fmt in (torch.channels_last, torch.channels_last_3d):
-        if w.dim() == (4 if fmt is torch.channels_last else 5) and w.is_contiguous(memory_format=fmt) and not w.is_contiguous():
-            fused.weight.data = fused.weight.data.contiguous(memory_format=fmt)
+    fmt = {4: torch.channels_last, 5: torch.channels_last_3d}[w.dim()]
+    if w.is_contiguous(memory_format=fmt) and not w.is_contiguous():
+        fused.weight.data = fused.weight.data.contiguous(memory_format=fmt)
     return fused
 
 
