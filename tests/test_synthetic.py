@@ -249,3 +249,71 @@ def test_cli_exit_code_and_incompatible_dataset(data, tmp_path):
                         "--seed", "9"], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 2 and "seed" in r.stderr and "out" in r.stderr
     assert files(root) == before
+
+
+# ------------------------------------------------------------------ road frame <-> ego frame
+
+
+def _ground(yaw: float, ego_y: float):
+    from h3o.data.synthetic.scene import OTHER_FLAT, TERRAIN, Ground
+
+    return Ground(yaw=yaw, ego_y=ego_y, half_width=7.0, lane_width=3.5, sidewalk=3.0, median=0.0, cross_x=np.nan,
+                  cross_half=5.0, zebra_x=[], beyond=(TERRAIN, OTHER_FLAT), tint=np.full(3, 0.33))
+
+
+def test_to_ego_inverts_to_road_known_answer():
+    """yaw = 0.08, ego_y = 1.7: road (30, 8.5) is (30, 6.8) from the ego across the road, turned by +0.08:
+    x = 30 cos 0.08 - 6.8 sin 0.08 = 29.360631, y = 30 sin 0.08 + 6.8 cos 0.08 = 9.175692; the ego's
+    own road point (0, 1.7) is the ego origin. A box with road heading 0.3 has ego yaw 0.38."""
+    from h3o.data.synthetic.scene import BOX, CAR, _Builder
+
+    g = _ground(0.08, 1.7)
+    b = _Builder(np.random.default_rng(0), g, 50.0)
+    np.testing.assert_allclose(b.to_ego(30.0, 8.5), (29.360631270, 9.175692422), atol=1e-8)
+    np.testing.assert_allclose(b.to_ego(0.0, 1.7), (0.0, 0.0), atol=1e-12)
+    for p in [(30.0, 8.5), (-12.0, -3.0), (5.0, 20.0), (0.0, 1.7)]:
+        np.testing.assert_allclose(g.to_road(*b.to_ego(*p)), p, atol=1e-9)
+    b.box(30.0, 8.5, 0.0, 4.0, 2.0, 1.5, 0.3, CAR, 1, 0, (0.5, 0.5, 0.5))
+    prims = b.p.arrays()
+    assert prims["kind"].tolist() == [BOX] and prims["yaw"][0] == pytest.approx(0.38)
+    # the box's front centre, 2 m ahead along its road heading, is 2 m ahead along its ego yaw
+    front = np.array(b.to_ego(30.0 + 2 * np.cos(0.3), 8.5 + 2 * np.sin(0.3)))
+    np.testing.assert_allclose(front, prims["centre"][0, :2] + 2 * np.array([np.cos(0.38), np.sin(0.38)]), atol=1e-9)
+
+
+def vehicle_footprint_centres(prims: dict) -> np.ndarray:
+    """(V, 2) ego-frame centre of each vehicle's footprint: the middle of the extreme box corners along
+    and across its heading (a truck's cab and cargo together span [-L/2, L/2] about its centre)."""
+    from h3o.data.synthetic.scene import BICYCLE, BOX, BUS, CAR, CONSTRUCTION, MOTORCYCLE, TRAILER, TRUCK
+
+    vehicle = np.isin(prims["cls"], [CAR, TRUCK, BUS, CONSTRUCTION, TRAILER, MOTORCYCLE, BICYCLE])
+    out = []
+    for obj in np.unique(prims["obj"][vehicle]):
+        sel = (prims["obj"] == obj) & (prims["kind"] == BOX)
+        yaw = prims["yaw"][sel][0]
+        u = np.array([np.cos(yaw), np.sin(yaw)])
+        v = np.array([-u[1], u[0]])
+        c, h = prims["centre"][sel, :2], prims["half"][sel, :2]
+        along, across = c @ u, c @ v
+        mid_u = ((along - h[:, 0]).min() + (along + h[:, 0]).max()) / 2
+        mid_v = ((across - h[:, 1]).min() + (across + h[:, 1]).max()) / 2
+        out.append(mid_u * u + mid_v * v)
+    return np.array(out).reshape(-1, 2)
+
+
+def test_vehicles_stand_on_driveable_ground():
+    """In 20 scenes every vehicle's footprint centre is driveable ground by ``Ground.regions`` (vehicles
+    are placed in lanes, at the kerb or on the crossing road; rotating positions the wrong way put ~14%
+    of them off the road)."""
+    from h3o.data.synthetic.scene import DRIVEABLE, sample_scene
+
+    grid = grid_preset("cpu")
+    extent = float(max(abs(x) for x in grid.range_min[:2] + grid.range_max[:2]))  # as sample.simulate
+    n = 0
+    for seed in range(20):
+        scene = sample_scene(np.random.default_rng(seed), extent)
+        centres = vehicle_footprint_centres(scene.prims)
+        cls, _ = scene.ground.regions(centres[:, 0], centres[:, 1])
+        assert (cls == DRIVEABLE).all(), (seed, centres[cls != DRIVEABLE])
+        n += len(centres)
+    assert n > 200

@@ -27,6 +27,11 @@ GRID_PRESETS = {
     "occ3d": dict(range_min=[-40.0, -40.0, -1.0], range_max=[40.0, 40.0, 5.4], voxel_size=0.4),
 }
 
+GENERATOR_VERSION = 2
+"""Stored in ``meta.json`` (``extra.generator_version``); bumped whenever the same config would give
+other scenes. 2: objects placed on their road (version 1 rotated road-frame positions the wrong way,
+putting kerbs, vehicles and poles up to ~4 m off their road and sidewalk)."""
+
 
 @dataclass
 class SyntheticConfig:
@@ -91,6 +96,7 @@ def _config_dict(cfg: SyntheticConfig) -> dict:
     d["image_size"] = [int(x) for x in d["image_size"]]
     d["label_size"] = [int(x) for x in d["label_size"]]
     d["label_noise"] = float(d["label_noise"])
+    d["generator_version"] = GENERATOR_VERSION
     return d
 
 
@@ -113,7 +119,10 @@ def differing_fields(root: str | Path, cfg: SyntheticConfig) -> list[str] | None
     if stored is None:
         raise ValueError(f"out: {root} holds a dataset that was not made by the synthetic generator")
     want = _config_dict(cfg)
-    return [f.name for f in fields(SyntheticConfig) if stored.get(f.name) != want[f.name]]
+    differ = [f.name for f in fields(SyntheticConfig) if stored.get(f.name) != want[f.name]]
+    if stored.get("generator_version", 1) != GENERATOR_VERSION:
+        differ.append(f"generator_version ({stored.get('generator_version', 1)}, this code writes {GENERATOR_VERSION})")
+    return differ
 
 
 def _work(args):

@@ -143,8 +143,8 @@ class _Builder:
         self.discs: list[tuple[float, float, float]] = []  # road-frame (x, y, r) footprints
 
     def to_ego(self, xr, yr):
-        # inverse of Ground.to_road
-        return _rot(-self.g.yaw, xr, yr - self.g.ego_y)
+        # inverse of Ground.to_road (a rotation by -yaw after the shift): the shift back, then +yaw
+        return _rot(self.g.yaw, xr, yr - self.g.ego_y)
 
     def free(self, xr, yr, r) -> bool:
         x, y = self.to_ego(xr, yr)
@@ -167,7 +167,7 @@ class _Builder:
     def box(self, xr, yr, z0, length, width, height, yaw_r, cls, obj, tex, colour):
         """An oriented box standing on z0, given in the road frame."""
         x, y = self.to_ego(xr, yr)
-        self.p.add(BOX, (x, y, z0 + height / 2), (length / 2, width / 2, height / 2), yaw_r - self.g.yaw,
+        self.p.add(BOX, (x, y, z0 + height / 2), (length / 2, width / 2, height / 2), yaw_r + self.g.yaw,
                    cls, obj, tex, colour)
 
     def cyl(self, xr, yr, z0, r, height, cls, obj, tex, colour):
