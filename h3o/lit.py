@@ -13,7 +13,7 @@ from torch import nn
 
 from h3o.checkpoints import nonfinite_tensors
 from h3o.losses import lovasz_softmax, occupancy_ce
-from h3o.metrics import Occ3DMIoU, RayIoU, ReconstructionFScore, SSCMetric, expand_baseline
+from h3o.metrics import Occ3DMIoU, RayIoU, ReconstructionFScore, SSCMetric, expand_baseline, lidar_origin
 from h3o.metrics.reconstruction import build_reconstruction_metrics, reconstruction_results, update_from_maps
 from h3o.metrics.report import results_from_metrics, ssc_results
 from h3o.model.net import H3ONet, ModelConfig, build_renderer
@@ -62,7 +62,7 @@ class H3OModule(L.LightningModule):
         K = self.model_cfg.num_classes
         metrics = nn.ModuleDict({"fscore": ReconstructionFScore(g.voxel_size, g.range_min, free_id=self.free_id)})
         if rayiou:
-            metrics["rayiou"] = RayIoU(K, self.free_id, g.voxel_size, g.range_min)
+            metrics["rayiou"] = RayIoU(K, self.free_id, g.voxel_size, g.range_min, origin=lidar_origin(self.class_names))
         if self.free_id == 0:  # SemanticKITTI-style SSC labels: also the benchmark's own SSC metrics
             metrics["ssc"] = SSCMetric(num_classes=K, empty_id=0)
         if baseline_layers is not None:

@@ -289,3 +289,84 @@ def test_evaluate_cli_nusc_root_origins(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(base + ["--nusc-root", str(nusc)])
     assert "zz" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ 255 = unknown GT voxels
+
+
+def test_rayiou_unknown_gt_voxels_hand_computed():
+    """1 m voxels, classes 0, 1 and free = 2, rays +x, -x, +y, -y from (4.5, 1.5, 1.5).
+
+    +x: GT unknown (255) at x = 6 before a class-1 voxel at x = 8: the ray stops at the unknown voxel and is
+    not evaluated (if 255 were free, GT would be class 1 and the prediction's class 0 at x = 6 a miss).
+    +y: GT unknown at (4, 2, 1): not evaluated. -x: GT and prediction class 0 at x = 1, depth 3.5 (TP).
+    -y: GT and prediction class 1 at (4, 0, 1), depth 1.5 (TP). So gt = pred = tp = [1, 1, 0]."""
+    gt = torch.full((10, 3, 3), 2)
+    gt[6, 1, 1], gt[8, 1, 1], gt[1, 1, 1], gt[4, 2, 1], gt[4, 0, 1] = 255, 1, 0, 255, 1
+    pred = torch.full((10, 3, 3), 2)
+    pred[6, 1, 1], pred[8, 1, 1], pred[1, 1, 1], pred[4, 2, 1], pred[4, 0, 1] = 0, 1, 0, 0, 1
+    dirs = torch.tensor([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0]])
+    m = RayIoU(num_classes=3, free_id=2, voxel_size=1.0, range_min=(0, 0, 0), origin=(4.5, 1.5, 1.5), ray_directions=dirs)
+    m.update(pred[None], gt[None])
+    out = m.compute()
+    assert out["gt_count"].tolist() == [1, 1, 0] and out["pred_count"].tolist() == [1, 1, 0]
+    assert out["tp_count"].tolist() == [[1, 1, 0]] * 3 and out["rayiou"].item() == 1.0
+    with pytest.raises(ValueError, match="pred labels must be in"):
+        m.update(gt[None], gt[None])  # 255 is unknown only in the GT
+    bad = gt.clone()
+    bad[0, 0, 0] = 7
+    with pytest.raises(ValueError, match="target labels must be in"):
+        m.update(pred[None], bad[None])
+
+
+def test_rayiou_unknown_gt_random_against_reference():
+    """Random grids with 3% unknown GT voxels against the per-ray reference, which skips a ray whose first
+    non-free GT voxel is 255."""
+    rng = np.random.default_rng(2)
+    shape, C, free, vs, rmin = (14, 12, 5), 4, 3, 0.5, (-3.5, -3.0, -1.0)
+    g = np.where(rng.random(shape) < 0.08, rng.integers(0, 3, shape), free)
+    g[:, :, 0] = 2
+    g[rng.random(shape) < 0.03] = 255
+    p = np.where(g == 255, rng.integers(0, C, shape), g)
+    p[rng.random(shape) < 0.2] = free
+    org = rng.uniform([-1, -1, 0.5], [1, 1, 1.0], size=(2, 3))
+    assert not (g[tuple(np.floor((org - rmin) / vs).astype(int).T)] == 255).any()  # origins in known voxels
+    dirs = lidar_ray_directions(24)
+    m = RayIoU(num_classes=C, free_id=free, voxel_size=vs, range_min=rmin, ray_directions=dirs)
+    m.update(torch.from_numpy(p)[None], torch.from_numpy(g)[None], [torch.from_numpy(org)])
+    out = m.compute()
+    gt_cnt, pr_cnt, tp = np.zeros(C), np.zeros(C), np.zeros((3, C))
+    skipped = 0
+    o, d = rays_in_voxel_units(torch.from_numpy(org), dirs, rmin, vs)
+    for oi, di in zip(o.numpy(), d.numpy()):
+        tg, vg, hg = ref_first_hit(g != free, oi, di)
+        tp_, vp, hp = ref_first_hit(p != free, oi, di)
+        cg = g[vg] if hg else free
+        cp = p[vp] if hp else free
+        skipped += cg == 255
+        if cg in (free, 255):
+            continue
+        gt_cnt[cg] += 1
+        pr_cnt[cp] += 1
+        for k, thr in enumerate((1, 2, 4)):
+            tp[k, cg] += cg == cp and abs(tg - tp_) * vs < thr
+    assert skipped > 20
+    assert out["gt_count"].tolist() == gt_cnt.tolist() and out["pred_count"].tolist() == pr_cnt.tolist()
+    assert out["tp_count"].tolist() == tp.tolist()
+
+
+def test_semantickitti_origin_is_the_velodyne():
+    """SemanticKITTI's grid is in the velodyne frame: its RayIoU origin is (0, 0, 0) m, voxel (0, 128, 10.0)
+    of the 0.2 m grid from (0, -25.6, -2); a +x ray to a wall at voxel x = 50 leaves it at 10.2 m."""
+    from h3o.data.classes import OCC3D_CLASSES, SEMANTICKITTI_CLASSES
+    from h3o.data.semantickitti import GRID_SHAPE, RANGE_MIN, VOXEL
+    from h3o.metrics.rayiou import DEFAULT_LIDAR_ORIGIN, lidar_origin, ray_classes_and_depths
+
+    assert lidar_origin(SEMANTICKITTI_CLASSES) == (0.0, 0.0, 0.0)
+    assert lidar_origin(OCC3D_CLASSES) == DEFAULT_LIDAR_ORIGIN
+    o, d = rays_in_voxel_units(torch.tensor([lidar_origin(SEMANTICKITTI_CLASSES)]), torch.tensor([[1.0, 0, 0]]), RANGE_MIN, VOXEL)
+    assert o.tolist() == [[0.0, 128.0, 10.0]]
+    gt = torch.zeros(GRID_SHAPE, dtype=torch.long)
+    gt[50] = 13
+    cls, depth = ray_classes_and_depths(gt, o, d, 0, VOXEL)
+    assert cls.tolist() == [13] and depth.item() == pytest.approx(10.2, abs=1e-5)

@@ -11,7 +11,7 @@
 from h3o.metrics.baseline import baseline_miou, expand_baseline, height_baseline, layer_histograms
 from h3o.metrics.fscore import ReconstructionFScore
 from h3o.metrics.occ3d import Occ3DMIoU, confusion_matrix, iou_from_confusion
-from h3o.metrics.rayiou import DEFAULT_LIDAR_ORIGIN, RayIoU, cast_rays, lidar_ray_directions
+from h3o.metrics.rayiou import DEFAULT_LIDAR_ORIGIN, RayIoU, cast_rays, lidar_origin, lidar_ray_directions
 from h3o.metrics.reconstruction import DepthScores, NormalScores, SemanticScores2D
 from h3o.metrics.ssc import SSCMetric
 
@@ -31,5 +31,6 @@ __all__ = [
     "height_baseline",
     "iou_from_confusion",
     "layer_histograms",
+    "lidar_origin",
     "lidar_ray_directions",
 ]

@@ -22,8 +22,19 @@ builds them from the nuScenes tables, and ``update(..., origins=...)`` takes the
 sample is cast from one origin, the current keyframe's LiDAR position (``DEFAULT_LIDAR_ORIGIN``, the
 value in SparseOcc's code): the *one-origin variant*, close to but not equal to the official RayIoU.
 The metric counts the samples scored each way (``origins_used()`` says which), so reports can name the
-variant. Origins must lie inside the grid.
+variant. Origins must lie inside the grid. SemanticKITTI's grid is in the velodyne frame, so its
+sensor sits at the frame origin: ``SEMANTICKITTI_LIDAR_ORIGIN`` = (0, 0, 0) (``lidar_origin`` picks
+the value for a class set).
 The traversal is the exact voxel walk (not fixed-step marching), vectorised over rays.
+
+Unknown GT voxels (255, ``IGNORE_INDEX``: SemanticKITTI's ``.invalid`` voxels and the raw ids its
+``evaluate_completion.py`` ignores): a 255 voxel is *unknown*, neither free nor a class. A GT ray stops
+at the first voxel that is not free, 255 included; a ray that stops at a 255 voxel has no known class
+or depth and is not evaluated (it counts in neither ``gt``, ``pred`` nor ``tp``), like a ray whose GT
+is free. So every evaluated ray passes only through known free voxels before its GT hit, and the
+prediction is never scored on unknown space. (Treating 255 as free instead would let rays pass through
+unlabelled structure and score the prediction against whatever lies behind it.) Predictions must be in
+[0, num_classes).
 """
 
 from __future__ import annotations
@@ -34,11 +45,20 @@ import torch
 from torch import Tensor
 from torchmetrics import Metric
 
+from h3o.data.classes import IGNORE_INDEX, SEMANTICKITTI_CLASSES
 from h3o.metrics.iou import iou_from_counts
 from h3o.metrics.occ3d import check_label_grids
 
 DEFAULT_LIDAR_ORIGIN = (0.9858, 0.0, 1.8402)
 """nuScenes LIDAR_TOP position in the ego frame (metres), SparseOcc's single-origin value."""
+SEMANTICKITTI_LIDAR_ORIGIN = (0.0, 0.0, 0.0)
+"""SemanticKITTI's velodyne in its grid's frame (the velodyne frame of the frame itself), metres."""
+
+
+def lidar_origin(class_names) -> tuple[float, float, float]:
+    """The single RayIoU origin (metres, grid frame) of a benchmark named by its class list:
+    ``SEMANTICKITTI_LIDAR_ORIGIN`` for SemanticKITTI's classes, else nuScenes' ``DEFAULT_LIDAR_ORIGIN``."""
+    return SEMANTICKITTI_LIDAR_ORIGIN if list(class_names) == SEMANTICKITTI_CLASSES else DEFAULT_LIDAR_ORIGIN
 
 
 def lidar_pitch_angles() -> list[float]:
@@ -185,7 +205,8 @@ class RayIoU(Metric):
         self.add_state("given_origin_samples", torch.zeros((), dtype=torch.long), dist_reduce_fx="sum")
 
     def update(self, pred: Tensor, target: Tensor, origins=None) -> None:
-        """pred, target: (B, X, Y, Z) integer labels in [0, num_classes).
+        """pred: (B, X, Y, Z) integer labels in [0, num_classes); target: the same, or 255 = unknown
+        (rays that first meet a 255 voxel are not evaluated; see the module docstring).
 
         origins: None (``origin`` for every sample), a (T, 3) tensor for every sample, a (B, T, 3)
         tensor, or a list of B (T_b, 3) tensors; metres in the ego frame of the grid.
@@ -193,9 +214,11 @@ class RayIoU(Metric):
         check_label_grids(pred, target, None, "RayIoU")
         if pred.dim() == 3:
             pred, target = pred[None], target[None]
-        for name, t in (("pred", pred), ("target", target)):
-            if t.numel() and (t.min() < 0 or t.max() >= self.num_classes):
-                raise ValueError(f"RayIoU: {name} labels must be in [0, {self.num_classes})")
+        if pred.numel() and (pred.min() < 0 or pred.max() >= self.num_classes):
+            raise ValueError(f"RayIoU: pred labels must be in [0, {self.num_classes})")
+        known = target[target != IGNORE_INDEX]
+        if known.numel() and (known.min() < 0 or known.max() >= self.num_classes):
+            raise ValueError(f"RayIoU: target labels must be in [0, {self.num_classes}) or {IGNORE_INDEX} (unknown)")
         B = pred.shape[0]
         if origins is None:
             per_sample = [self.default_origins] * B
@@ -214,7 +237,7 @@ class RayIoU(Metric):
             o, d = rays_in_voxel_units(per_sample[b].reshape(-1, 3), self.directions, self.range_min, self.voxel_size)
             gt_cls, gt_depth = ray_classes_and_depths(target[b].cpu(), o, d, self.free_id, self.voxel_size)
             pr_cls, pr_depth = ray_classes_and_depths(pred[b].cpu(), o, d, self.free_id, self.voxel_size)
-            valid = gt_cls != self.free_id
+            valid = (gt_cls != self.free_id) & (gt_cls != IGNORE_INDEX)  # free or unknown: not evaluated
             gt_cls, gt_depth, pr_cls, pr_depth = gt_cls[valid], gt_depth[valid], pr_cls[valid], pr_depth[valid]
             same = gt_cls == pr_cls
             close = (pr_depth - gt_depth).abs()[None] < thr[:, None]  # (K, N)
