@@ -187,3 +187,42 @@ def test_renderer_passes_class_weights_and_gradcheck():
 def test_bad_options_are_named(key, value):
     with pytest.raises(ValueError, match=key):
         renderer(AuxConfig(), **{key: value})
+
+
+def test_leading_samples_use_each_rays_own_count():
+    """alpha = 0.5 of 10, 3, 1 and 0 valid samples (padded to 12): the first 5, 2, 1 and none."""
+    from h3o.model.heads.semantics import leading_samples
+
+    valid = torch.arange(12)[None] < torch.tensor([10, 3, 1, 0])[:, None]
+    keep = leading_samples(valid, 0.5)
+    assert keep.sum(1).tolist() == [5, 2, 1, 0]
+    assert (keep <= valid).all() and keep[0, :5].all() and keep[1, :2].all()
+    assert leading_samples(valid, 1.0).equal(valid)
+
+
+@pytest.mark.parametrize("sampler", ["stencil", "grid_sample"])
+def test_semantics_alpha_per_ray_independent_of_chunk(sampler):
+    """Rays along +x from x = 0 (8 m inside the grid: 40 samples of 0.2 m) and x = 5.95 (2.05 m: 10
+    samples) in one chunk (padded to 40) render the same semantics as each ray alone: the short ray
+    composites its own first 5 samples, not min(20, 10) of the padded chunk."""
+    g = torch.Generator().manual_seed(0)
+    r = renderer(AuxConfig(depth=None, normals=None, semantics=SemanticHeadConfig(alpha=0.5)), min_weight=0.0,
+                 sampler=sampler)
+    feats = torch.randn(1, 4, 40, 40, 10, generator=g)
+    with torch.no_grad():
+        r.density_head.bias.fill_(1.0)  # every sample carries weight, the far ones too
+        density, volumes = r._volumes(feats)[0]
+        origins = torch.tensor([[0.0, 0.1, 0.1], [5.95, -0.3, 0.2]])
+        dirs = torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+        rot, jitter = torch.eye(3).expand(2, 3, 3), torch.full((2,), 0.5)
+        both = r._render_chunk(origins, dirs, rot, jitter, density, *volumes)[0]
+        alone = [r._render_chunk(origins[i : i + 1], dirs[i : i + 1], rot[:1], jitter[:1], density, *volumes)[0]
+                 for i in range(2)]
+        # the same short ray over all its 10 samples (alpha = 1) differs: the count matters
+        r1 = renderer(AuxConfig(depth=None, normals=None, semantics=SemanticHeadConfig(alpha=1.0)), min_weight=0.0,
+                      sampler=sampler)
+        r1.load_state_dict(r.state_dict())
+        density1, volumes1 = r1._volumes(feats)[0]
+        full = r1._render_chunk(origins[1:], dirs[1:], rot[:1], jitter[:1], density1, *volumes1)[0]
+    torch.testing.assert_close(both, torch.cat(alone), rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(alone[1], full, atol=1e-3)

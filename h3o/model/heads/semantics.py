@@ -1,10 +1,12 @@
-"""Rendered 2D semantics from a per-voxel semantic head (or the occupancy logits), composited over the first alpha*M samples."""
+"""Rendered 2D semantics from a per-voxel semantic head (or the occupancy logits), composited over the first
+alpha*M samples of each ray (M: that ray's own number of samples inside the grid)."""
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
+import copy
+from dataclasses import dataclass, replace
 
+import torch
 from torch import Tensor, nn
 
 from h3o.data.aux_labels import SEMANTIC_LABELS, LabelSpec
@@ -24,7 +26,8 @@ class SemanticHeadConfig:
     weight: float = 0.05
     """Loss weight lambda_s (paper: 0.05)."""
     alpha: float = 1.0
-    """Fraction of the M ray samples composited (paper: M_s = alpha * M, alpha in (0, 1])."""
+    """Fraction of each ray's M samples composited, the first ceil(alpha * M) (paper: M_s = alpha * M,
+    alpha in (0, 1]); M is the ray's own sample count, not its chunk's padded one."""
     class_weighted: bool = True
     """Weight the 2D cross-entropy with the 3D loss's class weights (``model.class_weights``, e.g.
     ``class_weighting: log_inverse``), as the 3D cross-entropy is: objects are a few percent of the
@@ -50,6 +53,15 @@ class SemanticHeadConfig:
         return SemanticHead.labels
 
 
+def leading_samples(valid: Tensor, alpha: float) -> Tensor:
+    """(R, M) bool: the first ``max(1, ceil(alpha * n_r))`` samples of each ray, ``n_r`` its own
+    number of valid samples (``valid`` (R, M) bool, a prefix of each row), not the chunk's padded M:
+    a ray composites the same samples whatever rays share its chunk."""
+    n = valid.sum(1, dtype=torch.float64)
+    m = torch.ceil(alpha * n).clamp(min=1)
+    return valid & (torch.arange(valid.shape[1], device=valid.device)[None] < m[:, None])
+
+
 class SemanticHead(AuxHead):
     labels = SEMANTIC_LABELS
 
@@ -66,8 +78,11 @@ class SemanticHead(AuxHead):
         return feats if self.head is None else self.head(feats)
 
     def render(self, fields: RayFields, volume: Tensor | None) -> Tensor:
-        m = max(1, math.ceil(self.cfg.alpha * fields.samples.t.shape[1]))
-        return fields.composite(volume, m)
+        """(R, K) class scores composited over each ray's first alpha * (its samples)."""
+        keep = leading_samples(fields.samples.valid, self.cfg.alpha)
+        own = copy.copy(fields)  # the same rays and samplers, fewer valid samples
+        own.samples = replace(fields.samples, valid=keep)
+        return own.composite(volume)
 
     def loss(self, rendered: Tensor, target: Tensor, ctx: LossContext | None = None) -> Tensor:
         if ctx is None:
