@@ -1,10 +1,14 @@
 # The CPU demo: the built-in synthetic benchmark (generated on first use) and a small H3O with all
 # three auxiliary renderers. `python -m h3o.fit --conf conf/synthetic.yaml` trains and evaluates it
-# in under 10 minutes on 2 CPU cores. Recipe (issue 10; docs/SWEEPS.md, "Findings"): 128 training
-# scenes, bf16 autocast (the CPU's AMX), 16 epochs = 1024 steps of batch 2, 1024 rays per sample drawn
-# from the most-labelled pixels first, one validation at the end (it renders the full reconstruction
-# maps), and four options beyond the paper (docs/MODEL.md): density and 2D semantics rendered from the
-# occupancy logits, a Lovasz-softmax term, voxel coordinates and a half-resolution level in the 3D head.
+# in about 10 minutes on 2 CPU cores. Precision and length follow the CPU (trainer.precision: auto):
+# - native bf16 (AMX or AVX512-BF16): bf16-mixed, 16 epochs = 1024 steps of batch 2;
+# - no native bf16 (AVX2 only, e.g. AMD Zen 3): fp32, where a step costs several times more, so
+#   5 epochs = 320 steps (trainer.by_precision below; give trainer.max_epochs=16
+#   trainer.check_val_every_n_epoch=16 for the full recipe, about 25 minutes there).
+# 128 training scenes, 1024 rays per sample drawn from the most-labelled pixels first, one validation
+# at the end (it renders the full reconstruction maps), and four options beyond the paper
+# (docs/MODEL.md): density and 2D semantics rendered from the occupancy logits, a Lovasz-softmax
+# term, voxel coordinates and a half-resolution level in the 3D head.
 name: synthetic_demo
 seed: 0
 data:
@@ -22,7 +26,7 @@ model:
   num_classes: 18
   grid: {range_min: [-25.6, -25.6, -1.0], range_max: [25.6, 25.6, 5.4], voxel_size: 0.8}
   backbone: {name: resnet18, out_indices: [1, 2, 3], channels: 32, stride: 8}
-  occ_head: {channels: 32, num_blocks: 2, coarse_blocks: 2}
+  occ_head: {channels: 32, num_blocks: 1, coarse_blocks: 2}
   class_weighting: log_inverse
   lovasz_weight: 1.0
   lifter: {append_coords: true}
@@ -37,7 +41,9 @@ optim:
   warmup_steps: 40
 trainer:
   max_epochs: 16
-  precision: bf16-mixed
+  precision: auto
+  by_precision:
+    32-true: {max_epochs: 5, check_val_every_n_epoch: 5}
   accelerator: cpu
   devices: 1
   check_val_every_n_epoch: 16

@@ -12,6 +12,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from h3o.datamodule import DataConfig
+from h3o.hardware import PRECISIONS, choose_precision, describe_machine
 from h3o.model.net import ModelConfig
 from h3o.optim import OptimConfig
 from h3o.structured import ConfigError, check_values, describe_config_error
@@ -33,8 +34,14 @@ class TrainerConfig:
     """Nodes for multi-node DDP."""
     strategy: str = "auto"
     """Lightning strategy ('auto', 'ddp', ...)."""
-    precision: str = "32-true"
-    """'32-true', 'bf16-mixed' or '16-mixed'."""
+    precision: str = "auto"
+    """'auto' (bf16-mixed where the device computes bf16 natively, else 32-true, or 16-mixed on a CUDA GPU
+    without bf16: ``h3o.hardware``), or a Lightning precision: '32-true', 'bf16-mixed', '16-mixed', ...
+    An explicit bf16 on a CPU without native bf16 warns: it is emulated there, tens of times slower."""
+    by_precision: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """Trainer settings for one precision that ``auto`` resolves to, e.g. ``{"32-true": {max_epochs: 5}}``:
+    a recipe sized for the machine (a CPU without native bf16 runs fp32 steps several times slower).
+    Applied over the config files when ``precision`` is ``auto``; command-line overrides still win."""
     check_val_every_n_epoch: int = 1
     """Validate every N epochs."""
     log_every_n_steps: int = 10
@@ -53,10 +60,21 @@ class TrainerConfig:
     """Show the TQDM progress bar."""
 
     def check(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision={self.precision!r} is not one of {list(PRECISIONS)}")
+        for key, sets in self.by_precision.items():
+            if key not in PRECISIONS or key == "auto":
+                raise ValueError(f"by_precision: {key!r} is not a precision ({list(PRECISIONS[1:])})")
+            bad = sorted(set(sets) - _TRAINER_FIELDS)
+            if bad:
+                raise ValueError(f"by_precision.{key}: {bad} are not trainer settings")
         if self.ckpt_every_n_steps < 0:
             raise ValueError(f"ckpt_every_n_steps must be >= 0, got {self.ckpt_every_n_steps}")
         if self.log_every_n_steps < 1 or self.accumulate_grad_batches < 1 or self.check_val_every_n_epoch < 1:
             raise ValueError("log_every_n_steps, accumulate_grad_batches and check_val_every_n_epoch must be >= 1")
+
+
+_TRAINER_FIELDS = {f for f in TrainerConfig.__dataclass_fields__ if f not in ("precision", "by_precision")}
 
 
 @dataclass
@@ -103,7 +121,12 @@ def load_config(conf_files: list[str] | None = None, overrides: list[str] | None
     if bad:
         raise ConfigError(f"override(s) {bad} are not of the form key=value")
     try:
-        cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides or [])))
+        dotlist = OmegaConf.from_dotlist(list(overrides or []))
+        full = OmegaConf.merge(cfg, dotlist)
+        sized = _by_precision(full)
+        if sized is not None:  # the files, then the machine's trainer settings, then the overrides
+            full = OmegaConf.merge(cfg, {"trainer": sized}, dotlist)
+        cfg = full
     except OmegaConfBaseException as e:
         raise ConfigError(f"override: {describe_config_error(e)}") from e
     try:
@@ -112,6 +135,16 @@ def load_config(conf_files: list[str] | None = None, overrides: list[str] | None
         raise ConfigError(describe_config_error(e)) from e
     check_values(obj)
     return cfg
+
+
+def _by_precision(cfg: DictConfig) -> dict | None:
+    """The ``trainer.by_precision`` entry of the precision ``auto`` picks on this machine, if any."""
+    tc = cfg.trainer
+    if tc.precision != "auto" or not tc.by_precision:
+        return None
+    chosen = choose_precision(describe_machine(tc.accelerator))
+    entry = tc.by_precision.get(chosen)
+    return None if entry is None else OmegaConf.to_container(entry)
 
 
 @contextlib.contextmanager

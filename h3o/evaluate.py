@@ -27,7 +27,8 @@ from h3o.data.classes import OCC3D_CLASSES, OCC3D_FREE
 from h3o.data.prepared import read_meta
 from h3o.evaluation import evaluate_module_on_split, write_viz
 from h3o.geometry import grid_shape
-from h3o.inference import load_module
+from h3o.hardware import resolve_and_report
+from h3o.inference import load_module, prepare_for_inference
 from h3o.metrics.report import print_report, write_json
 from h3o.runs import check_against_dataset
 from h3o.scoring import (
@@ -126,9 +127,11 @@ def evaluate_checkpoint_cli(parser, args, overrides) -> dict:
         read_meta(cfg.data.root)
     except (FileNotFoundError, ValueError) as e:
         parser.exit(2, f"error: data.root: {e}\n")
+    # before any work: 'auto' -> the device's precision (an emulated bf16 warns)
+    cfg.trainer.precision, _ = resolve_and_report(cfg.trainer.precision, cfg.trainer.accelerator)
     with user_errors(parser, args.debug):
         check_against_dataset(cfg)
-        module = load_module(read_compatible(args.ckpt, cfg.model))  # the file is read once, safely
+        module = prepare_for_inference(load_module(read_compatible(args.ckpt, cfg.model)))  # the file is read once, safely
         results = evaluate_module_on_split(cfg, args.ckpt, module=module, rayiou=not args.no_rayiou)
         if args.json is not None:
             if not (dist.is_available() and dist.is_initialized()) or dist.get_rank() == 0:

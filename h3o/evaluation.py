@@ -19,7 +19,8 @@ from h3o.config import one_line
 from h3o.data.dataset import occ_budget_tokens
 from h3o.data.prepared import has_occ_labels, load_occ_labels, read_meta, read_split
 from h3o.datamodule import H3ODataModule
-from h3o.inference import dataset_for, load_module
+from h3o.hardware import describe_machine
+from h3o.inference import dataset_for, load_module, prepare_for_inference
 from h3o.metrics.baseline import height_baseline_from_histograms, layer_histograms
 from h3o.metrics.report import print_report
 from h3o.runs import build_trainer
@@ -76,8 +77,8 @@ def evaluate_module_on_split(cfg, ckpt_path: str | Path | None, trainer: L.Train
     ``trainer``: an existing Trainer to reuse (e.g. the one that trained); otherwise one is built from
     ``cfg.trainer`` without loggers or checkpoints (``h3o.runs.build_trainer(cfg, None)``).
     """
-    if module is None:
-        module = load_module(ckpt_path)
+    if module is None:  # loaded here, so nobody trains it again: norms folded for inference
+        module = prepare_for_inference(load_module(ckpt_path))
     layers = None
     if baseline:  # scoring the validation split must not depend on the training split being intact
         try:
@@ -91,6 +92,8 @@ def evaluate_module_on_split(cfg, ckpt_path: str | Path | None, trainer: L.Train
     results = dict(module.eval_results)
     results["split"] = cfg.data.val_split
     results["checkpoint"] = str(ckpt_path) if ckpt_path else None
+    # what it ran on, and in which precision as resolved (config.yaml may say 'auto')
+    results["device"] = {"precision": str(trainer.precision), **describe_machine(cfg.trainer.accelerator).as_dict()}
     if trainer.is_global_zero:
         print_report(results, module.class_names)
     return results

@@ -3,6 +3,10 @@
 The run folder ``out_dir/name`` receives the resolved ``config.yaml``, CSV and TensorBoard logs,
 ``checkpoints/last.ckpt`` and ``checkpoints/best-*.ckpt`` (by val mIoU) and ``results.json``.
 This file parses the arguments; the procedure is ``h3o.training.fit``.
+
+On SIGTERM (a scheduler's preemption notice) training stops after the current step, saves it to
+``checkpoints/last.ckpt``, prints one line naming the step, skips the evaluation and exits with
+status 143; the same command with ``--resume`` continues the run.
 """
 
 from __future__ import annotations
@@ -13,7 +17,7 @@ import sys
 from omegaconf import OmegaConf
 
 from h3o.config import add_config_args, parse_config_args, user_errors
-from h3o.training import fit
+from h3o.training import Preempted, fit
 
 
 def main(argv=None) -> int:
@@ -25,7 +29,11 @@ def main(argv=None) -> int:
     args, dcfg = parse_config_args(parser, argv)
     print(OmegaConf.to_yaml(dcfg), flush=True)
     with user_errors(parser, args.debug):
-        fit(dcfg, resume=args.resume, evaluate=not args.no_eval)
+        try:
+            fit(dcfg, resume=args.resume, evaluate=not args.no_eval)
+        except Preempted as e:  # SIGTERM: one line naming the saved step, status 143
+            print(e, file=sys.stderr, flush=True)
+            return e.code
     return 0
 
 

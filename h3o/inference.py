@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import Iterator
 
@@ -11,7 +12,9 @@ from h3o.checkpoints import CheckpointError, check_compatible, read_checkpoint
 from h3o.data.contract import collate
 from h3o.data.dataset import PreparedDataset
 from h3o.data.transforms import Transform
+from h3o.hardware import amp_of_precision
 from h3o.lit import H3OModule
+from h3o.model.fold import fold_batchnorm
 from h3o.model.net import ModelConfig
 from h3o.optim import OptimConfig
 from h3o.structured import dataclass_from_dict
@@ -53,14 +56,36 @@ def load_weights_into(module: H3OModule, ckpt: str | Path) -> list[str]:
     return training_only
 
 
+def prepare_for_inference(module: H3OModule) -> H3OModule:
+    """``module`` in eval mode with the batch norms of its network folded into the convolutions
+    before them (``h3o.model.fold``: one pass fewer per norm, same values up to rounding). In place:
+    only for a module that will not train again. The backbone and 3D head keep their channels-last
+    layout (``model.backbone.channels_last``, ``model.occ_head.channels_last``)."""
+    module.eval()
+    fold_batchnorm(module.net)
+    return module
+
+
+def autocast_for(precision: str, device: str):
+    """The autocast context of a resolved Lightning ``precision`` on ``device`` (none for fp32)."""
+    amp = amp_of_precision(precision)
+    if amp == "none":
+        return contextlib.nullcontext()
+    dev = "cuda" if str(device).startswith("cuda") else "cpu"
+    return torch.autocast(dev, dtype=torch.bfloat16 if amp == "bf16" else torch.float16)
+
+
 @torch.no_grad()
-def predict_split(module: H3OModule, dataset: PreparedDataset, batch_size: int = 1, device: str = "cpu", num_workers: int = 0) -> Iterator[dict]:
-    """Yield ``{"token", "pred" (X, Y, Z) uint8 class ids, "gt", "mask_camera", "logits"?}`` per sample."""
+def predict_split(module: H3OModule, dataset: PreparedDataset, batch_size: int = 1, device: str = "cpu", num_workers: int = 0,
+                  precision: str = "32-true") -> Iterator[dict]:
+    """Yield ``{"token", "pred" (X, Y, Z) uint8 class ids, "gt", "mask_camera"}`` per sample, the
+    network run under ``precision`` (a resolved Lightning precision: see ``h3o.hardware``)."""
     module = module.to(device).eval()
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate)
     for batch in loader:
-        logits = module(batch["images"].to(device), batch["intrinsics"].to(device), batch["cam2ego"].to(device))
-        pred = logits.argmax(1).to(torch.uint8).cpu()
+        with autocast_for(precision, device):
+            logits = module(batch["images"].to(device), batch["intrinsics"].to(device), batch["cam2ego"].to(device))
+        pred = logits.float().argmax(1).to(torch.uint8).cpu()
         for i, tok in enumerate(batch["token"]):
             yield {"token": tok, "pred": pred[i], "gt": batch["occ"][i], "mask_camera": batch["mask_camera"][i]}
 

@@ -16,7 +16,8 @@ from tqdm import tqdm
 
 from h3o.config import add_config_args, parse_config_args, to_object, user_errors
 from h3o.data.io import save_npz_atomic
-from h3o.inference import dataset_for, load_module, predict_split
+from h3o.hardware import resolve_and_report
+from h3o.inference import dataset_for, load_module, predict_split, prepare_for_inference
 
 
 def main(argv=None) -> int:
@@ -29,14 +30,16 @@ def main(argv=None) -> int:
     parser.add_argument("--debug", action="store_true", help="show the full traceback of an error")
     args, dcfg = parse_config_args(parser, argv)
     cfg = to_object(dcfg)
+    # before any work: 'auto' -> the device's precision (an emulated bf16 warns)
+    precision, _ = resolve_and_report(cfg.trainer.precision, "cuda" if args.device.startswith("cuda") else "cpu")
     with user_errors(parser, args.debug):  # an unsafe/non-finite checkpoint or a corrupt sample: one line
-        module = load_module(args.ckpt)
+        module = prepare_for_inference(load_module(args.ckpt))
         ds = dataset_for(cfg.data, args.split)
         args.out.mkdir(parents=True, exist_ok=True)
         todo = [i for i, t in enumerate(ds.tokens) if not (args.out / f"{t}.npz").is_file()]
         print(f"[h3o.predict] {len(ds.tokens) - len(todo)} of {len(ds.tokens)} predictions already in {args.out}")
         sub = torch.utils.data.Subset(ds, todo)
-        for s in tqdm(predict_split(module, sub, device=args.device), total=len(todo), desc="predict", file=sys.stderr):
+        for s in tqdm(predict_split(module, sub, device=args.device, precision=precision), total=len(todo), desc="predict", file=sys.stderr):
             save_npz_atomic(args.out / f"{s['token']}.npz", semantics=s["pred"].numpy())
     return 0
 

@@ -32,6 +32,7 @@ from lightning.pytorch.loggers.csv_logs import ExperimentWriter
 
 from h3o.config import Config
 from h3o.data.prepared import read_meta
+from h3o.hardware import resolve_and_report
 
 TRAIN_PREFIX = "train/"
 
@@ -119,12 +120,21 @@ class LastCheckpoint(L.Callback):
     accepted (or training ends); a step rejected as non-finite (``optim.on_nonfinite=raise``) leaves
     on disk the last state that trained, which ``--resume`` with a saner setting continues. The
     pending copy costs one checkpoint of host memory; a kill loses at most the last step.
+
+    SIGTERM (preemption; Lightning sets ``trainer.received_sigterm`` and stops after the current
+    step): the state after that step is written at once, at the usual save point (the step's end,
+    where Lightning's loops resume from), without waiting for a next step to prove it: the steps
+    since the last checkpoint are worth more than the proof (a non-finite state is still refused,
+    and the last written one kept). A SIGTERM during a validation writes the pending state, if any.
+    ``written_step`` is the global step of the state last written (None before any).
     """
 
     def __init__(self, dirpath: Path, every_n_train_steps: int = 0):
         self.path = Path(dirpath) / "last.ckpt"
         self.every = int(every_n_train_steps)
         self._pending: bytes | None = None
+        self._pending_step: int | None = None
+        self.written_step: int | None = None
 
     def _dump(self, trainer: L.Trainer) -> None:
         ck = trainer._checkpoint_connector.dump_checkpoint(weights_only=False)
@@ -132,6 +142,7 @@ class LastCheckpoint(L.Callback):
             buf = io.BytesIO()
             torch.save(ck, buf)
             self._pending = buf.getvalue()
+            self._pending_step = int(ck["global_step"])
 
     def _write(self, trainer: L.Trainer) -> None:
         if self._pending is None or not trainer.is_global_zero:
@@ -144,6 +155,7 @@ class LastCheckpoint(L.Callback):
             os.fsync(f.fileno())
         os.replace(tmp, self.path)
         self._pending = None
+        self.written_step = self._pending_step
 
     def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if trainer.global_step == 0:  # the initial state: what a run diverging at once resumes from
@@ -151,7 +163,13 @@ class LastCheckpoint(L.Callback):
 
     def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs, batch, batch_idx) -> None:
         self._write(trainer)  # this step was accepted: the pending state trained
-        if self.every > 0 and trainer.global_step % self.every == 0:
+        if trainer.received_sigterm:  # Lightning stops after this step: keep it now
+            try:
+                self._dump(trainer)
+            except FloatingPointError:  # H3OModule.on_save_checkpoint refused a non-finite state
+                return
+            self._write(trainer)
+        elif self.every > 0 and trainer.global_step % self.every == 0:
             self._dump(trainer)
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
@@ -162,6 +180,10 @@ class LastCheckpoint(L.Callback):
     def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         self._dump(trainer)  # training ended normally: its final state is the one to keep
         self._write(trainer)
+
+    def on_exception(self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException) -> None:
+        if trainer.received_sigterm:  # stopped by SIGTERM outside a step's end (in a validation, or
+            self._write(trainer)  # just after one): a state dumped at a save point, not yet written
 
 
 def run_dir_of(cfg: Config) -> Path:
@@ -209,12 +231,13 @@ def build_trainer(cfg: Config, run_dir: Path | None, extra_callbacks=(), resume_
     ``resume_step``: the global step of the checkpoint being resumed (the CSV history is kept up to it).
     """
     tc = cfg.trainer
+    precision, _ = resolve_and_report(tc.precision, tc.accelerator)  # 'auto' -> the device's precision
     common = dict(
         accelerator=tc.accelerator,
         devices=tc.devices,
         num_nodes=tc.num_nodes,
         strategy=tc.strategy,
-        precision=tc.precision,
+        precision=precision,
         limit_val_batches=tc.limit_val_batches,
         enable_progress_bar=tc.progress_bar,
         enable_model_summary=False,

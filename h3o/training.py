@@ -13,6 +13,7 @@ from pathlib import Path
 
 import lightning as L
 import torch
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf
 
 from h3o.checkpoints import read_compatible
@@ -21,8 +22,33 @@ from h3o.data.io import atomic_write_json, atomic_write_text
 from h3o.data.prepared import read_meta
 from h3o.datamodule import H3ODataModule, prepare_data_root
 from h3o.evaluation import class_frequencies, evaluate_module_on_split, log_inverse_weights
+from h3o.hardware import resolve_and_report
 from h3o.lit import H3OModule
-from h3o.runs import build_trainer, check_against_dataset, code_version, drop_untracked_best, run_dir_of
+from h3o.runs import LastCheckpoint, build_trainer, check_against_dataset, code_version, drop_untracked_best, run_dir_of
+
+
+class Preempted(SystemExit):
+    """Training stopped by SIGTERM (a scheduler's preemption notice): ``last.ckpt`` holds a state to
+    resume from and no evaluation ran. Exit status 143 (128 + SIGTERM), also where nothing catches it."""
+
+    def __init__(self, step: int | None, ckpt_path: Path):
+        super().__init__(143)
+        self.step = step
+        self.ckpt_path = ckpt_path
+
+    def __str__(self) -> str:
+        if self.step is None:
+            return "[h3o] stopped by SIGTERM before any checkpoint was written: run the same command again"
+        return (f"[h3o] stopped by SIGTERM: {self.ckpt_path} holds step {self.step} (no final evaluation); "
+                "continue with the same command and --resume")
+
+
+def _preempted(trainer: L.Trainer, ckpt_path: Path, resume_step: int | None) -> Preempted:
+    """The ``Preempted`` of a trainer that received SIGTERM: the step its LastCheckpoint last wrote,
+    else the resumed checkpoint's (still on disk), else none."""
+    written = next((cb.written_step for cb in trainer.callbacks if isinstance(cb, LastCheckpoint)), None)
+    step = written if written is not None else resume_step if ckpt_path.is_file() else None
+    return Preempted(step, ckpt_path)
 
 
 def build_module(cfg: Config) -> H3OModule:
@@ -37,6 +63,13 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
     Returns the evaluation results (see ``h3o.metrics.report``), also written to ``results.json``.
     """
     cfg = to_object(dcfg)
+    # once, before any work: 'auto' becomes the device's precision, an emulated bf16 warns
+    requested = cfg.trainer.precision
+    cfg.trainer.precision, _ = resolve_and_report(requested, cfg.trainer.accelerator)
+    sized = cfg.trainer.by_precision.get(cfg.trainer.precision) if requested == "auto" else None
+    if sized:  # already merged by h3o.config.load_config
+        print(f"[h3o] trainer.by_precision.{cfg.trainer.precision} applies: "
+              + ", ".join(f"{k}={v}" for k, v in sized.items()) + " (command-line overrides win)", flush=True)
     run_dir = run_dir_of(cfg)
     ckpt_path = run_dir / "checkpoints" / "last.ckpt"
     if resume and not ckpt_path.is_file():
@@ -69,7 +102,12 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
         # non-finite loss it warns about itself); Lightning's generic warning about it would mislead
         warnings.filterwarnings("ignore", message="`training_step` returned `None`")
         # weights_only=True: Lightning's own torch.load of the resumed file unpickles no objects either
-        trainer.fit(module, datamodule=dm, ckpt_path=from_ckpt, weights_only=True)
+        try:
+            trainer.fit(module, datamodule=dm, ckpt_path=from_ckpt, weights_only=True)
+        except SIGTERMException:  # Lightning's stop on SIGTERM (a SystemExit with status 0): see below
+            pass
+    if trainer.received_sigterm:  # preempted: LastCheckpoint kept the state; no evaluation
+        raise _preempted(trainer, ckpt_path, resume_step)
     train_time = module.train_time_s()
     if not evaluate:
         return {}

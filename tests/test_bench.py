@@ -1,5 +1,6 @@
 """The efficiency bench: MAC counts against hand counts, the report files, memory, fast paths vs fp32."""
 
+import dataclasses
 import json
 import math
 
@@ -219,7 +220,7 @@ def test_bf16_targets_come_from_the_bf16_row_not_the_fp32_run():
     assert bf16_summary({"bf16": bf})["bf16_speedup_vs_fp32"] is None
 
 
-def test_build_net_loads_checkpoint_weights(tmp_path):
+def test_build_net_loads_checkpoint_weights(tmp_path, bf16_as_native):
     """--ckpt: the bench's network carries the checkpoint's weights, not the seeded init."""
     from dataclasses import asdict
 
@@ -250,7 +251,38 @@ def test_build_net_loads_checkpoint_weights(tmp_path):
     assert 0.9 < res["agreement_vs_fp32"] <= 1.0
 
 
-def test_bench_bf16_side_by_side_with_onnxruntime(tmp_path):
+@pytest.fixture
+def bf16_as_native(monkeypatch):
+    """The bench's bf16 path on any CPU: this machine described as having native bf16. On a CPU that
+    emulates it the tiny model's bf16 costs seconds, so the path keeps its coverage everywhere."""
+    from h3o.bench import run as bench_run
+    from h3o.hardware import describe_cpu
+
+    real = describe_cpu()
+    fake = dataclasses.replace(real, native_bf16=True, bf16_note=real.bf16_note + " (test: treated as native)")
+    monkeypatch.setattr(bench_run, "describe_machine", lambda accelerator: fake)
+
+
+def test_bench_on_a_cpu_without_native_bf16_reports_and_skips_bf16(tmp_path, monkeypatch):
+    """--amp bf16 --side-by-side on an AVX2-only CPU (mocked): fp32 measured, no bf16 row, the table
+    and the JSON say 'bf16: not native on this CPU'."""
+    from h3o.bench import run as bench_run
+    from h3o.bench.__main__ import main
+    from h3o.hardware import Machine
+
+    avx2 = Machine("cpu", "AMD EPYC", "AVX2", 2, 2, False, "AVX2, no AMX or AVX512-BF16, no native bf16")
+    monkeypatch.setattr(bench_run, "describe_machine", lambda accelerator: avx2)
+    conf = tmp_path / "tiny.yaml"
+    conf.write_text(OmegaConf.to_yaml({"name": "tiny", "data": {"transform": {"image_size": [32, 64]}}, "model": TINY}))
+    res = main(["--conf", str(conf), "--quick", "--no-isolate", "--no-train", "--no-scaling", "--no-onnx", "--amp", "bf16",
+                "--side-by-side", "--md", str(tmp_path / "b.md")])
+    assert res["amp"] == "none" and res["matmul_dtype"] == "float32" and res["bf16"] == "not native on this CPU"
+    assert [r["runtime"] for r in res["side_by_side"]] == ["PyTorch fp32"]
+    assert res["bf16_speedup_vs_fp32"] is None and res["bf16_agreement_vs_fp32"] is None
+    assert "bf16: not native on this CPU" in (tmp_path / "b.md").read_text()
+
+
+def test_bench_bf16_side_by_side_with_onnxruntime(tmp_path, bf16_as_native):
     """--amp bf16 --side-by-side: the matmul peak is bf16's, fp32 / bf16 / ONNX Runtime rows on the
     same input, the bf16 logits compared with fp32's, ONNX Runtime equal to PyTorch fp32."""
     from h3o.bench.__main__ import main
@@ -259,7 +291,7 @@ def test_bench_bf16_side_by_side_with_onnxruntime(tmp_path):
     conf.write_text(OmegaConf.to_yaml({"name": "tiny", "data": {"transform": {"image_size": [32, 64]}}, "model": TINY}))
     res = main(["--conf", str(conf), "--quick", "--no-isolate", "--no-train", "--no-scaling", "--amp", "bf16",
                 "--side-by-side", "--md", str(tmp_path / "b.md")])
-    assert res["matmul_dtype"] == "bfloat16" and res["amp"] == "bf16"
+    assert res["matmul_dtype"] == "bfloat16" and res["amp"] == "bf16" and res["bf16"] == "measured"
     assert res["achieved_fraction_of_matmul"] == pytest.approx(res["achieved_macs_per_s"] / res["peak_matmul_macs_per_s"])
     assert 0.9 < res["agreement_vs_fp32"] <= 1.0 and 0 < res["max_abs_logit_diff_vs_fp32"] < 1.0
     rows = res["side_by_side"]

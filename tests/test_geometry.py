@@ -73,11 +73,17 @@ def test_batched_cameras_match_loop(nusc_sample):
     meta, _ = nusc_sample
     T = torch.tensor([meta["cameras"][c]["cam2ego"] for c in CAMS])
     K = torch.tensor([meta["cameras"][c]["cam2img"] for c in CAMS])
-    pts = torch.rand(500, 3) * torch.tensor([80.0, 80.0, 6.4]) - torch.tensor([40.0, 40.0, 1.0])
+    g = torch.Generator().manual_seed(7)
+    pts = torch.rand(500, 3, generator=g) * torch.tensor([80.0, 80.0, 6.4]) - torch.tensor([40.0, 40.0, 1.0])
     uv, valid = project_points(pts, T, K, (900, 1600))
+    assert 50 < int(valid.sum()) < 6 * 500  # some points seen, some not
     for i in range(6):
         uv1, v1 = project_points(pts, T[i : i + 1], K[i : i + 1], (900, 1600))
-        assert torch.allclose(uv[i], uv1[0], atol=1e-3) and torch.equal(valid[i], v1[0])
+        # the mask exactly; pixels where they count (inside the image, in front of the camera) to
+        # 1/100 px. Points near the camera plane project to ~1e7 px, where float32 rounding of the
+        # batched and single-camera products differs by more than any fixed tolerance.
+        assert torch.equal(valid[i], v1[0])
+        assert torch.allclose(uv[i][valid[i]], uv1[0][v1[0]], atol=1e-2, rtol=0)
     # batch dimension (B, N, ...)
     uvb, vb = project_points(pts, T.expand(2, 6, 4, 4), K.expand(2, 6, 3, 3), (900, 1600))
     assert uvb.shape == (2, 6, 500, 2) and torch.equal(vb[1], valid)

@@ -25,7 +25,9 @@ def main(argv=None) -> dict:
                            "1 repeat, small matmul, 3-point scaling sweep", "measure in this process (faster; peak memory less reliable)")
     p.add_argument("--md", metavar="OUT", help="write the markdown report")
     p.add_argument("--plot", metavar="OUT.png", help="write the scaling plot")
-    p.add_argument("--amp", choices=["none", "bf16", "fp16"], default="none", help="autocast dtype (default fp32)")
+    p.add_argument("--amp", choices=["auto", "none", "bf16", "fp16"], default="auto",
+                   help="autocast dtype: auto (default) = what trainer.precision=auto picks here (bf16 where native, else fp32); "
+                        "bf16 is never measured on a CPU that emulates it")
     p.add_argument("--compile", action="store_true", help="torch.compile each stage (meant for GPU)")
     p.add_argument("--compile-stages", nargs="+", choices=list(STAGES), metavar="STAGE",
                    help=f"torch.compile only these stages ({', '.join(STAGES)}); on CPU the backbone gains, the lifter and 3D head lose")

@@ -16,7 +16,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -33,6 +32,7 @@ from torch import Tensor
 from h3o.bench.inputs import label_stats, synthetic_inputs, synthetic_train_batch
 from h3o.bench.peak_rss import PeakRSS, release_cpu_heap, trim_cpu_heap
 from h3o.deploy import export_onnx
+from h3o.hardware import cpu_model_name, describe_cpu
 from h3o.model.fold import fold_batchnorm
 from h3o.model.net import H3ONet, ModelConfig
 from h3o.optim import OptimConfig
@@ -43,21 +43,11 @@ AMP_DTYPES = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
 # ---------------------------------------------------------------- the machine
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def device_info(device: str) -> str:
     """The device in words: GPU name, or CPU model with core and torch thread counts."""
     if device.startswith("cuda"):
         return f"{torch.cuda.get_device_name(torch.device(device))} (CUDA {torch.version.cuda}, torch {torch.__version__})"
-    return (f"CPU {cpu_name()}, {os.cpu_count()} cores, {torch.get_num_threads()} torch threads "
+    return (f"CPU {cpu_model_name()} ({describe_cpu().bf16_note}), {os.cpu_count()} cores, {torch.get_num_threads()} torch threads "
             f"(torch {torch.__version__})")
 
 

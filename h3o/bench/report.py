@@ -77,6 +77,8 @@ def markdown(res: dict) -> str:
         f"{100 * res['achieved_fraction_of_matmul']:.0f}% of it.",
         "",
     ]
+    if res.get("bf16") not in (None, "measured", "not requested"):
+        lines += [f"bf16: {res['bf16']} (emulated, not measured).", ""]
     if res.get("side_by_side"):
         lines += [side_by_side_markdown(res["side_by_side"]), ""]
     if tr:

@@ -12,6 +12,7 @@ import torch
 from h3o.bench.counting import count_params, model_macs
 from h3o.bench.measure import amp_dtype, device_info, matmul_rate, run_job, spec_for
 from h3o.bench.report import bf16_summary, check_targets
+from h3o.hardware import amp_of_precision, choose_precision, describe_machine, emulated_bf16_warning
 from h3o.inference import load_module
 from h3o.model.net import H3ONet
 
@@ -56,7 +57,32 @@ def side_table(rows: dict, res: dict) -> list[dict]:
     return out
 
 
-def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, amp: str = "none",
+BF16_NOT_NATIVE = "not native on this CPU"
+"""What the bench reports for bf16 on a CPU that emulates it (it measures none there)."""
+
+
+def bench_amp(amp: str, device: str, side_by_side: bool, log=print) -> tuple[str, bool, str | None]:
+    """(autocast the bench runs, whether it adds the other of fp32 / bf16, why bf16 is left out or None).
+
+    ``amp='auto'``: the precision ``trainer.precision=auto`` picks on this device (``h3o.hardware``).
+    On a CPU without native bf16 no bf16 is measured, it would take hours: an explicit
+    ``--amp bf16`` warns and runs fp32, and the side-by-side bf16 row is left out.
+    """
+    machine = describe_machine("cuda" if device.startswith("cuda") else "cpu")
+    if amp == "auto":
+        amp = amp_of_precision(choose_precision(machine))
+    if machine.accelerator != "cpu" or machine.native_bf16 or (amp != "bf16" and not side_by_side):
+        return amp, side_by_side, None
+    if amp == "bf16":
+        log(f"[bench] {emulated_bf16_warning('--amp bf16', machine)}; the bench measures fp32 instead and reports bf16 as {BF16_NOT_NATIVE!r}")
+        amp = "none"
+    if side_by_side and amp == "none":
+        log(f"[bench] side by side: bf16 {BF16_NOT_NATIVE} ({machine.words()}), left out")
+        side_by_side = False
+    return amp, side_by_side, BF16_NOT_NATIVE
+
+
+def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, amp: str = "auto",
               compile: bool = False, isolate: bool = True, label_size=None, train: bool = True,
               scaling: bool = True, log=print, ckpt: str | None = None, onnx: bool = True,
               side_by_side: bool = False, fold_bn: bool = True) -> dict:
@@ -66,8 +92,10 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
     onnx: also time the exported model under ONNX Runtime (CPU only). side_by_side: also measure
     inference in the other of fp32 / bf16 (``side_by_side`` rows: fp32, bf16, ONNX Runtime).
     fold_bn: PyTorch inference with the batch norms folded into the convolutions (``h3o.model.fold``;
-    ONNX Runtime folds them itself).
+    ONNX Runtime folds them itself). amp: 'auto' (the device's precision), 'none', 'bf16', 'fp16'; on
+    a CPU without native bf16 no bf16 is measured (``bench_amp``; ``res["bf16"]`` says so).
     """
+    amp, side_by_side, bf16_note = bench_amp(amp, device, side_by_side, log)
     model = cfg.model
     if ckpt:
         model = load_module(ckpt).net.cfg
@@ -109,6 +137,8 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
         "device_kind": device,
         "threads": torch.get_num_threads(),
         "amp": amp,
+        "bf16": bf16_note or ("measured" if amp == "bf16" or (side_by_side and amp == "none") else "not requested"),
+        "machine": describe_machine("cuda" if device.startswith("cuda") else "cpu").as_dict(),
         "compile": compile,
         "fold_bn": fold_bn,
         "repeats": repeats,

@@ -99,6 +99,10 @@ def print_report(results: dict, class_names=OCC3D_CLASSES, file=None) -> None:
     if base:
         lines.append("baseline: one class per height: " + ", ".join(base["layer_classes"]))
     lines += reconstruction_lines(results.get("reconstruction"))
+    dev = results.get("device")
+    if dev:
+        lines.append(f"computed in {dev['precision']} on {dev['accelerator'].upper()} \"{dev['name']}\" ({dev['isa']}, "
+                     f"{dev['cores']} cores, {dev['torch_threads']} torch threads)")
     print("\n".join(lines), file=file)
 
 
