@@ -49,6 +49,8 @@ class H3OModule(L.LightningModule):
         self.eval_metrics: nn.ModuleDict | None = None
         self.baseline_layers: torch.Tensor | None = None
         self.eval_results: dict | None = None
+        self.skipped_steps = 0
+        """Training steps skipped as non-finite (``optim.on_nonfinite=skip``), over every resume."""
 
     def label_specs(self) -> list:
         """The ``LabelSpec`` of each auxiliary head, in the renderer's order: the 2D label maps its
@@ -122,6 +124,7 @@ class H3OModule(L.LightningModule):
                     msg + "; the last checkpoint is the last finite state: lower optim.lr and --resume, "
                     "or set optim.on_nonfinite=skip to skip such steps"
                 )
+            self.skipped_steps += 1
             warnings.warn(msg + "; step skipped")
             return None
         bs = batch["images"].shape[0]
@@ -204,9 +207,11 @@ class H3OModule(L.LightningModule):
         if bad:
             raise FloatingPointError(f"refusing to write a checkpoint: {', '.join(bad[:5])} not finite")
         checkpoint["h3o_train_time_s"] = self.train_time_s()
+        checkpoint["h3o_skipped_steps"] = self.skipped_steps
 
     def on_load_checkpoint(self, checkpoint):
         self._train_time_before = float(checkpoint.get("h3o_train_time_s", 0.0))
+        self.skipped_steps = int(checkpoint.get("h3o_skipped_steps", 0))
         # A resume trains with the current optim.lr / weight_decay (e.g. a saner lr after a
         # divergence): the optimizer and scheduler states would otherwise bring back the old ones.
         oc = self.optim_cfg

@@ -43,6 +43,7 @@ SUMMARY_METRICS = [  # (results.json key, column title); then the heads' reconst
     ("recall", "recall"),
     ("rayiou", "RayIoU"),
     ("train_time_s", "train time (s)"),
+    ("skipped_steps", "skipped steps"),
     ("peak_mem_mib", "peak mem (MiB)"),
     ("baseline_miou", "baseline mIoU"),
 ]
@@ -352,7 +353,7 @@ def _metric_keys(dicts) -> list[str]:
 def _digits(key: str) -> int:
     """Decimals of a summary column: 1 for seconds and MiB, 3 for the reconstruction scores (AbsRel
     is a fraction near 0.1), 2 for the percentages."""
-    return 1 if key in ("train_time_s", "peak_mem_mib") else 2 if key in SUMMARY_TITLES else 3
+    return 0 if key == "skipped_steps" else 1 if key in ("train_time_s", "peak_mem_mib") else 2 if key in SUMMARY_TITLES else 3
 
 
 def aggregate(runs: list[Run]) -> list[dict]:

@@ -8,6 +8,7 @@ The run folder ``out_dir/name`` receives the resolved ``config.yaml``, CSV and T
 from __future__ import annotations
 
 import resource
+import sys
 import warnings
 from pathlib import Path
 
@@ -119,10 +120,16 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
         best = str(on_disk[-1] if on_disk else ckpt_path)
     results = evaluate_module_on_split(cfg, best, trainer=trainer)
     results["train_time_s"] = train_time
+    results["skipped_steps"] = module.skipped_steps
+    results["train_steps"] = int(trainer.global_step)
     results["peak_mem_bytes"] = _peak_memory_bytes()
     results["code_version"] = code_version()  # of the code that finished it (a resumed run may have started on older code)
     if trainer.is_global_zero:
         atomic_write_json(run_dir / "results.json", results)
+        if module.skipped_steps:  # the last word of the run, so no sweep or reader misses it
+            print(f"[h3o] warning: {module.skipped_steps} of {module.skipped_steps + int(trainer.global_step)} training steps were "
+                  "skipped as non-finite (optim.on_nonfinite=skip): these scores come from a model that trained on the rest only; "
+                  "lower optim.lr or inspect the warnings above", file=sys.stderr, flush=True)
     return results
 
 

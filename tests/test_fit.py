@@ -75,6 +75,13 @@ def test_fit_smoke_writes_run_folder(trained):
     assert set(rec) == {"depth_abs_rel", "depth_rmse", "depth_delta1", "semantics_miou", "normals_mean_angle_deg", "normals_within_30deg"}
     assert rec["depth_abs_rel"] >= 0 and 0 <= rec["depth_delta1"] <= 100 and 0 <= rec["normals_mean_angle_deg"] <= 180
     assert "mIoU" in p.stdout and "baseline" in p.stdout
+    # trainer.precision: auto, resolved once and recorded with the machine
+    from h3o.hardware import choose_precision, describe_cpu
+
+    machine = describe_cpu()
+    assert p.stdout.count("[h3o] precision auto -> ") == 1
+    assert res["device"] == {"precision": choose_precision(machine), **machine.as_dict()}
+    assert f"computed in {choose_precision(machine)} on CPU" in p.stdout
 
 
 def test_rerun_without_resume_refuses(trained):

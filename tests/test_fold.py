@@ -83,3 +83,35 @@ def test_h3o_net_with_coarse_level_and_channels_last():
 def test_training_mode_is_refused():
     with pytest.raises(ValueError, match="training mode"):
         fold_batchnorm(nn.Sequential(nn.Conv2d(1, 1, 1), nn.BatchNorm2d(1)))
+
+
+def test_inference_modules_are_folded_and_predict_in_the_resolved_precision():
+    """h3o.inference.prepare_for_inference folds every norm of the network in place (same logits to
+    float rounding); predict_split runs under the precision it is given (bf16 autocast: bf16 logits
+    internally, uint8 class ids out), and the fp32 path gives the unfolded model's argmax."""
+    from h3o.inference import autocast_for, prepare_for_inference
+    from h3o.lit import H3OModule
+    from h3o.optim import OptimConfig
+
+    cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(ModelConfig), {
+        "grid": {"range_min": [-12.8, -12.8, -1.0], "range_max": [12.8, 12.8, 5.4], "voxel_size": 1.6},
+        "backbone": {"name": "resnet18", "channels": 8, "out_indices": [2, 3], "stride": 8},
+        "occ_head": {"channels": 8, "num_blocks": 1}, "aux": {"depth": None, "semantics": None, "normals": None}}))
+    torch.manual_seed(0)
+    module = H3OModule(cfg, OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)]).eval()
+    randomise_norms(module.net)
+    from h3o.bench.inputs import synthetic_inputs
+
+    images, K, T = synthetic_inputs(6, (32, 64), seed=1)
+    with torch.no_grad():
+        ref = module(images, K, T)
+        assert norms(module.net) > 0
+        assert prepare_for_inference(module) is module and norms(module.net) == 0
+        folded = module(images, K, T)
+        assert torch.allclose(folded, ref, atol=1e-4, rtol=1e-4)
+        assert (folded.argmax(1) == ref.argmax(1)).double().mean() > 0.999
+        with autocast_for("bf16-mixed", "cpu"):
+            low = module(images, K, T)
+        assert low.dtype == torch.bfloat16 and (low.float().argmax(1) == ref.argmax(1)).double().mean() > 0.9
+        with autocast_for("32-true", "cpu"):
+            assert module(images, K, T).dtype == torch.float32

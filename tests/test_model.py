@@ -132,8 +132,17 @@ def test_nonfinite_loss_raises_naming_the_term_or_skips(nusc_sample):
     with pytest.raises(FloatingPointError, match=r"\['depth', 'distortion', 'total'\]"):
         module.training_step(batch, 0)
     module.optim_cfg.on_nonfinite = "skip"
-    with pytest.warns(UserWarning, match="skipped"):
-        assert module.training_step(batch, 0) is None
+    assert module.skipped_steps == 0
+    for n in (1, 2):
+        with pytest.warns(UserWarning, match="skipped"):
+            assert module.training_step(batch, 0) is None
+        assert module.skipped_steps == n  # counted (results.json, the end-of-run warning, sweep tables)
+    ck = {"state_dict": {}, "optimizer_states": []}
+    module.on_save_checkpoint(ck)
+    assert ck["h3o_skipped_steps"] == 2
+    resumed = H3OModule(tiny_model_cfg(["depth"]), OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)])
+    resumed.on_load_checkpoint(ck)
+    assert resumed.skipped_steps == 2  # a resume keeps the count
     with pytest.raises(ValueError, match="on_nonfinite"):
         H3OModule(tiny_model_cfg([]), OptimConfig(on_nonfinite="ignore"), free_id=17, class_names=["a"] * 18)
 

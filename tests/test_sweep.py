@@ -192,6 +192,7 @@ def _fake_run(variant, seed, miou, car, status="done", error=""):
     res = None if status == "failed" else {
         "miou": miou, "fscore": 50.0, "per_class_iou": {"car": car, "bus": math.nan},
         "train_time_s": 10.0 * (seed + 1), "peak_mem_bytes": 2**20 * 100, "baseline": {"miou": 5.0},
+        "skipped_steps": 3 * seed,
     }
     return Run(variant, seed, Path(f"/x/{variant}-seed{seed}"), None, status=status, error=error, results=res)
 
@@ -209,6 +210,7 @@ def test_mean_std_known_numbers():
     assert a["metrics"]["miou"][:2] == pytest.approx((12.0, math.sqrt(8.0)))
     assert a["metrics"]["train_time_s"][:2] == pytest.approx((15.0, math.sqrt(50.0)))
     assert a["metrics"]["peak_mem_mib"][0] == pytest.approx(100.0)
+    assert a["metrics"]["skipped_steps"][:2] == pytest.approx((1.5, math.sqrt(4.5)))  # seeds 0, 1: 0 and 3 skipped
     assert a["per_class"]["car"][:2] == pytest.approx((25.0, math.sqrt(50.0)))
     assert a["per_class"]["bus"][2] == 0  # absent class: no value, not 0
     md = markdown_table(Sweep("s", [], [], [0, 1, 2], "/x", []), list(rows.values()))
@@ -216,6 +218,7 @@ def test_mean_std_known_numbers():
     assert "| b | 1/1 | 7.00 |" in md  # one seed: no std
     assert "| car | 25.00 ± 7.07 | 1.00 |" in md and "| bus | - | - |" in md
     assert "a seed 2: boom" in md
+    assert "skipped steps" in md.splitlines()[next(i for i, ln in enumerate(md.splitlines()) if ln.startswith("| variant"))]
 
 
 def test_cli_dry_run_lists_runs_and_rejects_bad_file(tmp_path, capsys):
