@@ -113,7 +113,7 @@ def main(argv=None) -> int:
             for d in load_weights_into(module, args.ckpt):
                 print(f"[h3o] as configured now, not as trained: {d}")
         module.train()
-        dm = H3ODataModule(cfg.data, labels=module.label_specs())
+        dm = H3ODataModule(cfg.data, labels=module.data_label_specs())
         dm.setup("fit")
         per_batch = []
         for i, batch in enumerate(dm.train_dataloader()):

@@ -88,7 +88,7 @@ def evaluate_module_on_split(cfg, ckpt_path: str | Path | None, trainer: L.Train
     module.enable_full_eval(rayiou=rayiou, baseline_layers=layers)
     if trainer is None:
         trainer = build_trainer(cfg, None)
-    trainer.validate(module, datamodule=H3ODataModule(cfg.data, labels=module.label_specs()), verbose=False)
+    trainer.validate(module, datamodule=H3ODataModule(cfg.data, labels=module.data_label_specs()), verbose=False)
     results = dict(module.eval_results)
     results["split"] = cfg.data.val_split
     results["checkpoint"] = str(ckpt_path) if ckpt_path else None

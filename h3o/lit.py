@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from h3o.checkpoints import nonfinite_tensors
+from h3o.data.aux_labels import DEPTH_LABELS
 from h3o.losses import lovasz_softmax, occupancy_ce
 from h3o.metrics import Occ3DMIoU, RayIoU, ReconstructionFScore, SSCMetric, expand_baseline, lidar_origin
 from h3o.metrics.reconstruction import build_reconstruction_metrics, reconstruction_results, update_from_maps
@@ -53,9 +54,19 @@ class H3OModule(L.LightningModule):
         """Training steps skipped as non-finite (``optim.on_nonfinite=skip``), over every resume."""
 
     def label_specs(self) -> list:
-        """The ``LabelSpec`` of each auxiliary head, in the renderer's order: the 2D label maps its
-        datamodule must read (``H3ODataModule(data, labels=module.label_specs())``)."""
+        """The ``LabelSpec`` of each auxiliary head, in the renderer's order."""
         return [] if self.renderer is None else [head.labels for head in self.renderer.heads.values()]
+
+    def data_label_specs(self) -> list:
+        """The 2D label maps its datamodule must read (``H3ODataModule(data, labels=module.data_label_specs())``):
+        the heads' (``label_specs``), plus the LiDAR depth map when no head reads it but
+        ``renderer.beyond_grid: ignore`` needs it to drop the labels of pixels whose point lies beyond
+        the grid. Every combination of heads then filters the same pixels (a semantics-only run would
+        otherwise supervise the ones the all-heads run ignores)."""
+        specs = self.label_specs()
+        if specs and self.model_cfg.renderer.beyond_grid == "ignore" and DEPTH_LABELS.key not in {s.key for s in specs}:
+            specs.append(DEPTH_LABELS)
+        return specs
 
     def enable_full_eval(self, rayiou: bool = True, baseline_layers: torch.Tensor | None = None) -> None:
         """Also compute F-score, RayIoU and the height baseline in the next validation run

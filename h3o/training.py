@@ -97,7 +97,7 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(dcfg))
     module = build_module(cfg)
-    dm = H3ODataModule(cfg.data, labels=module.label_specs())  # the 2D labels of the module's heads
+    dm = H3ODataModule(cfg.data, labels=module.data_label_specs())  # the 2D labels of the module's heads
     with warnings.catch_warnings():
         # H3OModule.training_step returns None on purpose (a 3D-only batch without 3D labels, or a
         # non-finite loss it warns about itself); Lightning's generic warning about it would mislead

@@ -316,3 +316,20 @@ def test_lightning_bf16_mixed_on_cpu_trains(tmp_path):
     w = module.net.occ_head.classifier.weight
     assert w.dtype == torch.float32 and not torch.equal(w.detach(), before)
     assert torch.isfinite(w).all()
+
+
+@pytest.mark.parametrize("enabled, beyond, expected", [
+    (["depth", "semantics", "normals"], "ignore", ["depth", "semantics", "normals"]),
+    (["semantics"], "ignore", ["semantics", "depth"]),  # depth read for the beyond-grid filter only
+    (["normals"], "ignore", ["normals", "depth"]),
+    (["semantics"], "supervise", ["semantics"]),
+    ([], "ignore", []),
+])
+def test_every_head_combination_reads_what_its_label_filter_needs(enabled, beyond, expected):
+    """The ablation's variants filter the same pixels: a run without the depth head still reads the
+    LiDAR depth map when beyond-grid labels are ignored (the renderer drops them by it)."""
+    cfg = tiny_model_cfg(enabled)
+    cfg.renderer.beyond_grid = beyond
+    module = H3OModule(cfg, OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)])
+    assert [s.key for s in module.data_label_specs()] == expected
+    assert [s.key for s in module.label_specs()] == [k for k in expected if k in enabled]
