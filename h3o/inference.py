@@ -84,8 +84,9 @@ def predict_split(module: H3OModule, dataset: PreparedDataset, batch_size: int =
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate)
     for batch in loader:
         with autocast_for(precision, device):
-            logits = module(batch["images"].to(device), batch["intrinsics"].to(device), batch["cam2ego"].to(device))
-        pred = logits.float().argmax(1).to(torch.uint8).cpu()
+            feats, logits = module.net.features(batch["images"].to(device), batch["intrinsics"].to(device), batch["cam2ego"].to(device))
+            logits = module.scoring_logits(feats, logits)  # fp32, as validation scores them
+        pred = logits.argmax(1).to(torch.uint8).cpu()
         for i, tok in enumerate(batch["token"]):
             yield {"token": tok, "pred": pred[i], "gt": batch["occ"][i], "mask_camera": batch["mask_camera"][i]}
 

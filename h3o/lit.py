@@ -13,6 +13,7 @@ from torch import nn
 
 from h3o.checkpoints import nonfinite_tensors
 from h3o.data.aux_labels import DEPTH_LABELS
+from h3o.geometry import full_precision
 from h3o.losses import lovasz_softmax, occupancy_ce
 from h3o.metrics import Occ3DMIoU, RayIoU, ReconstructionFScore, SSCMetric, expand_baseline, lidar_origin
 from h3o.metrics.reconstruction import build_reconstruction_metrics, reconstruction_results, update_from_maps
@@ -147,10 +148,13 @@ class H3OModule(L.LightningModule):
         if "has_occ" in batch and not bool(batch["has_occ"].all()):
             bad = [t for t, h in zip(batch.get("token", []), batch["has_occ"].tolist()) if not h]
             raise ValueError(f"validation sample(s) {bad} have no 3D labels; the validation split must be fully labelled")
+        if batch.get("mask_camera") is None:
+            raise ValueError(f"validation sample(s) {list(batch.get('token', []))} have no mask_camera: Occ3D scores count "
+                             "only the voxels inside it (give an all-True mask to count every voxel)")
         feats, logits = self.net.features(batch["images"], batch["intrinsics"], batch["cam2ego"])
         if len(self.val_recon) and "label_intrinsics" in batch:
             self._update_reconstruction(feats, batch, logits)
-        pred, gt, mask = logits.argmax(1), batch["occ"], batch.get("mask_camera")
+        pred, gt, mask = self.scoring_logits(feats, logits).argmax(1), batch["occ"], batch["mask_camera"]
         self.val_miou.update(pred, gt, mask)
         if self.eval_metrics is not None:
             self.eval_metrics["fscore"].update(pred, gt, mask)
@@ -161,6 +165,17 @@ class H3OModule(L.LightningModule):
             if "baseline" in self.eval_metrics:
                 base = expand_baseline(self.baseline_layers, gt.shape[1:]).to(gt.device)
                 self.eval_metrics["baseline"].update(base.expand_as(gt), gt, mask)
+
+    def scoring_logits(self, feats: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+        """The logits (B, K, X, Y, Z) every score is computed from: in fp32. Under bf16 / fp16 autocast
+        the final 1x1x1 classifier ran in the low precision, whose rounding ties close classes and
+        flips argmax decisions; it is run again in fp32 on the same features (18 x C MACs per voxel)."""
+        if logits.dtype == torch.float32:
+            return logits
+        conv = self.net.occ_head.classifier
+        with full_precision(feats.device.type):  # weights in fp32 too (bf16-true keeps them in bf16)
+            bias = None if conv.bias is None else conv.bias.float()
+            return torch.nn.functional.conv3d(feats.float(), conv.weight.float(), bias)
 
     def _update_reconstruction(self, feats, batch, logits=None) -> None:
         """Render every pixel of the label maps (renderer in eval mode: samples at step centres, no

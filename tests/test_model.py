@@ -333,3 +333,29 @@ def test_every_head_combination_reads_what_its_label_filter_needs(enabled, beyon
     module = H3OModule(cfg, OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)])
     assert [s.key for s in module.data_label_specs()] == expected
     assert [s.key for s in module.label_specs()] == [k for k in expected if k in enabled]
+
+
+def test_scores_come_from_fp32_logits_under_bf16_autocast(nusc_sample):
+    """Validation (and h3o.predict) score the argmax of fp32 logits: under bf16 autocast the classifier
+    runs again in fp32 on the same features, equal to the fp32 classifier applied to them by hand."""
+    meta, _ = nusc_sample
+    module = H3OModule(tiny_model_cfg([]), OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)]).eval()
+    batch = make_batch(meta, 1, 6)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        feats, logits = module.net.features(batch["images"], batch["intrinsics"], batch["cam2ego"])
+        scored = module.scoring_logits(feats, logits)
+    assert logits.dtype == torch.bfloat16 and scored.dtype == torch.float32
+    w = module.net.occ_head.classifier.weight.double()[:, :, 0, 0, 0]
+    by_hand = torch.einsum("kc,bcxyz->bkxyz", w, feats.double()) + module.net.occ_head.classifier.bias.double().view(1, -1, 1, 1, 1)
+    assert torch.allclose(scored.double(), by_hand, atol=1e-5)
+    assert module.scoring_logits(feats.float(), scored) is scored  # fp32 already: unchanged
+
+
+def test_validation_without_mask_camera_names_the_sample(nusc_sample):
+    meta, _ = nusc_sample
+    module = H3OModule(tiny_model_cfg([]), OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)]).eval()
+    batch = make_batch(meta, 1, 6)
+    batch.pop("mask_camera")
+    batch["token"] = ["tok_a"]
+    with pytest.raises(ValueError, match=r"\['tok_a'\] have no mask_camera"):
+        module.validation_step(batch, 0)
