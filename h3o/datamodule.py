@@ -191,6 +191,3 @@ class H3ODataModule(L.LightningDataModule):
         if torch.distributed.is_available() and torch.distributed.is_initialized() and torch.distributed.get_world_size() > 1:
             sampler = UnrepeatedDistributedSampler(self.val_set, shuffle=False)
         return self._loader(self.val_set, self.cfg.val_batch_size, False, sampler)
-
-    def test_dataloader(self):
-        return self.val_dataloader()

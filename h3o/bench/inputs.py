@@ -80,14 +80,6 @@ def scene_view(cam2ego: Tensor, label_K: Tensor, label_size: tuple[int, int], wa
                      normals=n_cam.permute(0, 2, 1).reshape(N, 3, h, w), classes=sem.view(N, h, w).long())
 
 
-def scene_labels(cam2ego: Tensor, label_K: Tensor, label_size: tuple[int, int], wall_radius: float = 30.0,
-                 wall_height: float = 4.0):
-    """The dense labels of ``scene_view``: depth (N, h, w) camera z (0 = sky), semantics (N, h, w)
-    (255 = sky), normals (N, 3, h, w) unit, camera frame, facing the camera (0 = sky)."""
-    v = scene_view(cam2ego, label_K, label_size, wall_radius, wall_height)
-    return v.depth, v.classes, v.normals
-
-
 def synthetic_train_batch(model_cfg, n_cams: int, image_size: tuple[int, int], label_size: tuple[int, int],
                           lidar_fraction: float = 0.07, device="cpu", seed: int = 0, labels=DEFAULT_LABELS) -> dict:
     """A batch of 1 of the sample contract with scene-derived 2D labels (see the module docstring):

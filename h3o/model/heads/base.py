@@ -33,14 +33,9 @@ class RayFields:
         self.stencil = stencil
         self.stencil_size = tuple(stencil_size) if stencil_size is not None else None
 
-    def sample(self, volume: Tensor, points: Tensor) -> Tensor:
-        """Trilinear reads at any points (R, S, 3) given like ``samples.points``: (R, S, C)."""
-        R, S, _ = points.shape
-        return self._sampler(volume, points.reshape(1, R * S, 3)).view(R, S, -1)
-
     def sample_at(self, volume: Tensor, r: Tensor, i: Tensor) -> Tensor:
         """Trilinear reads at the samples ``(r, i)`` (ray, sample index tensors of one shape S):
-        (*S, C); the same values as ``sample(volume, samples.points[r, i])``."""
+        (*S, C); the trilinear values of ``volume`` at ``samples.points[r, i]``."""
         if self.stencil is not None and tuple(volume.shape[2:]) == self.stencil_size:
             flat = (r * self.samples.t.shape[1] + i).reshape(-1)
             index, weight = self.stencil
