@@ -5,11 +5,11 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
+from test_lifter import rig  # tests/ is on sys.path under pytest (rootdir-relative, no package)
 
 from h3o.losses import lovasz_grad, lovasz_softmax
 from h3o.model.lifter import Lifter, LifterConfig
 from h3o.model.occ_head import OccHead, OccHeadConfig
-from tests.test_lifter import rig
 
 
 def _miou_loss_by_hand(pred: torch.Tensor, target: torch.Tensor) -> float:
@@ -108,9 +108,10 @@ def test_occ_head_coarse_level_shapes_gradient_and_odd_grid():
 
 
 def test_density_from_occupancy_makes_a_voxel_as_opaque_as_it_is_occupied():
+    from test_render_supervision import RMAX, RMIN, VOX, camera
+
     from h3o.model.heads import AuxConfig, build_heads
     from h3o.model.renderer import RendererConfig, VolumeRenderer, occupancy_density
-    from tests.test_render_supervision import RMAX, RMIN, VOX, camera
 
     K, free = 5, 4
     q = 0.8  # p_free of every voxel
@@ -134,9 +135,10 @@ def test_density_from_occupancy_makes_a_voxel_as_opaque_as_it_is_occupied():
 
 
 def test_density_from_occupancy_needs_the_free_id_and_trains_the_logits():
+    from test_render_supervision import RMAX, RMIN, VOX, camera
+
     from h3o.model.heads import AuxConfig, build_heads
     from h3o.model.renderer import RendererConfig, VolumeRenderer
-    from tests.test_render_supervision import RMAX, RMIN, VOX, camera
 
     heads = build_heads(AuxConfig(semantics=None, normals=None), 4, 5)
     with pytest.raises(ValueError, match="free class id"):
@@ -152,10 +154,11 @@ def test_density_from_occupancy_needs_the_free_id_and_trains_the_logits():
 
 
 def test_semantics_from_occupancy_composites_the_occupancy_logits():
+    from test_render_supervision import RMAX, RMIN, VOX, camera
+
     from h3o.model.heads import AuxConfig, build_heads
     from h3o.model.heads.semantics import SemanticHeadConfig
     from h3o.model.renderer import RendererConfig, VolumeRenderer
-    from tests.test_render_supervision import RMAX, RMIN, VOX, camera
 
     K = 5
     aux = AuxConfig(depth=None, normals=None, semantics=SemanticHeadConfig(from_occupancy=True))
