@@ -16,8 +16,6 @@ class RayFields:
     Attributes:
         samples: the rays' ``RaySamples``.
         cam_rot: (R, 3, 3) camera-to-ego rotation of each ray's camera.
-        sample: ``sample(volume (1, C, X, Y, Z), points (R, S, 3)) -> (R, S, C)`` trilinear reader of
-            points given like ``samples.points`` (grid_sample coordinates).
         min_weight: samples whose rendering weight is below it may be skipped by ``composite``.
         stencil: optional ``trilinear_stencil`` (index, weight) of every sample of ``samples.points``
             for volumes of spatial size ``stencil_size``: ``sample_at`` and ``composite`` then read
@@ -44,8 +42,9 @@ class RayFields:
             values = self._sampler(volume, self.samples.points[r, i].reshape(1, -1, 3))[0]
         return values.view(*r.shape, values.shape[-1])  # (not -1: no sample kept is (0, C))
 
-    def composite(self, volume: Tensor, num_samples: int | None = None) -> Tensor:
-        """``sum_i w_i V(p_i)`` over the first ``num_samples`` samples of every ray: (R, C).
+    def composite(self, volume: Tensor, within: Tensor | None = None) -> Tensor:
+        """``sum_i w_i V(p_i)`` over the valid samples of every ray, or only those of the (R, M) bool
+        mask ``within`` (e.g. each ray's leading samples): (R, C).
 
         Only samples with weight >= ``min_weight`` are read from ``volume`` (the weights are
         detached for this choice only): most samples of a ray lie in empty space before the surface
@@ -53,8 +52,10 @@ class RayFields:
         dominates the cost of rendering. ``min_weight = 0`` reads every valid sample (exact).
         """
         s = self.samples
-        w = s.weights[:, :num_samples] if num_samples else s.weights
-        keep = (w.detach() >= self.min_weight) & s.valid[:, : w.shape[1]] if self.min_weight > 0 else s.valid[:, : w.shape[1]]
+        w = s.weights
+        keep = s.valid if within is None else s.valid & within
+        if self.min_weight > 0:
+            keep = keep & (w.detach() >= self.min_weight)
         r, i = keep.nonzero(as_tuple=True)
         values = self.sample_at(volume, r, i)  # (Q, C)
         out = values.new_zeros(w.shape[0], values.shape[1])

@@ -3,8 +3,7 @@ alpha*M samples of each ray (M: that ray's own number of samples inside the grid
 
 from __future__ import annotations
 
-import copy
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
@@ -79,10 +78,7 @@ class SemanticHead(AuxHead):
 
     def render(self, fields: RayFields, volume: Tensor | None) -> Tensor:
         """(R, K) class scores composited over each ray's first alpha * (its samples)."""
-        keep = leading_samples(fields.samples.valid, self.cfg.alpha)
-        own = copy.copy(fields)  # the same rays and samplers, fewer valid samples
-        own.samples = replace(fields.samples, valid=keep)
-        return own.composite(volume)
+        return fields.composite(volume, leading_samples(fields.samples.valid, self.cfg.alpha))
 
     def loss(self, rendered: Tensor, target: Tensor, ctx: LossContext | None = None) -> Tensor:
         if ctx is None:
