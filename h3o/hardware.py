@@ -16,6 +16,7 @@ same for every run on a machine. ``describe_machine`` gives what ``results.json`
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 import platform
@@ -172,6 +173,18 @@ def resolve_and_report(requested: str, accelerator: str = "auto") -> tuple[str, 
     if line:
         _say_once(line)
     return chosen, machine
+
+
+AMP_DTYPES = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+"""Autocast names and their dtypes ('none': no autocast, fp32)."""
+
+
+def autocast_ctx(device: str, amp: str):
+    """The autocast context of ``amp`` ('none', 'bf16', 'fp16') on ``device`` ('cpu', 'cuda[:i]')."""
+    dtype = AMP_DTYPES[amp]
+    if dtype is None:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type="cuda" if str(device).startswith("cuda") else "cpu", dtype=dtype)
 
 
 def amp_of_precision(precision: str) -> str:

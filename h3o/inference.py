@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 from pathlib import Path
 from typing import Iterator
 
@@ -12,7 +11,7 @@ from h3o.checkpoints import CheckpointError, check_compatible, read_checkpoint
 from h3o.data.contract import collate
 from h3o.data.dataset import PreparedDataset
 from h3o.data.transforms import Transform
-from h3o.hardware import amp_of_precision
+from h3o.hardware import amp_of_precision, autocast_ctx
 from h3o.lit import H3OModule
 from h3o.model.fold import fold_batchnorm
 from h3o.model.net import ModelConfig
@@ -66,15 +65,6 @@ def prepare_for_inference(module: H3OModule) -> H3OModule:
     return module
 
 
-def autocast_for(precision: str, device: str):
-    """The autocast context of a resolved Lightning ``precision`` on ``device`` (none for fp32)."""
-    amp = amp_of_precision(precision)
-    if amp == "none":
-        return contextlib.nullcontext()
-    dev = "cuda" if str(device).startswith("cuda") else "cpu"
-    return torch.autocast(dev, dtype=torch.bfloat16 if amp == "bf16" else torch.float16)
-
-
 @torch.no_grad()
 def predict_split(module: H3OModule, dataset: PreparedDataset, batch_size: int = 1, device: str = "cpu", num_workers: int = 0,
                   precision: str = "32-true") -> Iterator[dict]:
@@ -83,7 +73,7 @@ def predict_split(module: H3OModule, dataset: PreparedDataset, batch_size: int =
     module = module.to(device).eval()
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate)
     for batch in loader:
-        with autocast_for(precision, device):
+        with autocast_ctx(device, amp_of_precision(precision)):
             feats, logits = module.net.features(batch["images"].to(device), batch["intrinsics"].to(device), batch["cam2ego"].to(device))
             logits = module.scoring_logits(feats, logits)  # fp32, as validation scores them
         pred = logits.argmax(1).to(torch.uint8).cpu()

@@ -89,7 +89,8 @@ def test_inference_modules_are_folded_and_predict_in_the_resolved_precision():
     """h3o.inference.prepare_for_inference folds every norm of the network in place (same logits to
     float rounding); predict_split runs under the precision it is given (bf16 autocast: bf16 logits
     internally, uint8 class ids out), and the fp32 path gives the unfolded model's argmax."""
-    from h3o.inference import autocast_for, prepare_for_inference
+    from h3o.hardware import autocast_ctx
+    from h3o.inference import prepare_for_inference
     from h3o.lit import H3OModule
     from h3o.optim import OptimConfig
 
@@ -110,8 +111,8 @@ def test_inference_modules_are_folded_and_predict_in_the_resolved_precision():
         folded = module(images, K, T)
         assert torch.allclose(folded, ref, atol=1e-4, rtol=1e-4)
         assert (folded.argmax(1) == ref.argmax(1)).double().mean() > 0.999
-        with autocast_for("bf16-mixed", "cpu"):
+        with autocast_ctx("cpu", "bf16"):
             low = module(images, K, T)
         assert low.dtype == torch.bfloat16 and (low.float().argmax(1) == ref.argmax(1)).double().mean() > 0.9
-        with autocast_for("32-true", "cpu"):
+        with autocast_ctx("cpu", "none"):
             assert module(images, K, T).dtype == torch.float32

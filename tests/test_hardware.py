@@ -86,20 +86,19 @@ def test_amp_of_precision():
 
 
 @pytest.mark.parametrize("machine", [AVX2, AMX])
-def test_bench_never_times_an_emulated_bf16(monkeypatch, machine):
+def test_bench_never_times_an_emulated_bf16(machine):
     from h3o.bench import run as bench_run
 
-    monkeypatch.setattr(bench_run, "describe_machine", lambda accelerator: machine)
     said = []
-    amp, side, note = bench_run.bench_amp("bf16", "cpu", True, said.append)
+    amp, side, note = bench_run.bench_amp("bf16", machine, True, said.append)
     if machine.native_bf16:
         assert (amp, side, note) == ("bf16", True, None) and not said
-        assert bench_run.bench_amp("auto", "cpu", False, said.append)[0] == "bf16"
+        assert bench_run.bench_amp("auto", machine, False, said.append)[0] == "bf16"
     else:
         assert (amp, side, note) == ("none", False, "not native on this CPU")
         assert any("emulated" in s for s in said)
-        assert bench_run.bench_amp("auto", "cpu", True, said.append) == ("none", False, "not native on this CPU")
-        assert bench_run.bench_amp("none", "cpu", False, said.append) == ("none", False, None)
+        assert bench_run.bench_amp("auto", machine, True, said.append) == ("none", False, "not native on this CPU")
+        assert bench_run.bench_amp("none", machine, False, said.append) == ("none", False, None)
 
 
 def test_config_precision_defaults_to_auto_and_rejects_a_typo():

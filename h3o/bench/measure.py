@@ -21,7 +21,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from contextlib import contextmanager, nullcontext
+from contextlib import contextmanager
 from dataclasses import asdict
 from pathlib import Path
 
@@ -32,14 +32,13 @@ from torch import Tensor
 from h3o.bench.inputs import label_stats, synthetic_inputs, synthetic_train_batch
 from h3o.bench.peak_rss import PeakRSS, release_cpu_heap, trim_cpu_heap
 from h3o.deploy import export_onnx
-from h3o.hardware import cpu_model_name, describe_cpu
+from h3o.hardware import AMP_DTYPES, autocast_ctx, cpu_model_name, describe_cpu
 from h3o.model.fold import fold_batchnorm
 from h3o.model.net import H3ONet, ModelConfig
 from h3o.optim import OptimConfig
 from h3o.structured import dataclass_from_dict
 
 STAGES = ("backbone", "lifter", "occ_head")
-AMP_DTYPES = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
 # ---------------------------------------------------------------- the machine
@@ -117,13 +116,6 @@ def agreement(logits: Tensor, ref: Tensor) -> dict:
     logits, ref = logits.float(), ref.float()
     return {"agreement_vs_fp32": float((logits.argmax(1) == ref.argmax(1)).double().mean()),
             "max_abs_logit_diff_vs_fp32": float((logits - ref).abs().max())}
-
-
-def autocast_ctx(device: str, amp: str):
-    dtype = AMP_DTYPES[amp]
-    if dtype is None:
-        return nullcontext()
-    return torch.autocast(device_type="cuda" if device.startswith("cuda") else "cpu", dtype=dtype)
 
 
 def build_net(model_cfg, device: str = "cpu", compile: bool | list[str] = False, compile_backend: str = "inductor",

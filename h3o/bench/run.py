@@ -12,7 +12,7 @@ import torch
 from h3o.bench.counting import count_params, model_macs
 from h3o.bench.measure import amp_dtype, device_info, matmul_rate, run_job, spec_for
 from h3o.bench.report import bf16_summary, check_targets
-from h3o.hardware import amp_of_precision, choose_precision, describe_machine, emulated_bf16_warning
+from h3o.hardware import Machine, amp_of_precision, choose_precision, describe_machine, emulated_bf16_warning
 from h3o.inference import load_module
 from h3o.model.net import H3ONet
 
@@ -61,14 +61,13 @@ BF16_NOT_NATIVE = "not native on this CPU"
 """What the bench reports for bf16 on a CPU that emulates it (it measures none there)."""
 
 
-def bench_amp(amp: str, device: str, side_by_side: bool, log=print) -> tuple[str, bool, str | None]:
+def bench_amp(amp: str, machine: Machine, side_by_side: bool, log=print) -> tuple[str, bool, str | None]:
     """(autocast the bench runs, whether it adds the other of fp32 / bf16, why bf16 is left out or None).
 
-    ``amp='auto'``: the precision ``trainer.precision=auto`` picks on this device (``h3o.hardware``).
+    ``amp='auto'``: the precision ``trainer.precision=auto`` picks on ``machine`` (``h3o.hardware``).
     On a CPU without native bf16 no bf16 is measured, it would take hours: an explicit
     ``--amp bf16`` warns and runs fp32, and the side-by-side bf16 row is left out.
     """
-    machine = describe_machine("cuda" if device.startswith("cuda") else "cpu")
     if amp == "auto":
         amp = amp_of_precision(choose_precision(machine))
     if machine.accelerator != "cpu" or machine.native_bf16 or (amp != "bf16" and not side_by_side):
@@ -95,7 +94,8 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
     ONNX Runtime folds them itself). amp: 'auto' (the device's precision), 'none', 'bf16', 'fp16'; on
     a CPU without native bf16 no bf16 is measured (``bench_amp``; ``res["bf16"]`` says so).
     """
-    amp, side_by_side, bf16_note = bench_amp(amp, device, side_by_side, log)
+    machine = describe_machine("cuda" if device.startswith("cuda") else "cpu")
+    amp, side_by_side, bf16_note = bench_amp(amp, machine, side_by_side, log)
     model = cfg.model
     if ckpt:
         model = load_module(ckpt).net.cfg
@@ -138,7 +138,7 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
         "threads": torch.get_num_threads(),
         "amp": amp,
         "bf16": bf16_note or ("measured" if amp == "bf16" or (side_by_side and amp == "none") else "not requested"),
-        "machine": describe_machine("cuda" if device.startswith("cuda") else "cpu").as_dict(),
+        "machine": machine.as_dict(),
         "compile": compile,
         "fold_bn": fold_bn,
         "repeats": repeats,
