@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 import warnings
@@ -19,8 +20,20 @@ from h3o.metrics import Occ3DMIoU, RayIoU, ReconstructionFScore, SSCMetric, expa
 from h3o.metrics.reconstruction import build_reconstruction_metrics, reconstruction_results, update_from_maps
 from h3o.metrics.report import results_from_metrics, ssc_results
 from h3o.model.net import H3ONet, ModelConfig, build_renderer
-from h3o.optim import OptimConfig
+from h3o.optim import OptimConfig, lr_factor
 from h3o.structured import check_values
+
+
+def _world_size() -> int:
+    dist = torch.distributed
+    return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
+
+
+def _any_rank(device: torch.device, *flags: bool) -> tuple[bool, ...]:
+    """Each flag OR-ed over every rank of the process group (one all-reduce)."""
+    t = torch.tensor([float(f) for f in flags], device=device)
+    torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.MAX)
+    return tuple(bool(v) for v in t.tolist())
 
 
 class H3OModule(L.LightningModule):
@@ -51,6 +64,7 @@ class H3OModule(L.LightningModule):
         self.eval_metrics: nn.ModuleDict | None = None
         self.baseline_layers: torch.Tensor | None = None
         self.eval_results: dict | None = None
+        self._window_live = False  # a batch since the last optimiser step contributed a loss
         self.skipped_steps = 0
         """Training steps skipped as non-finite (``optim.on_nonfinite=skip``), over every resume."""
 
@@ -114,22 +128,44 @@ class H3OModule(L.LightningModule):
         return terms
 
     def training_step(self, batch, batch_idx):
-        if self.renderer is None and "has_occ" in batch and not bool(batch["has_occ"].any()):
-            # nothing supervises this batch (3D only, no sample with 3D labels): no optimiser step,
-            # which momentum and weight decay alone would otherwise still take (3D-label budgets)
-            return None
+        """The weighted loss of one batch, or a skipped step: on a 3D-only model a batch without any
+        3D label (momentum and weight decay alone would otherwise still move the weights under a
+        3D-label budget), and a non-finite loss or BatchNorm statistic with ``optim.on_nonfinite=skip``.
+        A skipped step leaves the weights, the optimiser moments and the BatchNorm statistics as they
+        were. Under DDP the decision is collective, taken on the global batch: the step is skipped
+        when any rank's loss is non-finite, or (3D only) when no rank's batch has a 3D label; a rank
+        without 3D labels in a step that others supervise backpropagates its zero 3D loss. A skipping
+        rank backpropagates a zero loss over every parameter, so the gradient all-reduce stays matched."""
+        unlabelled = self.renderer is None and "has_occ" in batch and not bool(batch["has_occ"].any())
+        distributed = _world_size() > 1
+        if unlabelled and not distributed:
+            return None  # nothing supervises this batch: no forward pass either
         # BatchNorm running statistics change in the forward pass, before the loss is known: keep a
         # copy so that a rejected step leaves them (and so every later checkpoint) as they were
         saved = {k: b.detach().clone() for k, b in self.named_buffers() if b is not None}
         terms = self.compute_losses(batch, render=True)
         bad = [k for k, v in terms.items() if not torch.isfinite(v)]
         bad_buffers = [k for k, b in self.named_buffers() if b is not None and b.is_floating_point() and not torch.isfinite(b).all()]
-        if bad or bad_buffers:
-            with torch.no_grad():
-                for k, b in self.named_buffers():
-                    if k in saved:
-                        b.copy_(saved[k])
-            what = f"non-finite loss term(s) {bad}" if bad else f"non-finite BatchNorm statistics {bad_buffers[:3]}"
+        local_bad = bool(bad or bad_buffers)
+        any_bad, any_unlabelled = local_bad, unlabelled
+        if distributed:
+            any_bad, any_labelled = _any_rank(self.device, local_bad, not unlabelled)
+            any_unlabelled = not any_labelled
+        if not (any_bad or any_unlabelled):
+            bs = batch["images"].shape[0]
+            for k, v in terms.items():
+                self.log(f"train/{k}", v.detach(), batch_size=bs, prog_bar=k in ("total", "occ"))
+            self._window_live = True
+            return terms["total"]
+        with torch.no_grad():
+            for k, b in self.named_buffers():
+                if k in saved:
+                    b.copy_(saved[k])
+        if any_bad:
+            if local_bad:
+                what = f"non-finite loss term(s) {bad}" if bad else f"non-finite BatchNorm statistics {bad_buffers[:3]}"
+            else:
+                what = "a non-finite loss on another rank"
             msg = f"{what} at step {self.global_step} (samples {batch.get('token')})"
             if self.optim_cfg.on_nonfinite == "raise":
                 raise FloatingPointError(
@@ -138,11 +174,27 @@ class H3OModule(L.LightningModule):
                 )
             self.skipped_steps += 1
             warnings.warn(msg + "; step skipped")
+        if not distributed:
             return None
-        bs = batch["images"].shape[0]
-        for k, v in terms.items():
-            self.log(f"train/{k}", v.detach(), batch_size=bs, prog_bar=k in ("total", "occ"))
-        return terms["total"]
+        # a zero loss that reaches every trainable parameter: each rank's backward then fires every
+        # DDP gradient hook (all-reduced zeros); optimizer_step drops the gradients before the update
+        return sum((p.sum() * 0.0 for p in self.parameters() if p.requires_grad), torch.zeros((), device=self.device))
+
+    def optimizer_step(self, epoch, batch_idx, optimizer, optimizer_closure=None):
+        """Lightning's step, except when every batch since the last step was skipped (``training_step``;
+        one batch unless ``trainer.accumulate_grad_batches`` > 1): the gradients (zeros under DDP) are
+        dropped and the closure reports no loss, so neither AdamW (a parameter without a gradient is
+        left alone, its moments included) nor a GradScaler steps."""
+
+        def closure():
+            result = optimizer_closure() if optimizer_closure is not None else None
+            if not self._window_live:
+                optimizer.zero_grad(set_to_none=True)
+                return None
+            return result
+
+        optimizer.step(closure=closure)
+        self._window_live = False
 
     def validation_step(self, batch, batch_idx):
         if "has_occ" in batch and not bool(batch["has_occ"].all()):
@@ -189,7 +241,7 @@ class H3OModule(L.LightningModule):
         self.renderer.eval()
         maps = self.renderer.render_maps(feats, batch["cam2ego"], batch["label_intrinsics"], (h, w), logits, self.class_weights)
         self.renderer.train(was_training)
-        update_from_maps(self.val_recon, maps, batch, self.renderer.heads)
+        update_from_maps(self.val_recon, maps, batch, self.renderer.heads, keep=self.renderer.kept_pixels(batch))
 
     def on_validation_epoch_end(self):
         recon = {}
@@ -267,13 +319,5 @@ class H3OModule(L.LightningModule):
             weight_decay=oc.weight_decay,
         )
         total = max(1, int(self.trainer.estimated_stepping_batches))
-        warm = oc.warmup_steps
-
-        def factor(step: int) -> float:
-            if warm and step < warm:
-                return (step + 1) / warm
-            p = min(1.0, (step - warm) / max(1, total - warm))
-            return 0.5 * (1.0 + math.cos(math.pi * p)) * 0.99 + 0.01
-
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, functools.partial(lr_factor, warmup_steps=oc.warmup_steps, total_steps=total))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
