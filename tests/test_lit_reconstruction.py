@@ -99,8 +99,12 @@ def test_real_render_scores_the_labelled_pixels_inside_the_grid():
     assert 0 < d["count"] == int(inside.sum()) < b["depth"].numel()
     want = ((maps["depth"][..., 0] - b["depth"]).abs() / b["depth"])[inside].mean()
     assert d["abs_rel"] == pytest.approx(float(want), rel=1e-5)
-    assert int(m.val_recon["semantics"].confusion.sum()) == int((b["semantics"] != 255).sum())
-    assert m.val_recon["normals"].compute()["count"] == b["depth"].numel()
+    # semantics and normals are scored on the pixels training supervises (beyond_grid: ignore):
+    # those without a LiDAR point, or with their point inside the grid
+    kept = (b["depth"] <= 0) | inside
+    assert not kept.all()
+    assert int(m.val_recon["semantics"].confusion.sum()) == int(((b["semantics"] != 255) & kept).sum())
+    assert m.val_recon["normals"].compute()["count"] == int(kept.sum())
     m.on_validation_epoch_end()
     assert {"val/depth_abs_rel", "val/depth_rmse", "val/depth_delta1", "val/semantics_miou", "val/normals_mean_angle_deg", "val/normals_within_30deg", "val/miou"} <= set(logged)
     assert all(math.isfinite(v) for v in logged.values())

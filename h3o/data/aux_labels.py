@@ -98,6 +98,12 @@ class LabelSpec:
         has = ~lib.isnan(labels) if np.isnan(self.no_label) else labels != self.no_label
         return has.any(-3) if self.channels else has
 
+    def drop(self, labels: Tensor, keep: Tensor) -> Tensor:
+        """``labels`` (..., [C,] h, w) with every pixel outside ``keep`` (..., h, w) bool set to
+        ``no_label``."""
+        k = keep.unsqueeze(-3) if self.channels else keep
+        return torch.where(k, labels, torch.full_like(labels, self.no_label))
+
     # ------------------------------------------------------------------ augmentation
     def flip(self, array: np.ndarray) -> np.ndarray:
         """The map of the horizontally mirrored image: (N, [C,] h, w), mirrored along w and the

@@ -195,7 +195,7 @@ def reconstruction_results(metrics, heads) -> dict[str, float]:
     return out
 
 
-def update_from_maps(metrics, maps: dict[str, Tensor], batch: dict, heads) -> None:
+def update_from_maps(metrics, maps: dict[str, Tensor], batch: dict, heads, keep: Tensor | None = None) -> None:
     """Update ``metrics`` with rendered full maps and the batch's 2D labels.
 
     Args:
@@ -204,8 +204,13 @@ def update_from_maps(metrics, maps: dict[str, Tensor], batch: dict, heads) -> No
             normals D = 3, camera frame).
         batch: each head's labels under its ``label_key``: (B, N, [D,] h, w).
         heads: {name: AuxHead}; a head whose map or label is absent is skipped.
+        keep: (B, N, h, w) bool or None: the pixels whose labels count (``VolumeRenderer.kept_pixels``,
+            the mask training uses); the others are scored as unlabelled.
     """
     for name, metric in metrics.items():
         head = heads[name]
         if name in maps and head.label_key in batch:
-            head.update_score(metric, maps[name], batch[head.label_key])
+            labels = batch[head.label_key]
+            if keep is not None:
+                labels = head.labels.drop(labels, keep)
+            head.update_score(metric, maps[name], labels)

@@ -303,7 +303,7 @@ class VolumeRenderer(nn.Module):
         for name, head in self.heads.items():
             count += head.labelled(labels[name])
         k = self.cfg.rays_per_sample if rays_per_sample is None else rays_per_sample
-        lidar_depth = batch.get("depth") if self.cfg.beyond_grid == "ignore" else None
+        kept = self.kept_pixels(batch)
         outs = {name: [] for name in self.heads}
         targets = {name: [] for name in self.heads}
         keep = []
@@ -315,10 +315,8 @@ class VolumeRenderer(nn.Module):
                 continue
             idx, origins, dirs, cam_rot, jitter = self._rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w), idx,
                                                         jitter=self.cfg.jitter and self.training)
-            if lidar_depth is not None:
-                _, t_far = ray_box_intersect(origins, dirs, self.range_min, self.range_max, self.cfg.near)
-                d = lidar_depth[b].reshape(-1)[idx].to(t_far.dtype)
-                keep.append((d <= 0) | (d <= t_far))  # no LiDAR label, or its point inside the grid
+            if kept is not None:
+                keep.append(kept[b].reshape(-1)[idx])
             for name in self.heads:
                 lab = pixels_last(labels[name])[b]
                 targets[name].append(lab.reshape(N * h * w, *lab.shape[3:])[idx])
@@ -337,6 +335,23 @@ class VolumeRenderer(nn.Module):
         if self.cfg.distortion_weight > 0:
             losses["distortion"] = at_least_fp32(torch.cat(dist)).mean()
         return losses, {"num_rays": int(sum(d.numel() for d in dist))}
+
+    def kept_pixels(self, batch: dict) -> Tensor | None:
+        """(B, N, h, w) bool: the label pixels every head may supervise and is scored on, or None (all):
+        with ``beyond_grid: ignore`` and a LiDAR ``depth`` map (B, N, h, w) in the batch, False where
+        the pixel's LiDAR point lies beyond where its ray leaves the grid (a pixel without a depth
+        label is kept). Training (``forward``) and the validation scores use this one mask."""
+        if self.cfg.beyond_grid != "ignore" or batch.get("depth") is None:
+            return None
+        depth = batch["depth"]
+        B, N, h, w = depth.shape
+        out = []
+        for b in range(B):
+            origins, dirs = pixel_rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w))
+            _, t_far = ray_box_intersect(origins.reshape(-1, 3), dirs.reshape(-1, 3), self.range_min, self.range_max, self.cfg.near)
+            d = depth[b].reshape(-1).to(t_far.dtype)
+            out.append(((d <= 0) | (d <= t_far)).view(N, h, w))  # no LiDAR label, or its point inside the grid
+        return torch.stack(out)
 
     def loss_weights(self) -> dict[str, float]:
         w = {name: float(head.weight) for name, head in self.heads.items()}
