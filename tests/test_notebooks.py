@@ -41,16 +41,22 @@ def test_notebooks_are_committed_without_outputs_and_read_their_parameters(name)
     assert all("def " not in c.source and "class " not in c.source for c in code), f"{name} defines logic of its own"
 
 
-def test_quickstart_executes(tmp_path, monkeypatch):
-    nb = run_notebook("quickstart.ipynb", {"data_root": str(tmp_path / "syn"), "out_dir": str(tmp_path / "runs"), "overrides": TINY_TRAIN}, monkeypatch)
+@pytest.fixture(scope="module")
+def syn_root(tmp_path_factory) -> str:
+    """One tiny synthetic dataset for the training notebooks: the first generates it, the next reuses it."""
+    return str(tmp_path_factory.mktemp("notebook_data") / "syn")
+
+
+def test_quickstart_executes(tmp_path, monkeypatch, syn_root):
+    nb = run_notebook("quickstart.ipynb", {"data_root": syn_root, "out_dir": str(tmp_path / "runs"), "overrides": TINY_TRAIN}, monkeypatch)
     viz = tmp_path / "runs" / "quickstart" / "viz"
     assert (tmp_path / "runs" / "quickstart" / "results.json").is_file()
     assert {p.name.split("_", 3)[-1] for p in viz.glob("*.png")} >= {"bev.png", "cameras.png", "rendered.png", "iou.png"}
     assert "image/png" in outputs_text(nb) and "mIoU" in outputs_text(nb)
 
 
-def test_heterogeneous_supervision_executes(tmp_path, monkeypatch):
-    nb = run_notebook("heterogeneous_supervision.ipynb", {"data_root": str(tmp_path / "syn"), "out_dir": str(tmp_path / "runs"),
+def test_heterogeneous_supervision_executes(tmp_path, monkeypatch, syn_root):
+    nb = run_notebook("heterogeneous_supervision.ipynb", {"data_root": syn_root, "out_dir": str(tmp_path / "runs"),
                                                          "overrides": TINY_TRAIN, "cameras": [0]}, monkeypatch)
     assert (tmp_path / "runs" / "heterogeneous_supervision" / "viz" / "rendered_vs_labels.png").is_file()
     text = outputs_text(nb)
