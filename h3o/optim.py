@@ -1,8 +1,23 @@
-"""The optimiser's settings (AdamW with cosine decay): a plain dataclass, so the config schema needs no Lightning."""
+"""The optimiser's settings (AdamW with cosine decay) and its learning-rate schedule: plain Python, so
+the config schema needs no Lightning."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+
+FINAL_LR_FRACTION = 0.01
+"""The cosine decays to this fraction of the peak learning rate."""
+
+
+def lr_factor(step: int, warmup_steps: int, total_steps: int) -> float:
+    """The learning rate of optimiser step ``step`` (0-based) as a fraction of the peak: linear warm-up
+    ``(step + 1) / warmup_steps`` over the first ``warmup_steps`` steps, then a cosine from 1 down to
+    ``FINAL_LR_FRACTION`` at ``total_steps`` (constant after it)."""
+    if warmup_steps and step < warmup_steps:
+        return (step + 1) / warmup_steps
+    p = min(1.0, (step - warmup_steps) / max(1, total_steps - warmup_steps))
+    return 0.5 * (1.0 + math.cos(math.pi * p)) * (1.0 - FINAL_LR_FRACTION) + FINAL_LR_FRACTION
 
 
 @dataclass

@@ -9,7 +9,7 @@ import torch
 from omegaconf import OmegaConf
 from torch import nn
 
-from h3o.bench.counting import count_macs, model_macs, sampling_macs_formula
+from h3o.bench.counting import count_macs, model_macs
 from h3o.bench.inputs import label_stats, synthetic_inputs, synthetic_train_batch
 from h3o.bench.measure import autocast_ctx, build_net, run_job, spec_for
 from h3o.model.net import H3ONet, ModelConfig
@@ -54,8 +54,7 @@ def test_sampling_macs_match_hand_count():
     cfg = tiny_cfg()
     m = model_macs(cfg, 2, (32, 64))
     # lifter: 4 bilinear taps x 8 channels for each of 2 cameras x 16*16*4 voxels
-    assert sampling_macs_formula(2, 8, (16, 16, 4)) == 4 * 8 * 2 * 1024 == 65536
-    assert m["macs_sampling_by_op"]["aten.grid_sampler_2d.default"] == 65536
+    assert m["macs_sampling_by_op"]["aten.grid_sampler_2d.default"] == 4 * 8 * 2 * 16 * 16 * 4
     # FPN fusion: the stride-16 map (2 x 8 x 2 x 4) resized bilinearly to stride 8 (4 x 8): 4 taps each
     assert m["macs_sampling_by_op"]["aten.upsample_bilinear2d.default"] == 4 * 2 * 8 * 4 * 8
     assert m["macs_sampling"] == 65536 + 4 * 2 * 8 * 4 * 8

@@ -4,6 +4,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from omegaconf import OmegaConf
 
 from h3o.config import ConfigError, load_config, to_object
 from h3o.model.net import H3ONet, build_renderer
@@ -33,9 +34,38 @@ def test_base_config_loads_and_builds(base, monkeypatch):
 @pytest.mark.parametrize("experiment", EXPERIMENTS)
 @pytest.mark.parametrize("base", ["conf/synthetic.yaml", "conf/occ3d_nuscenes.yaml"])
 def test_experiment_overrides_apply_to_bases(base, experiment, monkeypatch):
+    """Each value the experiment file sets is the loaded config's."""
     monkeypatch.chdir(ROOT)
-    cfg = to_object(load_config([base, experiment]))
-    build_on_meta(cfg)
+    loaded = load_config([base, experiment])
+    leaves = list(yaml_leaves(OmegaConf.to_container(OmegaConf.load(experiment))))
+    assert leaves
+    for key, value in leaves:
+        assert selected(loaded, key) == value, key
+    build_on_meta(to_object(loaded))
+
+
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
+def test_every_experiment_changes_a_base(experiment, monkeypatch):
+    """An experiment sets at least one value other than a base's (paper_heads is the paper's own
+    setting, so a no-op on conf/occ3d_nuscenes.yaml, but not on the synthetic recipe)."""
+    monkeypatch.chdir(ROOT)
+    leaves = [(k, v) for k, v in yaml_leaves(OmegaConf.to_container(OmegaConf.load(experiment))) if k != "name"]
+    assert any(selected(load_config([base]), k) != v for base in ("conf/synthetic.yaml", "conf/occ3d_nuscenes.yaml") for k, v in leaves)
+
+
+def selected(cfg, key):
+    """The plain value (dicts and lists as containers) at a dotted key, None where absent."""
+    return OmegaConf.to_container(OmegaConf.create({"v": OmegaConf.select(cfg, key)}))["v"]
+
+
+def yaml_leaves(tree, prefix=""):
+    """(dotted key, value) of every leaf of a nested dict; None and lists are leaves."""
+    for k, v in tree.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict) and v:
+            yield from yaml_leaves(v, key + ".")
+        else:
+            yield key, v
 
 
 def test_paper_setting_values(monkeypatch):

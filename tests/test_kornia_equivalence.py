@@ -17,10 +17,11 @@ from kornia.core.check import ShapeError
 from kornia.geometry.camera import project_points as kornia_project_points
 from kornia.geometry.conversions import normalize_pixel_coordinates
 from kornia.geometry.epipolar import scale_intrinsics as kornia_scale_intrinsics
+from test_nuscenes_tables import matrix_to_quat
 
 from h3o.data.contract import IMAGENET_MEAN, IMAGENET_STD, to_contract
 from h3o.data.lidar2d import densify_depth, label_intrinsics_for, project_lidar_labels
-from h3o.data.nuscenes_tables import inv_rigid, matrix_to_quat, pose_matrix, quat_to_matrix
+from h3o.data.nuscenes_tables import inv_rigid, pose_matrix, quat_to_matrix
 from h3o.geometry import invert_rigid, pixel_to_grid_sample, project_points, scale_intrinsics
 from h3o.viz import denormalise
 

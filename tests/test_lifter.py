@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 import torch
 
@@ -147,3 +148,38 @@ def test_sparse_lifter_gradcheck(nusc_sample):
     pts = torch.tensor([[8.0, 0.5, 0.5], [6.0, -3.0, 1.0], [10.0, -6.0, 0.0], [-9.0, 0.0, 0.0]], dtype=torch.float64)
     f = lambda x: lift_features(x, T.double()[None], K.double()[None], pts, sparse=True)[0]
     assert torch.autograd.gradcheck(f, (feats,))
+
+
+def test_append_count_is_the_fraction_of_cameras_seeing_each_voxel():
+    """Two cameras at the ego origin, A looking along +x and B along -x (9x16 images, f = 4 px):
+    values by hand at three voxels, and over the whole grid against a numpy projection."""
+    A = torch.eye(4)
+    A[:3, :3] = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # camera z -> ego +x
+    B = A.clone()
+    B[:3, :3] = torch.diag(torch.tensor([-1.0, -1.0, 1.0])) @ A[:3, :3]  # turned half-way round z
+    K = torch.tensor([[4.0, 0.0, 7.5], [0.0, 4.0, 4.0], [0.0, 0.0, 1.0]])
+    lifter = Lifter(LifterConfig(append_count=True), [-4.0, -4.0, -1.0], 0.8, (10, 10, 4))
+    feats = torch.randn(1, 2, 3, 9, 16)
+
+    def count(cams):
+        vol = lifter(feats, torch.stack(cams)[None], K.expand(1, 2, 3, 3))
+        assert vol.shape == (1, 4, 10, 10, 4)
+        return vol[0, 3]
+
+    c = count([A, B])
+    # voxel centres x, y = -3.6 + 0.8 i, z = -0.6 + 0.8 k: (3.6, 0.4, 0.2) is at camera-A (u, v, z) =
+    # (7.06, 3.78, 3.6), inside the image, and behind B; (-3.6, 0.4, 0.2) the mirror case;
+    # (0.4, 3.6, 0.2) projects to u = -28.5 in A and lies behind B
+    assert c[9, 5, 1] == 0.5 and c[0, 5, 1] == 0.5 and c[5, 9, 1] == 0.0
+    assert count([A, A])[9, 5, 1] == 1.0
+    P = lifter.points.numpy()
+    seen = np.zeros(len(P))
+    for T in (A, B):
+        R, t = T[:3, :3].numpy(), T[:3, 3].numpy()
+        pc = (P - t) @ R  # R^T (p - t), row-wise
+        z = pc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u, v = 4.0 * pc[:, 0] / z + 7.5, 4.0 * pc[:, 1] / z + 4.0
+        seen += (z > 1e-3) & (u >= -0.5) & (u < 15.5) & (v >= -0.5) & (v < 8.5)
+    assert 0 < (seen > 0).sum() < len(P)
+    assert np.array_equal(c.reshape(-1).numpy(), seen / 2)

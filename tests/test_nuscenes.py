@@ -17,7 +17,7 @@ from h3o.data.dataset import PreparedDataset
 from h3o.data.lidar2d import label_intrinsics_for
 from h3o.data.nuscenes import CAMERAS, convert, main
 from h3o.data.nuscenes_splits import SCENE_SPLITS
-from h3o.data.nuscenes_tables import LIDARSEG_INDEX_ORDER, LIDARSEG_TO_OCC3D, matrix_to_quat, quat_to_matrix
+from h3o.data.nuscenes_tables import LIDARSEG_INDEX_ORDER, LIDARSEG_TO_OCC3D, quat_to_matrix
 from h3o.data.prepared import sample_dir
 
 LABEL = (225, 400)
@@ -53,7 +53,7 @@ def test_quaternion_roundtrip():
     fx = nf.fixture_json()
     for c in fx["cameras"].values():
         R = np.asarray(c["cam2ego"])[:3, :3]
-        q = matrix_to_quat(R)
+        q = nf.matrix_to_quat(R)
         assert abs(np.linalg.norm(q) - 1) < 1e-9
         assert np.abs(quat_to_matrix(q) - R).max() < 1e-5
     # a known answer: 90 degrees about z
@@ -165,6 +165,23 @@ def test_reader_loads_contract(prepared):
     ref = np.load(nf.OCC3D)
     assert np.array_equal(s["occ"].numpy(), ref["semantics"])
     assert ds.meta.free_id == 17 and ds.meta.grid_shape == (200, 200, 16)
+
+
+def test_occ3d_grid_is_indexed_x_y_z(prepared):
+    """The real Occ3D file, read through the prepared dataset, is indexed [x, y, z] in the ego frame
+    (x forward): its driveable surface lies in layer 0 only (-1.0..-0.6 m, the road under the car)
+    and runs along the driving direction over all 200 x rows, but over fewer than half the y columns;
+    voxel [i, j, k] is centred at (-40, -40, -1) + 0.4 (i, j, k) + 0.2 m."""
+    from h3o.geometry import voxel_centres
+
+    tmp, *_ = prepared
+    ds = PreparedDataset(tmp / "out", "train")
+    occ = ds[0]["occ"]
+    road = occ == 11
+    assert road.sum() > 5000 and road[..., 1:].sum() == 0
+    assert int(road.any(2).any(1).sum()) == 200 and int(road.any(2).any(0).sum()) < 100
+    c = voxel_centres(ds.meta.range_min, ds.meta.voxel_size, ds.meta.grid_shape)
+    assert torch.allclose(c[0, 0, 0], torch.tensor([-39.8, -39.8, -0.8])) and torch.allclose(c[199, 3, 15], torch.tensor([39.8, -38.6, 5.2]))
 
 
 def test_resumable_and_summary(prepared):

@@ -12,15 +12,27 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import torch
+from kornia.geometry.conversions import rotation_matrix_to_quaternion
 
 from h3o.data.nuscenes import CAMERAS
-from h3o.data.nuscenes_tables import LIDARSEG_INDEX_ORDER, matrix_to_quat
+from h3o.data.nuscenes_tables import LIDARSEG_INDEX_ORDER
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
 NUSC = FIXTURES / "nuscenes_sample"
 OCC3D = FIXTURES / "occ3d_sample" / "labels.npz"
 TOKEN = "ca9a282c9e77460f8360f564131a8af5"
 VERSION = "v1.0-mini"
+
+
+def matrix_to_quat(R) -> list[float]:
+    """Quaternion [w, x, y, z] (w >= 0) of a rotation matrix (3, 3); re-orthonormalised via SVD first.
+
+    kornia returns either of q and -q; the sign is fixed here so that equal rotations give equal records.
+    """
+    U, _, Vt = np.linalg.svd(np.asarray(R, np.float64)[:3, :3])
+    q = rotation_matrix_to_quaternion(torch.from_numpy(U @ Vt)).numpy()
+    return (q if q[0] >= 0 else -q).tolist()
 
 
 def fixture_json() -> dict:

@@ -14,7 +14,7 @@ from h3o.model.render import (
     ray_points,
     rays_to_grid_coords,
     render_weights,
-    sample_volume,
+    sample_grid,
 )
 from h3o.model.renderer import RendererConfig, VolumeRenderer
 
@@ -87,16 +87,16 @@ def test_rendering_gradcheck():
     assert torch.autograd.gradcheck(f, (tau, vals))
 
 
-def test_sample_volume_trilinear_and_gradcheck():
+def test_trilinear_sampling_at_ego_points_and_gradcheck():
     X, Y, Z = 40, 40, 10
     ii = torch.arange(X, dtype=torch.float64).view(X, 1, 1).expand(X, Y, Z)
     vol = (2.0 * ii + 1.0)[None, None]  # linear in x: value 2 i + 1 at voxel centre i
     pts = torch.tensor([[[-8.0 + 0.4 * 10.5, 0.1, 0.3], [-8.0 + 0.4 * 20.25, -3.0, 1.1]]], dtype=torch.float64)  # centre-index 19.75
-    out = sample_volume(vol, pts, RMIN, RMAX)
+    out = sample_grid(vol, points_to_grid_coords(pts, RMIN, RMAX))
     assert torch.allclose(out[0, :, 0], torch.tensor([21.0, 40.5], dtype=torch.float64))
     v = torch.randn(1, 2, 4, 4, 3, dtype=torch.float64, requires_grad=True)
     p = (torch.rand(1, 5, 3, dtype=torch.float64) * 0.8 - 0.4).requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda v, p: sample_volume(v, p, [-1, -1, -0.6], [1, 1, 0.6]), (v, p))
+    assert torch.autograd.gradcheck(lambda v, p: sample_grid(v, points_to_grid_coords(p, [-1, -1, -0.6], [1, 1, 0.6])), (v, p))
 
 
 def test_ray_box_intersect():
@@ -134,7 +134,7 @@ def labels(B=1, N=1, depth=1.0):
 
 
 def test_renderer_wall_depth_known_answer():
-    """Voxels with x index >= 30 (x >= 4.0 m) are dense: the axis pixel renders depth ~4.0 - half a voxel."""
+    """Voxels with x index >= 30 (x >= 4.0 m) are dense: the axis pixel renders depth 3.9 m exactly."""
     r = make_renderer(AuxConfig(semantics=None, normals=None))
     X, Y, Z = 40, 40, 10
     dens = torch.zeros(X, Y, Z)
@@ -144,9 +144,10 @@ def test_renderer_wall_depth_known_answer():
     T, K = forward_camera()
     maps = r.render_maps(feats, T, K, (5, 5))
     depth = maps["depth"][0, 0, 2, 2, 0].item()
-    # the trilinear field becomes non-zero right after the last empty voxel centre (3.4 m): the surface
-    d = -8.0 + 0.4 * 29.5
-    assert abs(depth - d) <= 0.5 * 0.2 + 0.02
+    # the trilinear density rises from 0 at the last empty voxel's centre (3.8 m) to 1e4 at the first
+    # dense one's (4.2 m); the samples sit at step centres (0.1, 0.3, ... m, step 0.2): the one at
+    # 3.7 m sees density 0, the one at 3.9 m 2500 /m, so tau * step = 500 absorbs the whole ray there
+    assert depth == pytest.approx(3.9, abs=1e-5)
 
 
 def test_renderer_constant_density_expected_depth():
@@ -286,7 +287,7 @@ def test_render_weights_stay_fp32_under_bf16_autocast():
 
 
 def test_renderer_losses_fp32_and_close_under_bf16_autocast():
-    """All heads under CPU bf16 autocast: fp32 loss terms within a few percent of the fp32 ones."""
+    """All heads under CPU bf16 autocast: fp32 loss terms within 0.5 % of the fp32 ones."""
     r = make_renderer(AuxConfig())
     r.cfg.rays_per_sample = 0
     feats = torch.randn(1, 4, 40, 40, 10, generator=torch.Generator().manual_seed(1)) * 0.5
@@ -299,7 +300,8 @@ def test_renderer_losses_fp32_and_close_under_bf16_autocast():
     assert info["num_rays"] == 25 and set(low) == set(ref)
     for k in ref:
         assert low[k].dtype == torch.float32, k
-        assert abs(low[k].item() - ref[k].item()) <= 0.05 * abs(ref[k].item()) + 1e-3, (k, low[k], ref[k])
+        # measured at most 0.09 % on an AVX2 CPU (AMD EPYC); the guard exists for errors above that
+        assert abs(low[k].item() - ref[k].item()) <= 0.005 * abs(ref[k].item()) + 1e-6, (k, low[k], ref[k])
 
 
 def test_render_maps_are_in_pixel_order():

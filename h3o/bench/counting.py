@@ -73,16 +73,5 @@ def model_macs(model_cfg, n_cams: int, image_size: tuple[int, int]) -> dict:
     return count_macs(lambda: net.features(images, K, T))
 
 
-def sampling_macs_formula(n_cams: int, channels: int, grid_shape, batch: int = 1) -> int:
-    """The lifter's bilinear sampling by hand: 4 taps x C channels for every (camera, voxel) pair.
-
-    Exact for the dense lifter (``lifter.sparse=false``, used by the ONNX export), which samples every
-    pair and masks the invisible ones afterwards; an upper bound for the default sparse lifter, which
-    samples only the visible pairs (about 1.1 of the 6 cameras per voxel on the nuScenes rig).
-    """
-    X, Y, Z = grid_shape
-    return 4 * channels * batch * n_cams * X * Y * Z
-
-
 def count_params(module: nn.Module) -> int:
     return int(sum(p.numel() for p in module.parameters()))

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from kornia.geometry.conversions import quaternion_to_rotation_matrix, rotation_matrix_to_quaternion
+from kornia.geometry.conversions import quaternion_to_rotation_matrix
 
 from h3o.data.classes import IGNORE_INDEX, OCC3D_CLASSES
 from h3o.data.convert import read_json_table
@@ -73,16 +73,6 @@ def quat_to_matrix(q) -> np.ndarray:
     if q.shape != (4,):
         raise ValueError(f"quaternion must be [w, x, y, z], got shape {tuple(q.shape)}")
     return quaternion_to_rotation_matrix(q).numpy()
-
-
-def matrix_to_quat(R) -> list[float]:
-    """Quaternion [w, x, y, z] (w >= 0) of a rotation matrix (3, 3); re-orthonormalised via SVD first.
-
-    kornia returns either of q and -q; the sign is fixed here so that equal rotations give equal records.
-    """
-    U, _, Vt = np.linalg.svd(np.asarray(R, np.float64)[:3, :3])
-    q = rotation_matrix_to_quaternion(torch.from_numpy(U @ Vt)).numpy()
-    return (q if q[0] >= 0 else -q).tolist()
 
 
 def pose_matrix(rec: dict) -> np.ndarray:

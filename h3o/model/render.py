@@ -286,21 +286,6 @@ def sample_stencil(volume: Tensor, grid: Tensor) -> Tensor:
     return stencil_gather(volume, *trilinear_stencil(grid[0], volume.shape[2:])).unsqueeze(0)
 
 
-def sample_volume(volume: Tensor, points: Tensor, range_min, range_max) -> Tensor:
-    """Trilinear samples of a voxel volume at ego-frame points.
-
-    Each voxel's value extends to the grid's faces (border padding), so a constant volume samples
-    constant everywhere inside the box; callers only sample inside the box.
-
-    Args:
-        volume: (B, C, X, Y, Z).
-        points: (B, P, 3) ego-frame points.
-    Returns:
-        (B, P, C).
-    """
-    return sample_grid(volume, points_to_grid_coords(points, range_min, range_max))
-
-
 def render_weights(density: Tensor, delta: Tensor):
     """Volume-rendering weights ``w_i = T_i (1 - exp(-tau_i delta_i))``, ``T_i = exp(-sum_{j<i} tau_j delta_j)``.
 
