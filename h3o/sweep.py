@@ -44,6 +44,7 @@ SUMMARY_METRICS = [  # (results.json key, column title); then the heads' reconst
     ("rayiou", "RayIoU"),
     ("train_time_s", "train time (s)"),
     ("skipped_steps", "skipped steps"),
+    ("train_3d_labelled", "3D-labelled samples"),
     ("peak_mem_mib", "peak mem (MiB)"),
     ("baseline_miou", "baseline mIoU"),
 ]
@@ -336,6 +337,8 @@ def _flat_metrics(results: dict) -> dict[str, float]:
         out["peak_mem_mib"] = results["peak_mem_bytes"] / 2**20
     if isinstance(results.get("baseline"), dict):
         out["baseline_miou"] = results["baseline"].get("miou")
+    if isinstance(results.get("train_samples"), dict):
+        out["train_3d_labelled"] = results["train_samples"].get("with_3d_labels")
     # the rendered maps' scores: whatever keys the enabled heads' score_results gave (results.json
     # "reconstruction"), a column each, titled by its key
     rec = results.get("reconstruction") or {}
@@ -353,7 +356,7 @@ def _metric_keys(dicts) -> list[str]:
 def _digits(key: str) -> int:
     """Decimals of a summary column: 1 for seconds and MiB, 3 for the reconstruction scores (AbsRel
     is a fraction near 0.1), 2 for the percentages."""
-    return 0 if key == "skipped_steps" else 1 if key in ("train_time_s", "peak_mem_mib") else 2 if key in SUMMARY_TITLES else 3
+    return 0 if key in ("skipped_steps", "train_3d_labelled") else 1 if key in ("train_time_s", "peak_mem_mib") else 2 if key in SUMMARY_TITLES else 3
 
 
 def aggregate(runs: list[Run]) -> list[dict]:

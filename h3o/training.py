@@ -22,7 +22,7 @@ from h3o.config import Config, to_object
 from h3o.data.io import atomic_write_json, atomic_write_text
 from h3o.data.prepared import read_meta
 from h3o.datamodule import H3ODataModule, prepare_data_root
-from h3o.evaluation import class_frequencies, evaluate_module_on_split, log_inverse_weights
+from h3o.evaluation import evaluate_module_on_split, log_inverse_class_weights
 from h3o.hardware import resolve_and_report
 from h3o.lit import H3OModule
 from h3o.runs import LastCheckpoint, build_trainer, check_against_dataset, code_version, drop_untracked_best, run_dir_of
@@ -82,8 +82,8 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
     prepare_data_root(cfg.data)
     check_against_dataset(cfg)
     if cfg.model.class_weighting == "log_inverse" and not cfg.model.class_weights:
-        cfg.model.class_weights = log_inverse_weights(class_frequencies(cfg.data))
-        print(f"[h3o] class weights (log_inverse): {[round(w, 2) for w in cfg.model.class_weights]}", flush=True)
+        cfg.model.class_weights, source = log_inverse_class_weights(cfg.data)
+        print(f"[h3o] class weights (log_inverse, from {source}): {[round(w, 2) for w in cfg.model.class_weights]}", flush=True)
     resume_step = int(ck["global_step"]) if ck else None
     if ck is not None:
         drop_untracked_best(ck, ckpt_path.parent)

@@ -218,6 +218,15 @@ def load_occ_labels(root: str | Path, token: str, meta: DatasetMeta) -> dict[str
     return occ
 
 
+def load_labels2d(root: str | Path, token: str, keys: list[str]) -> dict[str, np.ndarray] | None:
+    """The 2D label maps ``keys`` of one sample (``labels2d.npz``), without reading its images; None if
+    the sample has no 2D labels. Raises ValueError naming the sample and file for a missing key."""
+    sdir, sj = _sample_json(root, token)
+    if not sj.get("labels2d"):
+        return None
+    return _read_npz(_resolve(sdir, sj["labels2d"]), list(keys), token)
+
+
 NPZ_SIGNATURE = b"PK\x03\x04"  # .npz files are zip archives
 
 

@@ -99,6 +99,9 @@ def print_report(results: dict, class_names=OCC3D_CLASSES, file=None) -> None:
     if base:
         lines.append("baseline: one class per height: " + ", ".join(base["layer_classes"]))
     lines += reconstruction_lines(results.get("reconstruction"))
+    counts = results.get("train_samples")
+    if counts:
+        lines.append(f"training split: {counts['samples']} samples, {counts['with_3d_labels']} of them with 3D labels")
     dev = results.get("device")
     if dev:
         lines.append(f"computed in {dev['precision']} on {dev['accelerator'].upper()} \"{dev['name']}\" ({dev['isa']}, "

@@ -1,0 +1,83 @@
+"""The rendered-supervision losses and the 3D class weights, against values computed by hand."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from h3o.data.prepared import DatasetMeta, sample_dir, write_labels2d, write_meta, write_occ_labels, write_sample_json, write_split
+from h3o.datamodule import DataConfig
+from h3o.evaluation import class_frequencies, log_inverse_class_weights, log_inverse_weights, train_label_counts
+from h3o.losses import depth_l1, normal_loss
+
+
+def test_depth_l1_by_hand():
+    pred = torch.tensor([1.0, 2.0, 3.0, 4.0, 9.0])
+    target = torch.tensor([1.5, 0.0, 2.0, 8.0, 1.0])
+    valid = torch.tensor([True, False, True, True, False])
+    assert depth_l1(pred, target, valid).item() == pytest.approx((0.5 + 1.0 + 4.0) / 3)
+    none = depth_l1(pred.requires_grad_(), target, torch.zeros(5, dtype=torch.bool))
+    none.backward()
+    assert none.item() == 0.0 and torch.equal(pred.grad, torch.zeros(5))
+
+
+def test_normal_loss_by_hand():
+    pred = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [0.6, 0.8, 0.0]])
+    target = torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [0.0, 1.0, 0.0]])
+    valid = torch.tensor([True, True, False, True])
+    # per ray: L1 = |n - n*|_1, angular = 1 - <n, n*>
+    l1 = [2.0, 0.0, 0.6 + 0.2]
+    ang = [1.0, 0.0, 1.0 - 0.8]
+    assert normal_loss(pred, target, valid).item() == pytest.approx(sum(l1) / 3 + sum(ang) / 3)
+    got = normal_loss(pred, target, valid, angular_weight=0.5, l1_weight=2.0).item()
+    assert got == pytest.approx(2.0 * sum(l1) / 3 + 0.5 * sum(ang) / 3)
+
+
+def tiny_dataset(root):
+    """4 classes (3 = free), a (4, 4, 2) grid; two labelled training samples and one without labels;
+    every sample has a (1, 2, 3) 2D semantic map."""
+    write_meta(root, DatasetMeta("tiny", ["c0", "c1", "c2", "free"], 3, [-2.0, -2.0, -1.0], [2.0, 2.0, 1.0], 1.0, ["CAM"]))
+    write_split(root, "train", ["a", "b", "c"])
+    write_split(root, "val", ["a"])
+    a = np.zeros((4, 4, 2), np.uint8)
+    mask_a = np.zeros((4, 4, 2), np.uint8)
+    mask_a[:2] = 1  # 16 voxels of class 0 inside mask_camera
+    b = np.ones((4, 4, 2), np.uint8)
+    b[0, 0, :] = 255  # unknown: not counted
+    b[3] = 3  # 8 free voxels; 32 - 2 - 8 = 22 of class 1
+    sem2d = {"a": [[0, 0, 1], [255, 2, 2]], "b": [[1, 1, 1], [1, 255, 0]], "c": [[2, 2, 2], [2, 2, 2]]}
+    for t, occ in (("a", (a, mask_a)), ("b", (b, np.ones_like(b))), ("c", None)):
+        d = sample_dir(root, t)
+        d.mkdir(parents=True)
+        write_labels2d(d / "labels2d.npz", np.zeros((1, 2, 3)), np.array([sem2d[t]]), np.zeros((1, 3, 2, 3)), np.eye(3)[None])
+        Image.fromarray(np.zeros((8, 12, 3), np.uint8)).save(d / "CAM.png")
+        if occ is not None:
+            write_occ_labels(d / "labels.npz", occ[0], np.ones_like(occ[0]), occ[1])
+        cam = {"name": "CAM", "image": "CAM.png", "image_size": [8, 12], "cam2img": np.eye(3).tolist(), "cam2ego": np.eye(4).tolist()}
+        write_sample_json(root, t, [cam], occ_path="labels.npz" if occ is not None else None)
+
+
+def test_class_frequencies_and_log_inverse_weights_by_hand(tmp_path):
+    tiny_dataset(tmp_path)
+    freq = class_frequencies(DataConfig(root=str(tmp_path)))
+    want = [16 / 46, 22 / 46, 0.0, 8 / 46]
+    assert freq.tolist() == pytest.approx(want)
+    w = log_inverse_weights(freq)
+    assert w == pytest.approx([1 / math.log(1.02 + f) for f in want])
+    assert w[2] == pytest.approx(50.4983, abs=1e-4)  # an absent class: 1 / ln 1.02
+
+
+def test_2d_only_class_weights_count_the_2d_semantic_pixels(tmp_path):
+    """data.occ_label_fraction=0: no training sample keeps 3D labels, so the weights come from the 2D
+    maps (class 0: 3 pixels, 1: 5, 2: 8 of 16 labelled) and free takes the smallest weight."""
+    tiny_dataset(tmp_path)
+    assert train_label_counts(DataConfig(root=str(tmp_path))) == {"samples": 3, "with_3d_labels": 2}
+    w3d, source = log_inverse_class_weights(DataConfig(root=str(tmp_path)))
+    assert "3D" in source and w3d == pytest.approx([1 / math.log(1.02 + f) for f in [16 / 46, 22 / 46, 0.0, 8 / 46]])
+    cfg = DataConfig(root=str(tmp_path), occ_label_fraction=0.0)
+    assert train_label_counts(cfg) == {"samples": 3, "with_3d_labels": 0}
+    w, source = log_inverse_class_weights(cfg)
+    want = [1 / math.log(1.02 + f) for f in [3 / 16, 5 / 16, 8 / 16]]
+    assert "2D semantic" in source and w == pytest.approx(want + [want[2]])
