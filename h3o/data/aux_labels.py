@@ -198,6 +198,17 @@ class SemanticLabels(LabelSpec):
         return view.classes.masked_fill(~view.lidar, IGNORE_INDEX)
 
 
+class DenseSemanticLabels(SemanticLabels):
+    """Class ids of every pixel, as a 2D segmenter gives them (the synthetic benchmark's
+    ``semantics_dense``, or ``--seg-dir`` maps for nuScenes); 255 = no label (sky)."""
+
+    key = "semantics_dense"
+    name = "dense semantics"
+
+    def synthetic_label(self, view):
+        return view.classes  # every pixel that hits a surface (255 = sky)
+
+
 class NormalLabels(LabelSpec):
     """Unit surface normals in the camera frame (x right, y down, z forward), facing the camera; the
     zero vector = no label; stored as float16. A horizontal flip negates the camera-x component."""
@@ -221,6 +232,8 @@ class NormalLabels(LabelSpec):
 DEPTH_LABELS = DepthLabels()
 SEMANTIC_LABELS = SemanticLabels()
 NORMAL_LABELS = NormalLabels()
+DENSE_SEMANTIC_LABELS = DenseSemanticLabels()
+"""Not in ``DEFAULT_LABELS``: only datasets made with a dense source store it."""
 DEFAULT_LABELS: tuple[LabelSpec, ...] = (DEPTH_LABELS, SEMANTIC_LABELS, NORMAL_LABELS)
 """The three heads of the paper, in ``AuxConfig`` order: what the readers and pictures use when not
 told which heads are enabled (every prepared dataset stores these three)."""

@@ -170,3 +170,31 @@ def load_normal_map(path: Path, label_size: tuple[int, int], what: str = "") -> 
     norm = t.norm(dim=1, keepdim=True)
     t = torch.where((norm > 1e-3) & (valid > 0), t / norm.clamp(min=1e-3), torch.zeros_like(t))
     return t[0].numpy()
+
+
+def load_label_map(path: Path, label_size: tuple[int, int], num_classes: int, what: str = "") -> np.ndarray:
+    """Read one precomputed 2D semantic map (a segmenter's output) and resample it to ``label_size``.
+
+    Accepted files: ``.png`` single-channel 8-bit or ``.npy`` integer (H, W), each pixel a class id in
+    ``[0, num_classes)`` or 255 = no label, over the whole camera image. Resampled by nearest
+    neighbour at pixel centres (``nearest-exact``), so a class id is never blended. Returns (h, w) uint8.
+    """
+    if not path.is_file():
+        raise FileNotFoundError(f"{what}missing semantic map {path}")
+    try:
+        if path.suffix == ".npy":
+            a = np.load(path, allow_pickle=False)
+        else:
+            with Image.open(path) as im:
+                if im.mode not in ("L", "P", "I", "I;16"):
+                    raise ValueError(f"mode {im.mode}, expected a single-channel image of class ids")
+                a = np.asarray(im)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{what}corrupt semantic map {path} ({e})") from e
+    if a.ndim != 2 or not np.issubdtype(a.dtype, np.integer):
+        raise ValueError(f"{what}semantic map {path} is {a.dtype} {a.shape}, expected integer class ids (H, W)")
+    bad = (a != IGNORE_INDEX) & ((a < 0) | (a >= num_classes))
+    if bad.any():
+        raise ValueError(f"{what}semantic map {path} holds class {int(a[bad][0])}, expected 0..{num_classes - 1} or 255")
+    t = torch.from_numpy(a.astype(np.int64))[None, None].float()
+    return F.interpolate(t, size=tuple(label_size), mode="nearest-exact")[0, 0].numpy().astype(np.uint8)

@@ -1,7 +1,7 @@
 """Occ3D-nuScenes converter: nuScenes JSON tables + Occ3D ground truth -> the prepared format.
 
     python -m h3o.data.nuscenes --nusc-root R --occ3d-gts G --version v1.0-trainval --out PREPARED \
-        [--label-size 225 400] [--normals-dir D] [--sweeps K] [--skip-bad] [--workers K] [--limit N]
+        [--label-size 225 400] [--normals-dir D] [--seg-dir D] [--sweeps K] [--skip-bad] [--workers K] [--limit N]
 
 Reads nuScenes' own tables (``R/<version>/{scene,sample,sample_data,calibrated_sensor,ego_pose,
 sensor,category,lidarseg}.json``) without nuscenes-devkit. Images and the Occ3D ``labels.npz`` are
@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from h3o.data.aux_labels import DEFAULT_LABELS, DENSE_SEMANTIC_LABELS
 from h3o.data.classes import IGNORE_INDEX, OCC3D_CLASSES, OCC3D_FREE
 from h3o.data.convert import (
     SampleError,
@@ -33,6 +34,7 @@ from h3o.data.io import load_npz
 from h3o.data.lidar2d import (
     estimate_normals,
     label_intrinsics_for,
+    load_label_map,
     load_normal_map,
     project_lidar_labels,
 )
@@ -41,7 +43,7 @@ from h3o.data.nuscenes_tables import NuScenesTables, inv_rigid
 from h3o.data.prepared import (
     DatasetMeta,
     sample_dir,
-    write_labels2d,
+    save_labels2d,
     write_meta,
     write_sample_json,
 )
@@ -80,6 +82,7 @@ class NuScenesConverter:
     label_size: tuple[int, int] = DEFAULT_LABEL_SIZE
     normals_dir: Path | None = None
     sweeps: int = 0
+    seg_dir: Path | None = None
 
     def occ_path(self, token: str) -> Path:
         return self.occ3d_gts / self.scene_of[token] / token / "labels.npz"
@@ -174,6 +177,20 @@ class NuScenesConverter:
                 raise SampleError(str(e)) from e
         return np.stack(maps)
 
+    def dense_semantics(self, token, cams) -> np.ndarray:
+        """(N, h, w) uint8 segmenter maps from ``seg_dir``, laid out like ``normals_dir``: one
+        ``<seg_dir>/<sample_data filename without suffix>.png|.npy`` per camera, in Occ3D classes."""
+        maps = []
+        for c in cams:
+            stem = self.seg_dir / Path(c["_filename"]).with_suffix("")
+            cand = [stem.with_suffix(".png"), stem.with_suffix(".npy")]
+            path = next((p for p in cand if p.is_file()), cand[0])
+            try:
+                maps.append(load_label_map(path, self.label_size, OCC3D_FREE, f"sample {token}: "))
+            except (FileNotFoundError, ValueError) as e:
+                raise SampleError(str(e)) from e
+        return np.stack(maps)
+
     def __call__(self, token: str) -> list[str]:
         T = self.tables
         notes: list[str] = []
@@ -188,7 +205,12 @@ class NuScenesConverter:
         label_K = np.stack([label_intrinsics_for(c["cam2img"], c["image_size"], self.label_size) for c in cams])
         depth, sem, counts = project_lidar_labels(xyz, labels, cam2ego, label_K, self.label_size)
         normals = self.normals(token, cams, depth, label_K, notes)
-        write_labels2d(sample_dir(self.out, token) / "labels2d.npz", depth, sem, normals, label_K)
+        maps = {"depth": depth, "semantics": sem, "normals": normals}
+        specs = DEFAULT_LABELS
+        if self.seg_dir is not None:
+            maps["semantics_dense"] = self.dense_semantics(token, cams)
+            specs = (*DEFAULT_LABELS, DENSE_SEMANTIC_LABELS)
+        save_labels2d(sample_dir(self.out, token) / "labels2d.npz", maps, label_K, specs)
         for c, n in zip(cams, counts):
             c.pop("_filename")
             c["lidar_points"] = int(n)
@@ -198,7 +220,8 @@ class NuScenesConverter:
             extra={"scene": self.scene_of[token], "timestamp": sample["timestamp"],
                    "lidar_sample_data_token": lidar_sd, "sweeps": self.sweeps,
                    "lidarseg": lidar_sd in T.lidarseg,
-                   "normals": "precomputed" if self.normals_dir else "estimated_from_lidar"},
+                   "normals": "precomputed" if self.normals_dir else "estimated_from_lidar",
+                   "semantics_dense": self.seg_dir is not None},
         )
         return notes
 
@@ -223,7 +246,7 @@ def collect_samples(tables: NuScenesTables) -> tuple[dict[str, list[str]], dict[
 
 
 def convert(nusc_root, occ3d_gts, version, out, label_size=DEFAULT_LABEL_SIZE, normals_dir=None,
-            sweeps=0, skip_bad=False, workers=1, limit=0):
+            sweeps=0, skip_bad=False, workers=1, limit=0, seg_dir=None):
     """Prepare Occ3D-nuScenes; returns the ``Summary``. Raises ``ConversionError`` on a bad sample
     unless ``skip_bad``."""
     if version not in VERSION_SPLITS:
@@ -233,6 +256,8 @@ def convert(nusc_root, occ3d_gts, version, out, label_size=DEFAULT_LABEL_SIZE, n
         raise FileNotFoundError(f"--occ3d-gts {occ3d_gts} is not a folder (expected G/scene-*/<token>/labels.npz)")
     if normals_dir is not None and not Path(normals_dir).is_dir():
         raise FileNotFoundError(f"--normals-dir {normals_dir} is not a folder")
+    if seg_dir is not None and not Path(seg_dir).is_dir():
+        raise FileNotFoundError(f"--seg-dir {seg_dir} is not a folder")
     out = Path(out)
     tables = NuScenesTables(nusc_root, version)
     splits, scene_of = collect_samples(tables)
@@ -245,10 +270,11 @@ def convert(nusc_root, occ3d_gts, version, out, label_size=DEFAULT_LABEL_SIZE, n
         camera_names=list(CAMERAS),
         extra={"version": version, "label_size": list(label_size), "sweeps": sweeps,
                "normals": "precomputed" if normals_dir else "estimated_from_lidar",
+               "semantics_dense": "seg_dir" if seg_dir else None,
                "nusc_root": str(Path(nusc_root).resolve()), "occ3d_gts": str(occ3d_gts.resolve())},
     ))
     conv = NuScenesConverter(tables, occ3d_gts, out, scene_of, tuple(label_size),
-                             Path(normals_dir) if normals_dir else None, sweeps)
+                             Path(normals_dir) if normals_dir else None, sweeps, Path(seg_dir) if seg_dir else None)
     return convert_splits(splits, conv, out, skip_bad=skip_bad, workers=workers, desc="nuScenes",
                           estimated_normals=normals_dir is None)
 
@@ -260,10 +286,12 @@ def main(argv=None) -> int:
     p.add_argument("--version", default="v1.0-trainval", choices=sorted(VERSION_SPLITS))
     p.add_argument("--out", required=True, help="prepared-dataset folder to write")
     p.add_argument("--sweeps", type=int, default=0, help="also project K previous LiDAR sweeps (depth only)")
+    p.add_argument("--seg-dir", help="per-camera 2D semantic maps in Occ3D classes (a segmenter's output), laid out "
+                   "like --normals-dir: D/<sample_data filename without suffix>.png|.npy -> labels2d.npz semantics_dense")
     add_conversion_args(p, DEFAULT_LABEL_SIZE, "precomputed normal maps (see docs/DATASETS.md)")
     a = p.parse_args(argv)
     return run_cli(lambda: convert(a.nusc_root, a.occ3d_gts, a.version, a.out, tuple(a.label_size),
-                                   a.normals_dir, a.sweeps, a.skip_bad, a.workers, a.limit), a.verbose)
+                                   a.normals_dir, a.sweeps, a.skip_bad, a.workers, a.limit, a.seg_dir), a.verbose)
 
 
 if __name__ == "__main__":

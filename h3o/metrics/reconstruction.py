@@ -159,9 +159,9 @@ def depth_results(metric: DepthScores) -> dict[str, float]:
     return {"depth_abs_rel": d["abs_rel"], "depth_rmse": d["rmse"], "depth_delta1": d["delta1"] * 100.0}
 
 
-def semantics_results(metric: SemanticScores2D) -> dict[str, float]:
-    """2D mIoU (percent)."""
-    return {"semantics_miou": metric.compute()["miou"] * 100.0}
+def semantics_results(metric: SemanticScores2D, prefix: str = "semantics") -> dict[str, float]:
+    """2D mIoU (percent), as ``{prefix}_miou``."""
+    return {f"{prefix}_miou": metric.compute()["miou"] * 100.0}
 
 
 def update_normals(metric: NormalScores, rendered: Tensor, target: Tensor) -> None:

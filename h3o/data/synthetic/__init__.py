@@ -27,10 +27,11 @@ GRID_PRESETS = {
     "occ3d": dict(range_min=[-40.0, -40.0, -1.0], range_max=[40.0, 40.0, 5.4], voxel_size=0.4),
 }
 
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
 """Stored in ``meta.json`` (``extra.generator_version``); bumped whenever the same config would give
-other scenes. 2: objects placed on their road (version 1 rotated road-frame positions the wrong way,
-putting kerbs, vehicles and poles up to ~4 m off their road and sidewalk)."""
+other scenes or files. 2: objects placed on their road (version 1 rotated road-frame positions the
+wrong way, putting kerbs, vehicles and poles up to ~4 m off their road and sidewalk). 3: labels2d.npz
+also holds ``semantics_dense``, segmenter-like dense 2D semantics (same scenes as version 2)."""
 
 
 @dataclass
@@ -53,6 +54,12 @@ class SyntheticConfig:
     """Strength in [0, 1] of the corruption of the training 3D labels (0 = exact)."""
     jitter_rig: bool = False
     """Perturb the camera calibration per sample (<= 1 deg, 3 cm, 2 % focal)."""
+    seg_boundary_px: float = 2.0
+    """Dense 2D semantics (``semantics_dense``, as a 2D segmenter labels every pixel): largest
+    displacement, in label pixels, of its class boundaries (``h3o.data.synthetic.segmenter``)."""
+    seg_confusion: float = 0.05
+    """Dense 2D semantics: probability that a region (an object, or a stuff class in one camera) is
+    labelled as the class a segmenter confuses it with (car as truck, terrain as vegetation, ...)."""
 
     def check(self) -> None:
         """Value checks run when the config is loaded (``h3o.config.check_values``)."""
@@ -84,6 +91,10 @@ def validate(cfg: SyntheticConfig) -> None:
         raise ValueError(f"label_size: {cfg.label_size} is larger than image_size {cfg.image_size}")
     if not 0.0 <= float(cfg.label_noise) <= 1.0:
         raise ValueError(f"label_noise: must lie in [0, 1], got {cfg.label_noise!r}")
+    if not 0.0 <= float(cfg.seg_confusion) <= 1.0:
+        raise ValueError(f"seg_confusion: must lie in [0, 1], got {cfg.seg_confusion!r}")
+    if not 0.0 <= float(cfg.seg_boundary_px) <= 32.0:
+        raise ValueError(f"seg_boundary_px: must lie in [0, 32] pixels, got {cfg.seg_boundary_px!r}")
 
 
 def tokens(cfg: SyntheticConfig) -> dict[str, list[str]]:
@@ -96,6 +107,8 @@ def _config_dict(cfg: SyntheticConfig) -> dict:
     d["image_size"] = [int(x) for x in d["image_size"]]
     d["label_size"] = [int(x) for x in d["label_size"]]
     d["label_noise"] = float(d["label_noise"])
+    d["seg_boundary_px"] = float(d["seg_boundary_px"])
+    d["seg_confusion"] = float(d["seg_confusion"])
     d["generator_version"] = GENERATOR_VERSION
     return d
 

@@ -24,6 +24,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--label-size", type=int, nargs=2, default=d.label_size, metavar=("h", "w"))
     p.add_argument("--label-noise", type=float, default=d.label_noise, help="corruption of training 3D labels, 0..1")
     p.add_argument("--jitter-rig", action="store_true", help="perturb the camera calibration per sample")
+    p.add_argument("--seg-boundary-px", type=float, default=d.seg_boundary_px, help="dense 2D semantics: largest boundary displacement (label pixels)")
+    p.add_argument("--seg-confusion", type=float, default=d.seg_confusion, help="dense 2D semantics: probability of a region's class confusion, 0..1")
     p.add_argument("--workers", type=int, default=1, help="parallel processes")
     p.add_argument("--preview", action="store_true", help="also write PNG mosaics of a few samples to OUT/preview/")
     return p.parse_args(argv)
@@ -37,7 +39,8 @@ def fail(msg: str) -> int:
 def main(argv=None) -> int:
     a = parse(argv)
     cfg = SyntheticConfig(train=a.train, val=a.val, seed=a.seed, grid=a.grid, image_size=list(a.image_size),
-                          label_size=list(a.label_size), label_noise=a.label_noise, jitter_rig=a.jitter_rig)
+                          label_size=list(a.label_size), label_noise=a.label_noise, jitter_rig=a.jitter_rig,
+                          seg_boundary_px=a.seg_boundary_px, seg_confusion=a.seg_confusion)
     out = Path(a.out)
     try:
         validate(cfg)

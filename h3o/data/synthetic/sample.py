@@ -9,14 +9,16 @@ import numpy as np
 import torch
 from PIL import Image
 
+from h3o.data.aux_labels import DEFAULT_LABELS, DENSE_SEMANTIC_LABELS
 from h3o.data.io import atomic_write_bytes
-from h3o.data.prepared import sample_dir, write_labels2d, write_occ_labels, write_sample_json
+from h3o.data.prepared import sample_dir, save_labels2d, write_occ_labels, write_sample_json
 from h3o.data.rig import Rig, nuscenes_rig
 from h3o.data.synthetic.labels import point_voxels, visibility_mask, voxelise
 from h3o.data.synthetic.noise import corrupt
 from h3o.data.synthetic.raycast import camera_rects, candidate_pairs, cast, lidar_rects, prim_corners
 from h3o.data.synthetic.render import shade
 from h3o.data.synthetic.scene import sample_scene
+from h3o.data.synthetic.segmenter import segmenter_labels
 from h3o.geometry import GridConfig, pixel_rays, project_points, scale_intrinsics, voxel_centres
 
 SPLIT_IDS = {"train": 0, "val": 1}
@@ -168,6 +170,11 @@ def simulate(cfg, split: str, index: int, grid: GridConfig) -> dict:
     mask_camera = visibility_mask(grid, cam_rays, (o_vis[seen], d_vis[seen], np.ones(seen.sum())))
     vox = point_voxels(points[np.nonzero(point_visible.any(0))[0]], grid)
     mask_camera.reshape(-1)[vox[vox >= 0]] = 1
+    # dense 2D semantics as a segmenter would give them: every pixel that sees a surface
+    prim = hit_lab["prim"].reshape(N, h, w)
+    objects = np.where(prim >= 0, scene.prims["obj"][np.maximum(prim, 0)], 0)
+    sem_dense = segmenter_labels(hit_lab["cls"].reshape(N, h, w), objects, sample_rng(cfg.seed, split, index, 4),
+                                 cfg.seg_boundary_px, cfg.seg_confusion)
     noisy = sem3d
     if split == "train" and cfg.label_noise > 0:
         centres = voxel_centres(grid.range_min, grid.voxel_size, grid.shape, dtype=torch.float64).numpy()
@@ -179,7 +186,7 @@ def simulate(cfg, split: str, index: int, grid: GridConfig) -> dict:
         "depth_lab": hit_lab["t"].reshape(N, h, w), "sem_lab": hit_lab["cls"].reshape(N, h, w),
         "normals_lab": normals.astype(np.float32),
         "points": points, "point_cls": point_cls, "point_visible": point_visible,
-        "depth": depth.reshape(N, h, w), "semantics": sem2d.reshape(N, h, w),
+        "depth": depth.reshape(N, h, w), "semantics": sem2d.reshape(N, h, w), "semantics_dense": sem_dense,
         "semantics3d": sem3d, "semantics3d_noisy": noisy, "objects3d": obj3d,
         "mask_lidar": mask_lidar, "mask_camera": mask_camera,
     }
@@ -204,7 +211,8 @@ def write_sample(root: Path, token: str, s: dict) -> None:
             "cam2img": np.round(rig.cam2img[n], 10).tolist(), "cam2ego": np.round(rig.cam2ego[n], 10).tolist(),
         })
     write_occ_labels(sdir / "labels.npz", s["semantics3d_noisy"], s["mask_lidar"], s["mask_camera"])
-    write_labels2d(sdir / "labels2d.npz", s["depth"], s["semantics"], s["normals_lab"], s["label_K"])
+    maps = {"depth": s["depth"], "semantics": s["semantics"], "normals": s["normals_lab"], "semantics_dense": s["semantics_dense"]}
+    save_labels2d(sdir / "labels2d.npz", maps, s["label_K"], (*DEFAULT_LABELS, DENSE_SEMANTIC_LABELS))
     counts = np.bincount(s["semantics3d_noisy"].ravel(), minlength=18)
     write_sample_json(root, token, cams, extra={
         "lidar2ego": np.round(rig.lidar2ego, 10).tolist(),

@@ -18,7 +18,7 @@ from h3o.data.aux_labels import LabelSpec
 from h3o.model.heads.base import AuxHead
 from h3o.model.heads.depth import DepthHead, DepthHeadConfig
 from h3o.model.heads.normals import NormalHead, NormalHeadConfig
-from h3o.model.heads.semantics import SemanticHead, SemanticHeadConfig
+from h3o.model.heads.semantics import DenseSemanticHeadConfig, SemanticHead, SemanticHeadConfig
 
 
 @dataclass
@@ -31,6 +31,10 @@ class AuxConfig:
     """Rendered 2D semantics, cross-entropy against LiDAR-projected labels."""
     normals: Optional[NormalHeadConfig] = field(default_factory=NormalHeadConfig)
     """Rendered surface normals, angular + L1 against 2D normal maps."""
+    semantics_dense: Optional[DenseSemanticHeadConfig] = None
+    """Rendered 2D semantics, cross-entropy against dense segmenter-like labels (``semantics_dense``
+    in labels2d.npz: the synthetic benchmark writes them, the nuScenes converter with ``--seg-dir``).
+    Off by default; ``{weight: 0.05}`` turns it on."""
 
 
 def enabled_heads(aux) -> dict:

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from h3o.data.aux_labels import SEMANTIC_LABELS, LabelSpec
+from h3o.data.aux_labels import DENSE_SEMANTIC_LABELS, SEMANTIC_LABELS, LabelSpec
 from h3o.data.classes import IGNORE_INDEX
 from h3o.losses import semantic_ce
 from h3o.metrics.reconstruction import SemanticScores2D, semantics_results
@@ -52,6 +52,20 @@ class SemanticHeadConfig:
         return SemanticHead.labels
 
 
+@dataclass
+class DenseSemanticHeadConfig(SemanticHeadConfig):
+    """2D semantic renderer supervised by dense, segmenter-like labels (``semantics_dense``: every
+    pixel labelled, with a segmenter's errors) instead of the LiDAR-projected ones; the same renderer
+    and loss as ``SemanticHeadConfig``, with its own weight. Enable it beside ``semantics`` to train
+    from both label sources, or alone (``semantics: null``) for the dense ones only."""
+
+    def build(self, feat_channels: int, num_classes: int) -> "SemanticHead":
+        return SemanticHead(self, feat_channels, num_classes, labels=DENSE_SEMANTIC_LABELS)
+
+    def label_spec(self) -> LabelSpec:
+        return DENSE_SEMANTIC_LABELS
+
+
 def leading_samples(valid: Tensor, alpha: float) -> Tensor:
     """(R, M) bool: the first ``max(1, ceil(alpha * n_r))`` samples of each ray, ``n_r`` its own
     number of valid samples (``valid`` (R, M) bool, a prefix of each row), not the chunk's padded M:
@@ -64,8 +78,9 @@ def leading_samples(valid: Tensor, alpha: float) -> Tensor:
 class SemanticHead(AuxHead):
     labels = SEMANTIC_LABELS
 
-    def __init__(self, cfg: SemanticHeadConfig, feat_channels: int, num_classes: int):
+    def __init__(self, cfg: SemanticHeadConfig, feat_channels: int, num_classes: int, labels: LabelSpec = SEMANTIC_LABELS):
         super().__init__(cfg.weight)
+        self.labels = labels
         check_values(cfg, "model.aux.semantics")  # the checks load_config runs, for direct use too
         self.cfg = cfg
         self.head = None if cfg.from_occupancy else nn.Conv3d(feat_channels, num_classes, 1)
@@ -94,4 +109,4 @@ class SemanticHead(AuxHead):
         metric.update(rendered, labels)
 
     def score_results(self, metric: SemanticScores2D) -> dict[str, float]:
-        return semantics_results(metric)
+        return semantics_results(metric, self.labels.key)
