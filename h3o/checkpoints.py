@@ -23,7 +23,7 @@ SAFE_GLOBALS: list = []
 # training-only settings (losses, rendering, initial weights) may differ from the checkpoint's; the network may not
 TRAINING_ONLY_KEYS = (
     "model.renderer", "model.aux", "model.class_weight", "model.occ_mask", "model.backbone.weights",
-    "model.backbone.frozen_stages", "model.lifter.chunk", "model.lifter.sparse",
+    "model.backbone.frozen_stages", "model.lifter.chunk", "model.lifter.sparse", "model.decision",
 )
 
 

@@ -16,12 +16,12 @@ import torch
 import torch.distributed as dist
 
 from h3o.config import one_line
-from h3o.data.dataset import occ_budget_tokens
 from h3o.data.classes import IGNORE_INDEX
+from h3o.data.dataset import occ_budget_tokens
 from h3o.data.prepared import has_occ_labels, load_labels2d, load_occ_labels, read_meta, read_split
 from h3o.datamodule import H3ODataModule, occ_label_tokens
 from h3o.hardware import describe_machine
-from h3o.inference import dataset_for, load_module, prepare_for_inference
+from h3o.inference import dataset_for, load_module, prepare_for_inference, with_decision
 from h3o.metrics.baseline import height_baseline_from_histograms, layer_histograms
 from h3o.metrics.report import print_report
 from h3o.runs import build_trainer
@@ -126,6 +126,7 @@ def evaluate_module_on_split(cfg, ckpt_path: str | Path | None, trainer: L.Train
     """
     if module is None:  # loaded here, so nobody trains it again: norms folded for inference
         module = prepare_for_inference(load_module(ckpt_path))
+    with_decision(module, cfg.model.decision)  # the command's decision rule (weights unchanged)
     layers = None
     try:  # scoring the validation split must not depend on the training split being intact
         counts = train_label_counts(cfg.data)

@@ -36,6 +36,13 @@ def load_module(ckpt: str | Path | dict, map_location: str = "cpu") -> H3OModule
     return module.eval()
 
 
+def with_decision(module: H3OModule, decision) -> H3OModule:
+    """``module`` deciding its voxels' classes by ``decision`` (a ``DecisionConfig``: the command's
+    ``model.decision``, which may differ from the one it was trained with; weights unchanged)."""
+    module.model_cfg.decision = decision
+    return module
+
+
 def load_weights_into(module: H3OModule, ckpt: str | Path) -> list[str]:
     """Load a checkpoint's weights into ``module`` built from another config that differs from the
     checkpoint's only in training-only keys (``h3o.checkpoints.TRAINING_ONLY_KEYS``: loss weights,
@@ -75,8 +82,8 @@ def predict_split(module: H3OModule, dataset: PreparedDataset, batch_size: int =
     for batch in loader:
         with autocast_ctx(device, amp_of_precision(precision)):
             feats, logits = module.net.features(batch["images"].to(device), batch["intrinsics"].to(device), batch["cam2ego"].to(device))
-            logits = module.scoring_logits(feats, logits)  # fp32, as validation scores them
-        pred = logits.argmax(1).to(torch.uint8).cpu()
+            pred = module.predict_labels(feats, logits)  # from fp32 logits, as validation scores them
+        pred = pred.to(torch.uint8).cpu()
         for i, tok in enumerate(batch["token"]):
             yield {"token": tok, "pred": pred[i], "gt": batch["occ"][i], "mask_camera": batch["mask_camera"][i]}
 

@@ -19,6 +19,7 @@ from h3o.losses import lovasz_softmax, occupancy_ce
 from h3o.metrics import Occ3DMIoU, RayIoU, ReconstructionFScore, SSCMetric, expand_baseline, lidar_origin
 from h3o.metrics.reconstruction import build_reconstruction_metrics, reconstruction_results, update_from_maps
 from h3o.metrics.report import results_from_metrics, ssc_results
+from h3o.model.decision import decide
 from h3o.model.net import H3ONet, ModelConfig, build_renderer
 from h3o.optim import OptimConfig, lr_factor
 from h3o.structured import check_values
@@ -206,7 +207,7 @@ class H3OModule(L.LightningModule):
         feats, logits = self.net.features(batch["images"], batch["intrinsics"], batch["cam2ego"])
         if len(self.val_recon) and "label_intrinsics" in batch:
             self._update_reconstruction(feats, batch, logits)
-        pred, gt, mask = self.scoring_logits(feats, logits).argmax(1), batch["occ"], batch["mask_camera"]
+        pred, gt, mask = self.predict_labels(feats, logits), batch["occ"], batch["mask_camera"]
         self.val_miou.update(pred, gt, mask)
         if self.eval_metrics is not None:
             self.eval_metrics["fscore"].update(pred, gt, mask)
@@ -217,6 +218,10 @@ class H3OModule(L.LightningModule):
             if "baseline" in self.eval_metrics:
                 base = expand_baseline(self.baseline_layers, gt.shape[1:]).to(gt.device)
                 self.eval_metrics["baseline"].update(base.expand_as(gt), gt, mask)
+
+    def predict_labels(self, feats: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+        """Class ids (B, X, Y, Z) int64 of every voxel: ``model.decision`` on the fp32 scoring logits."""
+        return decide(self.scoring_logits(feats, logits), self.free_id, self.model_cfg.decision, self.class_weights)
 
     def scoring_logits(self, feats: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
         """The logits (B, K, X, Y, Z) every score is computed from: in fp32. Under bf16 / fp16 autocast

@@ -33,7 +33,7 @@ def predict_and_render(module, sample: dict) -> dict:
     dev = next(module.parameters()).device
     images, K, c2e = (sample[k][None].to(dev) for k in ("images", "intrinsics", "cam2ego"))
     feats, logits = module.net.features(images, K, c2e)
-    out = {"pred": logits.argmax(1)[0].cpu()}
+    out = {"pred": module.predict_labels(feats, logits)[0].cpu()}
     if module.renderer is not None and "label_intrinsics" in sample:
         specs = head_label_specs(module)
         present = [sample[s.key] for s in specs if s.key in sample]

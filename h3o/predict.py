@@ -17,7 +17,7 @@ from tqdm import tqdm
 from h3o.config import add_config_args, parse_config_args, to_object, user_errors
 from h3o.data.io import save_npz_atomic
 from h3o.hardware import resolve_and_report
-from h3o.inference import dataset_for, load_module, predict_split, prepare_for_inference
+from h3o.inference import dataset_for, load_module, predict_split, prepare_for_inference, with_decision
 
 
 def main(argv=None) -> int:
@@ -33,7 +33,7 @@ def main(argv=None) -> int:
     # before any work: 'auto' -> the device's precision (an emulated bf16 warns)
     precision, _ = resolve_and_report(cfg.trainer.precision, "cuda" if args.device.startswith("cuda") else "cpu")
     with user_errors(parser, args.debug):  # an unsafe/non-finite checkpoint or a corrupt sample: one line
-        module = prepare_for_inference(load_module(args.ckpt))
+        module = with_decision(prepare_for_inference(load_module(args.ckpt)), cfg.model.decision)
         ds = dataset_for(cfg.data, args.split)
         args.out.mkdir(parents=True, exist_ok=True)
         todo = [i for i, t in enumerate(ds.tokens) if not (args.out / f"{t}.npz").is_file()]

@@ -9,6 +9,7 @@ from torch import Tensor, nn
 
 from h3o.geometry import GridConfig, scale_intrinsics
 from h3o.model.backbone import Backbone, BackboneConfig
+from h3o.model.decision import DecisionConfig
 from h3o.model.heads import AuxConfig, build_heads
 from h3o.model.lifter import Lifter, LifterConfig
 from h3o.model.occ_head import OccHead, OccHeadConfig
@@ -36,6 +37,8 @@ class ModelConfig:
     class_weighting: str = "none"
     """'none', or 'log_inverse': w_c = 1 / ln(1.02 + f_c) from the class frequencies f_c inside
     mask_camera of (up to 200) training samples, as ENet; counters the dominance of free space."""
+    decision: DecisionConfig = field(default_factory=DecisionConfig)
+    """How a voxel's class is chosen from its logits in every score, prediction and picture."""
     lovasz_weight: float = 0.0
     """Weight of a Lovasz-softmax term added to the occupancy cross-entropy (0 = off, the paper's
     loss). It is a surrogate of 1 - mIoU that weights every present class equally, so it lifts the
