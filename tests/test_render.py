@@ -317,3 +317,32 @@ def test_render_maps_are_in_pixel_order():
         one = r.render_maps(feats, T[:, n : n + 1], K[:, n : n + 1], (5, 5))
         for name in both:
             assert torch.allclose(both[name][:, n], one[name][:, 0], atol=1e-5), (name, n)
+
+
+def test_first_occupied_depth_meets_the_ground_layer_before_the_point():
+    """A flat road at z = 0 on the demo grid (0.8 m voxels, z from -1 m): its LiDAR points fill the
+    layer z in [-0.2, 0.6). A ray from 2 m height descending 0.1 per metre meets the road at t = 20 but
+    crosses into that layer at t = 14; a ray to a wall point with free space before it keeps its depth."""
+    from h3o.model.render import first_occupied_depth, point_voxel_grid
+
+    rmin, rmax, vs = [-25.6, -25.6, -1.0], [25.6, 25.6, 5.4], 0.8
+    xy = torch.stack(torch.meshgrid(torch.linspace(-25.2, 25.2, 64), torch.linspace(-25.2, 25.2, 64), indexing="ij"), -1).reshape(-1, 2)
+    occ = point_voxel_grid(torch.cat([xy, torch.zeros(len(xy), 1)], 1), rmin, vs, (64, 64, 8))
+    assert int(occ.sum()) == 64 * 64 and bool(occ[:, :, 1].all())
+    wall = torch.tensor([[10.1, 0.4, 2.0]])  # a point at x = 10.1, 2 m up: voxel x in [9.6, 10.4)
+    occ = occ | point_voxel_grid(wall, rmin, vs, (64, 64, 8))
+    o = torch.tensor([[0.0, 0.4, 2.0], [0.0, 0.4, 2.0], [0.0, 0.4, 2.0]])
+    d = torch.tensor([[1.0, 0.0, -0.1], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    depth = torch.tensor([20.0, 10.1, 0.0])
+    t = first_occupied_depth(o, d, depth, occ, rmin, rmax, vs, 0.4)
+    step_t = 0.4 / math.sqrt(1.01)
+    assert abs(t[0].item() - 14.0) <= step_t  # the ground layer's top, z = 0.6, within one step
+    assert abs(t[1].item() - 9.6) <= 0.4  # the wall voxel's front face
+    assert t[2].item() == 0.0  # no label
+
+
+def test_depth_target_is_checked():
+    with pytest.raises(ValueError, match="target"):
+        from h3o.model.heads.depth import DepthHeadConfig
+
+        DepthHeadConfig(target="surface").check()

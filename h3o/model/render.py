@@ -37,6 +37,49 @@ def ray_box_intersect(origins: Tensor, dirs: Tensor, box_min, box_max, near: flo
     return t_near, t_far
 
 
+def point_voxel_grid(points: Tensor, range_min, voxel_size: float, shape) -> Tensor:
+    """(X, Y, Z) bool: the voxels holding at least one of ``points`` (P, 3) (those outside are dropped)."""
+    lo = points.new_tensor(range_min)
+    idx = torch.floor((points - lo) / voxel_size).long()
+    dims = torch.tensor(shape, device=points.device)
+    inside = ((idx >= 0) & (idx < dims)).all(-1)
+    idx = idx[inside]
+    grid = torch.zeros(int(dims.prod()), dtype=torch.bool, device=points.device)
+    grid[(idx[:, 0] * shape[1] + idx[:, 1]) * shape[2] + idx[:, 2]] = True
+    return grid.view(*shape)
+
+
+def first_occupied_depth(origins: Tensor, dirs: Tensor, depth: Tensor, occupied: Tensor, range_min, range_max,
+                         voxel_size: float, step: float) -> Tensor:
+    """Where each ray first enters a voxel of ``occupied``, found at a fixed step (in units of t).
+
+    Args:
+        origins, dirs: (R, 3) rays ``o + t d``; depth: (R,) t of each ray's labelled point (<= 0: none).
+        occupied: (X, Y, Z) bool, e.g. the voxels holding the sample's LiDAR points (``point_voxel_grid``).
+        step: metric sampling step.
+    Returns:
+        (R,) the t of the first sample inside an occupied voxel, less half a step (about where the ray
+        crosses into it), capped at ``depth``; ``depth`` itself where no sample before it is occupied.
+        A volume whose occupied voxels are exactly those holding the surface (the Occ3D convention)
+        ends a ray there: a ray grazing the road enters the ground layer well before the point.
+    """
+    t_near, t_far = ray_box_intersect(origins, dirs, range_min, range_max)
+    step_t = step / dirs.norm(dim=-1).clamp(min=1e-12)
+    span = (torch.minimum(t_far, depth) - t_near).clamp(min=0)
+    M = int(torch.ceil((span / step_t).max()).item()) + 1 if len(depth) else 1
+    t, _, valid = fixed_step_samples(t_near, torch.minimum(t_far, depth), step_t, M)
+    lo = origins.new_tensor(range_min)
+    idx = torch.floor((origins[:, None] + t[..., None] * dirs[:, None] - lo) / voxel_size).long()
+    dims = torch.tensor(occupied.shape, device=origins.device)
+    inside = valid & ((idx >= 0) & (idx < dims)).all(-1)
+    flat = (idx[..., 0].clamp(0, dims[0] - 1) * dims[1] + idx[..., 1].clamp(0, dims[1] - 1)) * dims[2] + idx[..., 2].clamp(0, dims[2] - 1)
+    hit = inside & occupied.reshape(-1)[flat]
+    first = torch.where(hit.any(1), hit.float().argmax(1), torch.full_like(depth, -1, dtype=torch.long))
+    t_hit = t.gather(1, first.clamp(min=0).unsqueeze(1)).squeeze(1) - 0.5 * step_t
+    out = torch.where(first >= 0, torch.minimum(t_hit.clamp(min=0), depth), depth)
+    return torch.where(depth > 0, out, torch.zeros_like(depth))
+
+
 def fixed_step_samples(t_near: Tensor, t_far: Tensor, step_t: Tensor, max_samples: int, jitter: Tensor | None = None):
     """Sample positions at a fixed step along each ray.
 

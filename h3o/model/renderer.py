@@ -16,7 +16,9 @@ from h3o.model.render import (
     RaySamples,
     batch_entries,
     distortion_loss,
+    first_occupied_depth,
     fixed_step_samples,
+    point_voxel_grid,
     ray_box_intersect,
     ray_points,
     rays_to_grid_coords,
@@ -307,6 +309,9 @@ class VolumeRenderer(nn.Module):
         outs = {name: [] for name in self.heads}
         targets = {name: [] for name in self.heads}
         keep = []
+        entry = []
+        lidar_depth = batch.get("depth")
+        occupied = self.lidar_voxels(batch) if any(getattr(h, "wants_entry_depth", False) for h in self.heads.values()) else None
         dist = []
         use_ckpt = self.cfg.checkpoint and torch.is_grad_enabled()
         for b in range(B):
@@ -317,6 +322,10 @@ class VolumeRenderer(nn.Module):
                                                         jitter=self.cfg.jitter and self.training)
             if kept is not None:
                 keep.append(kept[b].reshape(-1)[idx])
+            if occupied is not None:
+                d = lidar_depth[b].reshape(-1)[idx].to(dirs.dtype)
+                entry.append(first_occupied_depth(origins, dirs, d, occupied[b], self.range_min, self.range_max,
+                                                  self.voxel_size, self.cfg.step_ratio * self.voxel_size))
             for name in self.heads:
                 lab = pixels_last(labels[name])[b]
                 targets[name].append(lab.reshape(N * h * w, *lab.shape[3:])[idx])
@@ -328,7 +337,8 @@ class VolumeRenderer(nn.Module):
         if not dist:
             zero = feats.sum() * 0.0
             return {name: zero for name in self.heads} | ({"distortion": zero} if self.cfg.distortion_weight > 0 else {}), {"num_rays": 0}
-        ctx = LossContext(keep=torch.cat(keep) if keep else None, class_weights=class_weights)
+        ctx = LossContext(keep=torch.cat(keep) if keep else None, class_weights=class_weights,
+                          entry_depth=torch.cat(entry) if entry else None)
         for name, head in self.heads.items():
             # losses in fp32: under autocast a head's MLP output is bf16
             losses[name] = head.loss(at_least_fp32(torch.cat(outs[name])), torch.cat(targets[name]), ctx)
@@ -351,6 +361,23 @@ class VolumeRenderer(nn.Module):
             _, t_far = ray_box_intersect(origins.reshape(-1, 3), dirs.reshape(-1, 3), self.range_min, self.range_max, self.cfg.near)
             d = depth[b].reshape(-1).to(t_far.dtype)
             out.append(((d <= 0) | (d <= t_far)).view(N, h, w))  # no LiDAR label, or its point inside the grid
+        return torch.stack(out)
+
+    def lidar_voxels(self, batch: dict) -> Tensor | None:
+        """(B, X, Y, Z) bool: the voxels holding a point of a sample's LiDAR depth labels (every
+        labelled pixel of every camera, back-projected), or None without a ``depth`` map."""
+        depth = batch.get("depth")
+        if depth is None:
+            return None
+        B, N, h, w = depth.shape
+        shape = tuple(int(round((hi - lo) / self.voxel_size)) for lo, hi in zip(self.range_min, self.range_max))
+        out = []
+        for b in range(B):
+            origins, dirs = pixel_rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w))
+            d = depth[b].reshape(-1).to(dirs.dtype)
+            on = d > 0
+            pts = origins.reshape(-1, 3)[on] + d[on, None] * dirs.reshape(-1, 3)[on]
+            out.append(point_voxel_grid(pts, self.range_min, self.voxel_size, shape))
         return torch.stack(out)
 
     def loss_weights(self) -> dict[str, float]:

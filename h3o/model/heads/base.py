@@ -71,10 +71,14 @@ class LossContext:
             depth says its labelled point lies beyond where the ray leaves the grid (the volume
             cannot explain such a label; see ``RendererConfig.beyond_grid``). None = every ray.
         class_weights: (K,) or None: the 3D loss's per-class weights (``model.class_weights``).
+        entry_depth: (R,) or None: for rays with a LiDAR depth label, the depth at which the ray first
+            enters a voxel holding a LiDAR point of the sample (``h3o.model.render.first_occupied_depth``),
+            else 0; computed only for a head with ``wants_entry_depth``.
     """
 
     keep: Tensor | None = None
     class_weights: Tensor | None = None
+    entry_depth: Tensor | None = None
 
     def mask(self, valid: Tensor) -> Tensor:
         """``valid`` (R,) bool restricted to the kept rays."""

@@ -24,6 +24,19 @@ class DepthHeadConfig:
     """Loss weight lambda_d (paper: 0.05)."""
     inside_grid_only: bool = True
     """Supervise only labels whose point lies inside the grid (the volume cannot explain the rest)."""
+    target: str = "lidar"
+    """What the rendered depth is pulled to: 'lidar' (the LiDAR point's depth, the paper's) or
+    'voxel_entry' (where the ray first enters a voxel holding one of the sample's LiDAR points, all
+    cameras' labels back-projected; ``h3o.model.render.first_occupied_depth``): where a volume with
+    exactly the surface voxels occupied, the Occ3D convention, ends the ray. A ray that grazes the
+    road crosses into the ground layer (0.8 m thick on the demo grid) metres before its point: with
+    'lidar' only a volume whose ground lies a layer too low renders its depth. Validation scores the
+    rendered depth against the LiDAR depth either way."""
+
+    def check(self) -> None:
+        """Value checks run when the config is loaded (``h3o.config.check_values``)."""
+        if self.target not in ("lidar", "voxel_entry"):
+            raise ValueError(f"target must be 'lidar' or 'voxel_entry', got {self.target!r}")
 
     def build(self, feat_channels: int, num_classes: int) -> "DepthHead":
         return DepthHead(self)
@@ -38,6 +51,7 @@ class DepthHead(AuxHead):
 
     def __init__(self, cfg: DepthHeadConfig):
         super().__init__(cfg.weight)
+        self.wants_entry_depth = cfg.target == "voxel_entry"  # the renderer computes LossContext.entry_depth
         self.cfg = cfg
 
     def render(self, fields: RayFields, volume: Tensor | None) -> Tensor:
@@ -49,6 +63,10 @@ class DepthHead(AuxHead):
         valid = target > 0 if ctx is None else ctx.mask(target > 0)
         if self.cfg.inside_grid_only:
             valid = valid & (target <= rendered[:, 1])
+        if self.cfg.target == "voxel_entry":
+            if ctx is None or ctx.entry_depth is None:
+                raise ValueError("model.aux.depth.target=voxel_entry needs the rays' voxel entry depths (the renderer's LossContext)")
+            target = ctx.entry_depth.to(target.dtype)
         return depth_l1(rendered[:, 0], target, valid)
 
     def score_metric(self, num_classes: int, free_id: int) -> DepthScores:
