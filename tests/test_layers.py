@@ -24,7 +24,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "h3o"
 COMMANDS = {
     "h3o.bench.__main__", "h3o.bench.gpu_check", "h3o.bench.ort_session", "h3o.bench.worker", "h3o.data.nuscenes", "h3o.data.semantickitti",
     "h3o.data.synthetic.__main__", "h3o.diagnostics", "h3o.evaluate", "h3o.export", "h3o.fit", "h3o.predict",
-    "h3o.sweep",
+    "h3o.label_efficiency", "h3o.sweep",
 }
 """The command modules (``python -m <module>``); each parses arguments and calls library modules."""
 
@@ -38,6 +38,8 @@ DEFERRED = {
     ("h3o.data.colours", "matplotlib.colors"): "only to draw a scalar map",
     ("h3o.deploy", "onnxruntime"): "optional, only to check an exported file",
     ("h3o.evaluation", "h3o.pictures"): "matplotlib, only for evaluate --viz",
+    ("h3o.label_efficiency", "matplotlib"): "only to draw",
+    ("h3o.label_efficiency", "matplotlib.pyplot"): "only to draw (after matplotlib.use('Agg'))",
 }
 """(module, imported module) -> why the import waits until a function runs."""
 

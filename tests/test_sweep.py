@@ -229,3 +229,40 @@ def test_cli_dry_run_lists_runs_and_rejects_bad_file(tmp_path, capsys):
     bad.write_text("base: [conf/synthetic.yaml]\nvariants:\n  x: [trainer.max_epochz=1]\n")
     assert main([str(bad), "--dry-run"]) == 2
     assert "variant 'x'" in capsys.readouterr().err
+
+
+def test_label_efficiency_plot_reads_the_sweep_table(tmp_path):
+    from h3o.label_efficiency import plot, series
+
+    csv_path = tmp_path / "results.csv"
+    csv_path.write_text(
+        "variant,seeds_ok,seeds_total,miou_mean,miou_std,rayiou_mean,rayiou_std,failed\n"
+        "f0_lidar2d,3,3,10.5,1.0,8,0.5,\n"
+        "f0.2_3d_only,2,3,15,,12,1,seed 2: boom\n"
+        "f0.2_lidar2d,3,3,18,0.8,16,0.2,\n"
+        "f1_lidar2d,3,3,25,1.2,27,1.4,\n"
+        "f1_3d_only,0,3,,,,,\n"
+        "other_variant,3,3,1,1,1,1,\n"
+    )
+    s = series(csv_path, "miou")
+    assert s == {"lidar2d": [(0.0, 10.5, 1.0, 3), (0.2, 18.0, 0.8, 3), (1.0, 25.0, 1.2, 3)], "3d_only": [(0.2, 15.0, 0.0, 2)]}
+    data = plot(csv_path, tmp_path / "le.png")
+    assert data["rayiou"]["lidar2d"][2] == (1.0, 27.0, 1.4, 3)
+    assert (tmp_path / "le.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_label_efficiency_sweep_variants(tmp_path):
+    """11 variants: 3D only has no rendered head (not re-enabled by the base's depth setting), the
+    others render depth to the first LiDAR voxel, and the dense ones swap the LiDAR semantics out."""
+    runs = plan_runs(load_sweep(REPO / "conf/sweeps/label_efficiency.yaml"), tmp_path)
+    by = {r.variant: r.cfg for r in runs if r.seed == 0}
+    assert len(by) == 11 and len(runs) == 33
+    for name, cfg in by.items():
+        aux = cfg.model.aux
+        frac = float(name.split("_")[0][1:])
+        assert cfg.data.occ_label_fraction == frac and cfg.trainer.max_epochs == 4, name
+        if name.endswith("3d_only"):
+            assert aux.depth is None and aux.semantics is None and aux.normals is None, name
+        else:
+            assert aux.depth.target == "voxel_entry" and aux.normals is not None, name
+            assert (aux.semantics is None) == name.endswith("dense2d") and (aux.semantics_dense is not None) == name.endswith("dense2d"), name

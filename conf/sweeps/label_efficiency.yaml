@@ -1,0 +1,45 @@
+# Label efficiency: how much of the full-label mIoU do the rendered 2D labels keep as the 3D labels
+# get scarce? 3D-label fraction {0, 0.05, 0.2, 1} x {3D only (not at 0), all three heads with the
+# LiDAR-projected 2D semantics, all three heads with dense segmenter-like 2D semantics}; 11 variants
+# x 3 seeds. The kept scenes of a fraction are the same for every seed and variant (occ_label_seed 0);
+# validation labels are complete and exact.
+#   python -m h3o.sweep conf/sweeps/label_efficiency.yaml [--dry-run] [--out DIR] [--seeds 0] [--set key=value]
+# Sized to about 6 minutes a run on 2 idle cores: the demo config (conf/synthetic.yaml, 128 scenes) at
+# 4 epochs (256 steps) in whatever precision trainer.precision: auto picks, with the rendered depth
+# pulled to the first LiDAR voxel along each ray (conf/experiments/depth_voxel_entry.yaml, docs/SWEEPS.md).
+name: label_efficiency
+description: >
+  3D-label fraction (0 / 0.05 / 0.2 / 1) x (3D only / all heads, LiDAR 2D semantics / all heads,
+  dense 2D semantics) on the synthetic benchmark (the CPU demo, conf/synthetic.yaml, at 4 epochs).
+base: [conf/synthetic.yaml, conf/experiments/depth_voxel_entry.yaml]  # 3d_only.yaml after it drops the head
+overrides:
+  - trainer.max_epochs=4
+  - trainer.check_val_every_n_epoch=4
+  - trainer.log_every_n_steps=8
+  - trainer.progress_bar=false
+seeds: [0, 1, 2]
+out_dir: runs/sweeps/label_efficiency
+variants:
+  f0_lidar2d: [data.occ_label_fraction=0.0]
+  f0_dense2d:
+    conf: [conf/experiments/dense_semantics.yaml]
+    overrides: [data.occ_label_fraction=0.0]
+  f0.05_3d_only:
+    conf: [conf/experiments/3d_only.yaml]
+    overrides: [data.occ_label_fraction=0.05]
+  f0.05_lidar2d: [data.occ_label_fraction=0.05]
+  f0.05_dense2d:
+    conf: [conf/experiments/dense_semantics.yaml]
+    overrides: [data.occ_label_fraction=0.05]
+  f0.2_3d_only:
+    conf: [conf/experiments/3d_only.yaml]
+    overrides: [data.occ_label_fraction=0.2]
+  f0.2_lidar2d: [data.occ_label_fraction=0.2]
+  f0.2_dense2d:
+    conf: [conf/experiments/dense_semantics.yaml]
+    overrides: [data.occ_label_fraction=0.2]
+  f1_3d_only:
+    conf: [conf/experiments/3d_only.yaml]
+  f1_lidar2d: []
+  f1_dense2d:
+    conf: [conf/experiments/dense_semantics.yaml]
