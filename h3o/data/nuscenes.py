@@ -71,6 +71,22 @@ def _transform(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     return p @ T[:3, :3].T + T[:3, 3]
 
 
+def camera_maps(folder: Path, token: str, cams: list[dict], suffixes: tuple[str, ...], load) -> np.ndarray:
+    """One precomputed map per camera, stacked: ``<folder>/<sample_data filename without suffix><suffix>``,
+    the first of ``suffixes`` that exists, read by ``load(path, what)``; a missing or bad file is a
+    ``SampleError`` naming the sample and the file."""
+    maps = []
+    for c in cams:
+        stem = folder / Path(c["_filename"]).with_suffix("")
+        cand = [stem.with_suffix(s) for s in suffixes]
+        path = next((p for p in cand if p.is_file()), cand[0])
+        try:
+            maps.append(load(path, f"sample {token}: "))
+        except (FileNotFoundError, ValueError) as e:
+            raise SampleError(str(e)) from e
+    return np.stack(maps)
+
+
 @dataclass
 class NuScenesConverter:
     """Converts one keyframe; ``__call__(token) -> notes`` for ``run_conversion``."""
@@ -166,30 +182,13 @@ class NuScenesConverter:
         if self.normals_dir is None:
             notes.append("normals estimated from densified LiDAR depth (weaker than foundation-model normals)")
             return estimate_normals(depth, label_K)
-        maps = []
-        for c in cams:
-            stem = self.normals_dir / Path(c["_filename"]).with_suffix("")
-            cand = [stem.with_suffix(".npy"), stem.with_suffix(".png")]
-            path = next((p for p in cand if p.is_file()), cand[0])
-            try:
-                maps.append(load_normal_map(path, self.label_size, f"sample {token}: "))
-            except (FileNotFoundError, ValueError) as e:
-                raise SampleError(str(e)) from e
-        return np.stack(maps)
+        return camera_maps(self.normals_dir, token, cams, (".npy", ".png"), lambda p, what: load_normal_map(p, self.label_size, what))
 
     def dense_semantics(self, token, cams) -> np.ndarray:
         """(N, h, w) uint8 segmenter maps from ``seg_dir``, laid out like ``normals_dir``: one
         ``<seg_dir>/<sample_data filename without suffix>.png|.npy`` per camera, in Occ3D classes."""
-        maps = []
-        for c in cams:
-            stem = self.seg_dir / Path(c["_filename"]).with_suffix("")
-            cand = [stem.with_suffix(".png"), stem.with_suffix(".npy")]
-            path = next((p for p in cand if p.is_file()), cand[0])
-            try:
-                maps.append(load_label_map(path, self.label_size, OCC3D_FREE, f"sample {token}: "))
-            except (FileNotFoundError, ValueError) as e:
-                raise SampleError(str(e)) from e
-        return np.stack(maps)
+        return camera_maps(self.seg_dir, token, cams, (".png", ".npy"),
+                           lambda p, what: load_label_map(p, self.label_size, OCC3D_FREE, what))
 
     def __call__(self, token: str) -> list[str]:
         T = self.tables

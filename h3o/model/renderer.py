@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
-from h3o.geometry import pixel_rays
+from h3o.geometry import grid_shape, pixel_rays
 from h3o.model.heads.base import LossContext, RayFields, pixels_last
 from h3o.model.render import (
     RaySamples,
@@ -305,12 +305,12 @@ class VolumeRenderer(nn.Module):
         for name, head in self.heads.items():
             count += head.labelled(labels[name])
         k = self.cfg.rays_per_sample if rays_per_sample is None else rays_per_sample
-        kept = self.kept_pixels(batch)
+        drop_beyond = self.cfg.beyond_grid == "ignore" and batch.get("depth") is not None
         outs = {name: [] for name in self.heads}
         targets = {name: [] for name in self.heads}
         keep = []
         entry = []
-        lidar_depth = batch.get("depth")
+        lidar_depth = batch.get("depth")  # (B, N, h, w) camera-z metres, 0 = no label
         occupied = self.lidar_voxels(batch) if any(getattr(h, "wants_entry_depth", False) for h in self.heads.values()) else None
         dist = []
         use_ckpt = self.cfg.checkpoint and torch.is_grad_enabled()
@@ -320,10 +320,10 @@ class VolumeRenderer(nn.Module):
                 continue
             idx, origins, dirs, cam_rot, jitter = self._rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w), idx,
                                                         jitter=self.cfg.jitter and self.training)
-            if kept is not None:
-                keep.append(kept[b].reshape(-1)[idx])
+            d = lidar_depth[b].reshape(-1)[idx].to(dirs.dtype) if lidar_depth is not None else None
+            if drop_beyond:
+                keep.append(self._inside_grid(origins, dirs, d))
             if occupied is not None:
-                d = lidar_depth[b].reshape(-1)[idx].to(dirs.dtype)
                 entry.append(first_occupied_depth(origins, dirs, d, occupied[b], self.range_min, self.range_max,
                                                   self.voxel_size, self.cfg.step_ratio * self.voxel_size))
             for name in self.heads:
@@ -350,7 +350,7 @@ class VolumeRenderer(nn.Module):
         """(B, N, h, w) bool: the label pixels every head may supervise and is scored on, or None (all):
         with ``beyond_grid: ignore`` and a LiDAR ``depth`` map (B, N, h, w) in the batch, False where
         the pixel's LiDAR point lies beyond where its ray leaves the grid (a pixel without a depth
-        label is kept). Training (``forward``) and the validation scores use this one mask."""
+        label is kept). Training (``forward``, on its drawn rays) and the validation scores use this one rule."""
         if self.cfg.beyond_grid != "ignore" or batch.get("depth") is None:
             return None
         depth = batch["depth"]
@@ -358,10 +358,14 @@ class VolumeRenderer(nn.Module):
         out = []
         for b in range(B):
             origins, dirs = pixel_rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w))
-            _, t_far = ray_box_intersect(origins.reshape(-1, 3), dirs.reshape(-1, 3), self.range_min, self.range_max, self.cfg.near)
-            d = depth[b].reshape(-1).to(t_far.dtype)
-            out.append(((d <= 0) | (d <= t_far)).view(N, h, w))  # no LiDAR label, or its point inside the grid
+            out.append(self._inside_grid(origins.reshape(-1, 3), dirs.reshape(-1, 3), depth[b].reshape(-1).to(dirs.dtype)).view(N, h, w))
         return torch.stack(out)
+
+    def _inside_grid(self, origins: Tensor, dirs: Tensor, depth: Tensor) -> Tensor:
+        """(R,) bool for rays (R, 3) with LiDAR depths (R,): no LiDAR label, or its point inside the grid
+        (``kept_pixels``' rule, applied by ``forward`` to the drawn rays only)."""
+        _, t_far = ray_box_intersect(origins, dirs, self.range_min, self.range_max, self.cfg.near)
+        return (depth <= 0) | (depth <= t_far)
 
     def lidar_voxels(self, batch: dict) -> Tensor | None:
         """(B, X, Y, Z) bool: the voxels holding a point of a sample's LiDAR depth labels (every
@@ -370,7 +374,7 @@ class VolumeRenderer(nn.Module):
         if depth is None:
             return None
         B, N, h, w = depth.shape
-        shape = tuple(int(round((hi - lo) / self.voxel_size)) for lo, hi in zip(self.range_min, self.range_max))
+        shape = grid_shape(self.range_min, self.range_max, self.voxel_size)
         out = []
         for b in range(B):
             origins, dirs = pixel_rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w))
