@@ -16,10 +16,11 @@ import sys
 import torch
 from torch import Tensor
 
-from h3o.config import add_config_args, parse_config_args, to_object, user_errors
-from h3o.datamodule import H3ODataModule, prepare_data_root
-from h3o.inference import load_weights_into
-from h3o.training import build_module
+from h3o.config.cli import add_config_args, parse_config_args, user_errors
+from h3o.config.schema import to_object
+from h3o.data.datamodule import H3ODataModule, prepare_data_root
+from h3o.eval.loading import load_weights_into
+from h3o.train.run import build_module
 
 
 def loss_terms_from_features(module, batch: dict, rays_per_sample: int | None = None) -> tuple[Tensor, dict[str, Tensor], dict[str, float]]:

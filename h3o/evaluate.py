@@ -9,8 +9,8 @@ camera mask, reconstruction precision / recall / F-score (the official Occ3D def
 cast from SparseOcc's keyframe origins when ``--nusc-root`` gives the nuScenes tables and from one origin
 otherwise (``rayiou_origins`` in the results says which).
 
-This file parses the arguments; the scoring is ``h3o.scoring`` (``score_samples``, the folder readers),
-the model-based mode ``h3o.evaluation``, the report and JSON ``h3o.metrics.report``.
+This file parses the arguments; the scoring is ``h3o.metrics.saved`` (``score_samples``, the folder readers),
+the model-based mode ``h3o.eval.validate``, the report and JSON ``h3o.metrics.report``.
 """
 
 from __future__ import annotations
@@ -21,17 +21,20 @@ from pathlib import Path
 
 import torch.distributed as dist
 
-from h3o.checkpoints import read_compatible
-from h3o.config import ConfigError, load_config, to_object, user_errors
+from h3o.config.cli import user_errors
+from h3o.config.dataset_match import check_against_dataset
+from h3o.config.load import load_config
+from h3o.config.schema import to_object
+from h3o.core.geometry import grid_shape
+from h3o.core.hardware import resolve_and_report
+from h3o.core.structured import ConfigError
 from h3o.data.classes import OCC3D_CLASSES, OCC3D_FREE
 from h3o.data.prepared import read_meta
-from h3o.evaluation import evaluate_module_on_split, write_viz
-from h3o.geometry import grid_shape
-from h3o.hardware import resolve_and_report
-from h3o.inference import load_module, prepare_for_inference
+from h3o.eval.loading import load_module, prepare_for_inference
+from h3o.eval.validate import evaluate_module_on_split, write_viz
+from h3o.lit.checkpoints import read_compatible
 from h3o.metrics.report import print_report, write_json
-from h3o.runs import check_against_dataset
-from h3o.scoring import (
+from h3o.metrics.saved import (
     EvaluationInputError,
     baseline_from_gt_dir,
     keyframe_ray_origins,
@@ -60,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--range-min", type=float, nargs=3, default=[-40.0, -40.0, -1.0], metavar=("X", "Y", "Z"))
     p.add_argument("--range-max", type=float, nargs=3, default=[40.0, 40.0, 5.4], metavar=("X", "Y", "Z"))
     p.add_argument("--voxel-size", type=float, default=0.4)
-    p.add_argument("--viz", type=int, default=0, metavar="N", help="model-based mode: also write h3o.viz pictures of the first N samples")
+    p.add_argument("--viz", type=int, default=0, metavar="N", help="model-based mode: also write h3o.viz.figures pictures of the first N samples")
     p.add_argument("--viz-dir", type=Path, help="folder of the --viz pictures (default: viz/ in the checkpoint's run folder)")
     p.add_argument("--debug", action="store_true", help="show the full traceback of an error")
     return p

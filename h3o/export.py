@@ -7,7 +7,7 @@ ONNX GridSample, whose 5D form needs opset 20; the default opset is 20. The dyna
 (``torch.onnx.export(..., dynamo=True)``, needs onnxscript) is tried first; if it fails the legacy
 TorchScript exporter is used, and the result says which. The file is then run with onnxruntime on
 the same input and compared with PyTorch (max abs difference of the logits, equality of the labels).
-This file parses the arguments; the graph, the export and the check are ``h3o.deploy``.
+This file parses the arguments; the graph, the export and the check are ``h3o.eval.onnx``.
 """
 
 from __future__ import annotations
@@ -19,9 +19,10 @@ import torch
 
 from h3o.bench.inputs import synthetic_inputs
 from h3o.bench.run import input_size
-from h3o.config import add_config_args, parse_config_args, to_object, user_errors
-from h3o.deploy import check_onnx, export_onnx
-from h3o.inference import load_module
+from h3o.config.cli import add_config_args, parse_config_args, user_errors
+from h3o.config.schema import to_object
+from h3o.eval.loading import load_module
+from h3o.eval.onnx import check_onnx, export_onnx
 from h3o.model.net import H3ONet
 
 

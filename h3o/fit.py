@@ -2,7 +2,7 @@
 
 The run folder ``out_dir/name`` receives the resolved ``config.yaml``, CSV and TensorBoard logs,
 ``checkpoints/last.ckpt`` and ``checkpoints/best-*.ckpt`` (by val mIoU) and ``results.json``.
-This file parses the arguments; the procedure is ``h3o.training.fit``.
+This file parses the arguments; the procedure is ``h3o.train.run.fit``.
 
 On SIGTERM (a scheduler's preemption notice) training stops after the current step, saves it to
 ``checkpoints/last.ckpt``, prints one line naming the step, skips the evaluation and exits with
@@ -16,8 +16,8 @@ import sys
 
 from omegaconf import OmegaConf
 
-from h3o.config import add_config_args, parse_config_args, user_errors
-from h3o.training import Preempted, fit
+from h3o.config.cli import add_config_args, parse_config_args, user_errors
+from h3o.train.run import Preempted, fit
 
 
 def main(argv=None) -> int:

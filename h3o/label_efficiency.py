@@ -16,7 +16,7 @@ import math
 import re
 from pathlib import Path
 
-from h3o.data.io import atomic_write_bytes
+from h3o.core.io import atomic_write_bytes
 
 VARIANT = re.compile(r"^f(?P<fraction>[0-9.]+)_(?P<kind>.+)$")
 LABELS = {"3d_only": "3D labels only", "lidar2d": "+ rendered heads, LiDAR 2D semantics",

@@ -14,10 +14,11 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from h3o.config import add_config_args, parse_config_args, to_object, user_errors
-from h3o.data.io import save_npz_atomic
-from h3o.hardware import resolve_and_report
-from h3o.inference import dataset_for, load_module, predict_split, prepare_for_inference, with_decision
+from h3o.config.cli import add_config_args, parse_config_args, user_errors
+from h3o.config.schema import to_object
+from h3o.core.hardware import resolve_and_report
+from h3o.core.io import save_npz_atomic
+from h3o.eval.loading import dataset_for, load_module, predict_split, prepare_for_inference, with_decision
 
 
 def main(argv=None) -> int:

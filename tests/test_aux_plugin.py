@@ -21,6 +21,7 @@ from h3o import pictures, viz
 from h3o.bench.inputs import label_stats, synthetic_train_batch
 from h3o.data.aux_labels import DEFAULT_LABELS, LabelSpec
 from h3o.data.contract import collate
+from h3o.data.datamodule import DataConfig, H3ODataModule
 from h3o.data.dataset import PreparedDataset
 from h3o.data.prepared import (
     DatasetMeta,
@@ -32,12 +33,13 @@ from h3o.data.prepared import (
     write_split,
 )
 from h3o.data.transforms import Transform, TransformConfig, flip_sample
-from h3o.datamodule import DataConfig, H3ODataModule
-from h3o.lit import H3OModule, OptimConfig
+from h3o.lit.module import H3OModule, OptimConfig
 from h3o.metrics.report import print_report
 from h3o.model.heads.base import AuxHead
 from h3o.model.net import ModelConfig
-from h3o.sweep import Run, Sweep, aggregate, csv_table, markdown_table, runs_csv
+from h3o.sweeps.plan import Run, Sweep
+from h3o.sweeps.stats import aggregate
+from h3o.sweeps.tables import csv_table, markdown_table, runs_csv
 
 # ----------------------------------------------------------------------------- the toy head
 

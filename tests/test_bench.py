@@ -223,7 +223,7 @@ def test_build_net_loads_checkpoint_weights(tmp_path, bf16_as_native):
     """--ckpt: the bench's network carries the checkpoint's weights, not the seeded init."""
     from dataclasses import asdict
 
-    from h3o.lit import H3OModule, OptimConfig
+    from h3o.lit.module import H3OModule, OptimConfig
 
     cfg = tiny_cfg()
     torch.manual_seed(123)
@@ -255,7 +255,7 @@ def bf16_as_native(monkeypatch):
     """The bench's bf16 path on any CPU: this machine described as having native bf16. On a CPU that
     emulates it the tiny model's bf16 costs seconds, so the path keeps its coverage everywhere."""
     from h3o.bench import run as bench_run
-    from h3o.hardware import describe_cpu
+    from h3o.core.hardware import describe_cpu
 
     real = describe_cpu()
     fake = dataclasses.replace(real, native_bf16=True, bf16_note=real.bf16_note + " (test: treated as native)")
@@ -267,7 +267,7 @@ def test_bench_on_a_cpu_without_native_bf16_reports_and_skips_bf16(tmp_path, mon
     and the JSON say 'bf16: not native on this CPU'."""
     from h3o.bench import run as bench_run
     from h3o.bench.__main__ import main
-    from h3o.hardware import Machine
+    from h3o.core.hardware import Machine
 
     avx2 = Machine("cpu", "AMD EPYC", "AVX2", 2, 2, False, "AVX2, no AMX or AVX512-BF16, no native bf16")
     monkeypatch.setattr(bench_run, "describe_machine", lambda accelerator: avx2)

@@ -6,7 +6,9 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from h3o.config import ConfigError, load_config, to_object
+from h3o.config.load import load_config
+from h3o.config.schema import to_object
+from h3o.core.structured import ConfigError
 from h3o.model.net import H3ONet, build_renderer
 
 ROOT = Path(__file__).resolve().parents[1]

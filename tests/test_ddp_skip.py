@@ -8,7 +8,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 from test_lit_reconstruction import batch, tiny_cfg
 
-from h3o.lit import H3OModule, OptimConfig
+from h3o.lit.module import H3OModule, OptimConfig
 
 
 def make_module(heads: bool) -> H3OModule:

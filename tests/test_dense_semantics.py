@@ -7,7 +7,7 @@ import torch
 from PIL import Image
 
 from h3o.data.classes import IGNORE_INDEX
-from h3o.data.nuscenes import CAMERAS, convert
+from h3o.data.nuscenes.converter import CAMERAS, convert
 from h3o.data.prepared import sample_dir
 from h3o.data.synthetic import SyntheticConfig, grid_preset
 from h3o.data.synthetic.sample import simulate
@@ -82,9 +82,9 @@ def test_nuscenes_seg_dir_maps_are_resampled_to_the_labels(tmp_path):
 def test_dense_head_trains_and_scores_beside_the_lidar_one():
     from test_lit_reconstruction import batch, tiny_cfg
 
-    from h3o.lit import H3OModule
+    from h3o.lit.module import H3OModule
+    from h3o.lit.optim import OptimConfig
     from h3o.model.heads.semantics import DenseSemanticHeadConfig
-    from h3o.optim import OptimConfig
 
     cfg = tiny_cfg()
     cfg.aux.semantics_dense = DenseSemanticHeadConfig(weight=0.2)

@@ -7,7 +7,7 @@ import torch
 from test_lit_reconstruction import batch, tiny_cfg
 
 from h3o.diagnostics import feature_gradient_shares, format_shares, loss_terms_from_features, term_gradients
-from h3o.lit import H3OModule, OptimConfig
+from h3o.lit.module import H3OModule, OptimConfig
 
 
 def make(enabled=("depth", "semantics", "normals"), weights=None):
@@ -59,8 +59,8 @@ def _saved(module, path):
 
 def test_a_checkpoint_is_diagnosed_under_the_commands_loss_weights(tmp_path):
     """``--ckpt`` loads the weights into the command's config: its loss weights apply (they did not)."""
-    from h3o.checkpoints import CheckpointError
-    from h3o.inference import load_weights_into
+    from h3o.eval.loading import load_weights_into
+    from h3o.lit.checkpoints import CheckpointError
 
     torch.manual_seed(0)
     trained = make()

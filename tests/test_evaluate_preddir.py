@@ -11,7 +11,7 @@ import pytest
 
 from h3o.data.classes import OCC3D_CLASSES
 from h3o.evaluate import main
-from h3o.scoring import score_samples
+from h3o.metrics.saved import score_samples
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "occ3d_sample" / "labels.npz"
 ROOT = Path(__file__).resolve().parents[1]

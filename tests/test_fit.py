@@ -75,7 +75,7 @@ def test_fit_smoke_writes_run_folder(trained):
     assert rec["depth_abs_rel"] >= 0 and 0 <= rec["depth_delta1"] <= 100 and 0 <= rec["normals_mean_angle_deg"] <= 180
     assert "mIoU" in p.stdout and "baseline" in p.stdout
     # trainer.precision: auto, resolved once and recorded with the machine
-    from h3o.hardware import choose_precision, describe_cpu
+    from h3o.core.hardware import choose_precision, describe_cpu
 
     machine = describe_cpu()
     assert p.stdout.count("[h3o] precision auto -> ") == 1

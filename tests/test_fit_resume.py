@@ -18,7 +18,8 @@ from h3o.data.synthetic import ensure_dataset
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     """The tiny synthetic dataset of ``tiny()``, generated once in this process for the runs below."""
-    from h3o.config import load_config, to_object
+    from h3o.config.load import load_config
+    from h3o.config.schema import to_object
 
     tmp = tmp_path_factory.mktemp("resume")
     cfg = to_object(load_config(["conf/synthetic.yaml"], tiny(tmp)))
@@ -127,7 +128,7 @@ def test_last_checkpoint_on_sigterm(tmp_path):
     one; a SIGTERM outside a step's end (in a validation) writes the pending state."""
     from types import SimpleNamespace
 
-    from h3o.runs import LastCheckpoint
+    from h3o.train.trainer import LastCheckpoint
 
     class Connector:
         def __init__(self, trainer):

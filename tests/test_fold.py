@@ -86,13 +86,13 @@ def test_training_mode_is_refused():
 
 
 def test_inference_modules_are_folded_and_predict_in_the_resolved_precision():
-    """h3o.inference.prepare_for_inference folds every norm of the network in place (same logits to
+    """h3o.eval.loading.prepare_for_inference folds every norm of the network in place (same logits to
     float rounding); predict_split runs under the precision it is given (bf16 autocast: bf16 logits
     internally, uint8 class ids out), and the fp32 path gives the unfolded model's argmax."""
-    from h3o.hardware import autocast_ctx
-    from h3o.inference import prepare_for_inference
-    from h3o.lit import H3OModule
-    from h3o.optim import OptimConfig
+    from h3o.core.hardware import autocast_ctx
+    from h3o.eval.loading import prepare_for_inference
+    from h3o.lit.module import H3OModule
+    from h3o.lit.optim import OptimConfig
 
     cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(ModelConfig), {
         "grid": {"range_min": [-12.8, -12.8, -1.0], "range_max": [12.8, 12.8, 5.4], "voxel_size": 1.6},

@@ -9,7 +9,7 @@ import torch
 from omegaconf import OmegaConf
 
 from h3o.data.classes import SEMANTICKITTI_CLASSES
-from h3o.lit import H3OModule, OptimConfig
+from h3o.lit.module import H3OModule, OptimConfig
 from h3o.model.net import ModelConfig
 
 

@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from h3o.geometry import (
+from h3o.core.geometry import (
     check_cam2ego,
     grid_shape,
     invert_rigid,

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from h3o import hardware
-from h3o.hardware import Machine, choose_precision, describe_cpu, resolve_precision
+from h3o.core.hardware import Machine, choose_precision, describe_cpu, resolve_precision
 
 AVX2 = Machine("cpu", "AMD EPYC", "AVX2", 2, 2, False, "AVX2, no AMX or AVX512-BF16, no native bf16")
 AMX = Machine("cpu", "Intel(R) Xeon(R) Processor", "AVX512+AMX+AVX512-BF16", 2, 2, True, "AVX512, AMX and AVX512-BF16, native bf16")
@@ -102,7 +102,9 @@ def test_bench_never_times_an_emulated_bf16(machine):
 
 
 def test_config_precision_defaults_to_auto_and_rejects_a_typo():
-    from h3o.config import ConfigError, load_config, to_object
+    from h3o.config.load import load_config
+    from h3o.config.schema import to_object
+    from h3o.core.structured import ConfigError
 
     assert to_object(load_config()).trainer.precision == "auto"
     assert to_object(load_config([str(Path(__file__).resolve().parents[1] / "conf" / "synthetic.yaml")])).trainer.precision == "auto"
@@ -114,7 +116,8 @@ def test_by_precision_sizes_the_recipe_for_the_machine_and_overrides_win(monkeyp
     """``trainer.by_precision``: merged over the files when auto resolves to its key, never over a
     command-line override, never under an explicit precision."""
     from h3o import config
-    from h3o.config import load_config, to_object
+    from h3o.config.load import load_config
+    from h3o.config.schema import to_object
 
     conf = tmp_path / "c.yaml"
     conf.write_text("trainer:\n  max_epochs: 16\n  check_val_every_n_epoch: 16\n  precision: auto\n"
@@ -133,7 +136,8 @@ def test_by_precision_sizes_the_recipe_for_the_machine_and_overrides_win(monkeyp
 def test_by_precision_keys_are_checked(monkeypatch):
     """On every machine, whichever precision auto picks there."""
     from h3o import config
-    from h3o.config import ConfigError, load_config
+    from h3o.config.load import load_config
+    from h3o.core.structured import ConfigError
 
     with pytest.raises(ConfigError, match=r"trainer\.by_precision: 'fp32' is not a precision"):
         load_config(overrides=["trainer.by_precision={fp32: {max_epochs: 1}}"])

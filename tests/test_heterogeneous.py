@@ -7,6 +7,7 @@ import torch.nn.functional as F
 from PIL import Image
 
 from h3o.data.contract import collate
+from h3o.data.datamodule import DataConfig, H3ODataModule, occ_label_tokens
 from h3o.data.dataset import PreparedDataset, occ_budget_tokens
 from h3o.data.prepared import (
     DatasetMeta,
@@ -19,8 +20,7 @@ from h3o.data.prepared import (
     write_sample_json,
     write_split,
 )
-from h3o.datamodule import DataConfig, H3ODataModule, occ_label_tokens
-from h3o.losses import occupancy_ce
+from h3o.model.losses import occupancy_ce
 
 RANGE_MIN, RANGE_MAX, VOXEL = [-2.0, -2.0, -1.0], [2.0, 2.0, 1.0], 1.0  # grid (4, 4, 2)
 
@@ -124,7 +124,7 @@ def test_budget_tokens_are_written_to_the_run_folder(tmp_path):
 def test_a_batch_without_3d_labels_trains_its_2d_losses():
     from test_lit_reconstruction import batch, tiny_cfg
 
-    from h3o.lit import H3OModule, OptimConfig
+    from h3o.lit.module import H3OModule, OptimConfig
 
     m = H3OModule(tiny_cfg(), OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)]).eval()
     b = batch(B=2)
@@ -150,7 +150,7 @@ def test_a_batch_without_3d_labels_trains_its_2d_losses():
 
 
 def test_semantic_ce_class_weights_by_hand():
-    from h3o.losses import semantic_ce
+    from h3o.model.losses import semantic_ce
 
     logits = torch.tensor([[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 3.0]])
     target = torch.tensor([0, 1, 255])
@@ -164,7 +164,7 @@ def test_semantic_ce_class_weights_by_hand():
 def test_3d_only_takes_no_optimiser_step_on_a_batch_without_3d_labels(monkeypatch):
     from test_lit_reconstruction import batch, tiny_cfg
 
-    from h3o.lit import H3OModule, OptimConfig
+    from h3o.lit.module import H3OModule, OptimConfig
 
     cfg = tiny_cfg()
     cfg.aux.depth = cfg.aux.semantics = cfg.aux.normals = None

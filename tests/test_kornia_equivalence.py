@@ -19,11 +19,11 @@ from kornia.geometry.conversions import normalize_pixel_coordinates
 from kornia.geometry.epipolar import scale_intrinsics as kornia_scale_intrinsics
 from test_nuscenes_tables import matrix_to_quat
 
+from h3o.core.geometry import invert_rigid, pixel_to_grid_sample, project_points, scale_intrinsics
 from h3o.data.contract import IMAGENET_MEAN, IMAGENET_STD, to_contract
 from h3o.data.lidar2d import densify_depth, label_intrinsics_for, project_lidar_labels
-from h3o.data.nuscenes_tables import inv_rigid, pose_matrix, quat_to_matrix
-from h3o.geometry import invert_rigid, pixel_to_grid_sample, project_points, scale_intrinsics
-from h3o.viz import denormalise
+from h3o.data.nuscenes.tables import inv_rigid, pose_matrix, quat_to_matrix
+from h3o.viz.figures import denormalise
 
 CAMS = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"]
 
@@ -178,7 +178,7 @@ def test_shape_guards_say_what_was_expected_and_what_came():
     with pytest.raises(ValueError, match=r"(?s)Actual shape: \[1, 3, 4\].*expected rigid transforms"):
         invert_rigid(torch.zeros(1, 3, 4))
     with pytest.raises(ValueError, match=r"(?s)Actual shape: \[3, 2\].*pixel_rays: expected intrinsics"):
-        from h3o.geometry import pixel_rays
+        from h3o.core.geometry import pixel_rays
 
         pixel_rays(T, torch.zeros(3, 2), (2, 2))
 

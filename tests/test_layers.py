@@ -22,7 +22,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parent.parent / "h3o"
 
 COMMANDS = {
-    "h3o.bench.__main__", "h3o.bench.gpu_check", "h3o.bench.ort_session", "h3o.bench.worker", "h3o.data.nuscenes", "h3o.data.semantickitti",
+    "h3o.bench.__main__", "h3o.bench.gpu_check", "h3o.bench.ort_session", "h3o.bench.worker", "h3o.data.nuscenes.__main__", "h3o.data.semantickitti",
     "h3o.data.synthetic.__main__", "h3o.diagnostics", "h3o.evaluate", "h3o.export", "h3o.fit", "h3o.predict",
     "h3o.label_efficiency", "h3o.sweep",
 }
@@ -30,14 +30,14 @@ COMMANDS = {
 
 DEFERRED = {
     ("h3o.model.render", "scipy.sparse"): "scipy, only for the CPU backward of the stencil sampler",
-    ("h3o.bench.measure", "h3o.inference"): "Lightning, only in a bench worker that reads a checkpoint",
-    ("h3o.bench.measure", "h3o.lit"): "Lightning, only in the workers of the training-step jobs",
+    ("h3o.bench.measure", "h3o.eval.loading"): "Lightning, only in a bench worker that reads a checkpoint",
+    ("h3o.bench.measure", "h3o.lit.module"): "Lightning, only in the workers of the training-step jobs",
     ("h3o.bench.report", "matplotlib"): "only for --plot",
     ("h3o.bench.report", "matplotlib.pyplot"): "only for --plot (after matplotlib.use('Agg'))",
     ("h3o.data.colours", "matplotlib"): "only to draw (the label specs that data workers load use none of it)",
     ("h3o.data.colours", "matplotlib.colors"): "only to draw a scalar map",
-    ("h3o.deploy", "onnxruntime"): "optional, only to check an exported file",
-    ("h3o.evaluation", "h3o.pictures"): "matplotlib, only for evaluate --viz",
+    ("h3o.eval.onnx", "onnxruntime"): "optional, only to check an exported file",
+    ("h3o.eval.validate", "h3o.viz.pictures"): "matplotlib, only for evaluate --viz",
     ("h3o.label_efficiency", "matplotlib"): "only to draw",
     ("h3o.label_efficiency", "matplotlib.pyplot"): "only to draw (after matplotlib.use('Agg'))",
 }

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from h3o.geometry import project_points, scale_intrinsics
+from h3o.core.geometry import project_points, scale_intrinsics
 from h3o.model.lifter import Lifter, LifterConfig, lift_features, masked_view_mean
 
 CAMS = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"]

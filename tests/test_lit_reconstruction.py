@@ -6,7 +6,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from h3o.lit import H3OModule, OptimConfig
+from h3o.lit.module import H3OModule, OptimConfig
 from h3o.metrics.report import print_report
 from h3o.model.net import ModelConfig
 

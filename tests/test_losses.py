@@ -7,10 +7,10 @@ import pytest
 import torch
 from PIL import Image
 
+from h3o.data.datamodule import DataConfig
 from h3o.data.prepared import DatasetMeta, sample_dir, write_labels2d, write_meta, write_occ_labels, write_sample_json, write_split
-from h3o.datamodule import DataConfig
-from h3o.evaluation import class_frequencies, log_inverse_class_weights, log_inverse_weights, train_label_counts
-from h3o.losses import depth_l1, normal_loss
+from h3o.eval.label_stats import class_frequencies, log_inverse_class_weights, log_inverse_weights, train_label_counts
+from h3o.model.losses import depth_l1, normal_loss
 
 
 def test_depth_l1_by_hand():

@@ -198,7 +198,7 @@ def hand_scene(tmp_path):
 
 
 def test_keyframe_origins_hand_scene(tmp_path):
-    from h3o.data.nuscenes_poses import KeyframeOrigins
+    from h3o.data.nuscenes.poses import KeyframeOrigins
 
     origins = KeyframeOrigins.from_root(hand_scene(tmp_path))
     np.testing.assert_allclose(origins("s1"), [[0, 9, 2], [1, 0, 2]], atol=1e-5)
@@ -210,7 +210,7 @@ def test_keyframe_origins_hand_scene(tmp_path):
 
 
 def test_keyframe_origins_keep_eight_of_twelve(tmp_path):
-    from h3o.data.nuscenes_poses import KeyframeOrigins
+    from h3o.data.nuscenes.poses import KeyframeOrigins
 
     I = [1.0, 0.0, 0.0, 0.0]
     write_tables(tmp_path / "n", {"long": [(f"k{i}", (float(i), 0.0, 0.0), I) for i in range(12)]})
@@ -234,7 +234,7 @@ def test_rayiou_from_keyframe_origins_known_depths(tmp_path):
     """One ray along +x from each origin of s1: from (0, 9, 2) the GT ray leaves the near wall at 10.4 m and
     the predicted one the far wall at 20.4 m (error 10 m, no TP); from (1, 0, 2) both leave the far wall at
     19.4 m (TP). So gt = pred = 2 rays, tp = 1, IoU = 1/3 at every threshold; one origin would give 1."""
-    from h3o.data.nuscenes_poses import KeyframeOrigins
+    from h3o.data.nuscenes.poses import KeyframeOrigins
     from h3o.metrics.rayiou import ray_classes_and_depths
 
     origins = torch.from_numpy(KeyframeOrigins.from_root(hand_scene(tmp_path))("s1"))
@@ -260,7 +260,7 @@ def test_evaluate_cli_nusc_root_origins(tmp_path, capsys):
     so in the report and the JSON; without it the one-origin variant is named."""
     import json
 
-    from h3o.data.nuscenes_poses import KeyframeOrigins
+    from h3o.data.nuscenes.poses import KeyframeOrigins
     from h3o.evaluate import main
 
     nusc = hand_scene(tmp_path)

@@ -6,8 +6,8 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from h3o.geometry import scale_intrinsics
-from h3o.lit import H3OModule, OptimConfig
+from h3o.core.geometry import scale_intrinsics
+from h3o.lit.module import H3OModule, OptimConfig
 from h3o.model.net import H3ONet, ModelConfig
 
 CAMS = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"]
@@ -161,7 +161,8 @@ def test_paper_preset_macs_budget():
 
     from torch.utils.flop_counter import FlopCounterMode
 
-    from h3o.config import load_config, to_object
+    from h3o.config.load import load_config
+    from h3o.config.schema import to_object
 
     root = Path(__file__).resolve().parents[1]
     cfg = to_object(load_config([str(root / "conf/occ3d_nuscenes.yaml")]))

@@ -15,9 +15,10 @@ from h3o.data.classes import IGNORE_INDEX
 from h3o.data.convert import ConversionError
 from h3o.data.dataset import PreparedDataset
 from h3o.data.lidar2d import label_intrinsics_for
-from h3o.data.nuscenes import CAMERAS, convert, main
-from h3o.data.nuscenes_splits import SCENE_SPLITS
-from h3o.data.nuscenes_tables import LIDARSEG_INDEX_ORDER, LIDARSEG_TO_OCC3D, quat_to_matrix
+from h3o.data.nuscenes.__main__ import main
+from h3o.data.nuscenes.converter import CAMERAS, convert
+from h3o.data.nuscenes.splits import SCENE_SPLITS
+from h3o.data.nuscenes.tables import LIDARSEG_INDEX_ORDER, LIDARSEG_TO_OCC3D, quat_to_matrix
 from h3o.data.prepared import sample_dir
 
 LABEL = (225, 400)
@@ -172,7 +173,7 @@ def test_occ3d_grid_is_indexed_x_y_z(prepared):
     (x forward): its driveable surface lies in layer 0 only (-1.0..-0.6 m, the road under the car)
     and runs along the driving direction over all 200 x rows, but over fewer than half the y columns;
     voxel [i, j, k] is centred at (-40, -40, -1) + 0.4 (i, j, k) + 0.2 m."""
-    from h3o.geometry import voxel_centres
+    from h3o.core.geometry import voxel_centres
 
     tmp, *_ = prepared
     ds = PreparedDataset(tmp / "out", "train")
@@ -231,8 +232,8 @@ def test_sweeps_move_through_ego_poses(tmp_path):
     key["prev"] = "sd_sweep"
     (tdir / "sample_data.json").write_text(json.dumps(sds + [sweep]))
     (tdir / "ego_pose.json").write_text(json.dumps(poses + [sweep_pose]))
-    from h3o.data.nuscenes import NuScenesConverter
-    from h3o.data.nuscenes_tables import NuScenesTables, pose_matrix
+    from h3o.data.nuscenes.converter import NuScenesConverter
+    from h3o.data.nuscenes.tables import NuScenesTables, pose_matrix
 
     conv = NuScenesConverter(NuScenesTables(root, nf.VERSION), gts, tmp_path / "out",
                              {nf.TOKEN: "scene-0061"}, sweeps=1)

@@ -15,8 +15,8 @@ import numpy as np
 import torch
 from kornia.geometry.conversions import rotation_matrix_to_quaternion
 
-from h3o.data.nuscenes import CAMERAS
-from h3o.data.nuscenes_tables import LIDARSEG_INDEX_ORDER
+from h3o.data.nuscenes.converter import CAMERAS
+from h3o.data.nuscenes.tables import LIDARSEG_INDEX_ORDER
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
 NUSC = FIXTURES / "nuscenes_sample"
@@ -111,7 +111,7 @@ def build(tmp: Path, lidarseg: bool = True, occ3d: bool = True, version: str = V
 
 def test_built_tables_reproduce_the_fixture(tmp_path):
     """The quaternion tables give back the fixture's matrices, and the chain to lidar2cam closes."""
-    from h3o.data.nuscenes_tables import NuScenesTables, inv_rigid
+    from h3o.data.nuscenes.tables import NuScenesTables, inv_rigid
 
     fx = fixture_json()
     root, _ = build(tmp_path)

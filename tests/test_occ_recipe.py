@@ -7,8 +7,8 @@ import torch
 import torch.nn.functional as F
 from test_lifter import rig  # tests/ is on sys.path under pytest (rootdir-relative, no package)
 
-from h3o.losses import lovasz_grad, lovasz_softmax
 from h3o.model.lifter import Lifter, LifterConfig
+from h3o.model.losses import lovasz_grad, lovasz_softmax
 from h3o.model.occ_head import OccHead, OccHeadConfig
 
 

@@ -5,8 +5,8 @@ from types import SimpleNamespace
 import pytest
 from test_model import tiny_model_cfg
 
-from h3o.lit import H3OModule
-from h3o.optim import OptimConfig, lr_factor
+from h3o.lit.module import H3OModule
+from h3o.lit.optim import OptimConfig, lr_factor
 
 
 def test_lr_factor_by_hand():

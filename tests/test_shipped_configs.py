@@ -49,7 +49,7 @@ def test_occ3d_nuscenes_config_end_to_end(tmp_path):
     conf/occ3d_nuscenes.yaml (its 200x200x16 grid, 6 cameras, 18 classes), scored on that keyframe."""
     root, gts = nf.build(tmp_path)
     out = tmp_path / "prepared"
-    from h3o.data.nuscenes import main as convert_nuscenes
+    from h3o.data.nuscenes.__main__ import main as convert_nuscenes
 
     assert call(convert_nuscenes, "--nusc-root", str(root), "--occ3d-gts", str(gts), "--version", nf.VERSION,
                 "--out", str(out), "--label-size", "45", "80") == 0

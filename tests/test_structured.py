@@ -1,4 +1,4 @@
-"""h3o.structured: stored dicts back into config dataclasses, their differences, and the config checks."""
+"""h3o.core.structured: stored dicts back into config dataclasses, their differences, and the config checks."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 import pytest
 from omegaconf import OmegaConf
 
-from h3o.structured import dataclass_from_dict
+from h3o.core.structured import dataclass_from_dict
 
 
 @dataclass
@@ -62,7 +62,7 @@ def test_errors_name_the_source_and_the_key(data, match):
 
 
 def test_config_differences_visit_the_stored_keys_only():
-    from h3o.structured import MISSING, config_differences
+    from h3o.core.structured import MISSING, config_differences
 
     stored = {"a": 1, "b": {"c": [1, 2], "d": "x", "gone": 3}, "e": (0.5,)}
     now = {"a": 2, "b": {"c": (1, 2), "d": "y", "new": 4}, "e": [0.5], "f": 1}
@@ -72,9 +72,9 @@ def test_config_differences_visit_the_stored_keys_only():
 
 
 def test_module_built_directly_runs_the_config_checks():
-    from h3o.lit import H3OModule
+    from h3o.lit.module import H3OModule
+    from h3o.lit.optim import OptimConfig
     from h3o.model.net import ModelConfig
-    from h3o.optim import OptimConfig
 
     names = [str(i) for i in range(18)]
     with pytest.raises(ValueError, match=r"^model\.occ_mask must be 'camera', 'lidar' or 'none', got 'x'$"):

@@ -6,8 +6,12 @@ from pathlib import Path
 
 import pytest
 
-from h3o.runs import code_version
-from h3o.sweep import Run, Sweep, SweepError, aggregate, load_sweep, main, markdown_table, mean_std, parse_sweep, plan_runs, run_sweep, stale_keys
+from h3o.sweep import main
+from h3o.sweeps.execute import run_sweep, stale_keys
+from h3o.sweeps.plan import Run, Sweep, SweepError, load_sweep, parse_sweep, plan_runs
+from h3o.sweeps.stats import aggregate, mean_std
+from h3o.sweeps.tables import markdown_table
+from h3o.train.folder import code_version
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -67,7 +71,8 @@ def test_a_finished_run_of_other_code_is_reused_with_a_note(tmp_path):
 
     from omegaconf import OmegaConf
 
-    from h3o.sweep import execute_run, runs_csv
+    from h3o.sweeps.execute import execute_run
+    from h3o.sweeps.tables import runs_csv
 
     sweep = tiny_sweep(tmp_path / "data", {"a": [], "b": []})
     runs = plan_runs(sweep, tmp_path / "out")
@@ -85,7 +90,7 @@ def test_a_finished_run_of_other_code_is_reused_with_a_note(tmp_path):
 
 
 def test_code_version_follows_the_sources(tmp_path, monkeypatch):
-    import h3o.runs
+    import h3o.train.folder
 
     v = code_version()
     assert len(v) == 12 and int(v, 16) >= 0 and code_version() == v
@@ -93,18 +98,18 @@ def test_code_version_follows_the_sources(tmp_path, monkeypatch):
     (fake / "sub").mkdir(parents=True)
     (fake / "runs.py").write_text("a = 1\n")
     (fake / "sub" / "m.py").write_text("b = 2\n")
-    monkeypatch.setattr(h3o.runs, "__file__", str(fake / "runs.py"))
-    h3o.runs.code_version.cache_clear()
+    monkeypatch.setattr(h3o.train.folder, "__file__", str(fake / "runs.py"))
+    h3o.train.folder.code_version.cache_clear()
     try:
-        first = h3o.runs.code_version()
+        first = h3o.train.folder.code_version()
         (fake / "notes.md").write_text("docs do not count")
-        h3o.runs.code_version.cache_clear()
-        assert h3o.runs.code_version() == first
+        h3o.train.folder.code_version.cache_clear()
+        assert h3o.train.folder.code_version() == first
         (fake / "sub" / "m.py").write_text("b = 3\n")
-        h3o.runs.code_version.cache_clear()
-        assert h3o.runs.code_version() != first
+        h3o.train.folder.code_version.cache_clear()
+        assert h3o.train.folder.code_version() != first
     finally:
-        h3o.runs.code_version.cache_clear()
+        h3o.train.folder.code_version.cache_clear()
 
 
 def test_unknown_key_fails_before_any_run_naming_variant_and_key(tmp_path):

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from h3o.core.geometry import pixel_rays, project_points, voxel_centres
 from h3o.data.classes import OCC3D_CLASSES
 from h3o.data.dataset import PreparedDataset
 from h3o.data.prepared import read_meta
@@ -20,7 +21,6 @@ from h3o.data.synthetic import SyntheticConfig, ensure_dataset, generate, grid_p
 from h3o.data.synthetic.__main__ import main as cli_main
 from h3o.data.synthetic.labels import point_voxels
 from h3o.data.synthetic.sample import simulate
-from h3o.geometry import pixel_rays, project_points, voxel_centres
 
 ROOT = Path(__file__).resolve().parents[1]
 NOISY = SyntheticConfig(train=2, val=1, seed=3, label_noise=0.6)

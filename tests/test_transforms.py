@@ -12,10 +12,10 @@ import test_nuscenes_tables as nf
 import torch
 from PIL import Image
 
+from h3o.core.geometry import check_cam2ego, project_points
 from h3o.data.contract import to_contract
 from h3o.data.lidar2d import estimate_normals, label_intrinsics_for, project_lidar_labels
 from h3o.data.transforms import FLIP_EGO, Transform, TransformConfig, colour_jitter
-from h3o.geometry import check_cam2ego, project_points
 
 CAMS = ["CAM_FRONT", "CAM_BACK_LEFT"]
 LABEL = (225, 400)

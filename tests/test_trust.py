@@ -11,7 +11,9 @@ import pytest
 import torch
 from PIL import Image
 
-from h3o.config import ConfigError, load_config, to_object
+from h3o.config.load import load_config
+from h3o.config.schema import to_object
+from h3o.core.structured import ConfigError
 from h3o.data.classes import OCC3D_CLASSES, OCC3D_FREE
 from h3o.data.prepared import (
     DatasetMeta,
@@ -72,7 +74,7 @@ def setup(tmp_path, monkeypatch):
     monkeypatch.chdir(ROOT)
     make_dataset(tmp_path / "data")
     cfg = to_object(load_config(["conf/synthetic.yaml"], overrides(tmp_path)))
-    from h3o.training import build_module
+    from h3o.train.run import build_module
 
     module = build_module(cfg)
     ckpt = tmp_path / "good.ckpt"
@@ -174,7 +176,7 @@ def test_nonfinite_checkpoint_is_refused_naming_the_tensor(setup, tmp_path, caps
 
 
 def _bn_module(cfg):
-    from h3o.training import build_module
+    from h3o.train.run import build_module
 
     module = build_module(cfg)
     module.train()
@@ -228,7 +230,7 @@ def _write_rows(path: Path, rows: list[dict]) -> None:
 
 
 def test_resumed_csv_keeps_history_up_to_the_checkpoint(tmp_path):
-    from h3o.runs import ResumableCSVLogger
+    from h3o.train.trainer import ResumableCSVLogger
 
     rows = [{"epoch": s // 4, "step": s, "train/total": 1.0 + s} for s in range(7)]
     rows.insert(4, {"epoch": 0, "step": 3, "val/miou": 10.0})  # epoch 0's validation, logged at step 3
@@ -245,7 +247,7 @@ def test_resumed_csv_keeps_history_up_to_the_checkpoint(tmp_path):
 
 
 def test_fresh_csv_logger_starts_a_new_file(tmp_path):
-    from h3o.runs import ResumableCSVLogger
+    from h3o.train.trainer import ResumableCSVLogger
 
     path = tmp_path / "csv" / "metrics.csv"
     _write_rows(path, [{"epoch": 0, "step": 0, "train/total": 1.0}])
@@ -389,7 +391,7 @@ class _EpochProbe(torch.utils.data.Dataset):
 
 @pytest.mark.parametrize("persistent", [False, True])
 def test_workers_see_the_epoch(persistent):
-    from h3o.datamodule import EpochDataset, EpochSampler
+    from h3o.data.datamodule import EpochDataset, EpochSampler
 
     sampler = EpochSampler(3, shuffle=True, seed=0)
     loader = torch.utils.data.DataLoader(EpochDataset(_EpochProbe()), sampler=sampler, num_workers=1, persistent_workers=persistent)
@@ -404,9 +406,9 @@ def test_workers_see_the_epoch(persistent):
 
 
 def test_seeded_augmentation_differs_per_epoch(tmp_path):
+    from h3o.data.datamodule import EpochDataset
     from h3o.data.dataset import PreparedDataset
     from h3o.data.transforms import Transform, TransformConfig
-    from h3o.datamodule import EpochDataset
 
     make_dataset(tmp_path)
     tc = TransformConfig(brightness=0.5, contrast=0.5, seed=3)
@@ -418,7 +420,7 @@ def test_seeded_augmentation_differs_per_epoch(tmp_path):
 def test_resume_drops_best_checkpoints_written_after_it(tmp_path):
     """A kill between a new best-*.ckpt and the next last.ckpt: the resume removes the untracked best
     (its validation runs again) instead of leaving best-...-v1.ckpt beside it."""
-    from h3o.runs import drop_untracked_best
+    from h3o.train.folder import drop_untracked_best
 
     for name in ("best-epoch=000-step=000004.ckpt", "best-epoch=001-step=000008.ckpt", "last.ckpt"):
         (tmp_path / name).write_bytes(b"x")

@@ -1,4 +1,4 @@
-"""h3o.viz: the array functions give known answers and the pictures show their input."""
+"""h3o.viz.figures: the array functions give known answers and the pictures show their input."""
 
 import io
 
@@ -149,10 +149,11 @@ def test_iou_bars_and_voxels_write_pngs(tmp_path):
 
 def test_evaluate_viz_writes_the_pictures_of_n_samples(tmp_path):
     """``python -m h3o.evaluate --conf ... --ckpt ... --viz 1``, with an untrained tiny model."""
-    from h3o.config import load_config, to_object
+    from h3o.config.load import load_config
+    from h3o.config.schema import to_object
     from h3o.data.synthetic import SyntheticConfig, ensure_dataset
     from h3o.evaluate import main
-    from h3o.training import build_module
+    from h3o.train.run import build_module
 
     root = tmp_path / "syn"
     ensure_dataset(SyntheticConfig(train=2, val=2, image_size=[48, 88], label_size=[24, 44]), root)

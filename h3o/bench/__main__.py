@@ -16,8 +16,9 @@ from h3o.bench.measure import STAGES
 from h3o.bench.options import check_measurement_args, measurement_parser
 from h3o.bench.report import markdown, plot_scaling
 from h3o.bench.run import run_bench
-from h3o.config import parse_config_args, to_object
-from h3o.data.io import atomic_write_json, atomic_write_text
+from h3o.config.cli import parse_config_args
+from h3o.config.schema import to_object
+from h3o.core.io import atomic_write_json, atomic_write_text
 
 
 def main(argv=None) -> dict:

@@ -23,8 +23,9 @@ from h3o.bench.measure import device_info, run_job, spec_for
 from h3o.bench.options import check_measurement_args, measurement_parser
 from h3o.bench.report import PAPER
 from h3o.bench.run import input_size
-from h3o.config import parse_config_args, to_object
-from h3o.data.io import atomic_write_json
+from h3o.config.cli import parse_config_args
+from h3o.config.schema import to_object
+from h3o.core.io import atomic_write_json
 
 AMPS = {"none": "fp32", "bf16": "bf16 autocast"}
 

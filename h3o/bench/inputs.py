@@ -14,9 +14,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from h3o.core.geometry import pixel_rays
 from h3o.data.aux_labels import DEFAULT_LABELS, SceneView, label_keys
 from h3o.data.rig import nuscenes_rig
-from h3o.geometry import pixel_rays
 
 GROUND_CLASS = 11  # Occ3D driveable_surface
 WALL_CLASS = 15  # Occ3D manmade

@@ -31,12 +31,12 @@ from torch import Tensor
 
 from h3o.bench.inputs import label_stats, synthetic_inputs, synthetic_train_batch
 from h3o.bench.peak_rss import PeakRSS, release_cpu_heap, trim_cpu_heap
-from h3o.deploy import export_onnx
-from h3o.hardware import AMP_DTYPES, autocast_ctx, cpu_model_name, describe_cpu
+from h3o.core.hardware import AMP_DTYPES, autocast_ctx, cpu_model_name, describe_cpu
+from h3o.core.structured import dataclass_from_dict
+from h3o.eval.onnx import export_onnx
+from h3o.lit.optim import OptimConfig
 from h3o.model.fold import fold_batchnorm
 from h3o.model.net import H3ONet, ModelConfig
-from h3o.optim import OptimConfig
-from h3o.structured import dataclass_from_dict
 
 STAGES = ("backbone", "lifter", "occ_head")
 
@@ -129,7 +129,7 @@ def build_net(model_cfg, device: str = "cpu", compile: bool | list[str] = False,
     net = H3ONet(model_cfg)
     if ckpt:
         # deferred: Lightning (seconds to import) only in a job that reads a checkpoint
-        from h3o.inference import load_module
+        from h3o.eval.loading import load_module
 
         net.load_state_dict(load_module(ckpt).net.state_dict())
     net = net.to(device).eval()
@@ -220,7 +220,7 @@ def _training_setup(spec: dict):
     """The seeded training module of ``spec["model"]`` (all auxiliary heads on every labelled pixel, as
     the paper) and one synthetic batch, on ``spec["device"]``: what both training jobs measure."""
     # deferred: Lightning (seconds to import) only in the training jobs' workers
-    from h3o.lit import H3OModule
+    from h3o.lit.module import H3OModule
 
     device = spec["device"]
     cfg = model_config_from(spec["model"])
@@ -311,7 +311,7 @@ def train_steps_job(spec: dict) -> dict:
 
 
 def onnxruntime_job(spec: dict) -> dict:
-    """The model exported by ``h3o.deploy.export_onnx`` (dense lifter, fp32) run by ONNX Runtime on the
+    """The model exported by ``h3o.eval.onnx.export_onnx`` (dense lifter, fp32) run by ONNX Runtime on the
     CPU on the same input as ``inference_job``: latency (median after warm-up), peak memory, and
     agreement with PyTorch's fp32 logits. spec: as ``inference_job`` (device must be cpu).
 

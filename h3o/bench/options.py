@@ -7,7 +7,7 @@ import argparse
 
 import torch
 
-from h3o.config import add_config_args
+from h3o.config.cli import add_config_args
 
 
 def measurement_parser(prog: str, description: str, device: str, device_help: str, repeats: int, repeats_help: str,

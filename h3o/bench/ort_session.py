@@ -26,7 +26,7 @@ import numpy as np
 import onnxruntime as ort
 
 from h3o.bench.peak_rss import PeakRSS, trim_cpu_heap
-from h3o.data.io import atomic_write_json
+from h3o.core.io import atomic_write_json
 
 
 def run_session(onnx_path: str, inputs: list[np.ndarray], threads: int, warmup: int, repeats: int):

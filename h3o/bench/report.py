@@ -5,7 +5,7 @@ from __future__ import annotations
 import io
 from pathlib import Path
 
-from h3o.data.io import atomic_write_bytes
+from h3o.core.io import atomic_write_bytes
 
 # The paper's Table (A100, fp32, 6 x 352x704, 200x200x16) and the project's targets (issue 7).
 PAPER = {"macs": 0.77e12, "latency_s": 0.12, "peak_mem_bytes": 4.9e9}

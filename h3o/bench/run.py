@@ -12,8 +12,8 @@ import torch
 from h3o.bench.counting import count_params, model_macs
 from h3o.bench.measure import amp_dtype, device_info, matmul_rate, run_job, spec_for
 from h3o.bench.report import bf16_summary, check_targets
-from h3o.hardware import Machine, amp_of_precision, choose_precision, describe_machine, emulated_bf16_warning
-from h3o.inference import load_module
+from h3o.core.hardware import Machine, amp_of_precision, choose_precision, describe_machine, emulated_bf16_warning
+from h3o.eval.loading import load_module
 from h3o.model.net import H3ONet
 
 
@@ -64,7 +64,7 @@ BF16_NOT_NATIVE = "not native on this CPU"
 def bench_amp(amp: str, machine: Machine, side_by_side: bool, log=print) -> tuple[str, bool, str | None]:
     """(autocast the bench runs, whether it adds the other of fp32 / bf16, why bf16 is left out or None).
 
-    ``amp='auto'``: the precision ``trainer.precision=auto`` picks on ``machine`` (``h3o.hardware``).
+    ``amp='auto'``: the precision ``trainer.precision=auto`` picks on ``machine`` (``h3o.core.hardware``).
     On a CPU without native bf16 no bf16 is measured, it would take hours: an explicit
     ``--amp bf16`` warns and runs fp32, and the side-by-side bf16 row is left out.
     """
@@ -85,7 +85,7 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
               compile: bool = False, isolate: bool = True, label_size=None, train: bool = True,
               scaling: bool = True, log=print, ckpt: str | None = None, onnx: bool = True,
               side_by_side: bool = False, fold_bn: bool = True) -> dict:
-    """Measure everything for ``cfg`` (a full ``h3o.config.Config``); returns the result dict.
+    """Measure everything for ``cfg`` (a full ``h3o.config.schema.Config``); returns the result dict.
 
     ckpt: weights of an ``h3o.fit`` checkpoint (its own model config replaces ``cfg.model``).
     onnx: also time the exported model under ONNX Runtime (CPU only). side_by_side: also measure

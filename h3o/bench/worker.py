@@ -6,7 +6,7 @@ import json
 import sys
 
 from h3o.bench.measure import JOBS
-from h3o.data.io import atomic_write_json
+from h3o.core.io import atomic_write_json
 
 
 def main(argv=None) -> None:

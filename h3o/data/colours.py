@@ -1,4 +1,4 @@
-"""Colours of labels and maps as plain uint8 arrays (shared by ``h3o.viz`` and the label specs' drawing).
+"""Colours of labels and maps as plain uint8 arrays (shared by ``h3o.viz.figures`` and the label specs' drawing).
 
 numpy only, with matplotlib's colour maps imported where one is needed; no figure is made here.
 """

@@ -24,7 +24,7 @@ import torch
 from PIL import Image
 from tqdm import tqdm
 
-from h3o.data.io import atomic_write_json
+from h3o.core.io import atomic_write_json
 from h3o.data.prepared import is_sample_complete, write_split
 
 log = logging.getLogger("h3o.data")

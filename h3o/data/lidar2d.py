@@ -18,8 +18,8 @@ from kornia.filters import gaussian_blur2d
 from kornia.geometry.depth import depth_to_normals
 from PIL import Image
 
+from h3o.core.geometry import project_points, scale_intrinsics
 from h3o.data.classes import IGNORE_INDEX
-from h3o.geometry import project_points, scale_intrinsics
 
 
 def label_intrinsics_for(cam2img: np.ndarray, image_size, label_size) -> np.ndarray:

@@ -31,10 +31,10 @@ import numpy as np
 import torch
 from PIL import Image
 
+from h3o.core.geometry import check_cam2ego, grid_shape
+from h3o.core.io import atomic_write_json, atomic_write_text, load_npz, save_npz_atomic
 from h3o.data.aux_labels import DEFAULT_LABELS, DEPTH_LABELS, NORMAL_LABELS, SEMANTIC_LABELS, label_keys
 from h3o.data.classes import IGNORE_INDEX
-from h3o.data.io import atomic_write_json, atomic_write_text, load_npz, save_npz_atomic
-from h3o.geometry import check_cam2ego, grid_shape
 
 FORMAT_VERSION = 1
 

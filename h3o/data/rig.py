@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from h3o.geometry import scale_intrinsics
+from h3o.core.geometry import scale_intrinsics
 
 RIG_FILE = Path(__file__).with_name("nuscenes_rig.json")
 

@@ -23,8 +23,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from h3o.core.geometry import scale_intrinsics
 from h3o.data.aux_labels import DEFAULT_LABELS, label_keys
-from h3o.geometry import scale_intrinsics
 
 FLIP_EGO = np.diag([1.0, -1.0, 1.0, 1.0]).astype(np.float32)
 FLIP_CAM = np.diag([-1.0, 1.0, 1.0, 1.0]).astype(np.float32)
@@ -60,7 +60,7 @@ class TransformConfig:
     reproducible; call ``Transform.set_epoch`` each epoch to vary it."""
 
     def check(self) -> None:
-        """Value checks run when the config is loaded (``h3o.config.check_values``)."""
+        """Value checks run when the config is loaded (``h3o.config.load.load_config``)."""
         for name in ("image_size", "crop_anchor", "resize_range"):
             if len(getattr(self, name)) != 2:
                 raise ValueError(f"{name} takes 2 values, got {list(getattr(self, name))}")

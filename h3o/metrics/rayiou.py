@@ -17,7 +17,7 @@ spacing up to 0.21 rad (39 pitches), times 360 azimuths (1 degree) = 14,040 rays
 units before the traversal in float64, as the reference does.
 
 Origins: SparseOcc casts from up to 8 origins per sample, the LiDAR positions of the scene's keyframes
-(those within 39 m) expressed in the current ego frame; ``h3o.data.nuscenes_poses.KeyframeOrigins``
+(those within 39 m) expressed in the current ego frame; ``h3o.data.nuscenes.poses.KeyframeOrigins``
 builds them from the nuScenes tables, and ``update(..., origins=...)`` takes them. Without origins a
 sample is cast from one origin, the current keyframe's LiDAR position (``DEFAULT_LIDAR_ORIGIN``, the
 value in SparseOcc's code): the *one-origin variant*, close to but not equal to the official RayIoU.

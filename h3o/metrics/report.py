@@ -1,8 +1,8 @@
 """Results dicts of the Occ3D metrics (values in percent), their printed report and their JSON file.
 
 ``results_from_metrics`` is shared by the two evaluation modes: the saved-prediction scoring
-(``h3o.scoring.score_samples``) and the model-based evaluation, whose metrics live in the
-LightningModule (``h3o.lit.H3OModule``).
+(``h3o.metrics.saved.score_samples``) and the model-based evaluation, whose metrics live in the
+LightningModule (``h3o.lit.module.H3OModule``).
 """
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ from __future__ import annotations
 import math
 import sys
 
+from h3o.core.io import atomic_write_json
 from h3o.data.classes import OCC3D_CLASSES
-from h3o.data.io import atomic_write_json
 
 RAY_ORIGIN_TEXT = {
     "sparseocc_keyframes": "SparseOcc's origins (LiDAR positions of up to 8 keyframes of the scene, "

@@ -26,7 +26,7 @@ class DecisionConfig:
     """'occupancy' rule: occupied where p_free < this."""
 
     def check(self) -> None:
-        """Value checks run when the config is loaded (``h3o.config.check_values``)."""
+        """Value checks run when the config is loaded (``h3o.config.load.load_config``)."""
         if self.rule not in ("argmax", "occupancy"):
             raise ValueError(f"rule must be 'argmax' or 'occupancy', got {self.rule!r}")
         if not 0.0 < self.free_threshold < 1.0:

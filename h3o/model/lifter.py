@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from h3o.geometry import full_precision, pixel_to_grid_sample, project_points, voxel_centres
+from h3o.core.geometry import full_precision, pixel_to_grid_sample, project_points, voxel_centres
 
 
 def masked_view_mean(samples: Tensor, valid: Tensor):

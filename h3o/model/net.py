@@ -7,7 +7,7 @@ from typing import Optional
 
 from torch import Tensor, nn
 
-from h3o.geometry import GridConfig, scale_intrinsics
+from h3o.core.geometry import GridConfig, scale_intrinsics
 from h3o.model.backbone import Backbone, BackboneConfig
 from h3o.model.decision import DecisionConfig
 from h3o.model.heads import AuxConfig, build_heads
@@ -45,7 +45,7 @@ class ModelConfig:
     small object classes (SurroundOcc, FB-Occ and others add it); logged as ``train/lovasz``."""
 
     def check(self) -> None:
-        """Value checks run when the config is loaded (``h3o.config.check_values``)."""
+        """Value checks run when the config is loaded (``h3o.config.load.load_config``)."""
         if self.occ_mask not in ("camera", "lidar", "none"):
             raise ValueError(f"occ_mask must be 'camera', 'lidar' or 'none', got {self.occ_mask!r}")
         if self.class_weighting not in ("none", "log_inverse"):

@@ -1,7 +1,7 @@
 """Differentiable volume rendering along camera rays through a voxel grid (functional core).
 
 Rays are ``p(t) = o + t * d`` with ``d`` scaled so that ``t`` is the camera-z depth of ``p``
-(see ``h3o.geometry.pixel_rays``). Samples are taken at a fixed metric step ``ratio * voxel_size``
+(see ``h3o.core.geometry.pixel_rays``). Samples are taken at a fixed metric step ``ratio * voxel_size``
 from where the ray enters the grid's box to where it leaves it.
 """
 

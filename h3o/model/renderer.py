@@ -10,7 +10,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
-from h3o.geometry import grid_shape, pixel_rays
+from h3o.core.geometry import grid_shape, pixel_rays
+from h3o.core.structured import check_values
 from h3o.model.heads.base import LossContext, RayFields, pixels_last
 from h3o.model.render import (
     RaySamples,
@@ -28,7 +29,6 @@ from h3o.model.render import (
     stencil_gather,
     trilinear_stencil,
 )
-from h3o.structured import check_values
 
 
 @dataclass
@@ -91,7 +91,7 @@ class RendererConfig:
     CUDA, stencil elsewhere)."""
 
     def check(self) -> None:
-        """Value checks run when the config is loaded (``h3o.config.check_values``)."""
+        """Value checks run when the config is loaded (``h3o.config.load.load_config``)."""
         if not self.step_ratio > 0:
             raise ValueError(f"step_ratio must be > 0, got {self.step_ratio}")
         if self.distortion_weight < 0 or self.min_weight < 0 or self.near < 0:

@@ -16,11 +16,11 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from h3o.core.geometry import GridConfig
 from h3o.data.classes import OCC3D_CLASSES, OCC3D_FREE
 from h3o.data.prepared import DatasetMeta, is_sample_complete, write_meta, write_split
 from h3o.data.rig import nuscenes_rig
 from h3o.data.synthetic.sample import simulate, token_of, write_sample
-from h3o.geometry import GridConfig
 
 GRID_PRESETS = {
     "cpu": dict(range_min=[-25.6, -25.6, -1.0], range_max=[25.6, 25.6, 5.4], voxel_size=0.8),
@@ -62,7 +62,7 @@ class SyntheticConfig:
     labelled as the class a segmenter confuses it with (car as truck, terrain as vegetation, ...)."""
 
     def check(self) -> None:
-        """Value checks run when the config is loaded (``h3o.config.check_values``)."""
+        """Value checks run when the config is loaded (``h3o.config.load.load_config``)."""
         validate(self)
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from h3o.core.geometry import GridConfig
 from h3o.data.synthetic.raycast import _expand, prim_corners
 from h3o.data.synthetic.scene import (
     BARRIER,
@@ -37,7 +38,6 @@ from h3o.data.synthetic.scene import (
     VEGETATION,
     Scene,
 )
-from h3o.geometry import GridConfig
 
 FREE = 17
 PRIORITY = [PEDESTRIAN, CONE, BICYCLE, MOTORCYCLE, BARRIER, OTHERS, CAR, TRUCK, TRAILER, BUS, CONSTRUCTION,

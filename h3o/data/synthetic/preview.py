@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from h3o.core.io import atomic_write_bytes
 from h3o.data.dataset import PreparedDataset
-from h3o.data.io import atomic_write_bytes
 from h3o.data.synthetic.sample import png_bytes
 
 PALETTE = np.array([

@@ -9,8 +9,9 @@ import numpy as np
 import torch
 from PIL import Image
 
+from h3o.core.geometry import GridConfig, pixel_rays, project_points, scale_intrinsics, voxel_centres
+from h3o.core.io import atomic_write_bytes
 from h3o.data.aux_labels import DEFAULT_LABELS, DENSE_SEMANTIC_LABELS
-from h3o.data.io import atomic_write_bytes
 from h3o.data.prepared import sample_dir, save_labels2d, write_occ_labels, write_sample_json
 from h3o.data.rig import Rig, nuscenes_rig
 from h3o.data.synthetic.labels import point_voxels, visibility_mask, voxelise
@@ -19,7 +20,6 @@ from h3o.data.synthetic.raycast import camera_rects, candidate_pairs, cast, lida
 from h3o.data.synthetic.render import shade
 from h3o.data.synthetic.scene import sample_scene
 from h3o.data.synthetic.segmenter import segmenter_labels
-from h3o.geometry import GridConfig, pixel_rays, project_points, scale_intrinsics, voxel_centres
 
 SPLIT_IDS = {"train": 0, "val": 1}
 LIDAR_BEAMS = np.deg2rad(np.linspace(10.0, -30.0, 32))

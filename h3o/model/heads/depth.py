@@ -8,9 +8,9 @@ import torch
 from torch import Tensor
 
 from h3o.data.aux_labels import DEPTH_LABELS, LabelSpec
-from h3o.losses import depth_l1
 from h3o.metrics.reconstruction import DepthScores, depth_results, update_depth
 from h3o.model.heads.base import AuxHead, LossContext, RayFields
+from h3o.model.losses import depth_l1
 from h3o.model.render import composite
 
 
@@ -34,7 +34,7 @@ class DepthHeadConfig:
     rendered depth against the LiDAR depth either way."""
 
     def check(self) -> None:
-        """Value checks run when the config is loaded (``h3o.config.check_values``)."""
+        """Value checks run when the config is loaded (``h3o.config.load.load_config``)."""
         if self.target not in ("lidar", "voxel_entry"):
             raise ValueError(f"target must be 'lidar' or 'voxel_entry', got {self.target!r}")
 

@@ -8,11 +8,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from h3o.core.geometry import full_precision
 from h3o.data.aux_labels import NORMAL_LABELS, LabelSpec
-from h3o.geometry import full_precision
-from h3o.losses import normal_loss
 from h3o.metrics.reconstruction import NormalScores, normals_results, update_normals
 from h3o.model.heads.base import AuxHead, LossContext, RayFields
+from h3o.model.losses import normal_loss
 from h3o.model.render import composite
 
 

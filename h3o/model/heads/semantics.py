@@ -8,12 +8,12 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from h3o.core.structured import check_values
 from h3o.data.aux_labels import DENSE_SEMANTIC_LABELS, SEMANTIC_LABELS, LabelSpec
 from h3o.data.classes import IGNORE_INDEX
-from h3o.losses import semantic_ce
 from h3o.metrics.reconstruction import SemanticScores2D, semantics_results
 from h3o.model.heads.base import AuxHead, LossContext, RayFields
-from h3o.structured import check_values
+from h3o.model.losses import semantic_ce
 
 
 @dataclass
@@ -38,7 +38,7 @@ class SemanticHeadConfig:
     3D labels. Pairs with ``model.renderer.density_from: occupancy``."""
 
     def check(self) -> None:
-        """Value checks run when the config is loaded (``h3o.config.check_values``)."""
+        """Value checks run when the config is loaded (``h3o.config.load.load_config``)."""
         if not 0.0 < self.alpha <= 1.0:
             raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
         if self.weight < 0:

@@ -11,7 +11,7 @@ keyframes of its scene, expressed in the ego frame of the current keyframe (the 
 3. origins with |x| >= 39 m or |y| >= 39 m are dropped;
 4. if more than 8 remain, 8 are kept, at indices ``round(linspace(0, n - 1, 8))``.
 
-The tables are read with ``NuScenesTables`` (h3o.data.nuscenes_tables, plain JSON, no nuscenes-devkit).
+The tables are read with ``NuScenesTables`` (h3o.data.nuscenes.tables, plain JSON, no nuscenes-devkit).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from h3o.data.nuscenes_tables import NuScenesTables, inv_rigid
+from h3o.data.nuscenes.tables import NuScenesTables, inv_rigid
 
 MAX_ORIGINS = 8
 """SparseOcc keeps at most 8 origins per sample."""

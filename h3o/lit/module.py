@@ -12,17 +12,17 @@ import lightning as L
 import torch
 from torch import nn
 
-from h3o.checkpoints import nonfinite_tensors
+from h3o.core.geometry import full_precision
+from h3o.core.structured import check_values
 from h3o.data.aux_labels import DEPTH_LABELS
-from h3o.geometry import full_precision
-from h3o.losses import lovasz_softmax, occupancy_ce
+from h3o.lit.checkpoints import nonfinite_tensors
+from h3o.lit.optim import OptimConfig, lr_factor
 from h3o.metrics import Occ3DMIoU, RayIoU, ReconstructionFScore, SSCMetric, expand_baseline, lidar_origin
 from h3o.metrics.reconstruction import build_reconstruction_metrics, reconstruction_results, update_from_maps
 from h3o.metrics.report import results_from_metrics, ssc_results
 from h3o.model.decision import decide
+from h3o.model.losses import lovasz_softmax, occupancy_ce
 from h3o.model.net import H3ONet, ModelConfig, build_renderer
-from h3o.optim import OptimConfig, lr_factor
-from h3o.structured import check_values
 
 
 def _world_size() -> int:
@@ -38,7 +38,7 @@ def _any_rank(device: torch.device, *flags: bool) -> tuple[bool, ...]:
 
 
 class H3OModule(L.LightningModule):
-    """H3O training/evaluation. ``cfg`` is the full config (``h3o.config.Config``) as a plain dict or object."""
+    """H3O training/evaluation. ``cfg`` is the full config (``h3o.config.schema.Config``) as a plain dict or object."""
 
     def __init__(self, model: ModelConfig, optim: OptimConfig, free_id: int, class_names: list[str],
                  extra_heads: dict | None = None):

@@ -33,7 +33,7 @@ class GridConfig:
     """Edge length of one (cubic) voxel in metres."""
 
     def check(self) -> None:
-        """Value checks run when the config is loaded (``h3o.config.check_values``)."""
+        """Value checks run when the config is loaded (``h3o.config.load.load_config``)."""
         if len(self.range_min) != 3 or len(self.range_max) != 3:
             raise ValueError(f"range_min/range_max take 3 values (x, y, z), got {list(self.range_min)}, {list(self.range_max)}")
         if not self.voxel_size > 0:

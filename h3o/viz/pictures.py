@@ -1,6 +1,6 @@
 """Pictures of a trained H3OModule on samples: run the model (occupancy and, with a renderer, the
-rendered 2D maps) and draw every ``h3o.viz`` figure of the result (``python -m h3o.evaluate --viz N``,
-the notebooks). ``h3o.viz`` only draws arrays; this module runs the model."""
+rendered 2D maps) and draw every ``h3o.viz.figures`` figure of the result (``python -m h3o.evaluate --viz N``,
+the notebooks). ``h3o.viz.figures`` only draws arrays; this module runs the model."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import torch
 
 from h3o.data.classes import OCC3D_CLASSES
-from h3o.viz import (
+from h3o.viz.figures import (
     plot_bev,
     plot_camera_overlay,
     plot_iou_bars,

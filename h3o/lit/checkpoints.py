@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from h3o.structured import MISSING, config_differences
+from h3o.core.structured import MISSING, config_differences
 
 SAFE_GLOBALS: list = []
 """Classes allowed in checkpoints beyond torch's weights-only defaults (none needed with Lightning 2.6)."""
@@ -93,6 +93,6 @@ def check_compatible(ck: dict, path: str | Path, model_cfg) -> list[str]:
 
 def config_diff(a, b, prefix: str) -> list[str]:
     """Differences between config dicts ``a`` (now) and ``b`` (checkpoint), sorted by key, as
-    ``"<key>: <value> in checkpoint, <value> now"`` (``h3o.structured.config_differences``)."""
+    ``"<key>: <value> in checkpoint, <value> now"`` (``h3o.core.structured.config_differences``)."""
     diffs = [(key, old, None if new is MISSING else new) for key, old, new in config_differences(b, a, prefix)]
     return [f"{key}: {old!r} in checkpoint, {new!r} now" for key, old, new in sorted(diffs, key=lambda d: d[0]) if old != new]

@@ -10,10 +10,10 @@ import lightning as L
 import torch
 from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
 
+from h3o.core.io import atomic_write_text
 from h3o.data.aux_labels import DEFAULT_LABELS
 from h3o.data.contract import collate
 from h3o.data.dataset import PreparedDataset, occ_budget_tokens
-from h3o.data.io import atomic_write_text
 from h3o.data.prepared import read_meta, read_split
 from h3o.data.synthetic import SyntheticConfig, ensure_dataset
 from h3o.data.transforms import Transform, TransformConfig

@@ -1,4 +1,4 @@
-"""Headless pictures of occupancy, rendered maps and metrics, from arrays (``h3o.pictures`` runs a model and draws them).
+"""Headless pictures of occupancy, rendered maps and metrics, from arrays (``h3o.viz.pictures`` runs a model and draws them).
 
 Array functions (``bev_labels``, ``bev_errors``, ``colorize``, ``project_occupancy``, ...) are plain
 numpy/torch; ``plot_*`` functions return a ``matplotlib.figure.Figure`` built without pyplot (no global
@@ -17,13 +17,13 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
+from h3o.core.geometry import project_points, voxel_centres
 from h3o.data.aux_labels import DEFAULT_LABELS
 from h3o.data.classes import IGNORE_INDEX, OCC3D_CLASSES
 from h3o.data.colours import IGNORE_RGB, OCC3D_PALETTE, colorize, normals_rgb, palette  # noqa: F401 (re-exported)
 from h3o.data.colours import as_numpy as _np
 from h3o.data.contract import IMAGENET_MEAN, IMAGENET_STD
 from h3o.data.lidar2d import zbuffer
-from h3o.geometry import project_points, voxel_centres
 
 ERROR_RGB = np.array([[255, 255, 255], [170, 170, 170], [230, 60, 40], [40, 90, 230], [250, 170, 0]], np.uint8)
 """Colours of the ``bev_errors`` codes: both free, correct, false positive, false negative, wrong class."""

@@ -1,16 +1,11 @@
-"""Run folders and the Trainer that writes them, and the pieces that make a killed run resumable.
-
-- ``run_dir_of``, ``check_against_dataset`` (config vs dataset), ``build_trainer`` (the training
-  Trainer of a run folder, or an evaluation Trainer without loggers and checkpoints) and
-  ``drop_untracked_best`` (resume clean-up): shared by ``h3o.training``, ``h3o.evaluation`` and the commands.
+"""The training Trainer of a run folder (checkpoints, CSV and TensorBoard logs), and the pieces that make a
+killed run resumable.
 
 - ``ResumableCSVLogger``: Lightning's CSVLogger deletes ``metrics.csv`` when its folder is not empty
   ("Previous log files in this directory will be deleted"), so a resume lost every row logged before
   the kill. This one keeps the rows up to the checkpoint's step and appends; rows of steps after the
   checkpoint (logged before the kill, run again after the resume) are dropped, so every logged step
   appears once. Rows are flushed as they are logged, so a kill loses none that a checkpoint covers.
-- ``code_version``: a fingerprint of the h3o sources a run trained with (in its ``results.json``), so
-  a sweep can tell a result trained on other code from a current one.
 - ``LastCheckpoint``: the single callback writing ``last.ckpt`` (so two ``save_last`` callbacks no
   longer leave a stale ``last-v1.ckpt``), and only with states that trained (see its docstring).
 """
@@ -18,8 +13,6 @@
 from __future__ import annotations
 
 import csv
-import functools
-import hashlib
 import io
 import os
 from pathlib import Path
@@ -30,22 +23,9 @@ from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.loggers.csv_logs import ExperimentWriter
 
-from h3o.config import Config
-from h3o.data.prepared import read_meta
-from h3o.hardware import resolve_and_report
+from h3o.config.schema import Config, trainer_device_args
 
 TRAIN_PREFIX = "train/"
-
-
-@functools.lru_cache(maxsize=1)
-def code_version() -> str:
-    """12 hex digits of the SHA-256 of the h3o package's Python sources (their paths and contents):
-    it changes with any code change and with nothing else (docs, configs, git history)."""
-    root = Path(__file__).resolve().parent
-    h = hashlib.sha256()
-    for f in sorted(root.rglob("*.py")):
-        h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
-    return h.hexdigest()[:12]
 
 
 class _ResumingWriter(ExperimentWriter):
@@ -186,64 +166,13 @@ class LastCheckpoint(L.Callback):
             self._write(trainer)  # just after one): a state dumped at a save point, not yet written
 
 
-def run_dir_of(cfg: Config) -> Path:
-    """The run folder ``out_dir/name``."""
-    return Path(cfg.out_dir) / cfg.name
-
-
-def check_against_dataset(cfg: Config) -> None:
-    """The model's grid and class count must equal the dataset's; say which key differs."""
-    meta = read_meta(cfg.data.root)
-    g = cfg.model.grid
-    problems = []
-    if meta.num_classes != cfg.model.num_classes:
-        problems.append(f"model.num_classes={cfg.model.num_classes} but the dataset has {meta.num_classes} classes")
-    for key, mine, theirs in [("range_min", g.range_min, meta.range_min), ("range_max", g.range_max, meta.range_max)]:
-        if any(abs(float(a) - float(b)) > 1e-6 for a, b in zip(mine, theirs)):
-            problems.append(f"model.grid.{key}={list(mine)} but the dataset's is {list(theirs)}")
-    if abs(g.voxel_size - meta.voxel_size) > 1e-9:
-        problems.append(f"model.grid.voxel_size={g.voxel_size} but the dataset's is {meta.voxel_size}")
-    if problems:
-        raise SystemExit(f"error: config does not match dataset {cfg.data.root}: " + "; ".join(problems))
-
-
-def drop_untracked_best(ck: dict, ckpt_dir: Path) -> None:
-    """Remove the best-*.ckpt files that the resumed checkpoint does not know: they were written after
-    it (before a kill), the resume redoes that work, and the best callback would otherwise save its
-    own copy beside them (``best-...-v1.ckpt``)."""
-    if int(os.environ.get("LOCAL_RANK", "0")) != 0 or int(os.environ.get("NODE_RANK", "0")) != 0:
-        return
-    known = set()
-    for key, state in (ck.get("callbacks") or {}).items():
-        if "val/miou" in str(key) and isinstance(state, dict):
-            known |= {Path(p).name for p in (state.get("best_k_models") or {})}
-            known.add(Path(str(state.get("best_model_path") or "")).name)
-    for p in ckpt_dir.glob("best-*.ckpt"):
-        if p.name not in known:
-            p.unlink(missing_ok=True)
-
-
-def build_trainer(cfg: Config, run_dir: Path | None, extra_callbacks=(), resume_step: int | None = None) -> L.Trainer:
-    """The Trainer of a run folder ``run_dir`` (checkpoints, CSV and TensorBoard logs), or with
-    ``run_dir=None`` an evaluation Trainer (no loggers, checkpoints or callbacks). Both take the
-    devices, strategy, precision and validation limit from ``cfg.trainer``.
+def build_trainer(cfg: Config, run_dir: Path, extra_callbacks=(), resume_step: int | None = None) -> L.Trainer:
+    """The training Trainer of the run folder ``run_dir`` (checkpoints, CSV and TensorBoard logs); devices,
+    strategy, precision and validation limit as ``cfg.trainer`` says (``trainer_device_args``).
 
     ``resume_step``: the global step of the checkpoint being resumed (the CSV history is kept up to it).
     """
     tc = cfg.trainer
-    precision, _ = resolve_and_report(tc.precision, tc.accelerator)  # 'auto' -> the device's precision
-    common = dict(
-        accelerator=tc.accelerator,
-        devices=tc.devices,
-        num_nodes=tc.num_nodes,
-        strategy=tc.strategy,
-        precision=precision,
-        limit_val_batches=tc.limit_val_batches,
-        enable_progress_bar=tc.progress_bar,
-        enable_model_summary=False,
-    )
-    if run_dir is None:
-        return L.Trainer(**common, logger=False, enable_checkpointing=False)
     ckpt_dir = run_dir / "checkpoints"
     callbacks = [
         ModelCheckpoint(dirpath=ckpt_dir, filename="best-{epoch:03d}-{step:06d}", monitor="val/miou", mode="max", save_top_k=1),
@@ -269,5 +198,5 @@ def build_trainer(cfg: Config, run_dir: Path | None, extra_callbacks=(), resume_
         callbacks=callbacks,
         logger=loggers,
         use_distributed_sampler=False,  # the training sampler shards itself (EpochSampler), validation's is set by the datamodule
-        **common,
+        **trainer_device_args(tc),
     )

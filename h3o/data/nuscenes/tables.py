@@ -1,6 +1,6 @@
 """The nuScenes JSON tables, read without nuscenes-devkit: ``NuScenesTables`` (records indexed by token,
-poses as 4x4 matrices) and the lidarseg -> Occ3D class map. Used by the converter (``h3o.data.nuscenes``)
-and by the RayIoU origins of the evaluation (``h3o.data.nuscenes_poses``).
+poses as 4x4 matrices) and the lidarseg -> Occ3D class map. Used by the converter (``h3o.data.nuscenes.converter``)
+and by the RayIoU origins of the evaluation (``h3o.data.nuscenes.poses``).
 """
 
 from __future__ import annotations
@@ -12,11 +12,11 @@ import numpy as np
 import torch
 from kornia.geometry.conversions import quaternion_to_rotation_matrix
 
+from h3o.core.geometry import invert_rigid
 from h3o.data.classes import IGNORE_INDEX, OCC3D_CLASSES
 from h3o.data.convert import read_json_table
-from h3o.geometry import invert_rigid
 
-log = logging.getLogger("h3o.data.nuscenes")  # the converter's logger: its warnings land in the conversion log
+log = logging.getLogger("h3o.data.nuscenes.converter")  # the converter's logger: its warnings land in the conversion log
 
 _O = {name: i for i, name in enumerate(OCC3D_CLASSES)}
 LIDARSEG_TO_OCC3D: dict[str, int] = {
@@ -84,7 +84,7 @@ def pose_matrix(rec: dict) -> np.ndarray:
 
 
 def inv_rigid(T: np.ndarray) -> np.ndarray:
-    """Inverse (4, 4) float64 of a rigid transform (4, 4), [R^T | -R^T t] (``h3o.geometry.invert_rigid``)."""
+    """Inverse (4, 4) float64 of a rigid transform (4, 4), [R^T | -R^T t] (``h3o.core.geometry.invert_rigid``)."""
     return invert_rigid(torch.as_tensor(np.asarray(T, np.float64))).numpy()
 
 

@@ -38,7 +38,7 @@ class OptimConfig:
     """What a NaN/Inf loss does: 'raise' (stop, naming the term) or 'skip' (skip the step with a warning)."""
 
     def check(self) -> None:
-        """Value checks run when the config is loaded (``h3o.config.check_values``)."""
+        """Value checks run when the config is loaded (``h3o.config.load.load_config``)."""
         if self.on_nonfinite not in ("raise", "skip"):
             raise ValueError(f"on_nonfinite must be 'raise' or 'skip', got {self.on_nonfinite!r}")
         if not self.lr > 0 or self.weight_decay < 0 or self.backbone_lr_mult < 0 or self.grad_clip < 0 or self.warmup_steps < 0:

@@ -7,22 +7,22 @@ from typing import Iterator
 
 import torch
 
-from h3o.checkpoints import CheckpointError, check_compatible, read_checkpoint
+from h3o.core.hardware import amp_of_precision, autocast_ctx
+from h3o.core.structured import dataclass_from_dict
 from h3o.data.contract import collate
 from h3o.data.dataset import PreparedDataset
 from h3o.data.transforms import Transform
-from h3o.hardware import amp_of_precision, autocast_ctx
-from h3o.lit import H3OModule
+from h3o.lit.checkpoints import CheckpointError, check_compatible, read_checkpoint
+from h3o.lit.module import H3OModule
+from h3o.lit.optim import OptimConfig
 from h3o.model.fold import fold_batchnorm
 from h3o.model.net import ModelConfig
-from h3o.optim import OptimConfig
-from h3o.structured import dataclass_from_dict
 
 
 def load_module(ckpt: str | Path | dict, map_location: str = "cpu") -> H3OModule:
     """Rebuild an H3OModule from a checkpoint written by ``h3o.fit`` (its own saved config).
 
-    ``ckpt``: a path, or a dict already returned by ``h3o.checkpoints.read_checkpoint`` (so a command
+    ``ckpt``: a path, or a dict already returned by ``h3o.lit.checkpoints.read_checkpoint`` (so a command
     reads each file once). Raises ``CheckpointError`` (a ValueError) for a missing, unsafe, non-finite or
     foreign checkpoint.
     """
@@ -45,7 +45,7 @@ def with_decision(module: H3OModule, decision) -> H3OModule:
 
 def load_weights_into(module: H3OModule, ckpt: str | Path) -> list[str]:
     """Load a checkpoint's weights into ``module`` built from another config that differs from the
-    checkpoint's only in training-only keys (``h3o.checkpoints.TRAINING_ONLY_KEYS``: loss weights,
+    checkpoint's only in training-only keys (``h3o.lit.checkpoints.TRAINING_ONLY_KEYS``: loss weights,
     renderer settings, which auxiliary heads are on), e.g. to diagnose a trained model under other
     loss weights. A head enabled in ``module`` but absent from the checkpoint is refused (its weights
     would stay random); a head of the checkpoint that ``module`` lacks is dropped.
@@ -76,7 +76,7 @@ def prepare_for_inference(module: H3OModule) -> H3OModule:
 def predict_split(module: H3OModule, dataset: PreparedDataset, batch_size: int = 1, device: str = "cpu", num_workers: int = 0,
                   precision: str = "32-true") -> Iterator[dict]:
     """Yield ``{"token", "pred" (X, Y, Z) uint8 class ids, "gt", "mask_camera"}`` per sample, the
-    network run under ``precision`` (a resolved Lightning precision: see ``h3o.hardware``)."""
+    network run under ``precision`` (a resolved Lightning precision: see ``h3o.core.hardware``)."""
     module = module.to(device).eval()
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate)
     for batch in loader:

@@ -16,9 +16,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from h3o.core.io import load_npz
 from h3o.data.classes import OCC3D_CLASSES, OCC3D_FREE
-from h3o.data.io import load_npz
-from h3o.data.nuscenes_poses import KeyframeOrigins
+from h3o.data.nuscenes.poses import KeyframeOrigins
 from h3o.metrics import Occ3DMIoU, RayIoU, ReconstructionFScore, expand_baseline, height_baseline
 from h3o.metrics.report import results_from_metrics
 

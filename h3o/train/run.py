@@ -17,15 +17,18 @@ import torch
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf
 
-from h3o.checkpoints import read_compatible
-from h3o.config import Config, to_object
-from h3o.data.io import atomic_write_json, atomic_write_text
+from h3o.config.dataset_match import check_against_dataset
+from h3o.config.schema import Config, to_object
+from h3o.core.hardware import resolve_and_report
+from h3o.core.io import atomic_write_json, atomic_write_text
+from h3o.data.datamodule import H3ODataModule, prepare_data_root
 from h3o.data.prepared import read_meta
-from h3o.datamodule import H3ODataModule, prepare_data_root
-from h3o.evaluation import evaluate_module_on_split, log_inverse_class_weights
-from h3o.hardware import resolve_and_report
-from h3o.lit import H3OModule
-from h3o.runs import LastCheckpoint, build_trainer, check_against_dataset, code_version, drop_untracked_best, run_dir_of
+from h3o.eval.label_stats import log_inverse_class_weights
+from h3o.eval.validate import evaluate_module_on_split
+from h3o.lit.checkpoints import read_compatible
+from h3o.lit.module import H3OModule
+from h3o.train.folder import code_version, drop_untracked_best, run_dir_of
+from h3o.train.trainer import LastCheckpoint, build_trainer
 
 
 class Preempted(SystemExit):
@@ -68,7 +71,7 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
     requested = cfg.trainer.precision
     cfg.trainer.precision, _ = resolve_and_report(requested, cfg.trainer.accelerator)
     sized = cfg.trainer.by_precision.get(cfg.trainer.precision) if requested == "auto" else None
-    if sized:  # already merged by h3o.config.load_config
+    if sized:  # already merged by h3o.config.load.load_config
         print(f"[h3o] trainer.by_precision.{cfg.trainer.precision} applies: "
               + ", ".join(f"{k}={v}" for k, v in sized.items()) + " (command-line overrides win)", flush=True)
     run_dir = run_dir_of(cfg)

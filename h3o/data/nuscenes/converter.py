@@ -14,23 +14,20 @@ up to ~40 ms apart from the LiDAR while the car moves). See docs/DATASETS.md.
 
 from __future__ import annotations
 
-import argparse
 import logging
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from h3o.core.io import load_npz
 from h3o.data.aux_labels import DEFAULT_LABELS, DENSE_SEMANTIC_LABELS
 from h3o.data.classes import IGNORE_INDEX, OCC3D_CLASSES, OCC3D_FREE
 from h3o.data.convert import (
     SampleError,
-    add_conversion_args,
     convert_splits,
     image_size,
-    run_cli,
 )
-from h3o.data.io import load_npz
 from h3o.data.lidar2d import (
     estimate_normals,
     label_intrinsics_for,
@@ -38,8 +35,8 @@ from h3o.data.lidar2d import (
     load_normal_map,
     project_lidar_labels,
 )
-from h3o.data.nuscenes_splits import VERSION_SPLITS, split_of_scene
-from h3o.data.nuscenes_tables import NuScenesTables, inv_rigid
+from h3o.data.nuscenes.splits import VERSION_SPLITS, split_of_scene
+from h3o.data.nuscenes.tables import NuScenesTables, inv_rigid
 from h3o.data.prepared import (
     DatasetMeta,
     sample_dir,
@@ -48,7 +45,7 @@ from h3o.data.prepared import (
     write_sample_json,
 )
 
-log = logging.getLogger("h3o.data.nuscenes")
+log = logging.getLogger("h3o.data.nuscenes.converter")
 
 CAMERAS = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"]
 OCC3D_RANGE_MIN = [-40.0, -40.0, -1.0]
@@ -276,22 +273,3 @@ def convert(nusc_root, occ3d_gts, version, out, label_size=DEFAULT_LABEL_SIZE, n
                              Path(normals_dir) if normals_dir else None, sweeps, Path(seg_dir) if seg_dir else None)
     return convert_splits(splits, conv, out, skip_bad=skip_bad, workers=workers, desc="nuScenes",
                           estimated_normals=normals_dir is None)
-
-
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m h3o.data.nuscenes", description=__doc__.split("\n")[0])
-    p.add_argument("--nusc-root", required=True, help="nuScenes folder with samples/, sweeps/, <version>/")
-    p.add_argument("--occ3d-gts", required=True, help="Occ3D-nuScenes gts/ folder: scene-*/<token>/labels.npz")
-    p.add_argument("--version", default="v1.0-trainval", choices=sorted(VERSION_SPLITS))
-    p.add_argument("--out", required=True, help="prepared-dataset folder to write")
-    p.add_argument("--sweeps", type=int, default=0, help="also project K previous LiDAR sweeps (depth only)")
-    p.add_argument("--seg-dir", help="per-camera 2D semantic maps in Occ3D classes (a segmenter's output), laid out "
-                   "like --normals-dir: D/<sample_data filename without suffix>.png|.npy -> labels2d.npz semantics_dense")
-    add_conversion_args(p, DEFAULT_LABEL_SIZE, "precomputed normal maps (see docs/DATASETS.md)")
-    a = p.parse_args(argv)
-    return run_cli(lambda: convert(a.nusc_root, a.occ3d_gts, a.version, a.out, tuple(a.label_size),
-                                   a.normals_dir, a.sweeps, a.skip_bad, a.workers, a.limit, a.seg_dir), a.verbose)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -1,0 +1,138 @@
+"""Running a sweep: each run trains in a fresh child process (its own peak memory; a hard crash fails only that
+run), finished runs are skipped, interrupted ones resumed, a run trained with other settings or code is
+reported, and the tables are rewritten after every run."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import sys
+import traceback
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from h3o.config.schema import Config
+from h3o.core.io import atomic_write_text
+from h3o.core.structured import MISSING, config_differences
+from h3o.sweeps.plan import Run, Sweep, plan_runs
+from h3o.sweeps.tables import write_tables
+from h3o.train.folder import code_version
+from h3o.train.run import fit
+
+
+def read_results(run_dir: Path) -> dict | None:
+    p = run_dir / "results.json"
+    if not p.is_file():
+        return None
+    try:
+        return json.loads(p.read_text())
+    except (json.JSONDecodeError, OSError):
+        return None
+
+
+# where a run's files go, not what it trains: a finished run folder copied from another sweep (the
+# same variant at the same seed under another name) counts as done
+
+
+RUN_PLACE_KEYS = ("name", "out_dir")
+
+
+def stale_keys(run_dir: Path, cfg: DictConfig) -> list[str]:
+    """Dotted keys whose value in ``run_dir/config.yaml`` differs from ``cfg`` (keys that the stored
+    config lacks, added to the schema since, and ``RUN_PLACE_KEYS`` are not counted)."""
+    p = run_dir / "config.yaml"
+    if not p.is_file():
+        return []
+    stored = OmegaConf.to_container(OmegaConf.load(p), resolve=True)
+    planned = OmegaConf.to_container(cfg, resolve=True)
+    return [key for key, _, now in config_differences(stored, planned)
+            if now is not MISSING and key not in RUN_PLACE_KEYS]
+
+
+def other_code(results: dict) -> str:
+    """'' when a finished run's ``results.json`` was written by the code installed now, else a note
+    naming both versions (``h3o.train.folder.code_version``; 'unknown' for results older than that key)."""
+    stored = results.get("code_version")
+    if stored == code_version():
+        return ""
+    return f"trained on code {stored or 'unknown'}, now {code_version()}"
+
+
+def _child(cfg_yaml: str, resume: bool, error_file: str) -> None:
+    """Child-process entry: one fit; a failure leaves its message in ``error_file``."""
+    try:
+        fit(OmegaConf.merge(OmegaConf.structured(Config), OmegaConf.create(cfg_yaml)), resume=resume, evaluate=True)
+    except BaseException as e:  # SystemExit from fit's checks included
+        Path(error_file).parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(Path(error_file), _describe_error(e) + "\n\n" + traceback.format_exc())
+        sys.exit(1)
+
+
+def _describe_error(e: BaseException) -> str:
+    msg = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {msg[-1] if msg else ''}"[:300]
+
+
+def execute_run(run: Run, isolate: bool = True) -> Run:
+    """Run (or resume, or skip) one run; sets ``status``, ``error`` and ``results``. Never raises
+    for a failing run (KeyboardInterrupt still stops the sweep)."""
+    done = read_results(run.run_dir)
+    if done is not None:
+        stale = stale_keys(run.run_dir, run.cfg)
+        if stale:  # never reuse a result trained with other settings under this run's name
+            run.status = "failed"
+            run.error = (f"{run.run_dir} finished with another config ({', '.join(stale[:5])}); "
+                         f"delete that folder or choose another --out")
+            return run
+        run.status, run.results = "skipped", done
+        # reused all the same (configs decide what a run is): a fix that changes results needs the
+        # folder moved aside, which this note prompts
+        run.error = other_code(done)
+        return run
+    resume = (run.run_dir / "checkpoints" / "last.ckpt").is_file()
+    error_file = run.run_dir / "sweep_error.txt"
+    error_file.unlink(missing_ok=True)
+    if isolate:
+        proc = mp.get_context("spawn").Process(target=_child, args=(OmegaConf.to_yaml(run.cfg), resume, str(error_file)))
+        proc.start()
+        try:
+            proc.join()
+        except KeyboardInterrupt:
+            proc.terminate()
+            proc.join()
+            raise
+        code = proc.exitcode
+        error = error_file.read_text().split("\n\n")[0] if error_file.is_file() else (
+            f"child process killed by signal {-code}" if code and code < 0 else f"child process exited with {code}" if code else "")
+    else:
+        error = ""
+        try:
+            fit(run.cfg, resume=resume, evaluate=True)
+        except KeyboardInterrupt:
+            raise
+        except BaseException as e:
+            error = _describe_error(e)
+            run.run_dir.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(error_file, error + "\n\n" + traceback.format_exc())
+    run.results = read_results(run.run_dir)
+    if run.results is None:
+        run.status, run.error = "failed", error or "no results.json was written"
+    else:
+        run.status = "done"
+    return run
+
+
+def run_sweep(sweep: Sweep, out_dir: str | Path | None = None, isolate: bool = True, log=print) -> list[Run]:
+    """Validate every run, then execute them in order, rewriting the tables after each run."""
+    out = Path(out_dir or sweep.out_dir)
+    runs = plan_runs(sweep, out)
+    out.mkdir(parents=True, exist_ok=True)
+    for i, run in enumerate(runs):
+        log(f"[sweep {sweep.name}] run {i + 1}/{len(runs)}: {run.variant} seed {run.seed} -> {run.run_dir}")
+        execute_run(run, isolate=isolate)
+        log(f"[sweep {sweep.name}] {run.variant} seed {run.seed}: {run.status}" + (f" ({run.error})" if run.error else ""))
+        write_tables(sweep, runs, out)
+    return runs
+
+

@@ -1,0 +1,167 @@
+"""A sweep file parsed and planned: ``Sweep`` (base configs, common overrides, named variants, seeds), its
+validation (``SweepError`` names the key), and the (variant, seed) ``Run`` list with each run's folder."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from h3o.config.load import load_config
+from h3o.core.structured import ConfigError
+
+SWEEP_KEYS = {"name", "description", "base", "overrides", "seeds", "out_dir", "variants"}
+
+
+VARIANT_KEYS = {"conf", "overrides"}
+
+
+class SweepError(ValueError):
+    """A sweep file is invalid; the message names the variant and the key or file."""
+
+
+@dataclass
+class Variant:
+    """One named setting of a sweep."""
+
+    name: str
+    """Variant name (a run folder name prefix, so letters, digits, ``_``, ``-``, ``.``)."""
+    conf: list[str] = field(default_factory=list)
+    """Config files applied after the sweep's base files."""
+    overrides: list[str] = field(default_factory=list)
+    """``key=value`` overrides applied after the sweep's common overrides."""
+
+
+@dataclass
+class Sweep:
+    """A parsed sweep file."""
+
+    name: str
+    """Sweep name (default: the file's stem)."""
+    base: list[str]
+    """Base config files of every run."""
+    overrides: list[str]
+    """``key=value`` overrides of every run (before each variant's own)."""
+    seeds: list[int]
+    """Seeds; each variant runs once per seed."""
+    out_dir: str
+    """Sweep folder: ``runs/`` (run folders), ``results.md``, ``results.csv``, ``runs.csv``."""
+    variants: list[Variant]
+    """The variants, in file order."""
+    description: str = ""
+    """Free text, copied into results.md."""
+
+
+@dataclass
+class Run:
+    """One (variant, seed) run and what became of it."""
+
+    variant: str
+    seed: int
+    run_dir: Path
+    cfg: DictConfig
+    status: str = "pending"
+    """'pending', 'done' (trained now), 'skipped' (finished earlier), 'failed'."""
+    error: str = ""
+    """Why it failed; for a skipped run trained on other code, that note (``other_code``)."""
+    results: dict | None = None
+
+
+
+
+def _str_list(value, where: str) -> list[str]:
+    if value is None:
+        return []
+    if isinstance(value, str):
+        return [value]
+    if not isinstance(value, (list, tuple)) or not all(isinstance(v, (str, int, float, bool)) for v in value):
+        raise SweepError(f"{where}: expected a list of strings, got {value!r}")
+    return [str(v) for v in value]
+
+
+def parse_sweep(data: dict, default_name: str = "sweep", base_dir: Path | None = None) -> Sweep:
+    """A Sweep from the plain dict of a sweep file (validates its structure, not the run configs).
+
+    Relative config paths are taken as they are (relative to the working directory, like h3o.fit's).
+    """
+    if not isinstance(data, dict):
+        raise SweepError(f"a sweep file must be a mapping, got {type(data).__name__}")
+    unknown = set(data) - SWEEP_KEYS
+    if unknown:
+        raise SweepError(f"unknown sweep key(s) {sorted(unknown)}; expected {sorted(SWEEP_KEYS)}")
+    seeds = data.get("seeds", [0])
+    if isinstance(seeds, int):
+        seeds = [seeds]
+    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
+        raise SweepError(f"seeds: expected a non-empty list of integers, got {seeds!r}")
+    if len(set(seeds)) != len(seeds):
+        raise SweepError(f"seeds: {seeds} repeats a seed")
+    raw_variants = data.get("variants")
+    if not isinstance(raw_variants, dict) or not raw_variants:
+        raise SweepError("variants: expected a non-empty mapping name -> {conf: [...], overrides: [...]}")
+    variants = []
+    for vname, v in raw_variants.items():
+        vname = str(vname)
+        if not vname or any(not (c.isalnum() or c in "_-.") for c in vname):
+            raise SweepError(f"variant '{vname}': a name may hold only letters, digits, '_', '-' and '.'")
+        if v is None or isinstance(v, list):  # shorthand: a plain list of overrides
+            v = {"overrides": v or []}
+        if not isinstance(v, dict):
+            raise SweepError(f"variant '{vname}': expected a mapping with conf/overrides or a list of overrides")
+        bad = set(v) - VARIANT_KEYS
+        if bad:
+            raise SweepError(f"variant '{vname}': unknown key(s) {sorted(bad)}; expected {sorted(VARIANT_KEYS)}")
+        variants.append(Variant(vname, _str_list(v.get("conf"), f"variant '{vname}': conf"),
+                                _str_list(v.get("overrides"), f"variant '{vname}': overrides")))
+    name = str(data.get("name") or default_name)
+    return Sweep(
+        name=name,
+        base=_str_list(data.get("base"), "base"),
+        overrides=_str_list(data.get("overrides"), "overrides"),
+        seeds=list(seeds),
+        out_dir=str(data.get("out_dir") or f"runs/sweeps/{name}"),
+        variants=variants,
+        description=str(data.get("description") or ""),
+    )
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    """Read and parse a sweep YAML file."""
+    p = Path(path)
+    if not p.is_file():
+        raise SweepError(f"sweep file {p} does not exist")
+    try:
+        data = OmegaConf.to_container(OmegaConf.load(p), resolve=True)
+    except Exception as e:
+        raise SweepError(f"sweep file {p}: cannot parse ({e})") from e
+    return parse_sweep(data, default_name=p.stem)
+
+
+def plan_runs(sweep: Sweep, out_dir: str | Path | None = None) -> list[Run]:
+    """Every (variant, seed) run with its validated config, in seed-major order (every variant at
+    the first seed, then at the next, ...): a sweep stopped part-way has compared every variant at
+    the same seeds.
+
+    Every config is loaded before any run starts; all problems are reported together.
+
+    Raises:
+        SweepError naming each failing variant and its key or file.
+    """
+    out = Path(out_dir or sweep.out_dir)
+    runs, problems = [], []
+    for v in sweep.variants:
+        for seed in sweep.seeds:
+            name = f"{v.name}-seed{seed}"
+            extra = [f"out_dir={out / 'runs'}", f"name={name}", f"seed={seed}"]
+            try:
+                cfg = load_config(sweep.base + v.conf, sweep.overrides + v.overrides + extra)
+            except ConfigError as e:
+                problems.append(f"variant '{v.name}': {e}")
+                break  # the other seeds of this variant fail the same way
+            runs.append(Run(v.name, seed, out / "runs" / name, cfg))
+    if problems:
+        raise SweepError("invalid sweep, no run started:\n  " + "\n  ".join(problems))
+    return sorted(runs, key=lambda r: sweep.seeds.index(r.seed))  # stable: variants keep their order
+
+
