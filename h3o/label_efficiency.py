@@ -10,61 +10,9 @@ mean over the variant's finished seeds, its error bar the std; a variant without
 from __future__ import annotations
 
 import argparse
-import csv
-import io
-import math
-import re
 from pathlib import Path
 
-from h3o.core.io import atomic_write_bytes
-
-VARIANT = re.compile(r"^f(?P<fraction>[0-9.]+)_(?P<kind>.+)$")
-LABELS = {"3d_only": "3D labels only", "lidar2d": "+ rendered heads, LiDAR 2D semantics",
-          "dense2d": "+ rendered heads, dense 2D semantics"}
-"""Legend text of the sweep's supervision names (others are shown as named)."""
-
-
-def series(csv_path: str | Path, metric: str) -> dict[str, list[tuple[float, float, float, int]]]:
-    """{supervision: [(fraction, mean, std, seeds), ...] sorted by fraction} of ``metric`` (a
-    results.csv column stem such as ``miou`` or ``rayiou``)."""
-    out: dict[str, list[tuple[float, float, float, int]]] = {}
-    with open(csv_path, newline="") as f:
-        for row in csv.DictReader(f):
-            m = VARIANT.match(row["variant"])
-            mean = row.get(f"{metric}_mean", "")
-            if m is None or not mean or int(row.get("seeds_ok") or 0) == 0:
-                continue
-            std = float(row.get(f"{metric}_std") or "nan")
-            out.setdefault(m["kind"], []).append((float(m["fraction"]), float(mean), 0.0 if math.isnan(std) else std,
-                                                  int(row["seeds_ok"])))
-    return {k: sorted(v) for k, v in out.items()}
-
-
-def plot(csv_path: str | Path, out: str | Path, metrics=(("miou", "mIoU (%)"), ("rayiou", "RayIoU (%)"))) -> dict:
-    """Write the plot (PNG) of ``metrics`` side by side; returns {metric: series}."""
-    import matplotlib  # deferred: only to draw
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # deferred: after matplotlib.use('Agg')
-
-    data = {m: series(csv_path, m) for m, _ in metrics}
-    fig, axes = plt.subplots(1, len(metrics), figsize=(5.2 * len(metrics), 3.8), squeeze=False)
-    for ax, (m, title) in zip(axes[0], metrics):
-        for kind, pts in data[m].items():
-            x, y, e = [p[0] for p in pts], [p[1] for p in pts], [p[2] for p in pts]
-            ax.errorbar(x, y, yerr=e, marker="o", capsize=3, label=LABELS.get(kind, kind))
-        ax.set_xscale("symlog", linthresh=0.05)
-        ax.set_xticks([0, 0.05, 0.2, 1.0], ["0", "0.05", "0.2", "1"])
-        ax.set_xlabel("share of training scenes with 3D labels")
-        ax.set_ylabel(title)
-        ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(Path(out), buf.getvalue())
-    return data
+from h3o.viz.curves import plot
 
 
 def main(argv=None) -> int:

@@ -6,7 +6,8 @@ import pytest
 import torch
 from test_lit_reconstruction import batch, tiny_cfg
 
-from h3o.diagnostics import feature_gradient_shares, format_shares, loss_terms_from_features, term_gradients
+from h3o.diagnostics import format_shares
+from h3o.lit.gradients import feature_gradient_shares, loss_terms_from_features, term_gradients
 from h3o.lit.module import H3OModule, OptimConfig
 
 

@@ -38,10 +38,23 @@ DEFERRED = {
     ("h3o.data.colours", "matplotlib.colors"): "only to draw a scalar map",
     ("h3o.eval.onnx", "onnxruntime"): "optional, only to check an exported file",
     ("h3o.eval.validate", "h3o.viz.pictures"): "matplotlib, only for evaluate --viz",
-    ("h3o.label_efficiency", "matplotlib"): "only to draw",
-    ("h3o.label_efficiency", "matplotlib.pyplot"): "only to draw (after matplotlib.use('Agg'))",
+    ("h3o.viz.curves", "matplotlib"): "only to draw",
+    ("h3o.viz.curves", "matplotlib.pyplot"): "only to draw (after matplotlib.use('Agg'))",
 }
 """(module, imported module) -> why the import waits until a function runs."""
+
+LAYERS = ["core", "data", "metrics", "model", "viz", "lit", "config", "eval", "train", "sweeps", "bench"]
+"""The layer folders of h3o, lowest first (docs/MODEL.md, "Layers", lists them in this order); the
+commands sit at the top level, above every layer. A library module imports only from its own layer
+and the layers below it."""
+
+MODEL_MD = Path(__file__).resolve().parent.parent / "docs" / "MODEL.md"
+
+
+def layer_of(module: str) -> int:
+    """The index of a module's layer in ``LAYERS``; ``len(LAYERS)`` for the top-level modules (the commands)."""
+    parts = module.split(".")
+    return LAYERS.index(parts[1]) if len(parts) > 2 or (len(parts) == 2 and parts[1] in LAYERS) else len(LAYERS)
 
 
 def _modules() -> dict[str, Path]:
@@ -182,3 +195,30 @@ def test_function_level_imports_are_only_the_listed_deferrals():
                 uncommented.append(f"{f.name}:{line}")
     assert found == set(DEFERRED), f"unlisted: {sorted(found - set(DEFERRED))}; listed but gone: {sorted(set(DEFERRED) - found)}"
     assert uncommented == [], f"deferred imports without a '# deferred: <why>' comment: {uncommented}"
+
+
+def test_every_module_sits_in_a_layer_folder_or_is_a_top_level_command():
+    mods = _modules()
+    folders = {m.split(".")[1] for m in mods if m.count(".") >= 2 or (m.count(".") == 1 and (PACKAGE / m.split(".")[1]).is_dir())}
+    assert folders == set(LAYERS), f"folders of h3o that are not layers: {sorted(folders - set(LAYERS))}; layers without a folder: {sorted(set(LAYERS) - folders)}"
+    top = sorted(m for m in mods if layer_of(m) == len(LAYERS) and m != "h3o")
+    assert [m for m in top if m not in COMMANDS] == [], "the top level of h3o holds only commands"
+
+
+def test_library_modules_import_only_their_layer_and_the_layers_below():
+    up = sorted(f"{m} -> {t}" for m, targets in graph().items() if m not in COMMANDS
+                for t in targets if layer_of(t) > layer_of(m))
+    assert up == [], "upward imports: " + ", ".join(up)
+
+
+def test_layer_rule_on_known_names():
+    assert layer_of("h3o.core.geometry") == 0 and layer_of("h3o.data.nuscenes.tables") == 1
+    assert layer_of("h3o.bench") == LAYERS.index("bench") and layer_of("h3o.fit") == len(LAYERS) == layer_of("h3o")
+
+
+def test_the_layer_table_of_model_md_lists_the_folders_in_order():
+    text = MODEL_MD.read_text()
+    section = text.split("\n## Layers\n", 1)[1].split("\n## ", 1)[0]
+    rows = [line for line in section.splitlines() if line.startswith("| `")]
+    listed = [row.split("|")[1].strip().strip("`").rstrip("/") for row in rows]
+    assert listed == LAYERS + ["h3o"], f"docs/MODEL.md's layer table lists {listed}"

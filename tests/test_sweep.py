@@ -237,7 +237,7 @@ def test_cli_dry_run_lists_runs_and_rejects_bad_file(tmp_path, capsys):
 
 
 def test_label_efficiency_plot_reads_the_sweep_table(tmp_path):
-    from h3o.label_efficiency import plot, series
+    from h3o.viz.curves import plot, series
 
     csv_path = tmp_path / "results.csv"
     csv_path.write_text(

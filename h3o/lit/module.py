@@ -1,8 +1,8 @@
-"""The LightningModule: composes H3ONet (inference graph) with the training-only renderer."""
+"""The LightningModule: H3ONet (the inference graph) with the training-only renderer, trained on
+``h3o.lit.objective``'s loss under ``h3o.lit.guard``'s step guard, validated with ``h3o.metrics.suite``."""
 
 from __future__ import annotations
 
-import functools
 import math
 import time
 import warnings
@@ -10,31 +10,19 @@ from dataclasses import asdict
 
 import lightning as L
 import torch
-from torch import nn
 
 from h3o.core.geometry import full_precision
 from h3o.core.structured import check_values
 from h3o.data.aux_labels import DEPTH_LABELS
 from h3o.lit.checkpoints import nonfinite_tensors
-from h3o.lit.optim import OptimConfig, lr_factor
-from h3o.metrics import Occ3DMIoU, RayIoU, ReconstructionFScore, SSCMetric, expand_baseline, lidar_origin
+from h3o.lit.guard import nonfinite_message, nonfinite_terms, restore_buffers, save_buffers, skip_verdict, world_size, zero_loss
+from h3o.lit.objective import loss_terms, occupancy_terms
+from h3o.lit.optim import OptimConfig, adamw_with_schedule, rebase_lrs
+from h3o.metrics import lidar_origin
 from h3o.metrics.reconstruction import build_reconstruction_metrics, reconstruction_results, update_from_maps
-from h3o.metrics.report import results_from_metrics, ssc_results
+from h3o.metrics.suite import OccupancySuite
 from h3o.model.decision import decide
-from h3o.model.losses import lovasz_softmax, occupancy_ce
 from h3o.model.net import H3ONet, ModelConfig, build_renderer
-
-
-def _world_size() -> int:
-    dist = torch.distributed
-    return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
-
-
-def _any_rank(device: torch.device, *flags: bool) -> tuple[bool, ...]:
-    """Each flag OR-ed over every rank of the process group (one all-reduce)."""
-    t = torch.tensor([float(f) for f in flags], device=device)
-    torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.MAX)
-    return tuple(bool(v) for v in t.tolist())
 
 
 class H3OModule(L.LightningModule):
@@ -59,11 +47,12 @@ class H3OModule(L.LightningModule):
         self.renderer = build_renderer(model, extra_heads, free_id)
         cw = torch.tensor(model.class_weights, dtype=torch.float32) if model.class_weights else None
         self.register_buffer("class_weights", cw, persistent=False)
-        self.val_miou = Occ3DMIoU(num_classes=model.num_classes, free_id=free_id)
+        g = model.grid
+        self.val_scores = OccupancySuite(model.num_classes, free_id, g.voxel_size, g.range_min, full=False)
+        """The 3D scores of a validation: mIoU, and after ``enable_full_eval`` every score of the suite."""
         # rendered maps of every enabled head scored against their labels at each validation
         self.val_recon = build_reconstruction_metrics(self.renderer.heads if self.renderer is not None else {}, model.num_classes, free_id)
-        self.eval_metrics: nn.ModuleDict | None = None
-        self.baseline_layers: torch.Tensor | None = None
+        self.full_eval = False
         self.eval_results: dict | None = None
         self._window_live = False  # a batch since the last optimiser step contributed a loss
         self.skipped_steps = 0
@@ -88,45 +77,24 @@ class H3OModule(L.LightningModule):
         """Also compute F-score, RayIoU and the height baseline in the next validation run
         (results in ``self.eval_results``, the format of ``h3o.metrics.report.results_from_metrics``)."""
         g = self.model_cfg.grid
-        K = self.model_cfg.num_classes
-        metrics = nn.ModuleDict({"fscore": ReconstructionFScore(g.voxel_size, g.range_min, free_id=self.free_id)})
-        if rayiou:
-            metrics["rayiou"] = RayIoU(K, self.free_id, g.voxel_size, g.range_min, origin=lidar_origin(self.class_names))
-        if self.free_id == 0:  # SemanticKITTI-style SSC labels: also the benchmark's own SSC metrics
-            metrics["ssc"] = SSCMetric(num_classes=K, empty_id=0)
-        if baseline_layers is not None:
-            metrics["baseline"] = Occ3DMIoU(num_classes=K, free_id=self.free_id)
-            self.baseline_layers = torch.as_tensor(baseline_layers).long()
-        self.eval_metrics = metrics.to(self.device)
+        self.val_scores = OccupancySuite(
+            self.model_cfg.num_classes, self.free_id, g.voxel_size, g.range_min, full=True, rayiou=rayiou,
+            ray_origin=lidar_origin(self.class_names), ssc=self.free_id == 0,  # SemanticKITTI-style labels: its SSC scores too
+            baseline_layers=baseline_layers,
+        ).to(self.device)
+        self.full_eval = True
 
     # ------------------------------------------------------------------ steps
     def forward(self, images, intrinsics, cam2ego):
         return self.net(images, intrinsics, cam2ego)
 
     def occupancy_terms(self, logits: torch.Tensor, batch: dict) -> tuple[dict[str, torch.Tensor], dict[str, float]]:
-        """The 3D loss terms of logits (B, K, X, Y, Z) against ``batch["occ"]`` and their weights:
-        {"occ": cross-entropy [, "lovasz": Lovasz-softmax if ``model.lovasz_weight`` > 0]}."""
-        mask = {"camera": batch.get("mask_camera"), "lidar": batch.get("mask_lidar"), "none": None}[self.model_cfg.occ_mask]
-        terms = {"occ": occupancy_ce(logits, batch["occ"], mask, self.class_weights)}
-        weights = {"occ": 1.0}
-        if self.model_cfg.lovasz_weight > 0:
-            terms["lovasz"] = lovasz_softmax(logits, batch["occ"], mask)
-            weights["lovasz"] = float(self.model_cfg.lovasz_weight)
-        return terms, weights
+        """``h3o.lit.objective.occupancy_terms`` with this module's config and class weights."""
+        return occupancy_terms(logits, batch, self.model_cfg, self.class_weights)
 
     def compute_losses(self, batch: dict, render: bool = True) -> dict[str, torch.Tensor]:
-        """Unweighted loss terms and the weighted total: {"occ": ..., head: ..., "total": ...}."""
-        feats, logits = self.net.features(batch["images"], batch["intrinsics"], batch["cam2ego"])
-        terms, weights3d = self.occupancy_terms(logits, batch)
-        total = sum(weights3d[k] * v for k, v in terms.items())
-        if render and self.renderer is not None:
-            aux, info = self.renderer(feats, batch, class_weights=self.class_weights, logits=logits)
-            weights = self.renderer.loss_weights()
-            for name, value in aux.items():
-                terms[name] = value
-                total = total + weights[name] * value
-        terms["total"] = total
-        return terms
+        """Unweighted loss terms and the weighted total: {"occ": ..., head: ..., "total": ...} (``h3o.lit.objective.loss_terms``)."""
+        return loss_terms(self.net, self.renderer, batch, self.model_cfg, self.class_weights, render)
 
     def training_step(self, batch, batch_idx):
         """The weighted loss of one batch, or a skipped step: on a 3D-only model a batch without any
@@ -138,36 +106,23 @@ class H3OModule(L.LightningModule):
         without 3D labels in a step that others supervise backpropagates its zero 3D loss. A skipping
         rank backpropagates a zero loss over every parameter, so the gradient all-reduce stays matched."""
         unlabelled = self.renderer is None and "has_occ" in batch and not bool(batch["has_occ"].any())
-        distributed = _world_size() > 1
+        distributed = world_size() > 1
         if unlabelled and not distributed:
             return None  # nothing supervises this batch: no forward pass either
-        # BatchNorm running statistics change in the forward pass, before the loss is known: keep a
-        # copy so that a rejected step leaves them (and so every later checkpoint) as they were
-        saved = {k: b.detach().clone() for k, b in self.named_buffers() if b is not None}
+        saved = save_buffers(self)
         terms = self.compute_losses(batch, render=True)
-        bad = [k for k, v in terms.items() if not torch.isfinite(v)]
-        bad_buffers = [k for k, b in self.named_buffers() if b is not None and b.is_floating_point() and not torch.isfinite(b).all()]
+        bad, bad_buffers = nonfinite_terms(terms, self)
         local_bad = bool(bad or bad_buffers)
-        any_bad, any_unlabelled = local_bad, unlabelled
-        if distributed:
-            any_bad, any_labelled = _any_rank(self.device, local_bad, not unlabelled)
-            any_unlabelled = not any_labelled
+        any_bad, any_unlabelled = skip_verdict(self.device, local_bad, unlabelled, distributed)
         if not (any_bad or any_unlabelled):
             bs = batch["images"].shape[0]
             for k, v in terms.items():
                 self.log(f"train/{k}", v.detach(), batch_size=bs, prog_bar=k in ("total", "occ"))
             self._window_live = True
             return terms["total"]
-        with torch.no_grad():
-            for k, b in self.named_buffers():
-                if k in saved:
-                    b.copy_(saved[k])
+        restore_buffers(self, saved)
         if any_bad:
-            if local_bad:
-                what = f"non-finite loss term(s) {bad}" if bad else f"non-finite BatchNorm statistics {bad_buffers[:3]}"
-            else:
-                what = "a non-finite loss on another rank"
-            msg = f"{what} at step {self.global_step} (samples {batch.get('token')})"
+            msg = nonfinite_message(bad, bad_buffers, local_bad, self.global_step, batch.get("token"))
             if self.optim_cfg.on_nonfinite == "raise":
                 raise FloatingPointError(
                     msg + "; the last checkpoint is the last finite state: lower optim.lr and --resume, "
@@ -175,11 +130,7 @@ class H3OModule(L.LightningModule):
                 )
             self.skipped_steps += 1
             warnings.warn(msg + "; step skipped")
-        if not distributed:
-            return None
-        # a zero loss that reaches every trainable parameter: each rank's backward then fires every
-        # DDP gradient hook (all-reduced zeros); optimizer_step drops the gradients before the update
-        return sum((p.sum() * 0.0 for p in self.parameters() if p.requires_grad), torch.zeros((), device=self.device))
+        return zero_loss(self, self.device) if distributed else None
 
     def optimizer_step(self, epoch, batch_idx, optimizer, optimizer_closure=None):
         """Lightning's step, except when every batch since the last step was skipped (``training_step``;
@@ -208,16 +159,7 @@ class H3OModule(L.LightningModule):
         if len(self.val_recon) and "label_intrinsics" in batch:
             self._update_reconstruction(feats, batch, logits)
         pred, gt, mask = self.predict_labels(feats, logits), batch["occ"], batch["mask_camera"]
-        self.val_miou.update(pred, gt, mask)
-        if self.eval_metrics is not None:
-            self.eval_metrics["fscore"].update(pred, gt, mask)
-            if "ssc" in self.eval_metrics:  # mask_camera = not .invalid for SemanticKITTI
-                self.eval_metrics["ssc"].update(pred, gt, None if mask is None else ~mask)
-            if "rayiou" in self.eval_metrics:
-                self.eval_metrics["rayiou"].update(pred, gt)
-            if "baseline" in self.eval_metrics:
-                base = expand_baseline(self.baseline_layers, gt.shape[1:]).to(gt.device)
-                self.eval_metrics["baseline"].update(base.expand_as(gt), gt, mask)
+        self.val_scores.update(pred, gt, mask)
 
     def predict_labels(self, feats: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
         """Class ids (B, X, Y, Z) int64 of every voxel: ``model.decision`` on the fp32 scoring logits."""
@@ -259,21 +201,13 @@ class H3OModule(L.LightningModule):
                     self.log(f"val/{k}", v, sync_dist=False)  # compute() already summed the states over ranks
             for metric in self.val_recon.values():
                 metric.reset()
-        if self.eval_metrics is not None:
-            m = self.eval_metrics
-            self.eval_results = results_from_metrics(
-                self.val_miou, m["fscore"], m["rayiou"] if "rayiou" in m else None, m["baseline"] if "baseline" in m else None,
-                self.class_names, self.free_id, self.baseline_layers, int(m["fscore"].compute()["num_samples"]),
-            )
-            if "ssc" in m:
-                self.eval_results["ssc"] = ssc_results(m["ssc"])
+        if self.full_eval:
+            self.eval_results = self.val_scores.results(self.class_names)
             if recon:
                 self.eval_results["reconstruction"] = recon
-            for metric in m.values():
-                metric.reset()
-        res = self.val_miou.compute()
+        res = self.val_scores.miou.compute()
         self.log("val/miou", res["miou"] * 100.0, prog_bar=True, sync_dist=False)
-        self.val_miou.reset()
+        self.val_scores.reset()
 
     def on_fit_start(self):
         self._fit_started = time.monotonic()
@@ -295,34 +229,10 @@ class H3OModule(L.LightningModule):
     def on_load_checkpoint(self, checkpoint):
         self._train_time_before = float(checkpoint.get("h3o_train_time_s", 0.0))
         self.skipped_steps = int(checkpoint.get("h3o_skipped_steps", 0))
-        # A resume trains with the current optim.lr / weight_decay (e.g. a saner lr after a
-        # divergence): the optimizer and scheduler states would otherwise bring back the old ones.
-        oc = self.optim_cfg
-        bases = [oc.lr * oc.backbone_lr_mult, oc.lr]
-        for opt in checkpoint.get("optimizer_states", []):
-            for g, base in zip(opt.get("param_groups", []), bases):
-                old = g.get("initial_lr") or g.get("lr") or base
-                g["lr"] = base * (g.get("lr", old) / old if old else 1.0)
-                g["initial_lr"] = base
-                g["weight_decay"] = oc.weight_decay
-        for sch in checkpoint.get("lr_schedulers", []):
-            if "base_lrs" in sch:
-                old = list(sch["base_lrs"])
-                sch["base_lrs"] = bases[: len(old)]
-                if "_last_lr" in sch:
-                    sch["_last_lr"] = [b * (lr / o if o else 1.0) for b, lr, o in zip(bases, sch["_last_lr"], old)]
+        rebase_lrs(checkpoint, self.optim_cfg)  # a resume trains with the current optim.lr / weight_decay
 
-    # ------------------------------------------------------------------ optim
     def configure_optimizers(self):
-        oc = self.optim_cfg
         bb = [p for p in self.net.backbone.parameters() if p.requires_grad]
         bb_ids = {id(p) for p in bb}
         rest = [p for p in self.parameters() if p.requires_grad and id(p) not in bb_ids]
-        opt = torch.optim.AdamW(
-            [{"params": bb, "lr": oc.lr * oc.backbone_lr_mult}, {"params": rest, "lr": oc.lr}],
-            lr=oc.lr,
-            weight_decay=oc.weight_decay,
-        )
-        total = max(1, int(self.trainer.estimated_stepping_batches))
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, functools.partial(lr_factor, warmup_steps=oc.warmup_steps, total_steps=total))
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+        return adamw_with_schedule(bb, rest, self.optim_cfg, int(self.trainer.estimated_stepping_batches))

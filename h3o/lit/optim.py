@@ -1,10 +1,13 @@
-"""The optimiser's settings (AdamW with cosine decay) and its learning-rate schedule: plain Python, so
-the config schema needs no Lightning."""
+"""The optimiser of training: its settings (AdamW with cosine decay), its learning-rate schedule, and the
+rebasing of a checkpoint's learning rates on resume. Torch only, so the config schema needs no Lightning."""
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
+
+import torch
 
 FINAL_LR_FRACTION = 0.01
 """The cosine decays to this fraction of the peak learning rate."""
@@ -43,3 +46,34 @@ class OptimConfig:
             raise ValueError(f"on_nonfinite must be 'raise' or 'skip', got {self.on_nonfinite!r}")
         if not self.lr > 0 or self.weight_decay < 0 or self.backbone_lr_mult < 0 or self.grad_clip < 0 or self.warmup_steps < 0:
             raise ValueError("lr must be > 0; weight_decay, backbone_lr_mult, grad_clip and warmup_steps >= 0")
+
+
+def adamw_with_schedule(backbone_params: list, other_params: list, oc: OptimConfig, total_steps: int) -> dict:
+    """Lightning's ``configure_optimizers`` answer: AdamW over two groups (the backbone at
+    ``lr * backbone_lr_mult``, then the rest at ``lr``), and ``lr_factor``'s schedule stepped per optimiser step."""
+    opt = torch.optim.AdamW(
+        [{"params": backbone_params, "lr": oc.lr * oc.backbone_lr_mult}, {"params": other_params, "lr": oc.lr}],
+        lr=oc.lr,
+        weight_decay=oc.weight_decay,
+    )
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, functools.partial(lr_factor, warmup_steps=oc.warmup_steps, total_steps=max(1, total_steps)))
+    return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+
+def rebase_lrs(checkpoint: dict, oc: OptimConfig) -> None:
+    """Rewrite a checkpoint's optimiser and scheduler states in place so that a resume trains with the
+    current ``optim.lr`` / ``weight_decay`` (e.g. a saner lr after a divergence): each group's learning
+    rate keeps its place in the schedule (its ratio to the old base) on the new base."""
+    bases = [oc.lr * oc.backbone_lr_mult, oc.lr]
+    for opt in checkpoint.get("optimizer_states", []):
+        for g, base in zip(opt.get("param_groups", []), bases):
+            old = g.get("initial_lr") or g.get("lr") or base
+            g["lr"] = base * (g.get("lr", old) / old if old else 1.0)
+            g["initial_lr"] = base
+            g["weight_decay"] = oc.weight_decay
+    for sch in checkpoint.get("lr_schedulers", []):
+        if "base_lrs" in sch:
+            old = list(sch["base_lrs"])
+            sch["base_lrs"] = bases[: len(old)]
+            if "_last_lr" in sch:
+                sch["_last_lr"] = [b * (lr / o if o else 1.0) for b, lr, o in zip(bases, sch["_last_lr"], old)]

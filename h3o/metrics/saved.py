@@ -19,8 +19,8 @@ from tqdm import tqdm
 from h3o.core.io import load_npz
 from h3o.data.classes import OCC3D_CLASSES, OCC3D_FREE
 from h3o.data.nuscenes.poses import KeyframeOrigins
-from h3o.metrics import Occ3DMIoU, RayIoU, ReconstructionFScore, expand_baseline, height_baseline
-from h3o.metrics.report import results_from_metrics
+from h3o.metrics import height_baseline
+from h3o.metrics.suite import OccupancySuite
 
 PRED_KEYS = ("semantics", "arr_0")
 GT_KEYS = ("semantics", "mask_camera")
@@ -55,11 +55,7 @@ def score_samples(
         ``rayiou``, ``rayiou_at`` {"1": ..., "2": ..., "4": ...}, ``baseline`` {``miou``,
         ``per_class_iou``, ``layer_classes``}.
     """
-    num_classes = len(class_names)
-    miou = Occ3DMIoU(num_classes, free_id)
-    fscore = ReconstructionFScore(voxel_size, range_min, free_id=free_id)
-    rayiou = RayIoU(num_classes, free_id, voxel_size, range_min) if compute_rayiou else None
-    base = Occ3DMIoU(num_classes, free_id) if baseline_layers is not None else None
+    suite = OccupancySuite(len(class_names), free_id, voxel_size, range_min, rayiou=compute_rayiou, baseline_layers=baseline_layers)
     n = 0
     it = samples
     if progress:
@@ -70,18 +66,13 @@ def score_samples(
         mask = s.get("mask_camera")
         mask = None if mask is None else torch.as_tensor(np.asarray(mask)).bool()[None]
         try:
-            miou.update(pred, gt, mask)
-            fscore.update(pred, gt, mask)
-            if rayiou is not None:
-                rayiou.update(pred, gt, s.get("ray_origins"))
-            if base is not None:
-                base.update(expand_baseline(baseline_layers, gt.shape[1:])[None], gt, mask)
+            suite.update(pred, gt, mask, s.get("ray_origins"))
         except ValueError as e:
             raise EvaluationInputError(f"sample {s.get('token', n)}: {e}") from e
         n += 1
     if n == 0:
         raise EvaluationInputError("no samples to evaluate")
-    return results_from_metrics(miou, fscore, rayiou, base, class_names, free_id, baseline_layers, n)
+    return suite.results(class_names, n)
 
 
 def npz_header(path: Path, keys) -> tuple[str, tuple, np.dtype]:
