@@ -1,0 +1,197 @@
+"""The user documentation holds current facts a reader can check: no words about how the project is
+developed (README.md, docs/, notebooks/), every relative link and image of README.md and docs/*.md
+resolves (anchors included), every ``python -m h3o.X`` command shown in README.md accepts ``--help``,
+and every config file named in README.md and docs/ exists."""
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+DOC_PAGES = [README, *sorted((ROOT / "docs").glob("*.md"))]
+NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
+DIARY_FILES = [README, *sorted((ROOT / "docs").rglob("*.md")), *NOTEBOOKS]
+
+# Words that describe the making of the project rather than the project (case-insensitive).
+DIARY = {
+    "a numbered session": r"\bsessions? \d",
+    "a working session": r"\b(this|next|previous|earlier|last|that) session\b",
+    "a helper": r"(?<!pose )(?<!autocast )\bhelpers?\b",
+    "an engineer": r"\bengineers?\b",
+    "an issue number": r"\bissues? #?\d",
+    "targets met or missed": r"\btargets?\b[^.\n]{0,60}\b(met|missed)\b",
+    "a met / missed verdict": r"\|\s*\**(met|missed|not met)\**\s*\|",
+    "superseded text": r"\bsuperseded\b",
+    "what landed when": r"\blanded (this|in|since|on)\b",
+    "development notes": r"LIBRARY-NOTES|\bdevelopment (VM|machine)\b",
+    "unfinished work": r"\bto be measured\b|\bmeasured yet\b|\bnot yet (been )?(run|measured|swept)\b|\bTODO\b|\bFIXME\b",
+    "a run in progress": r"(?<!`)\bpending\b(?!`)",
+}
+DIARY_RE = {what: re.compile(p, re.IGNORECASE) for what, p in DIARY.items()}
+
+# Links that point at a page removed while the section holding them is rewritten elsewhere:
+# (page, link target). Drop an entry once its link is gone.
+KNOWN_STALE_LINKS = {("docs/MODEL.md", "REFACTOR-CHECK.md")}
+
+FENCE = re.compile(r"^(```|~~~).*?^\1[^\n]*$", re.MULTILINE | re.DOTALL)
+INLINE_CODE = re.compile(r"`[^`\n]*`")
+LINK = re.compile(r"!?\[[^\]\n]*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
+HTML_SRC = re.compile(r"<(?:img|a)\b[^>]*?\b(?:src|href)=\"([^\"]+)\"", re.IGNORECASE)
+HEADING = re.compile(r"^(#{1,6})\s+(.*?)\s*#*\s*$", re.MULTILINE)
+COMMAND = re.compile(r"python -m (h3o(?:\.\w+)*)")
+CONF_PATH = re.compile(r"(?<![\w/.-])conf/[\w./-]+?\.ya?ml\b")
+
+
+def rel(path: Path) -> str:
+    return path.relative_to(ROOT).as_posix()
+
+
+def prose(text: str) -> str:
+    """Markdown without its fenced code blocks and inline code: where links and headings live."""
+    return INLINE_CODE.sub("", FENCE.sub("", text))
+
+
+def notebook_text(path: Path) -> str:
+    """Every cell's source and every text output of a notebook, as one string."""
+    nb = json.loads(path.read_text(encoding="utf-8"))
+    parts = []
+    for cell in nb["cells"]:
+        parts.append("".join(cell.get("source", "")))
+        for out in cell.get("outputs", []):
+            parts.append("".join(out.get("text", "")))
+            for value in out.get("data", {}).values():
+                if isinstance(value, (str, list)):
+                    parts.append("".join(value))
+    return "\n".join(parts)
+
+
+def slug(heading: str) -> str:
+    """GitHub's anchor of a heading: lower case, punctuation dropped, spaces to hyphens."""
+    text = re.sub(r"\[([^\]]*)\]\([^)]*\)", r"\1", heading)  # a link keeps its text
+    return re.sub(r"[^\w\- ]", "", text.strip().lower()).replace(" ", "-")
+
+
+def anchors(path: Path) -> set[str]:
+    seen: dict[str, int] = {}
+    out = set()
+    for _, title in HEADING.findall(FENCE.sub("", path.read_text(encoding="utf-8"))):
+        base = slug(title)
+        n = seen.get(base, 0)
+        seen[base] = n + 1
+        out.add(base if n == 0 else f"{base}-{n}")
+    return out
+
+
+def links(path: Path) -> list[str]:
+    text = prose(path.read_text(encoding="utf-8"))
+    return LINK.findall(text) + HTML_SRC.findall(text)
+
+
+def diary_hits(text: str) -> list[str]:
+    hits = []
+    for lineno, line in enumerate(text.splitlines(), 1):
+        for what, rx in DIARY_RE.items():
+            m = rx.search(line)
+            if m:
+                hits.append(f"line {lineno}: {what}: {m.group(0)!r} in {line.strip()[:120]!r}")
+    return hits
+
+
+def test_diary_patterns_catch_what_they_are_for():
+    for phrase in ["Measured in session 4", "sessions 4-5", "issue 11's targets", "see issue #7", "the helper's run",
+                   "four other engineers' jobs", "(target 2×: **missed**)", "| all heads ≤ 1.5× | 1.31× | met |",
+                   "superseded by the section above", "to be measured", "f0_dense2d | 1/3 (2 pending)", "This session found"]:
+        assert diary_hits(phrase), phrase
+    for phrase in ["the ONNX Runtime session is created", "pose helpers", "one autocast helper", "`pending`",
+                   "model.aux.depth.target: voxel_entry", "errors: correct / false occupied / missed / wrong class",
+                   "the SSC target of the official completion evaluation"]:
+        assert not diary_hits(phrase), phrase
+
+
+@pytest.mark.parametrize("path", DIARY_FILES, ids=lambda p: rel(p))
+def test_no_words_about_how_the_project_is_made(path):
+    text = notebook_text(path) if path.suffix == ".ipynb" else path.read_text(encoding="utf-8")
+    hits = diary_hits(text)
+    assert not hits, f"{rel(path)} speaks of how the project is developed:\n" + "\n".join(hits)
+
+
+def test_docs_pages_exist():
+    """The pages the README points users to, and no development notes beside them."""
+    names = {p.name for p in (ROOT / "docs").glob("*.md")}
+    assert {"MODEL.md", "DATASETS.md", "FORMAT.md", "EFFICIENCY.md", "SWEEPS.md"} <= names
+    assert "REFACTOR-CHECK.md" not in names
+
+
+@pytest.mark.parametrize("page", DOC_PAGES, ids=lambda p: rel(p))
+def test_relative_links_and_images_resolve(page):
+    found = links(page)
+    assert found or page.name not in {"README.md", "MODEL.md", "SWEEPS.md"}, f"no links found in {rel(page)}"
+    bad = []
+    for target in found:
+        if re.match(r"^[a-z][a-z0-9+.-]*:", target, re.IGNORECASE):  # http:, https:, mailto:
+            continue
+        if (rel(page), target) in KNOWN_STALE_LINKS:
+            continue
+        path_part, _, anchor = target.partition("#")
+        dest = (page.parent / path_part).resolve() if path_part else page
+        if not dest.exists():
+            bad.append(f"{target}: {rel(dest) if dest.is_relative_to(ROOT) else dest} does not exist")
+        elif anchor and dest.suffix == ".md" and anchor.lower() not in anchors(dest):
+            bad.append(f"{target}: no heading with anchor #{anchor} in {rel(dest)}")
+    assert not bad, f"{rel(page)}:\n" + "\n".join(bad)
+
+
+def test_slug_follows_github():
+    assert slug("Scoring (as the official scripts)") == "scoring-as-the-official-scripts"
+    assert slug("GPUs and multi-node") == "gpus-and-multi-node"
+    assert slug("Pictures: `h3o.viz` and `python -m h3o.evaluate --viz N`") == "pictures-h3oviz-and-python--m-h3oevaluate---viz-n"
+
+
+@pytest.mark.parametrize("page", DOC_PAGES, ids=lambda p: rel(p))
+def test_named_config_files_exist(page):
+    named = sorted(set(CONF_PATH.findall(page.read_text(encoding="utf-8"))))
+    missing = [p for p in named if not (ROOT / p).is_file()]
+    assert not missing, f"{rel(page)} names config files that do not exist: {missing}"
+
+
+def test_readme_names_the_shipped_configs():
+    named = set(CONF_PATH.findall(README.read_text(encoding="utf-8")))
+    assert {"conf/synthetic.yaml", "conf/occ3d_nuscenes.yaml", "conf/semantickitti.yaml"} <= named
+
+
+HELP_SCRIPT = r"""
+import contextlib, io, json, runpy, sys, warnings
+names, result = sys.argv[1:], {}
+for name in names:
+    sys.argv = [name, "--help"]
+    out = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(io.StringIO()), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            runpy.run_module(name, run_name="__main__", alter_sys=True)
+        code = "returned without exiting"
+    except SystemExit as e:
+        code = 0 if e.code is None else e.code
+    except BaseException as e:
+        code = f"{type(e).__name__}: {e}"
+    result[name] = {"code": code if isinstance(code, (int, str)) else str(code), "usage": "usage:" in out.getvalue()}
+print("H3O-HELP " + json.dumps(result))
+"""
+
+
+def test_readme_commands_accept_help():
+    """Each distinct ``python -m h3o.X`` of the README, run with ``--help`` in one fresh interpreter (one
+    start-up for all), exits 0 after printing an argparse usage line."""
+    modules = sorted(set(COMMAND.findall(README.read_text(encoding="utf-8"))))
+    assert len(modules) >= 8 and "h3o.fit" in modules, modules
+    proc = subprocess.run([sys.executable, "-c", HELP_SCRIPT, *modules], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("H3O-HELP ")]
+    assert proc.returncode == 0 and lines, f"exit {proc.returncode}\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}"
+    result = json.loads(lines[-1].removeprefix("H3O-HELP "))
+    bad = {m: r for m, r in result.items() if r["code"] != 0 or not r["usage"]}
+    assert not bad, f"README commands that do not accept --help: {bad}"
