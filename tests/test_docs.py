@@ -34,10 +34,6 @@ DIARY = {
 }
 DIARY_RE = {what: re.compile(p, re.IGNORECASE) for what, p in DIARY.items()}
 
-# Links that point at a page removed while the section holding them is rewritten elsewhere:
-# (page, link target). Drop an entry once its link is gone.
-KNOWN_STALE_LINKS = {("docs/MODEL.md", "REFACTOR-CHECK.md")}
-
 FENCE = re.compile(r"^(```|~~~).*?^\1[^\n]*$", re.MULTILINE | re.DOTALL)
 INLINE_CODE = re.compile(r"`[^`\n]*`")
 LINK = re.compile(r"!?\[[^\]\n]*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
@@ -134,8 +130,6 @@ def test_relative_links_and_images_resolve(page):
     bad = []
     for target in found:
         if re.match(r"^[a-z][a-z0-9+.-]*:", target, re.IGNORECASE):  # http:, https:, mailto:
-            continue
-        if (rel(page), target) in KNOWN_STALE_LINKS:
             continue
         path_part, _, anchor = target.partition("#")
         dest = (page.parent / path_part).resolve() if path_part else page
