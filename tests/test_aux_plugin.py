@@ -17,7 +17,6 @@ from PIL import Image
 from torch import nn
 from torchmetrics.aggregation import MeanMetric
 
-from h3o import pictures, viz
 from h3o.bench.inputs import label_stats, synthetic_train_batch
 from h3o.data.aux_labels import DEFAULT_LABELS, LabelSpec
 from h3o.data.contract import collate
@@ -40,6 +39,8 @@ from h3o.model.net import ModelConfig
 from h3o.sweeps.plan import Run, Sweep
 from h3o.sweeps.stats import aggregate
 from h3o.sweeps.tables import csv_table, markdown_table, runs_csv
+from h3o.viz import figures as viz
+from h3o.viz import pictures
 
 # ----------------------------------------------------------------------------- the toy head
 

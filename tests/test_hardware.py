@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from h3o import hardware
+from h3o.core import hardware
 from h3o.core.hardware import Machine, choose_precision, describe_cpu, resolve_precision
 
 AVX2 = Machine("cpu", "AMD EPYC", "AVX2", 2, 2, False, "AVX2, no AMX or AVX512-BF16, no native bf16")
@@ -115,7 +115,7 @@ def test_config_precision_defaults_to_auto_and_rejects_a_typo():
 def test_by_precision_sizes_the_recipe_for_the_machine_and_overrides_win(monkeypatch, tmp_path):
     """``trainer.by_precision``: merged over the files when auto resolves to its key, never over a
     command-line override, never under an explicit precision."""
-    from h3o import config
+    from h3o.config import load as config
     from h3o.config.load import load_config
     from h3o.config.schema import to_object
 
@@ -135,7 +135,7 @@ def test_by_precision_sizes_the_recipe_for_the_machine_and_overrides_win(monkeyp
 
 def test_by_precision_keys_are_checked(monkeypatch):
     """On every machine, whichever precision auto picks there."""
-    from h3o import config
+    from h3o.config import load as config
     from h3o.config.load import load_config
     from h3o.core.structured import ConfigError
 

@@ -96,9 +96,10 @@ def test_code_version_follows_the_sources(tmp_path, monkeypatch):
     assert len(v) == 12 and int(v, 16) >= 0 and code_version() == v
     fake = tmp_path / "h3o"
     (fake / "sub").mkdir(parents=True)
-    (fake / "runs.py").write_text("a = 1\n")
+    (fake / "train").mkdir()
+    (fake / "train" / "folder.py").write_text("a = 1\n")
     (fake / "sub" / "m.py").write_text("b = 2\n")
-    monkeypatch.setattr(h3o.train.folder, "__file__", str(fake / "runs.py"))
+    monkeypatch.setattr(h3o.train.folder, "__file__", str(fake / "train" / "folder.py"))
     h3o.train.folder.code_version.cache_clear()
     try:
         first = h3o.train.folder.code_version()

@@ -142,7 +142,8 @@ def test_lightning_own_resume_load_is_weights_only(setup, tmp_path, monkeypatch)
     """Even past h3o's own check, Lightning's torch.load of the resumed file unpickles no objects."""
     import pickle
 
-    from h3o import fit, training
+    from h3o import fit
+    from h3o.train import run as training
 
     tmp, _, good = setup
     marker = tmp_path / "pwned"

@@ -7,9 +7,9 @@ import pytest
 import torch
 from matplotlib.image import imread
 
-from h3o import viz
 from h3o.data.classes import IGNORE_INDEX, OCC3D_CLASSES, OCC3D_FREE
 from h3o.data.contract import IMAGENET_MEAN, IMAGENET_STD
+from h3o.viz import figures as viz
 
 CAR = OCC3D_CLASSES.index("car")
 VEG = OCC3D_CLASSES.index("vegetation")
