@@ -29,7 +29,7 @@ COMMANDS = {
 """The command modules (``python -m <module>``); each parses arguments and calls library modules."""
 
 DEFERRED = {
-    ("h3o.model.render", "scipy.sparse"): "scipy, only for the CPU backward of the stencil sampler",
+    ("h3o.model.sampling", "scipy.sparse"): "scipy, only for the CPU backward of the stencil sampler",
     ("h3o.bench.measure", "h3o.eval.loading"): "Lightning, only in a bench worker that reads a checkpoint",
     ("h3o.bench.measure", "h3o.lit.module"): "Lightning, only in the workers of the training-step jobs",
     ("h3o.bench.report", "matplotlib"): "only for --plot",

@@ -110,8 +110,9 @@ def test_occ_head_coarse_level_shapes_gradient_and_odd_grid():
 def test_density_from_occupancy_makes_a_voxel_as_opaque_as_it_is_occupied():
     from test_render_supervision import RMAX, RMIN, VOX, camera
 
+    from h3o.model.density import occupancy_density
     from h3o.model.heads import AuxConfig, build_heads
-    from h3o.model.renderer import RendererConfig, VolumeRenderer, occupancy_density
+    from h3o.model.renderer import RendererConfig, VolumeRenderer
 
     K, free = 5, 4
     q = 0.8  # p_free of every voxel
@@ -180,7 +181,7 @@ def test_semantics_from_occupancy_composites_the_occupancy_logits():
 
 
 def test_occupancy_density_undoes_the_class_weights_tilt():
-    from h3o.model.renderer import occupancy_density
+    from h3o.model.density import occupancy_density
 
     # true posterior (free 0.9, a 0.1); a CE weighted (1, 9) is minimised by the tilted softmax
     # p_w(c) = w_c p(c) / sum = (0.5, 0.5): the adjusted density must give back p_free = 0.9

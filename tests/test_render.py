@@ -14,9 +14,9 @@ from h3o.model.render import (
     ray_points,
     rays_to_grid_coords,
     render_weights,
-    sample_grid,
 )
 from h3o.model.renderer import RendererConfig, VolumeRenderer
+from h3o.model.sampling import sample_grid
 
 RMIN, RMAX, VOX = [-8.0, -8.0, -2.0], [8.0, 8.0, 2.0], 0.4  # 40 x 40 x 10 voxels
 
@@ -230,7 +230,7 @@ def test_label_shape_mismatch_is_reported():
 
 def test_sample_grid_split_over_threads_matches_plain():
     """The CPU path that splits many points over threads gives the plain grid_sample's values and gradients."""
-    from h3o.model.render import sample_grid
+    from h3o.model.sampling import sample_grid
 
     vol = torch.randn(1, 3, 20, 20, 8, dtype=torch.float64, requires_grad=True)
     grid = torch.rand(1, 70001, 3, dtype=torch.float64) * 2 - 1

@@ -7,14 +7,8 @@ import torch
 import torch.nn.functional as F
 
 from h3o.model.heads import AuxConfig, build_heads
-from h3o.model.render import (
-    _stencil_transpose_product,
-    batch_entries,
-    sample_stencil,
-    trilinear_stencil,
-    volume_table,
-)
 from h3o.model.renderer import RendererConfig, VolumeRenderer
+from h3o.model.sampling import _stencil_transpose_product, batch_entries, sample_stencil, trilinear_stencil, volume_table
 
 RMIN, RMAX, VOX = [-8.0, -8.0, -2.0], [8.0, 8.0, 2.0], 0.4  # 40 x 40 x 10 voxels
 

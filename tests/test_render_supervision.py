@@ -10,7 +10,8 @@ import torch.nn.functional as F
 from h3o.model.heads import AuxConfig, build_heads
 from h3o.model.heads.base import LossContext
 from h3o.model.heads.semantics import SemanticHeadConfig
-from h3o.model.renderer import RendererConfig, VolumeRenderer, draw_rays
+from h3o.model.rays import draw_rays
+from h3o.model.renderer import RendererConfig, VolumeRenderer
 
 RMIN, RMAX, VOX = [-8.0, -8.0, -2.0], [8.0, 8.0, 2.0], 0.4
 

@@ -6,29 +6,24 @@ import math
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
-from h3o.core.geometry import grid_shape, pixel_rays
 from h3o.core.structured import check_values
+from h3o.model.density import at_least_fp32, occupancy_density, softplus_density
 from h3o.model.heads.base import LossContext, RayFields, pixels_last
+from h3o.model.rays import camera_rays, draw_rays, inside_grid, kept_pixel_mask, lidar_voxels
 from h3o.model.render import (
     RaySamples,
-    batch_entries,
     distortion_loss,
     first_occupied_depth,
     fixed_step_samples,
-    point_voxel_grid,
     ray_box_intersect,
     ray_points,
     rays_to_grid_coords,
     render_weights,
-    sample_grid,
-    sample_stencil,
-    stencil_gather,
-    trilinear_stencil,
 )
+from h3o.model.sampling import batch_entries, sample_grid, sample_stencil, stencil_gather, trilinear_stencil
 
 
 @dataclass
@@ -83,7 +78,7 @@ class RendererConfig:
     the rays on normals alone) or 'uniform' (at random among pixels labelled by any head)."""
     sampler: str = "auto"
     """How the volumes are read at the ray samples (the same trilinear values either way):
-    'stencil' (``h3o.model.render.trilinear_stencil``: the 8 corner rows of each volume laid out
+    'stencil' (``h3o.model.sampling.trilinear_stencil``: the 8 corner rows of each volume laid out
     channels-last in fp32 once per forward pass, one stencil per chunk for the density and every
     head; read by a gather / sparse product, scattered back by ``index_add_`` / scipy's transposed
     product: much cheaper on CPU than grid_sample, whose 3D backward pass is a single-threaded scalar
@@ -106,55 +101,6 @@ class RendererConfig:
             raise ValueError(f"ray_draw must be 'most_labelled' or 'uniform', got {self.ray_draw!r}")
         if self.sampler not in ("auto", "stencil", "grid_sample"):
             raise ValueError(f"sampler must be 'auto', 'stencil' or 'grid_sample', got {self.sampler!r}")
-
-
-def at_least_fp32(x: Tensor) -> Tensor:
-    """``x`` in fp32 when it is in a lower precision (bf16/fp16 under autocast), else unchanged."""
-    return x.to(torch.promote_types(x.dtype, torch.float32))
-
-
-def softplus_density(x: Tensor, shift: float = 0.0) -> Tensor:
-    """Non-negative density ``softplus(x + shift)``."""
-    return F.softplus(x + shift)
-
-
-def occupancy_density(logits: Tensor, free_id: int, voxel_size: float, class_weights: Tensor | None = None) -> Tensor:
-    """Density from occupancy logits: ``tau = -ln softmax(logits)[free] / voxel_size`` (per metre).
-
-    A ray crossing one voxel (length ``voxel_size``) keeps ``exp(-tau * voxel_size) = p_free`` of its
-    light: the voxel's opacity is its occupied probability.
-
-    Args:
-        logits: (B, K, X, Y, Z).
-        class_weights: optional (K,) weights the logits were trained with (class-weighted CE): the
-            softmax is taken of ``logits - ln w``, which undoes the weights' tilt of the posterior.
-    Returns:
-        (B, 1, X, Y, Z) in fp32 or wider.
-    """
-    lg = at_least_fp32(logits)
-    if class_weights is not None:
-        lg = lg - class_weights.to(lg).log().view(1, -1, *([1] * (lg.dim() - 2)))
-    return (lg.logsumexp(dim=1, keepdim=True) - lg[:, free_id : free_id + 1]) / voxel_size
-
-
-def draw_rays(count: Tensor, k: int, priority: bool, generator: torch.Generator | None = None) -> Tensor:
-    """Indices of at most ``k`` pixels drawn at random among those with ``count > 0``.
-
-    Args:
-        count: (P,) number of heads that label each pixel.
-        k: rays to draw (0 = every labelled pixel).
-        priority: draw pixels with the largest count first (random within a count), else uniformly.
-    Returns:
-        (min(k, labelled),) int64 pixel indices (all labelled pixels, in index order, when k = 0 or
-        there are at most k of them).
-    """
-    idx = (count > 0).nonzero().squeeze(1)
-    if not k or idx.numel() <= k:
-        return idx
-    key = torch.rand(idx.numel(), device=idx.device, generator=generator)
-    if priority:
-        key = key - count[idx].to(key.dtype)  # a larger count always sorts first; ties at random
-    return idx[key.argsort()[:k]]
 
 
 class VolumeRenderer(nn.Module):
@@ -218,11 +164,6 @@ class VolumeRenderer(nn.Module):
             args = (origins[sl], dirs[sl], cam_rot[sl], jitter[sl], density, *volumes)
             yield checkpoint(self._render_chunk, *args, use_reentrant=False) if use_ckpt else self._render_chunk(*args)
 
-    def _span_order(self, origins: Tensor, dirs: Tensor) -> Tensor:
-        with torch.no_grad():
-            t_near, t_far = ray_box_intersect(origins, dirs, self.range_min, self.range_max, self.cfg.near)
-            return ((t_far - t_near) * dirs.norm(dim=-1)).argsort()
-
     def _volumes(self, feats: Tensor, logits: Tensor | None = None, class_weights: Tensor | None = None):
         """Per-forward set-up: for each batch element, its density (1, 1, X, Y, Z) and each head's
         prepared volume (1, C, X, Y, Z) (an empty tensor for a head without one). The density comes
@@ -256,28 +197,8 @@ class VolumeRenderer(nn.Module):
         return [(d, list(vs)) for d, *vs in zip(*per_volume)]
 
     def _rays(self, cam2ego: Tensor, intrinsics: Tensor, size: tuple[int, int], idx: Tensor | None, jitter: bool):
-        """The rays of one batch element's pixels, ordered by their length inside the grid so that
-        each chunk pads to a similar sample count.
-
-        Args:
-            cam2ego: (N, 4, 4); intrinsics: (N, 3, 3) at ``size`` (h, w); idx: flat (camera, pixel)
-                indices into N*h*w of the pixels to cast (None = all); jitter: random offsets along
-                the rays (else step centres).
-        Returns:
-            idx (R,) in the rays' order, origins (R, 3), dirs (R, 3), cam_rot (R, 3, 3), jitter (R,).
-        """
-        h, w = size
-        origins, dirs = pixel_rays(cam2ego, intrinsics, (h, w))
-        origins, dirs = origins.reshape(-1, 3), dirs.reshape(-1, 3)
-        if idx is None:
-            idx = torch.arange(origins.shape[0], device=origins.device)
-        else:
-            origins, dirs = origins[idx], dirs[idx]
-        order = self._span_order(origins, dirs)
-        idx, origins, dirs = idx[order], origins[order], dirs[order]
-        cam_rot = cam2ego[idx // (h * w), :3, :3]
-        offsets = torch.rand_like(idx, dtype=dirs.dtype) if jitter else torch.full_like(idx, 0.5, dtype=dirs.dtype)
-        return idx, origins, dirs, cam_rot, offsets
+        """``h3o.model.rays.camera_rays`` in this renderer's grid."""
+        return camera_rays(cam2ego, intrinsics, size, idx, jitter, self.range_min, self.range_max, self.cfg.near)
 
     def forward(self, feats: Tensor, batch: dict, rays_per_sample: int | None = None, class_weights: Tensor | None = None,
                 logits: Tensor | None = None):
@@ -353,36 +274,16 @@ class VolumeRenderer(nn.Module):
         label is kept). Training (``forward``, on its drawn rays) and the validation scores use this one rule."""
         if self.cfg.beyond_grid != "ignore" or batch.get("depth") is None:
             return None
-        depth = batch["depth"]
-        B, N, h, w = depth.shape
-        out = []
-        for b in range(B):
-            origins, dirs = pixel_rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w))
-            out.append(self._inside_grid(origins.reshape(-1, 3), dirs.reshape(-1, 3), depth[b].reshape(-1).to(dirs.dtype)).view(N, h, w))
-        return torch.stack(out)
+        return kept_pixel_mask(batch, self.range_min, self.range_max, self.cfg.near)
 
     def _inside_grid(self, origins: Tensor, dirs: Tensor, depth: Tensor) -> Tensor:
-        """(R,) bool for rays (R, 3) with LiDAR depths (R,): no LiDAR label, or its point inside the grid
-        (``kept_pixels``' rule, applied by ``forward`` to the drawn rays only)."""
-        _, t_far = ray_box_intersect(origins, dirs, self.range_min, self.range_max, self.cfg.near)
-        return (depth <= 0) | (depth <= t_far)
+        """``kept_pixels``' rule (``h3o.model.rays.inside_grid``), applied by ``forward`` to the drawn rays only."""
+        return inside_grid(origins, dirs, depth, self.range_min, self.range_max, self.cfg.near)
 
     def lidar_voxels(self, batch: dict) -> Tensor | None:
-        """(B, X, Y, Z) bool: the voxels holding a point of a sample's LiDAR depth labels (every
-        labelled pixel of every camera, back-projected), or None without a ``depth`` map."""
-        depth = batch.get("depth")
-        if depth is None:
-            return None
-        B, N, h, w = depth.shape
-        shape = grid_shape(self.range_min, self.range_max, self.voxel_size)
-        out = []
-        for b in range(B):
-            origins, dirs = pixel_rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w))
-            d = depth[b].reshape(-1).to(dirs.dtype)
-            on = d > 0
-            pts = origins.reshape(-1, 3)[on] + d[on, None] * dirs.reshape(-1, 3)[on]
-            out.append(point_voxel_grid(pts, self.range_min, self.voxel_size, shape))
-        return torch.stack(out)
+        """(B, X, Y, Z) bool: the voxels holding a point of a sample's LiDAR depth labels
+        (``h3o.model.rays.lidar_voxels``), or None without a ``depth`` map."""
+        return None if batch.get("depth") is None else lidar_voxels(batch, self.range_min, self.range_max, self.voxel_size)
 
     def loss_weights(self) -> dict[str, float]:
         w = {name: float(head.weight) for name, head in self.heads.items()}

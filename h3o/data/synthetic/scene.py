@@ -351,8 +351,22 @@ def add_building_row(b: _Builder, side: int, y_front: float, x0: float, x1: floa
         x += length + rng.uniform(0.0, 5.0)
 
 
-def sample_scene(rng: np.random.Generator, extent: float) -> Scene:
-    """A random street scene covering the square |x|, |y| <= ``extent`` (ego frame) and beyond."""
+@dataclass
+class _Street:
+    """The layout of a sampled street: lanes, median, sidewalks, an optional crossing road."""
+
+    lanes: int
+    lane_w: float
+    median: float
+    half: float
+    side_w: float
+    cross: bool
+    cross_x: float
+    far: float
+
+
+def _sample_ground(rng: np.random.Generator, extent: float) -> tuple[Ground, _Street]:
+    """The street's ground plan: lanes, median, sidewalk width, a crossing road and zebra crossings."""
     lanes = int(rng.integers(1, 3))
     lane_w = rng.uniform(3.0, 3.7)
     median = rng.uniform(0.6, 2.0) if rng.random() < 0.25 else 0.0
@@ -374,12 +388,12 @@ def sample_scene(rng: np.random.Generator, extent: float) -> Scene:
     )
     if cross:  # zebra crossings sit just outside the crossing road
         ground.zebra_x = [cross_x - ground.cross_half - 1.6, cross_x + ground.cross_half + 1.6][: int(rng.integers(1, 3))]
-    b = _Builder(rng, ground, extent + 20.0)
-    far = extent + 20.0
-    kerb = rng.uniform(0.1, 0.18)
+    return ground, _Street(lanes, lane_w, median, half, side_w, cross, cross_x, extent + 20.0)
 
-    # sidewalk slabs (kerbs), split into short pieces so that each covers little of an image
-    gaps = [(cross_x, ground.cross_half)] if cross else []
+
+def _add_sidewalks(b: _Builder, st: _Street, ground: Ground, kerb: float) -> None:
+    """Sidewalk slabs (kerbs) on both sides, split into short pieces so that each covers little of an image."""
+    far, half, side_w, cross, cross_x = st.far, st.half, st.side_w, st.cross, st.cross_x
     paving = b.colour((0.62, 0.6, 0.57), 0.08)
     for side in (-1, 1):
         xs = np.arange(-far, far, 10.0)
@@ -398,7 +412,12 @@ def sample_scene(rng: np.random.Generator, extent: float) -> Scene:
                 for y in np.arange(half + side_w, far, 10.0):
                     b.box(xc, side * (y + 5.0), 0.0, side_w, 10.0, kerb, 0.0, SIDEWALK, 0, T_PAVING, paving)
 
-    # the two roadsides: a row of buildings or a park with trees
+
+def _add_roadsides(b: _Builder, st: _Street, ground: Ground) -> None:
+    """The two roadsides (a row of buildings, or a park with trees), their street furniture and people,
+    and traffic lights at a crossing."""
+    rng, far, half, side_w, cross, cross_x = b.rng, st.far, st.half, st.side_w, st.cross, st.cross_x
+    gaps = [(cross_x, ground.cross_half)] if cross else []
     front = half + side_w
     for side in (1, -1):
         if rng.random() < 0.7:
@@ -434,7 +453,10 @@ def sample_scene(rng: np.random.Generator, extent: float) -> Scene:
                 if rng.random() < 0.6:
                     add_pole(b, cross_x + dx * (ground.cross_half + 0.5), dy * (half + 0.5), "traffic_light", 0.0)
 
-    # traffic
+
+def _add_traffic(b: _Builder, st: _Street, ground: Ground) -> None:
+    """Moving traffic in every lane, cars parked along the kerbs, traffic on the crossing road, people on the zebras."""
+    rng, far, half, lanes, lane_w, median, cross, cross_x = b.rng, st.far, st.half, st.lanes, st.lane_w, st.median, st.cross, st.cross_x
     density = rng.uniform(0.3, 1.0)
     classes = [c for c, _ in VEHICLE_MIX]
     probs = np.array([p for _, p in VEHICLE_MIX])
@@ -465,7 +487,10 @@ def sample_scene(rng: np.random.Generator, extent: float) -> Scene:
         for _ in range(int(rng.integers(0, 5))):
             add_pedestrian(b, zx + rng.uniform(-1.2, 1.2), rng.uniform(-half, half))
 
-    # road works: cones and barriers in a lane, often next to a construction vehicle
+
+def _add_roadworks(b: _Builder, st: _Street) -> None:
+    """Road works: cones in a lane (often beside a construction vehicle), and a row of barriers."""
+    rng, far, half, lanes, lane_w = b.rng, st.far, st.half, st.lanes, st.lane_w
     if rng.random() < 0.5:
         xs = rng.uniform(-far * 0.8, far * 0.8)
         yl = -(rng.integers(-lanes, lanes) + 0.5) * lane_w
@@ -490,6 +515,16 @@ def sample_scene(rng: np.random.Generator, extent: float) -> Scene:
                 b.box(xr, yb, 0.0, L, rng.uniform(0.4, 0.6), rng.uniform(0.8, 1.1), 0.0, BARRIER, b.p.new_object(),
                       T_STRIPES, b.colour((0.85, 0.85, 0.8) if rng.random() < 0.5 else (0.9, 0.3, 0.1), 0.05))
 
+
+def sample_scene(rng: np.random.Generator, extent: float) -> Scene:
+    """A random street scene covering the square |x|, |y| <= ``extent`` (ego frame) and beyond."""
+    ground, st = _sample_ground(rng, extent)
+    b = _Builder(rng, ground, extent + 20.0)
+    kerb = rng.uniform(0.1, 0.18)
+    _add_sidewalks(b, st, ground, kerb)
+    _add_roadsides(b, st, ground)
+    _add_traffic(b, st, ground)
+    _add_roadworks(b, st)
     elev = rng.uniform(0.3, 1.2)
     az = rng.uniform(-np.pi, np.pi)
     sun = np.array([np.cos(az) * np.cos(elev), np.sin(az) * np.cos(elev), np.sin(elev)])

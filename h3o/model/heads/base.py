@@ -7,7 +7,8 @@ from dataclasses import dataclass
 from torch import Tensor, nn
 
 from h3o.data.aux_labels import LabelSpec
-from h3o.model.render import RaySamples, stencil_gather
+from h3o.model.render import RaySamples
+from h3o.model.sampling import stencil_gather
 
 
 class RayFields:
