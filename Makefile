@@ -21,6 +21,6 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m h3o.bench --conf conf/occ3d_nuscenes.yaml
 
-# One GPU, <= 8 minutes: paper-setting inference (fp32, bf16) and 30 training steps with all heads, one table
+# One GPU: paper-setting inference (fp32, bf16) and 30 training steps with all heads, one table
 gpu-check: $(STAMP)
 	$(PY) -m h3o.bench.gpu_check --conf conf/occ3d_nuscenes.yaml

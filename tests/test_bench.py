@@ -98,7 +98,7 @@ def test_bench_quick_writes_json_markdown_and_plot(tmp_path):
     assert d["train"]["num_rays"] > 0 and d["train"]["train_step_s_aux"] > 0
     assert [s["grid_shape"] for s in d["scaling"]] == [[16, 16, 4], [8, 8, 2], [16, 16, 4]]
     assert [s["image_size"] for s in d["scaling"]] == [[32, 64], [32, 64], [32, 32]]
-    assert {t["key"] for t in d["targets"]} >= {"macs_conv", "lifter_share", "train_step_ratio_aux_vs_3d"}
+    assert "targets" not in d  # the result holds measurements only
     md = (out / "b.md").read_text()
     assert "| resnet18 |" in md and "Ratio aux / 3D-only" in md and "| 8x8x2 |" in md
     # the aux row and the label shares name the enabled heads, from what the training job reports
@@ -201,21 +201,17 @@ def test_agreement_known_answer():
     assert a["agreement_vs_fp32"] == 0.75 and a["max_abs_logit_diff_vs_fp32"] == 2.0
 
 
-def test_bf16_targets_come_from_the_bf16_row_not_the_fp32_run():
-    """An fp32 run's own agreement is 1 by construction: the bf16 targets read the bf16 row (the
-    run's own under --amp bf16, its side-by-side row otherwise) and are n/a without one."""
-    from h3o.bench.report import bf16_summary, check_targets
+def test_bf16_summary_comes_from_the_bf16_row_not_the_fp32_run():
+    """An fp32 run's own agreement is 1 by construction: the bf16 summary reads the bf16 row (the
+    run's own under --amp bf16, its side-by-side row otherwise) and is None without one."""
+    from h3o.bench.report import bf16_summary
 
     fp = {"latency_s": 6.0, "peak_mem_bytes": 1.1e9, "agreement_vs_fp32": 1.0}
     bf = {"latency_s": 2.0, "peak_mem_bytes": 0.8e9, "agreement_vs_fp32": 0.98}
     both = bf16_summary({"none": fp, "bf16": bf})
     assert both == {"bf16_agreement_vs_fp32": 0.98, "bf16_peak_mem_bytes": 0.8e9, "bf16_speedup_vs_fp32": 3.0}
-    met = {t["key"]: t["met"] for t in check_targets({"agreement_vs_fp32": 1.0, **both})}
-    assert met["bf16_agreement_vs_fp32"] is False and met["bf16_speedup_vs_fp32"] is True
-    assert met["bf16_peak_mem_bytes"] is True
     alone = bf16_summary({"none": fp})
     assert alone == dict.fromkeys(both)
-    assert {t["key"]: t["met"] for t in check_targets(alone)}["bf16_agreement_vs_fp32"] is None
     assert bf16_summary({"bf16": bf})["bf16_speedup_vs_fp32"] is None
 
 
@@ -339,7 +335,7 @@ def test_bench_commands_share_their_argument_checks(command, bad, message, tmp_p
 
 
 def test_onnxruntime_peak_memory_is_the_sessions_real_peak(tmp_path):
-    """Issue 11: ONNX Runtime's peak used to be read around one run after the warm-up, which its arena
+    """ONNX Runtime's peak, read around one run after the warm-up, which its arena
     serves from what the first run kept (about 2 MB). Measured from before the session is created, in
     a process of its own, it holds at least the weights the session reads (the .onnx file)."""
     from h3o.bench.ort_session import run_session

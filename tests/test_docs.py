@@ -189,3 +189,25 @@ def test_readme_commands_accept_help():
     result = json.loads(lines[-1].removeprefix("H3O-HELP "))
     bad = {m: r for m, r in result.items() if r["code"] != 0 or not r["usage"]}
     assert not bad, f"README commands that do not accept --help: {bad}"
+
+
+CODE_DIARY = {  # in code and configs: "todo" may name a variable, so these are written case by case
+    "a numbered session": re.compile(r"\bsessions? \d", re.IGNORECASE),
+    "an issue number": re.compile(r"\bissues? #?\d", re.IGNORECASE),
+    "development notes": re.compile(r"LIBRARY-NOTES"),
+    "unfinished work": re.compile(r"\bTODO\b|\bFIXME\b|\bto be measured\b"),
+}
+CODE_FILES = sorted([*(ROOT / "h3o").rglob("*.py"), *(ROOT / "conf").rglob("*.yaml"), ROOT / "Makefile", ROOT / ".ci" / "run",
+                     *(p for p in (ROOT / "tests").glob("*.py") if p.name != "test_docs.py")])
+
+
+def test_code_comments_and_configs_do_not_speak_of_how_the_project_is_made():
+    assert CODE_DIARY["an issue number"].search("(issue 11: ...)") and not CODE_DIARY["unfinished work"].search("todo = []")
+    hits = []
+    for path in CODE_FILES:
+        for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+            for what, rx in CODE_DIARY.items():
+                m = rx.search(line)
+                if m:
+                    hits.append(f"{rel(path)}:{lineno}: {what}: {m.group(0)!r}")
+    assert not hits, "\n".join(hits)

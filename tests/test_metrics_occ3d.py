@@ -66,7 +66,7 @@ def test_occ3d_random_against_reference_and_torchmetrics(seed):
     np.testing.assert_allclose(out["per_class_iou"].numpy(), iou, rtol=0, atol=1e-12)
     assert np.isnan(out["per_class_iou"][5].item())  # absent class left out, not 0
     assert out["miou"].item() == pytest.approx(miou, abs=1e-12)
-    # second reference: the torchmetrics recipe of LIBRARY-NOTES (outside the mask -> 255)
+    # second reference: the torchmetrics recipe (outside the mask -> 255)
     jac = MulticlassJaccardIndex(num_classes=18, average="none", ignore_index=255, zero_division=float("nan"))
     for p, g, m in zip(preds, gts, masks):
         g = g.copy()

@@ -174,7 +174,7 @@ def test_paper_preset_macs_budget():
     with FlopCounterMode(display=False) as fc, torch.no_grad():
         net.features(images, K, T)
     macs = fc.get_total_flops() / 2
-    # ResNet101 at 6 x 352x704 alone is 231 GMACs (LIBRARY-NOTES); one 64-ch 3x3x3 conv over the grid 70.8
+    # ResNet101 at 6 x 352x704 alone is 231 GMACs; one 64-ch 3x3x3 conv over the grid 70.8
     assert 0.6e12 < macs <= 0.77e12
 
 

@@ -1,5 +1,5 @@
 """Which rays and labels the renderer supervises, and how: density shift, ray drawing, labels beyond
-the grid, class-weighted 2D cross-entropy (issue 10's findings F1-F4)."""
+the grid, class-weighted 2D cross-entropy."""
 
 import math
 

@@ -1,5 +1,5 @@
 """Trust: checkpoints that cannot run code or carry NaN, resumable CSV history, config and data errors
-without tracebacks, per-epoch augmentation in workers (issue 13). Everything here runs in-process on a
+without tracebacks, per-epoch augmentation in workers. Everything here runs in-process on a
 hand-written prepared dataset of 2 samples (no data generation, no training)."""
 
 import csv

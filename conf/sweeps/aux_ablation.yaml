@@ -1,7 +1,6 @@
 # Which 2D supervision helps? (paper, Occ3D-nuScenes: 3D only 26.04 mIoU, 3D + depth/semantics/normals 28.45)
 #   python -m h3o.sweep conf/sweeps/aux_ablation.yaml [--dry-run] [--out DIR] [--seeds 0] [--set key=value]
-# Sized to about 5 minutes a run on 2 idle cores: the CPU demo config at 8 epochs instead of 14: 5 variants x 3 seeds;
-# the time per run is the demo's (target <= 6 min on 2 idle cores; to be measured, docs/SWEEPS.md).
+# The CPU demo config at 8 epochs instead of its 16 (bf16) / 5 (fp32): 5 variants x 3 seeds.
 name: aux_ablation
 description: >
   Auxiliary rendered supervision on the synthetic benchmark (the CPU demo:

@@ -1,7 +1,7 @@
 # Does a larger weight on the rendered 2D terms help where the 3D labels are scarce or poor?
 # The paper weights each 2D term 0.05 (the demo too). In the 0.2-budget regime about two batches in
 # three carry no 3D label at all, and those steps are driven by the 2D terms alone at that weight;
-# with weight 0.05 each term carried 3-14 % of the gradient on the occupancy features (docs/SWEEPS.md).
+# how much of the gradient on the occupancy features each term carries: python -m h3o.diagnostics.
 # Weight 0.25 for each of depth, semantics and normals (5x; the distortion weight stays 0.005), in the
 # budget and noisy regimes of conf/sweeps/heterogeneous.yaml, whose 3D-only and weight-0.05 runs are
 # the baselines (same base, overrides and seeds).

@@ -8,7 +8,7 @@
 # Validation labels are complete and exact in every regime.
 #   python -m h3o.sweep conf/sweeps/heterogeneous.yaml [--dry-run] [--out DIR] [--seeds 0] [--set key=value]
 # Sized to about 5 minutes a run on 2 idle cores: the demo config (conf/synthetic.yaml, 128 scenes)
-# with 8 epochs (512 steps) instead of the demo's 14. 7 variants x 3 seeds = 21 runs (plus generating
+# with 8 epochs (512 steps) instead of the demo's 16. 7 variants x 3 seeds = 21 runs (plus generating
 # the noisy copy once); `--seeds 0` first gives one point of every variant.
 name: heterogeneous
 description: >

@@ -10,8 +10,7 @@ ResNet101, 6 x 352x704, 200x200x16):
    excluded) and peak memory.
 
 Each measurement runs in a fresh worker process (``--no-isolate``: in this one). Sized to finish in
-well under 8 minutes on a recent GPU (an untested estimate: no GPU was at hand when it was
-written); ``--quick`` and a tiny config run it on a CPU in seconds (the test does). ``--json OUT`` writes every number.
+minutes on a recent GPU; ``--quick`` and a tiny config run it on a CPU in seconds (the test does). ``--json OUT`` writes every number.
 """
 
 from __future__ import annotations

@@ -2,8 +2,8 @@
 process of its own, with its latency and its real peak memory.
 
 Why a process of its own: ONNX Runtime's CPU arena keeps what the first run allocated and serves every
-later run from it, so a peak measured around one run after the warm-up reads almost nothing (issue 11:
-about 2 MB for a model of hundreds of MB), and in the bench worker the PyTorch export's freed memory
+later run from it, so a peak measured around one run after the warm-up reads almost nothing
+(about 2 MB for a model of hundreds of MB), and in the bench worker the PyTorch export's freed memory
 would be reused by the session. Here only numpy and onnxruntime are loaded (``h3o.bench``'s package
 imports nothing); the peak is the RSS increase from just before the session is created (weights read
 from the file, the graph optimised, the arena grown) through the warm-up, the timed runs and a last

@@ -7,39 +7,18 @@ from pathlib import Path
 
 from h3o.core.io import atomic_write_bytes
 
-# The paper's Table (A100, fp32, 6 x 352x704, 200x200x16) and the project's targets (issue 7).
+# The paper's efficiency figures (A100, fp32, 6 x 352x704, 200x200x16).
 PAPER = {"macs": 0.77e12, "latency_s": 0.12, "peak_mem_bytes": 4.9e9}
-TARGETS = [
-    ("macs_conv", "<=", 0.77e12, "conv+matmul MACs <= 0.77 T (paper setting; lite preset: <= 0.20 T)"),
-    ("peak_mem_bytes", "<=", 4.9e9, "peak inference memory <= 4.9 GB (aim 2 GB)"),
-    ("lifter_share", "<=", 0.10, "lifter <= 10% of inference time"),
-    ("train_step_ratio_aux_vs_3d", "<=", 1.5, "aux training step <= 1.5x the 3D-only step"),
-    ("train_peak_mem_bytes_aux", "<=", 16e9, "training step (batch 1, all heads) fits in 16 GB"),
-    ("achieved_fraction_of_matmul", ">=", 0.60, "achieved MAC/s >= 60% of the matmul rate in the run's dtype (CPU)"),
-    # the bf16 rows: from the run itself under --amp bf16, or from its --side-by-side row (``bf16_summary``)
-    ("bf16_agreement_vs_fp32", ">=", 0.995, "bf16 argmax agreement with the fp32 model >= 99.5% (meant for a trained --ckpt)"),
-    ("bf16_speedup_vs_fp32", ">=", 2.5, "bf16 inference >= 2.5x faster than fp32 in the same run (--side-by-side)"),
-    ("bf16_peak_mem_bytes", "<=", 1e9, "peak inference memory in bf16 <= 1 GB"),
-]
 
 
 def bf16_summary(rows: dict) -> dict:
-    """The bf16 target keys from the inference results of one run (``rows``: amp -> result):
+    """The bf16 summary keys from the inference results of one run (``rows``: amp -> result):
     ``bf16_agreement_vs_fp32`` and ``bf16_peak_mem_bytes`` when bf16 was measured, and
     ``bf16_speedup_vs_fp32`` (fp32 latency / bf16 latency) when both were; None where not measured."""
     bf, fp = rows.get("bf16"), rows.get("none")
     return {"bf16_agreement_vs_fp32": bf["agreement_vs_fp32"] if bf else None,
             "bf16_peak_mem_bytes": bf["peak_mem_bytes"] if bf else None,
             "bf16_speedup_vs_fp32": fp["latency_s"] / bf["latency_s"] if bf and fp else None}
-
-
-def check_targets(res: dict) -> list[dict]:
-    out = []
-    for key, op, bound, text in TARGETS:
-        v = res.get(key)
-        met = None if v is None else (v <= bound if op == "<=" else v >= bound)
-        out.append({"key": key, "target": f"{op} {bound:g}", "value": v, "met": met, "what": text})
-    return out
 
 
 def _g(x, unit=1e9, fmt="{:.1f}"):
@@ -105,11 +84,6 @@ def markdown(res: dict) -> str:
             lines.append(f"| {'x'.join(map(str, s['grid_shape']))} | {s['n_cams']} x {s['image_size'][0]}x{s['image_size'][1]} | "
                          f"{s['macs_conv'] / 1e9:.1f} | {s['latency_s']:.3f} | {s['peak_mem_bytes'] / 1e9:.2f} |")
         lines.append("")
-    lines += ["| Target | Value | Met |", "|---|---|---|"]
-    for t in res["targets"]:
-        v = t["value"]
-        vs = "n/a" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))
-        lines.append(f"| {t['what']} | {vs} | {'n/a' if t['met'] is None else ('yes' if t['met'] else 'no')} |")
     return "\n".join(lines) + "\n"
 
 

@@ -11,7 +11,7 @@ import torch
 
 from h3o.bench.counting import count_params, model_macs
 from h3o.bench.measure import amp_dtype, device_info, matmul_rate, run_job, spec_for
-from h3o.bench.report import bf16_summary, check_targets
+from h3o.bench.report import bf16_summary
 from h3o.core.hardware import Machine, amp_of_precision, choose_precision, describe_machine, emulated_bf16_warning
 from h3o.eval.loading import load_module
 from h3o.model.net import H3ONet
@@ -165,19 +165,24 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
         res["train"] = tr
         res["train_step_ratio_aux_vs_3d"] = tr["train_step_ratio_aux_vs_3d"]
         res["train_peak_mem_bytes_aux"] = tr.get("train_peak_mem_bytes_aux")
-    res["scaling"] = []
-    if scaling:
-        points = [(1.0, 1.0)] + ([(0.5, 1.0), (1.0, 0.5)] if quick else [(0.5, 1.0), (0.75, 1.0), (1.0, 0.5), (1.0, 0.75)])
-        for gf, imf in points:
-            m = scaled_model(model, gf)
-            img = scaled_size(image_size, imf) if imf != 1.0 else image_size
-            log(f"[bench] scaling: grid {m.grid.shape}, input {img}")
-            if (gf, imf) == (1.0, 1.0):
-                r = inf
-            else:
-                r = run_job("inference", spec_for(m, image_size=list(img), **(common | {"repeats": 1})), isolate)
-            res["scaling"].append({"grid_shape": list(m.grid.shape), "image_size": list(img), "n_cams": n_cams,
-                                   "macs_conv": model_macs(m, n_cams, img)["macs_conv"],
-                                   "latency_s": r["latency_s"], "peak_mem_bytes": r["peak_mem_bytes"]})
-    res["targets"] = check_targets(res)
+    res["scaling"] = scaling_rows(model, image_size, n_cams, inf, common, isolate, quick, log) if scaling else []
     return res
+
+
+def scaling_rows(model, image_size, n_cams: int, inf: dict, common: dict, isolate: bool, quick: bool, log=print) -> list[dict]:
+    """How cost scales with the grid and the input: MACs, latency and peak memory at grid / input
+    fractions (1, 1) (the measured ``inf``), (0.5, 1), (1, 0.5) and, unless ``quick``, (0.75, 1), (1, 0.75)."""
+    points = [(1.0, 1.0)] + ([(0.5, 1.0), (1.0, 0.5)] if quick else [(0.5, 1.0), (0.75, 1.0), (1.0, 0.5), (1.0, 0.75)])
+    rows = []
+    for gf, imf in points:
+        m = scaled_model(model, gf)
+        img = scaled_size(image_size, imf) if imf != 1.0 else image_size
+        log(f"[bench] scaling: grid {m.grid.shape}, input {img}")
+        if (gf, imf) == (1.0, 1.0):
+            r = inf
+        else:
+            r = run_job("inference", spec_for(m, image_size=list(img), **(common | {"repeats": 1})), isolate)
+        rows.append({"grid_shape": list(m.grid.shape), "image_size": list(img), "n_cams": n_cams,
+                     "macs_conv": model_macs(m, n_cams, img)["macs_conv"],
+                     "latency_s": r["latency_s"], "peak_mem_bytes": r["peak_mem_bytes"]})
+    return rows

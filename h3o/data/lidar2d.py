@@ -130,7 +130,7 @@ def estimate_normals(depth: np.ndarray, label_intrinsics: np.ndarray, sigma: flo
     dense = densify_depth(depth, sigma)
     d = torch.as_tensor(dense).unsqueeze(1)
     K = torch.as_tensor(np.asarray(label_intrinsics, np.float32))
-    n = depth_to_normals(d, K)  # points away from the camera (LIBRARY-NOTES)
+    n = depth_to_normals(d, K)  # points away from the camera (kornia's convention)
     n = -n
     # a normal needs valid depth at the pixel and its right/bottom neighbours
     ok = d > 0

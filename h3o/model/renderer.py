@@ -54,7 +54,7 @@ class RendererConfig:
     softplus(0) = 0.69/m, a 0.4 m sample absorbs 24% of the light and an untrained demo model renders
     depth 1.4 m against labels of 10.8 m on average. A negative shift starts it nearly empty, as
     RenderOcc does (-5: 0.0067/m, a 25 m ray keeps 85% of its light) but also scales the density's
-    gradient by sigmoid(shift) (0.0067 at -5). Measured on the demo (docs/SWEEPS.md, findings): -5
+    gradient by sigmoid(shift) (0.0067 at -5). On the demo recipe, -5
     with the other fixes learned worse depth and normals by step 96 than 0, at equal mIoU."""
     density_from: str = "features"
     """Where the density comes from: 'features' (its own 1x1x1 convolution of the occupancy

@@ -77,6 +77,74 @@ def _rays(cam2ego, K, size):
     return o.reshape(-1, 3).numpy(), d.reshape(-1, 3).numpy()
 
 
+def _lidar_scan(scene, rig, corners):
+    """A spinning 32-beam scanner at the LIDAR_TOP pose: origins and directions (R, 3) of every beam,
+    the ray cast's hits, and which beams returned within range (R,) bool."""
+    el, az = np.meshgrid(LIDAR_BEAMS, 2 * np.pi * np.arange(LIDAR_AZIMUTHS) / LIDAR_AZIMUTHS, indexing="ij")
+    dl = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1).reshape(-1, 3)
+    d_lid = dl @ rig.lidar2ego[:3, :3].T
+    o_lid = np.broadcast_to(rig.lidar2ego[:3, 3], d_lid.shape).copy()
+    lrects = lidar_rects(corners, rig.lidar2ego, LIDAR_BEAMS, LIDAR_AZIMUTHS)
+    hit_lid = cast(scene, o_lid, d_lid, candidate_pairs(np.arange(len(d_lid)), (1, len(LIDAR_BEAMS), LIDAR_AZIMUTHS),
+                                                         lrects, wrap=True))
+    ret = hit_lid["t"] <= LIDAR_RANGE
+    return o_lid, d_lid, hit_lid, ret
+
+
+def _lidar_in_cameras(scene, rig, K_lab, rects, points, point_cls, image_size, label_size):
+    """The LiDAR returns (P, 3) projected into every camera, kept where the camera itself sees them (an
+    exact occlusion test): ``point_visible`` (N, P), the sparse depth and class maps (N*h*w) of the
+    nearest visible point per label pixel, and the camera-to-point rays (origins, directions, seen)."""
+    (H, W), (h, w) = image_size, label_size
+    N = len(rig.camera_names)
+    pts_t = torch.from_numpy(points)
+    uv_l, valid_l, z_l = project_points(pts_t, torch.from_numpy(rig.cam2ego), torch.from_numpy(K_lab), (h, w),
+                                        return_depth=True)
+    cam_i, pt_i = np.nonzero(valid_l.numpy())
+    o_vis = rig.cam2ego[cam_i, :3, 3]
+    d_vis = points[pt_i] - o_vis
+    # image pixel of each point: the label intrinsics are the image intrinsics scaled by (w/W, h/H)
+    uv_img = (uv_l.numpy()[cam_i, pt_i] + 0.5) * [W / w, H / h] - 0.5
+    ui = np.clip(np.floor(uv_img + 0.5), 0, [W - 1, H - 1]).astype(np.int64)
+    hit_vis = cast(scene, o_vis, d_vis, candidate_pairs((cam_i * H + ui[:, 1]) * W + ui[:, 0], (N, H, W), rects))
+    seen = hit_vis["t"] >= 1.0 - 1e-6
+    point_visible = np.zeros((N, len(points)), bool)
+    point_visible[cam_i[seen], pt_i[seen]] = True
+
+    depth = np.zeros(N * h * w, np.float32)
+    sem2d = np.full(N * h * w, 255, np.uint8)
+    c, p = cam_i[seen], pt_i[seen]
+    uvl = uv_l.numpy()[c, p]
+    pix = (c * h + np.floor(uvl[:, 1] + 0.5).astype(np.int64)) * w + np.floor(uvl[:, 0] + 0.5).astype(np.int64)
+    zs = z_l.numpy()[c, p]
+    order = np.lexsort((p, zs, pix))  # nearest point per pixel
+    pix, zs, p = pix[order], zs[order], p[order]
+    first = np.ones(len(pix), bool)
+    first[1:] = pix[1:] != pix[:-1]
+    depth[pix[first]] = zs[first]
+    sem2d[pix[first]] = point_cls[p[first]]
+    return point_visible, depth, sem2d, o_vis, d_vis, seen
+
+
+def _camera_mask(grid, K_lab, label_rays, image_rays, point_rays, visible_points, image_size, label_size):
+    """Occ3D's camera visibility mask (X, Y, Z) uint8: per camera one ray per label pixel if a label
+    pixel at the far corner of the grid is smaller than a voxel, else one per image pixel (each ray
+    given as origins, directions, hit distances), plus a ray to every LiDAR return a camera sees and
+    the voxels of those returns."""
+    (H, W), (h, w) = image_size, label_size
+    (o_lab, d_lab, t_lab), (o_img, d_img, t_img), (o_vis, d_vis) = label_rays, image_rays, point_rays
+    reach = float(np.hypot(*np.abs(np.asarray([grid.range_min, grid.range_max])).max(0)[:2]))
+    fine = reach / np.minimum(K_lab[:, 0, 0], K_lab[:, 1, 1]) < grid.voxel_size
+    use_lab = np.repeat(fine, h * w)
+    use_img = np.repeat(~fine, H * W)
+    cam_rays = (np.concatenate([o_lab[use_lab], o_img[use_img]]), np.concatenate([d_lab[use_lab], d_img[use_img]]),
+                np.concatenate([t_lab[use_lab], t_img[use_img]]))
+    mask_camera = visibility_mask(grid, cam_rays, (o_vis, d_vis, np.ones(len(o_vis))))
+    vox = point_voxels(visible_points, grid)
+    mask_camera.reshape(-1)[vox[vox >= 0]] = 1
+    return mask_camera
+
+
 def simulate(cfg, split: str, index: int, grid: GridConfig) -> dict:
     """Everything about one sample, in memory (numpy, float64 geometry).
 
@@ -117,59 +185,15 @@ def simulate(cfg, split: str, index: int, grid: GridConfig) -> dict:
     n_cam[sky] = 0
     normals = n_cam.reshape(N, h, w, 3).transpose(0, 3, 1, 2)
 
-    # LiDAR: a spinning 32-beam scanner at the LIDAR_TOP pose
-    el, az = np.meshgrid(LIDAR_BEAMS, 2 * np.pi * np.arange(LIDAR_AZIMUTHS) / LIDAR_AZIMUTHS, indexing="ij")
-    dl = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1).reshape(-1, 3)
-    d_lid = dl @ rig.lidar2ego[:3, :3].T
-    o_lid = np.broadcast_to(rig.lidar2ego[:3, 3], d_lid.shape).copy()
-    lrects = lidar_rects(corners, rig.lidar2ego, LIDAR_BEAMS, LIDAR_AZIMUTHS)
-    hit_lid = cast(scene, o_lid, d_lid, candidate_pairs(np.arange(len(d_lid)), (1, len(LIDAR_BEAMS), LIDAR_AZIMUTHS),
-                                                         lrects, wrap=True))
-    ret = hit_lid["t"] <= LIDAR_RANGE
+    o_lid, d_lid, hit_lid, ret = _lidar_scan(scene, rig, corners)
     points, point_cls = hit_lid["point"][ret], hit_lid["cls"][ret]
-
-    # project the returns into every camera; keep those the camera itself sees (exact occlusion test)
-    pts_t = torch.from_numpy(points)
-    uv_l, valid_l, z_l = project_points(pts_t, torch.from_numpy(rig.cam2ego), torch.from_numpy(K_lab), (h, w),
-                                        return_depth=True)
-    cam_i, pt_i = np.nonzero(valid_l.numpy())
-    o_vis = rig.cam2ego[cam_i, :3, 3]
-    d_vis = points[pt_i] - o_vis
-    # image pixel of each point: the label intrinsics are the image intrinsics scaled by (w/W, h/H)
-    uv_img = (uv_l.numpy()[cam_i, pt_i] + 0.5) * [W / w, H / h] - 0.5
-    ui = np.clip(np.floor(uv_img + 0.5), 0, [W - 1, H - 1]).astype(np.int64)
-    hit_vis = cast(scene, o_vis, d_vis, candidate_pairs((cam_i * H + ui[:, 1]) * W + ui[:, 0], (N, H, W), rects))
-    seen = hit_vis["t"] >= 1.0 - 1e-6
-    point_visible = np.zeros((N, len(points)), bool)
-    point_visible[cam_i[seen], pt_i[seen]] = True
-
-    depth = np.zeros(N * h * w, np.float32)
-    sem2d = np.full(N * h * w, 255, np.uint8)
-    c, p = cam_i[seen], pt_i[seen]
-    uvl = uv_l.numpy()[c, p]
-    pix = (c * h + np.floor(uvl[:, 1] + 0.5).astype(np.int64)) * w + np.floor(uvl[:, 0] + 0.5).astype(np.int64)
-    zs = z_l.numpy()[c, p]
-    order = np.lexsort((p, zs, pix))  # nearest point per pixel
-    pix, zs, p = pix[order], zs[order], p[order]
-    first = np.ones(len(pix), bool)
-    first[1:] = pix[1:] != pix[:-1]
-    depth[pix[first]] = zs[first]
-    sem2d[pix[first]] = point_cls[p[first]]
+    point_visible, depth, sem2d, o_vis, d_vis, seen = _lidar_in_cameras(scene, rig, K_lab, rects, points, point_cls, (H, W), (h, w))
 
     # 3D labels
     sem3d, obj3d = voxelise(scene, grid)
     mask_lidar = visibility_mask(grid, (o_lid, d_lid, np.where(ret, hit_lid["t"], np.inf)))
-    # camera visibility: per camera one ray per label pixel if a label pixel at the far corner of the
-    # grid is smaller than a voxel, else one per image pixel; plus a ray to every LiDAR return it sees
-    reach = float(np.hypot(*np.abs(np.asarray([grid.range_min, grid.range_max])).max(0)[:2]))
-    fine = reach / np.minimum(K_lab[:, 0, 0], K_lab[:, 1, 1]) < grid.voxel_size
-    use_lab = np.repeat(fine, h * w)
-    use_img = np.repeat(~fine, H * W)
-    cam_rays = (np.concatenate([o_lab[use_lab], o_img[use_img]]), np.concatenate([d_lab[use_lab], d_img[use_img]]),
-                np.concatenate([hit_lab["t"][use_lab], hit_img["t"][use_img]]))
-    mask_camera = visibility_mask(grid, cam_rays, (o_vis[seen], d_vis[seen], np.ones(seen.sum())))
-    vox = point_voxels(points[np.nonzero(point_visible.any(0))[0]], grid)
-    mask_camera.reshape(-1)[vox[vox >= 0]] = 1
+    mask_camera = _camera_mask(grid, K_lab, (o_lab, d_lab, hit_lab["t"]), (o_img, d_img, hit_img["t"]), (o_vis[seen], d_vis[seen]),
+                               points[np.nonzero(point_visible.any(0))[0]], (H, W), (h, w))
     # dense 2D semantics as a segmenter would give them: every pixel that sees a surface
     prim = hit_lab["prim"].reshape(N, h, w)
     objects = np.where(prim >= 0, scene.prims["obj"][np.maximum(prim, 0)], 0)
