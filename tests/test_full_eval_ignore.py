@@ -40,7 +40,7 @@ def test_semantickitti_full_eval_with_unknown_voxels(monkeypatch):
     the height baseline's mIoU ignores the same voxels."""
     m = kitti_module()
     m.enable_full_eval(rayiou=True, baseline_layers=torch.tensor([0, 0, 0, 13, 0, 0, 0, 0]))
-    assert m.eval_metrics["rayiou"].default_origins.tolist() == [[0.0, 0.0, 0.0]]  # the velodyne
+    assert m.val_scores.rayiou.default_origins.tolist() == [[0.0, 0.0, 0.0]]  # the velodyne
     gt = torch.zeros(1, 64, 64, 8, dtype=torch.long)
     gt[0, 10] = 13
     gt[0, 5, 31:33, 2:4] = 255
@@ -55,7 +55,7 @@ def test_semantickitti_full_eval_with_unknown_voxels(monkeypatch):
              "cam2ego": torch.eye(4)[None, None], "occ": gt, "mask_camera": ~invalid}
     with torch.no_grad():
         m.validation_step(batch, 0)
-        ray = m.eval_metrics["rayiou"].compute()
+        ray = m.val_scores.rayiou.compute()
         m.on_validation_epoch_end()
     assert ray["gt_count"][13] > 1000 and ray["gt_count"].sum() == ray["gt_count"][13]
     res = m.eval_results

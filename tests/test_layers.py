@@ -219,6 +219,7 @@ def test_layer_rule_on_known_names():
 def test_the_layer_table_of_model_md_lists_the_folders_in_order():
     text = MODEL_MD.read_text()
     section = text.split("\n## Layers\n", 1)[1].split("\n## ", 1)[0]
-    rows = [line for line in section.splitlines() if line.startswith("| `")]
+    table = section.split("\n| folder |", 1)[1].split("\n\n", 1)[0]  # the first table of the section
+    rows = [line for line in table.splitlines() if line.startswith("| `")]
     listed = [row.split("|")[1].strip().strip("`").rstrip("/") for row in rows]
     assert listed == LAYERS + ["h3o"], f"docs/MODEL.md's layer table lists {listed}"

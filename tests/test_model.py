@@ -108,7 +108,7 @@ def test_inference_path_calls_no_renderer(nusc_sample, monkeypatch):
         monkeypatch.setattr(module.renderer, "render_maps", render_maps)
         module.validation_step(batch, 0)
     assert logits.shape == (2, 18, 16, 16, 4)
-    assert module.val_miou.compute()["miou"] >= 0
+    assert module.val_scores.miou.compute()["miou"] >= 0
 
 
 def test_shape_errors_name_the_input(nusc_sample):
