@@ -1,0 +1,111 @@
+"""Where the viewer's samples come from (``python -m h3o.view``): a trained checkpoint run on a split of
+its dataset, or a folder of Occ3D-format predictions beside a ground-truth folder (anyone's submission
+files). Each source yields ``h3o.viewer.scene.scene_payload`` dicts, one per sample.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import torch
+
+from h3o.checkpoints import read_compatible
+from h3o.data.classes import OCC3D_CLASSES, OCC3D_FREE
+from h3o.data.io import load_npz
+from h3o.data.prepared import load_raw_sample, read_meta
+from h3o.data.rig import nuscenes_rig
+from h3o.geometry import grid_shape
+from h3o.inference import dataset_for, load_module, predict_split, prepare_for_inference, with_decision
+from h3o.runs import check_against_dataset
+from h3o.scoring import GT_KEYS, EvaluationInputError, scan_pred_dir
+from h3o.viewer.scene import ViewerConfig, camera_payload, scene_payload
+
+OCC3D_RANGE_MIN = (-40.0, -40.0, -1.0)
+OCC3D_RANGE_MAX = (40.0, 40.0, 5.4)
+OCC3D_VOXEL_SIZE = 0.4
+
+
+def pick(tokens: list[str], wanted: list[str] | None, limit: int, where: str) -> list[int]:
+    """Indices into ``tokens`` of the ``wanted`` ones (in the order given), else of the first ``limit``.
+
+    Raises ValueError naming the wanted tokens that ``where`` (a split, a folder) does not hold.
+    """
+    if wanted:
+        at = {t: i for i, t in enumerate(tokens)}
+        missing = [t for t in wanted if t not in at]
+        if missing:
+            raise ValueError(f"{where} has no sample {', '.join(missing)} (it has {len(tokens)}, e.g. {', '.join(tokens[:3])})")
+        return [at[t] for t in wanted]
+    if limit < 1:
+        raise ValueError(f"the number of samples to view must be >= 1, got {limit}")
+    return list(range(min(limit, len(tokens))))
+
+
+def checkpoint_payloads(cfg, ckpt, *, split: str | None = None, tokens: list[str] | None = None, limit: int = 1,
+                        device: str = "cpu", precision: str = "32-true", images: bool = True,
+                        viewer: ViewerConfig | None = None) -> Iterator[dict]:
+    """Run the checkpoint on samples of ``split`` (default ``cfg.data.val_split``) and yield their pages' data.
+
+    Args:
+        cfg: the run's ``h3o.config.Config`` (its data and model settings; ``model.decision`` applies).
+        tokens: the samples to show, else the first ``limit`` of the split.
+        precision: a resolved Lightning precision (``h3o.hardware.resolve_and_report``).
+        images: embed the camera images (scaled down, JPEG) on the frustums.
+    """
+    check_against_dataset(cfg)
+    module = with_decision(prepare_for_inference(load_module(read_compatible(ckpt, cfg.model))), cfg.model.decision)
+    ds = dataset_for(cfg.data, split)
+    idx = pick(ds.tokens, tokens, limit, f"split '{ds.split}' of {cfg.data.root}")
+    meta = ds.meta
+    preds = predict_split(module, torch.utils.data.Subset(ds, idx), device=device, precision=precision)
+    for i, s in zip(idx, preds):
+        raw = ds.raw(i)  # cameras as stored: full-size images, their own intrinsics
+        cams = camera_payload(raw["cam2ego"], raw["intrinsics"], raw["images"].shape[1:3], meta.camera_names,
+                              raw["images"] if images else None, viewer)
+        yield scene_payload(s["gt"], s["pred"], class_names=meta.class_names, free_id=meta.free_id, range_min=meta.range_min,
+                            voxel_size=meta.voxel_size, token=s["token"], mask=s["mask_camera"], cameras=cams,
+                            source=f"prediction of {ckpt} on split '{ds.split}' of {cfg.data.root}", cfg=viewer)
+
+
+def folder_payloads(pred_dir, gt_dir, *, tokens: list[str] | None = None, limit: int = 1, data_root=None,
+                    range_min=None, range_max=None, voxel_size: float | None = None, images: bool = True,
+                    viewer: ViewerConfig | None = None) -> Iterator[dict]:
+    """Yield the pages' data of saved predictions: ``pred_dir/<token>.npz`` (``semantics`` or ``arr_0``)
+    against ``gt_dir/**/<token>/labels.npz`` (``semantics``, ``mask_camera``), as ``h3o.evaluate --pred-dir``
+    reads them.
+
+    Args:
+        tokens: the samples to show, else the first ``limit`` prediction tokens (sorted).
+        data_root: a prepared dataset holding these samples: its grid, classes, cameras and images are
+            used. Without it the grid is Occ3D-nuScenes' (or the given ``range_min``, ``range_max``,
+            ``voxel_size``), the classes Occ3D's and the frustums those of the nominal nuScenes rig.
+    """
+    meta = read_meta(data_root) if data_root is not None else None
+    rmin = list(range_min or (meta.range_min if meta else OCC3D_RANGE_MIN))
+    rmax = list(range_max or (meta.range_max if meta else OCC3D_RANGE_MAX))
+    vsize = float(voxel_size or (meta.voxel_size if meta else OCC3D_VOXEL_SIZE))
+    names, free_id = (meta.class_names, meta.free_id) if meta else (OCC3D_CLASSES, OCC3D_FREE)
+    shape = grid_shape(rmin, rmax, vsize)
+    all_preds = sorted(p.stem for p in Path(pred_dir).glob("*.npz"))
+    wanted = [all_preds[i] for i in pick(all_preds, tokens, limit, f"prediction folder {pred_dir}")] if all_preds else []
+    scan_limit = (len(all_preds) if tokens else limit) or None  # only the files shown are checked, all of them at once
+    pairs = {tok: (p, key, g) for tok, p, key, g in scan_pred_dir(pred_dir, gt_dir, shape, limit=scan_limit)}
+    rig = None if meta else nuscenes_rig()
+    for tok in wanted:
+        pred_path, key, gt_path = pairs[tok]
+        pred = load_npz(pred_path, [key])[key]
+        gt = load_npz(gt_path, list(GT_KEYS))
+        if pred.size and (pred.min() < 0 or pred.max() >= len(names)):
+            raise EvaluationInputError(f"{pred_path}: labels must be in [0, {len(names)}), got [{pred.min()}, {pred.max()}]")
+        if meta:
+            raw = load_raw_sample(data_root, tok, meta, labels=[])
+            cams = camera_payload(raw["cam2ego"], raw["intrinsics"], raw["images"].shape[1:3], meta.camera_names,
+                                  raw["images"] if images else None, viewer)
+            frustums = f"cameras of {data_root}"
+        else:
+            cams = camera_payload(rig.cam2ego, rig.cam2img, rig.image_size, rig.camera_names, None, viewer)
+            frustums = "frustums of the nominal nuScenes rig"
+        yield scene_payload(gt["semantics"], pred, class_names=names, free_id=free_id, range_min=rmin, voxel_size=vsize,
+                            token=tok, mask=gt["mask_camera"].astype(bool), cameras=cams,
+                            source=f"prediction {pred_path}; ground truth {gt_path}; {frustums}", cfg=viewer)
