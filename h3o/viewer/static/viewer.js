@@ -67,9 +67,9 @@
   const R = Math.max(ext[0], ext[1]) / 2;
   const camera = new THREE.PerspectiveCamera(45, 1, R * 0.005, R * 20);
   camera.up.set(0, 0, 1);
-  camera.position.set(-1.7 * R, -1.1 * R, 1.6 * R);
+  camera.position.set(-1.95 * R, -1.25 * R, 1.85 * R);
   const controls = new THREE.OrbitControls(camera, renderer.domElement);
-  controls.target.set(0.15 * R, 0, -0.1 * R);
+  controls.target.set(0.2 * R, 0.05 * R, -0.15 * R);
   controls.update();
   controls.saveState();
 
