@@ -52,6 +52,7 @@ def test_quickstart_executes(tmp_path, monkeypatch, syn_root):
     viz = tmp_path / "runs" / "quickstart" / "viz"
     assert (tmp_path / "runs" / "quickstart" / "results.json").is_file()
     assert {p.name.split("_", 3)[-1] for p in viz.glob("*.png")} >= {"bev.png", "cameras.png", "rendered.png", "iou.png"}
+    assert [p.name for p in (tmp_path / "runs" / "quickstart" / "view").glob("*.html")] == ["syn_val_000000.html"]
     assert "image/png" in outputs_text(nb) and "mIoU" in outputs_text(nb)
 
 
