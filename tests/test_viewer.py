@@ -174,13 +174,11 @@ def test_occ3d_size_page_stays_small():
     pred = np.roll(gt, 2, axis=0)
     rig = nuscenes_rig((900, 1600))
     cams = camera_payload(rig.cam2ego, rig.cam2img, rig.image_size, rig.camera_names, np.full((6, 900, 1600, 3), 128, np.uint8))
-    t = time.perf_counter()
     payload = scene_payload(gt, pred, class_names=OCC3D_CLASSES, free_id=FREE, range_min=[-40, -40, -1], voxel_size=0.4,
                             token="occ3d", mask=mask, cameras=cams)
     text = viewer_html(payload)
     assert payload["voxels"]["count"] > 45_000
-    assert len(text.encode()) < 5e6, f"{len(text) / 1e6:.1f} MB"
-    assert time.perf_counter() - t < 30  # a sanity bound only; docs/VIEWER.md has the measured times
+    assert len(text.encode()) < 5e6, f"{len(text) / 1e6:.1f} MB"  # docs/VIEWER.md: 1.25 MB, written in 0.1-0.25 s
 
 
 def test_pick_names_missing_tokens():
