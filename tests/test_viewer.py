@@ -264,6 +264,16 @@ def test_checkpoint_mode_runs_the_model_on_the_validation_split(tmp_path):
     assert scene["grid"]["shape"] == [64, 64, 8] and [c["name"] for c in scene["cameras"]][0] == "CAM_FRONT"
     assert all(c["image"].startswith("data:image/jpeg;base64,") for c in scene["cameras"])
     assert str(ckpt) in scene["source"]
+    # the folder mode on the same dataset, with its cameras: the GT as the prediction is all correct
+    with np.load(data / "samples" / "syn_val_000000" / "labels.npz") as z:
+        save_npz_atomic(tmp_path / "pred" / "syn_val_000000.npz", semantics=z["semantics"])
+    written = main(["--pred-dir", str(tmp_path / "pred"), "--gt-dir", str(data / "samples"), "--data-root", str(data),
+                    "--out", str(tmp_path / "out2")])
+    p = _Tags()
+    p.feed(written[0].read_text())
+    folder_scene = json.loads(p.scripts["h3o-scene"])
+    assert folder_scene["grid"] == scene["grid"] and folder_scene["cameras"][0]["corners"] == scene["cameras"][0]["corners"]
+    assert set(decode(folder_scene, "error").tolist()) == {1} and folder_scene["miou"] == 100.0
 
 
 # ------------------------------------------------------------------------------------ in a real browser
