@@ -40,7 +40,7 @@ from h3o.sweeps.plan import Run, Sweep
 from h3o.sweeps.stats import aggregate
 from h3o.sweeps.tables import csv_table, markdown_table, runs_csv
 from h3o.viz import figures as viz
-from h3o.viz import pictures
+from h3o.viz import model_figures as pictures
 
 # ----------------------------------------------------------------------------- the toy head
 

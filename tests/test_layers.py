@@ -37,7 +37,7 @@ DEFERRED = {
     ("h3o.data.colours", "matplotlib"): "only to draw (the label specs that data workers load use none of it)",
     ("h3o.data.colours", "matplotlib.colors"): "only to draw a scalar map",
     ("h3o.eval.onnx", "onnxruntime"): "optional, only to check an exported file",
-    ("h3o.eval.validate", "h3o.viz.pictures"): "matplotlib, only for evaluate --viz",
+    ("h3o.eval.validate", "h3o.viz.model_figures"): "matplotlib, only for evaluate --viz",
     ("h3o.viz.curves", "matplotlib"): "only to draw",
     ("h3o.viz.curves", "matplotlib.pyplot"): "only to draw (after matplotlib.use('Agg'))",
 }

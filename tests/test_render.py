@@ -5,7 +5,7 @@ import torch
 
 from h3o.model.heads import AuxConfig, build_heads
 from h3o.model.heads.normals import NormalHeadConfig
-from h3o.model.render import (
+from h3o.model.raymarch import (
     composite,
     distortion_loss,
     fixed_step_samples,
@@ -323,7 +323,7 @@ def test_first_occupied_depth_meets_the_ground_layer_before_the_point():
     """A flat road at z = 0 on the demo grid (0.8 m voxels, z from -1 m): its LiDAR points fill the
     layer z in [-0.2, 0.6). A ray from 2 m height descending 0.1 per metre meets the road at t = 20 but
     crosses into that layer at t = 14; a ray to a wall point with free space before it keeps its depth."""
-    from h3o.model.render import first_occupied_depth, point_voxel_grid
+    from h3o.model.raymarch import first_occupied_depth, point_voxel_grid
 
     rmin, rmax, vs = [-25.6, -25.6, -1.0], [25.6, 25.6, 5.4], 0.8
     xy = torch.stack(torch.meshgrid(torch.linspace(-25.2, 25.2, 64), torch.linspace(-25.2, 25.2, 64), indexing="ij"), -1).reshape(-1, 2)

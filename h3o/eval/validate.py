@@ -66,11 +66,11 @@ def evaluate_module_on_split(cfg, ckpt_path: str | Path | None, trainer: L.Train
 
 
 def write_viz(cfg, ckpt: Path, n: int, viz_dir: Path | None, results: dict, module=None) -> None:
-    """The ``--viz N`` pictures (h3o.viz.pictures.visualise_dataset), written by rank 0 only."""
+    """The ``--viz N`` pictures (h3o.viz.model_figures.visualise_dataset), written by rank 0 only."""
     if dist.is_available() and dist.is_initialized() and dist.get_rank() != 0:
         return
     # deferred: matplotlib, needed only for --viz
-    from h3o.viz.pictures import visualise_dataset
+    from h3o.viz.model_figures import visualise_dataset
 
     if viz_dir is None:
         ckpt = Path(ckpt)

@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from h3o.core.geometry import grid_shape, pixel_rays
-from h3o.model.render import point_voxel_grid, ray_box_intersect
+from h3o.model.raymarch import point_voxel_grid, ray_box_intersect
 
 
 def draw_rays(count: Tensor, k: int, priority: bool, generator: torch.Generator | None = None) -> Tensor:

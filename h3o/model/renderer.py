@@ -12,8 +12,7 @@ from torch.utils.checkpoint import checkpoint
 from h3o.core.structured import check_values
 from h3o.model.density import at_least_fp32, occupancy_density, softplus_density
 from h3o.model.heads.base import LossContext, RayFields, pixels_last
-from h3o.model.rays import camera_rays, draw_rays, inside_grid, kept_pixel_mask, lidar_voxels
-from h3o.model.render import (
+from h3o.model.raymarch import (
     RaySamples,
     distortion_loss,
     first_occupied_depth,
@@ -23,6 +22,7 @@ from h3o.model.render import (
     rays_to_grid_coords,
     render_weights,
 )
+from h3o.model.rays import camera_rays, draw_rays, inside_grid, kept_pixel_mask, lidar_voxels
 from h3o.model.sampling import batch_entries, sample_grid, sample_stencil, stencil_gather, trilinear_stencil
 
 

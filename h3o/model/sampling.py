@@ -3,7 +3,7 @@ cores), and the stencil sampler, which finds each point's 8 corner voxels and we
 (``trilinear_stencil``) and gathers every volume of a ray chunk from them, with a custom CPU backward
 (a sparse transposed product) that replaces grid_sample's serial scatter.
 
-Coordinates are grid_sample's normalised (z, y, x) (``h3o.model.render.points_to_grid_coords``).
+Coordinates are grid_sample's normalised (z, y, x) (``h3o.model.raymarch.points_to_grid_coords``).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Headless pictures of occupancy, rendered maps and metrics, from arrays (``h3o.viz.pictures`` runs a model and draws them).
+"""Headless pictures of occupancy, rendered maps and metrics, from arrays (``h3o.viz.model_figures`` runs a model and draws them).
 
 Array functions (``bev_labels``, ``bev_errors``, ``colorize``, ``project_occupancy``, ...) are plain
 numpy/torch; ``plot_*`` functions return a ``matplotlib.figure.Figure`` built without pyplot (no global

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from torch import Tensor, nn
 
 from h3o.data.aux_labels import LabelSpec
-from h3o.model.render import RaySamples
+from h3o.model.raymarch import RaySamples
 from h3o.model.sampling import stencil_gather
 
 
@@ -73,7 +73,7 @@ class LossContext:
             cannot explain such a label; see ``RendererConfig.beyond_grid``). None = every ray.
         class_weights: (K,) or None: the 3D loss's per-class weights (``model.class_weights``).
         entry_depth: (R,) or None: for rays with a LiDAR depth label, the depth at which the ray first
-            enters a voxel holding a LiDAR point of the sample (``h3o.model.render.first_occupied_depth``),
+            enters a voxel holding a LiDAR point of the sample (``h3o.model.raymarch.first_occupied_depth``),
             else 0; computed only for a head with ``wants_entry_depth``.
     """
 

@@ -11,7 +11,7 @@ from h3o.data.aux_labels import DEPTH_LABELS, LabelSpec
 from h3o.metrics.reconstruction import DepthScores, depth_results, update_depth
 from h3o.model.heads.base import AuxHead, LossContext, RayFields
 from h3o.model.losses import depth_l1
-from h3o.model.render import composite
+from h3o.model.raymarch import composite
 
 
 @dataclass
@@ -27,7 +27,7 @@ class DepthHeadConfig:
     target: str = "lidar"
     """What the rendered depth is pulled to: 'lidar' (the LiDAR point's depth, the paper's) or
     'voxel_entry' (where the ray first enters a voxel holding one of the sample's LiDAR points, all
-    cameras' labels back-projected; ``h3o.model.render.first_occupied_depth``): where a volume with
+    cameras' labels back-projected; ``h3o.model.raymarch.first_occupied_depth``): where a volume with
     exactly the surface voxels occupied, the Occ3D convention, ends the ray. A ray that grazes the
     road crosses into the ground layer (0.8 m thick on the demo grid) metres before its point: with
     'lidar' only a volume whose ground lies a layer too low renders its depth. Validation scores the

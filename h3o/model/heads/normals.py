@@ -13,7 +13,7 @@ from h3o.data.aux_labels import NORMAL_LABELS, LabelSpec
 from h3o.metrics.reconstruction import NormalScores, normals_results, update_normals
 from h3o.model.heads.base import AuxHead, LossContext, RayFields
 from h3o.model.losses import normal_loss
-from h3o.model.render import composite
+from h3o.model.raymarch import composite
 
 
 @dataclass
