@@ -204,7 +204,7 @@ def test_agreement_known_answer():
 def test_bf16_summary_comes_from_the_bf16_row_not_the_fp32_run():
     """An fp32 run's own agreement is 1 by construction: the bf16 summary reads the bf16 row (the
     run's own under --amp bf16, its side-by-side row otherwise) and is None without one."""
-    from h3o.bench.report import bf16_summary
+    from h3o.bench.markdown import bf16_summary
 
     fp = {"latency_s": 6.0, "peak_mem_bytes": 1.1e9, "agreement_vs_fp32": 1.0}
     bf = {"latency_s": 2.0, "peak_mem_bytes": 0.8e9, "agreement_vs_fp32": 0.98}

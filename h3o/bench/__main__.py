@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import sys
 
+from h3o.bench.markdown import markdown, plot_scaling
 from h3o.bench.measure import STAGES
 from h3o.bench.options import check_measurement_args, measurement_parser
-from h3o.bench.report import markdown, plot_scaling
 from h3o.bench.run import run_bench
 from h3o.config.cli import parse_config_args
 from h3o.config.schema import to_object

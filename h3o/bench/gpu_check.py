@@ -18,9 +18,9 @@ from __future__ import annotations
 import sys
 import time
 
+from h3o.bench.markdown import PAPER
 from h3o.bench.measure import device_info, run_job, spec_for
 from h3o.bench.options import check_measurement_args, measurement_parser
-from h3o.bench.report import PAPER
 from h3o.bench.run import input_size
 from h3o.config.cli import parse_config_args
 from h3o.config.schema import to_object

@@ -10,8 +10,8 @@ import copy
 import torch
 
 from h3o.bench.counting import count_params, model_macs
+from h3o.bench.markdown import bf16_summary
 from h3o.bench.measure import amp_dtype, device_info, matmul_rate, run_job, spec_for
-from h3o.bench.report import bf16_summary
 from h3o.core.hardware import Machine, amp_of_precision, choose_precision, describe_machine, emulated_bf16_warning
 from h3o.eval.loading import load_module
 from h3o.model.net import H3ONet

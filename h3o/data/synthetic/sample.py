@@ -17,9 +17,9 @@ from h3o.data.rig import Rig, nuscenes_rig
 from h3o.data.synthetic.labels import point_voxels, visibility_mask, voxelise
 from h3o.data.synthetic.noise import corrupt
 from h3o.data.synthetic.raycast import camera_rects, candidate_pairs, cast, lidar_rects, prim_corners
-from h3o.data.synthetic.render import shade
 from h3o.data.synthetic.scene import sample_scene
 from h3o.data.synthetic.segmenter import segmenter_labels
+from h3o.data.synthetic.shading import shade
 
 SPLIT_IDS = {"train": 0, "val": 1}
 LIDAR_BEAMS = np.deg2rad(np.linspace(10.0, -30.0, 32))

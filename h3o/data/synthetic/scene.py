@@ -20,7 +20,7 @@ ell: centre, half = radii (axis-aligned)."""
 OTHERS, BARRIER, BICYCLE, BUS, CAR, CONSTRUCTION, MOTORCYCLE, PEDESTRIAN, CONE, TRAILER, TRUCK = range(11)
 DRIVEABLE, OTHER_FLAT, SIDEWALK, TERRAIN, MANMADE, VEGETATION = range(11, 17)
 
-# texture ids (see render.py)
+# texture ids (see shading.py)
 T_PLAIN, T_VEHICLE, T_GLASS, T_FACADE, T_FOLIAGE, T_BARK, T_STRIPES, T_PAVING, T_BUS = range(9)
 
 EGO_BOX = (-1.6, 4.6, -1.5, 1.5)
