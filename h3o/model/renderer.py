@@ -28,7 +28,18 @@ from h3o.model.sampling import batch_entries, sample_grid, sample_stencil, stenc
 
 @dataclass
 class RendererConfig:
-    """Ray casting and compositing shared by all auxiliary heads."""
+    """Ray casting and compositing shared by all auxiliary heads. Where each option acts:
+
+    - ``rays_per_sample``, ``ray_draw``, ``beyond_grid``: which pixels cast rays and keep labels
+      (``h3o.model.rays``: ``draw_rays``, ``inside_grid``, ``kept_pixel_mask``);
+    - ``density_from``, ``density_shift``: the density integrated (``h3o.model.density``);
+    - ``step_ratio``, ``near``, ``jitter``: the samples along a ray, ``distortion_weight``: its loss
+      (``h3o.model.raymarch``: ``fixed_step_samples``, ``distortion_loss``);
+    - ``sampler``: how the volumes are read at the samples (``h3o.model.sampling``);
+    - ``min_weight``: the samples a per-voxel head composites (``h3o.model.heads.base.RayFields``);
+    - ``ray_chunk``, ``checkpoint``: rays rendered together and recomputed in the backward pass
+      (``VolumeRenderer._render_rays``).
+    """
 
     step_ratio: float = 0.5
     """Sample step as a fraction of the voxel size (paper: 0.5; ablation 1.0, 2.0)."""
