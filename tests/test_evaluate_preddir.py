@@ -210,3 +210,27 @@ def test_official_fscore_on_real_gt_with_perturbed_predictions(tmp_path, capsys)
 
 def occ_and(a, b, mask):
     return (a != 17) & (b != 17) & mask
+
+
+def test_saved_predictions_cast_rayiou_from_the_benchmarks_lidar(monkeypatch):
+    """score_samples casts RayIoU from the LiDAR of the benchmark its classes name, as validation does:
+    SemanticKITTI's velodyne at the grid origin, nuScenes' LIDAR_TOP otherwise."""
+    from h3o.data.classes import OCC3D_CLASSES, SEMANTICKITTI_CLASSES
+    from h3o.metrics import saved
+    from h3o.metrics.rayiou import DEFAULT_LIDAR_ORIGIN, SEMANTICKITTI_LIDAR_ORIGIN
+
+    built = []
+    original = saved.OccupancySuite
+
+    def spy(*a, **k):
+        built.append(original(*a, **k))
+        return built[-1]
+
+    monkeypatch.setattr(saved, "OccupancySuite", spy)
+    gt = np.zeros((16, 16, 8), np.int64)  # 0.4 m voxels from (-3.2, -3.2, -1.0): both origins inside
+    gt[2:6, 2:6, 0] = 1
+    for names, free_id, origin in [(SEMANTICKITTI_CLASSES, 0, SEMANTICKITTI_LIDAR_ORIGIN), (OCC3D_CLASSES, 17, DEFAULT_LIDAR_ORIGIN)]:
+        g = np.where(gt == 1, 1, free_id)
+        saved.score_samples([{"pred": g, "gt": g, "mask_camera": None, "token": "t"}], class_names=names, free_id=free_id,
+                            voxel_size=0.4, range_min=(-3.2, -3.2, -1.0))
+        assert built[-1].rayiou.default_origins.tolist() == [list(map(float, origin))]

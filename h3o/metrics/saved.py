@@ -19,7 +19,7 @@ from tqdm import tqdm
 from h3o.core.io import load_npz
 from h3o.data.classes import OCC3D_CLASSES, OCC3D_FREE
 from h3o.data.nuscenes.poses import KeyframeOrigins
-from h3o.metrics import height_baseline
+from h3o.metrics import height_baseline, lidar_origin
 from h3o.metrics.suite import OccupancySuite
 
 PRED_KEYS = ("semantics", "arr_0")
@@ -55,7 +55,8 @@ def score_samples(
         ``rayiou``, ``rayiou_at`` {"1": ..., "2": ..., "4": ...}, ``baseline`` {``miou``,
         ``per_class_iou``, ``layer_classes``}.
     """
-    suite = OccupancySuite(len(class_names), free_id, voxel_size, range_min, rayiou=compute_rayiou, baseline_layers=baseline_layers)
+    suite = OccupancySuite(len(class_names), free_id, voxel_size, range_min, rayiou=compute_rayiou,
+                           ray_origin=lidar_origin(class_names), baseline_layers=baseline_layers)  # the benchmark's LiDAR, as in validation
     n = 0
     it = samples
     if progress:
