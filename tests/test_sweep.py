@@ -34,7 +34,7 @@ def tiny_sweep(root, variants: dict, seeds=(0,)) -> Sweep:
 
 def test_every_shipped_sweep_file_validates(tmp_path):
     files = sorted((REPO / "conf/sweeps").glob("*.yaml"))
-    assert {f.stem for f in files} >= {"aux_ablation", "step_ablation", "label_noise"}
+    assert {f.stem for f in files} >= {"aux_ablation", "step_ablation", "heterogeneous", "label_efficiency"}
     for f in files:
         runs = plan_runs(load_sweep(f), tmp_path / f.stem)
         assert len(runs) >= 2
