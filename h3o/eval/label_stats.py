@@ -105,3 +105,14 @@ def log_inverse_class_weights(data_cfg) -> tuple[list[float], str]:
     w = log_inverse_weights(semantic_frequencies_2d(data_cfg))
     w[free_id] = min(v for c, v in enumerate(w) if c != free_id)
     return w, "the 2D semantic labels (no training sample keeps 3D labels; free takes the smallest weight)"
+
+
+def apply_class_weights(cfg) -> str | None:
+    """Fill ``cfg.model.class_weights`` from ``model.class_weighting`` when it asks for weights and none are
+    given (a checkpoint's config carries them): what ``fit`` trains with, and what every command that
+    rebuilds the training objective (diagnostics, evaluation of a config) must use too. Returns what the
+    weights were counted on, or None when nothing was filled."""
+    if cfg.model.class_weighting != "log_inverse" or cfg.model.class_weights:
+        return None
+    cfg.model.class_weights, source = log_inverse_class_weights(cfg.data)
+    return source

@@ -23,7 +23,7 @@ from h3o.core.hardware import resolve_and_report
 from h3o.core.io import atomic_write_json, atomic_write_text
 from h3o.data.datamodule import H3ODataModule, prepare_data_root
 from h3o.data.prepared import read_meta
-from h3o.eval.label_stats import log_inverse_class_weights
+from h3o.eval.label_stats import apply_class_weights
 from h3o.eval.validate import evaluate_module_on_split
 from h3o.lit.checkpoints import read_compatible
 from h3o.lit.module import H3OModule
@@ -84,8 +84,8 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     prepare_data_root(cfg.data)
     check_against_dataset(cfg)
-    if cfg.model.class_weighting == "log_inverse" and not cfg.model.class_weights:
-        cfg.model.class_weights, source = log_inverse_class_weights(cfg.data)
+    source = apply_class_weights(cfg)
+    if source is not None:
         print(f"[h3o] class weights (log_inverse, from {source}): {[round(w, 2) for w in cfg.model.class_weights]}", flush=True)
     resume_step = int(ck["global_step"]) if ck else None
     if ck is not None:
