@@ -69,9 +69,13 @@ def test_class_frequencies_and_log_inverse_weights_by_hand(tmp_path):
     assert w[2] == pytest.approx(50.4983, abs=1e-4)  # an absent class: 1 / ln 1.02
 
 
-def test_2d_only_class_weights_count_the_2d_semantic_pixels(tmp_path):
-    """data.occ_label_fraction=0: no training sample keeps 3D labels, so the weights come from the 2D
-    maps (class 0: 3 pixels, 1: 5, 2: 8 of 16 labelled) and free takes the smallest weight."""
+def test_class_weights_count_the_3d_labels_that_train_and_none_without(tmp_path):
+    """The weights count the 3D labels of the training samples that keep them; with
+    data.occ_label_fraction=0 no 3D loss trains and there are no weights (no 2D-counted prior that
+    would tilt the rendered density and the 2D losses); data.limit_train cuts the samples counted."""
+    from h3o.eval.label_stats import apply_class_weights
+    from h3o.model.net import ModelConfig
+
     tiny_dataset(tmp_path)
     assert train_label_counts(DataConfig(root=str(tmp_path))) == {"samples": 3, "with_3d_labels": 2}
     w3d, source = log_inverse_class_weights(DataConfig(root=str(tmp_path)))
@@ -79,5 +83,10 @@ def test_2d_only_class_weights_count_the_2d_semantic_pixels(tmp_path):
     cfg = DataConfig(root=str(tmp_path), occ_label_fraction=0.0)
     assert train_label_counts(cfg) == {"samples": 3, "with_3d_labels": 0}
     w, source = log_inverse_class_weights(cfg)
-    want = [1 / math.log(1.02 + f) for f in [3 / 16, 5 / 16, 8 / 16]]
-    assert "2D semantic" in source and w == pytest.approx(want + [want[2]])
+    assert w is None and "no training sample keeps 3D labels" in source
+
+    class C:
+        model = ModelConfig(num_classes=4, class_weighting="log_inverse")
+        data = cfg
+
+    assert apply_class_weights(C) is not None and C.model.class_weights is None

@@ -150,8 +150,13 @@ def test_renderer_wall_depth_known_answer():
     assert depth == pytest.approx(3.9, abs=1e-5)
 
 
-def test_renderer_constant_density_expected_depth():
-    r = make_renderer(AuxConfig(semantics=None, normals=None))
+@pytest.mark.parametrize("free_rays", [False, True])
+def test_renderer_constant_density_expected_depth(free_rays):
+    """Constant density: the closed-form expected depth; with free-space rays the light that leaves the
+    grid (exp(-tau L)) adds the background depth L, where the ray leaves the grid."""
+    from h3o.model.heads.depth import DepthHeadConfig
+
+    r = make_renderer(AuxConfig(depth=DepthHeadConfig(free_rays=free_rays), semantics=None, normals=None))
     tau = 0.25
     feats = torch.zeros(1, 4, 40, 40, 10)
     feats[0, 0] = set_density(r, torch.full((40, 40, 10), tau))
@@ -161,6 +166,8 @@ def test_renderer_constant_density_expected_depth():
     step = 0.2
     a = math.exp(-tau * step)
     closed = sum(a**i * (1 - a) * (i + 0.5) * step for i in range(int(L / step)))
+    if free_rays:
+        closed += a ** int(L / step) * L
     assert abs(depth - closed) < 1e-3
 
 
@@ -334,10 +341,9 @@ def test_first_occupied_depth_meets_the_ground_layer_before_the_point():
     o = torch.tensor([[0.0, 0.4, 2.0], [0.0, 0.4, 2.0], [0.0, 0.4, 2.0]])
     d = torch.tensor([[1.0, 0.0, -0.1], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     depth = torch.tensor([20.0, 10.1, 0.0])
-    t = first_occupied_depth(o, d, depth, occ, rmin, rmax, vs, 0.4)
-    step_t = 0.4 / math.sqrt(1.01)
-    assert abs(t[0].item() - 14.0) <= step_t  # the ground layer's top, z = 0.6, within one step
-    assert abs(t[1].item() - 9.6) <= 0.4  # the wall voxel's front face
+    t = first_occupied_depth(o, d, depth, occ, rmin, rmax, vs)
+    assert t[0].item() == pytest.approx(14.0, abs=1e-4)  # the ground layer's top, z = 0.6, exactly (voxel walk)
+    assert t[1].item() == pytest.approx(9.6, abs=1e-4)  # the wall voxel's front face
     assert t[2].item() == 0.0  # no label
 
 

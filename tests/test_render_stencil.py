@@ -109,6 +109,7 @@ def test_volume_table_rows_and_batch_entries_gradient_layout():
 def make_renderer(sampler, **cfg):
     torch.manual_seed(0)  # the same weights for both samplers
     heads = build_heads(AuxConfig(), 4, 5)
+    cfg.setdefault("beyond_grid", "supervise")  # every labelled pixel casts a ray (the samplers are compared here)
     rc = RendererConfig(jitter=False, checkpoint=False, near=0.0, sampler=sampler, rays_per_sample=0, ray_chunk=7, **cfg)
     return VolumeRenderer(rc, heads, 4, RMIN, RMAX, VOX)
 

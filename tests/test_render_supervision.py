@@ -9,6 +9,7 @@ import torch.nn.functional as F
 
 from h3o.model.heads import AuxConfig, build_heads
 from h3o.model.heads.base import LossContext
+from h3o.model.heads.depth import DepthHeadConfig
 from h3o.model.heads.semantics import SemanticHeadConfig
 from h3o.model.rays import draw_rays
 from h3o.model.renderer import RendererConfig, VolumeRenderer
@@ -30,13 +31,14 @@ def renderer(aux: AuxConfig, K=5, **cfg):
     return r.eval()
 
 
-def test_density_shift_starts_the_volume_nearly_empty():
+def test_density_shift_acts_on_features_and_is_refused_under_occupancy():
     """Zero features: tau = softplus(shift) everywhere, so the axis ray (8 m inside the grid) keeps
-    exp(-8 softplus(shift)) of its light: 95% at shift -5, 0.4% at shift 0 (the fog)."""
+    exp(-8 softplus(shift)) of its light: 95% at shift -5, 0.4% at shift 0 (the fog). Under
+    density_from=occupancy the shift would not act: it is refused, naming initial_density."""
     feats = torch.zeros(1, 4, 40, 40, 10)
     T, K = camera()
     for shift in (-5.0, 0.0):
-        r = renderer(AuxConfig(semantics=None, normals=None), density_shift=shift)
+        r = renderer(AuxConfig(semantics=None, normals=None, depth=DepthHeadConfig(free_rays=False)), density_shift=shift)
         with torch.no_grad():
             r.density_head.weight.zero_()
             r.density_head.bias.zero_()
@@ -46,91 +48,197 @@ def test_density_shift_starts_the_volume_nearly_empty():
         closed = sum(a**i * (1 - a) * (i + 0.5) * step for i in range(40))  # 40 steps of 0.2 m to x = 8
         depth = r.render_maps(feats, T, K, (5, 5))["depth"][0, 0, 2, 2, 0].item()
         assert abs(depth - closed) < 1e-4
-        transmitted = math.exp(-tau * 8.0)
-        assert (transmitted > 0.94) if shift == -5.0 else (transmitted < 0.01)
+    with pytest.raises(ValueError, match="initial_density"):
+        RendererConfig(density_from="occupancy", density_shift=-5.0).check()
 
 
-def test_draw_rays_most_labelled_first():
+@pytest.mark.parametrize("weighted", [False, True])
+def test_initial_density_starts_both_density_modes_nearly_empty(weighted):
+    """``initial_density`` sets the density of zero features in either mode: the density head's bias
+    (features) or the classifier's free bias (occupancy), there through the class weights' logit
+    adjustment. With PyTorch's initialisation the occupancy volume would start at p_free ~ 1/K (fog)."""
+    from h3o.model.density import occupancy_density, softplus_density, start_nearly_empty
+
+    K, free, vs = 6, 5, 0.4
+    cw = torch.tensor([3.0, 1.0, 2.5, 0.7, 4.0, 0.9]) if weighted else None
+    dens_bias, cls_bias = torch.zeros(1), torch.randn(K)
+    start_nearly_empty(dens_bias, cls_bias, 0.01, vs, free, cw)
+    assert softplus_density(dens_bias).item() == pytest.approx(0.01, rel=1e-6)
+    logits = cls_bias.double().view(1, K, 1, 1, 1).expand(1, K, 2, 2, 2)
+    tau = occupancy_density(logits, free, vs, None if cw is None else cw.double())
+    assert torch.allclose(tau, torch.full_like(tau, 0.01), rtol=1e-4)
+    assert bool((cls_bias[:free] == 0).all())
+
+
+def test_module_starts_nearly_empty_and_reports_it(tmp_path):
+    """The module applies initial_density to the occupancy classifier under density_from=occupancy,
+    rendered heads or not (the 3D-only arm of an ablation starts as the heads arm does)."""
+    from h3o.lit.module import H3OModule
+    from h3o.lit.optim import OptimConfig
+    from h3o.model.net import ModelConfig
+
+    for aux in (AuxConfig(), AuxConfig(depth=None, semantics=None, normals=None)):
+        mc = ModelConfig(num_classes=5, aux=aux)
+        mc.renderer.density_from = "occupancy"
+        m = H3OModule(mc, OptimConfig(), free_id=4, class_names=[str(i) for i in range(5)])
+        bias = m.net.occ_head.classifier.bias.detach()
+        p_free = torch.softmax(bias, 0)[4].item()
+        assert p_free == pytest.approx(math.exp(-0.01 * mc.grid.voxel_size), rel=1e-6)
+
+
+def test_draw_rays_modes():
     g = torch.Generator().manual_seed(0)
-    count = torch.tensor([0, 3, 1, 3, 2, 0, 1, 3, 2, 1])
-    # k below the number of 3-label pixels: only those
-    a = draw_rays(count, 2, priority=True, generator=g)
-    assert a.numel() == 2 and set(a.tolist()) <= {1, 3, 7}
-    # k = 5: all three 3-label pixels and both 2-label ones
-    assert set(draw_rays(count, 5, priority=True, generator=g).tolist()) == {1, 3, 7, 4, 8}
-    # k = 6: those and one of the 1-label pixels
-    b = set(draw_rays(count, 6, priority=True, generator=g).tolist())
-    assert {1, 3, 7, 4, 8} < b and len(b - {1, 3, 7, 4, 8} - {2, 6, 9}) == 0
-    # uniform: any labelled pixel, each at most once
-    u = draw_rays(count, 6, priority=False, generator=g)
-    assert len(set(u.tolist())) == 6 and all(count[i] > 0 for i in u)
-    # k = 0 or k >= labelled: every labelled pixel
-    allp = [1, 2, 3, 4, 6, 7, 8, 9]
-    assert draw_rays(count, 0, True).tolist() == allp and draw_rays(count, 20, False).tolist() == allp
+    # two heads: head 0 labels pixels 0..3, head 1 labels pixels 0..9 (4..9 are its own only)
+    usable = torch.zeros(2, 12, dtype=torch.bool)
+    usable[0, :4] = True
+    usable[1, :10] = True
+    # most_labelled: the doubly labelled pixels first, so k = 4 never reaches head 1's own pixels
+    assert set(draw_rays(usable, 4, "most_labelled", generator=g).tolist()) == {0, 1, 2, 3}
+    # per_head: each head gets k / 2 = 2 pixels of its own, so head 1's own pixels are drawn
+    for _ in range(20):
+        d = draw_rays(usable, 4, "per_head", generator=g)
+        assert d.numel() == 4 and len(set(d.tolist())) == 4
+        assert int(usable[0, d].sum()) >= 2 and int((usable[1, d] & ~usable[0, d]).sum()) >= 1
+    # per_head, a head with fewer pixels than its share keeps them all; the rest goes to the other
+    d = draw_rays(usable, 9, "per_head", generator=g)
+    assert set(range(4)) <= set(d.tolist()) and d.numel() == 9
+    # uniform: any usable pixel, each at most once; never an unusable one (10, 11)
+    u = draw_rays(usable, 6, "uniform", generator=g)
+    assert len(set(u.tolist())) == 6 and int(u.max()) < 10
+    # k = 0 or k >= usable: every usable pixel, in index order
+    assert draw_rays(usable, 0, "per_head").tolist() == list(range(10)) == draw_rays(usable, 20, "uniform").tolist()
+    with pytest.raises(ValueError, match="ray_draw"):
+        draw_rays(usable, 3, "balanced")
 
 
-def test_uniform_draw_is_unbiased_and_priority_draw_is_not():
-    """Over many draws, 'uniform' picks each labelled pixel equally often; 'most_labelled' never picks a
-    1-label pixel while enough 2-label ones exist."""
+def test_uniform_draw_is_unbiased():
     g = torch.Generator().manual_seed(1)
-    count = torch.tensor([2] * 50 + [1] * 50)
+    usable = torch.zeros(2, 100, dtype=torch.bool)
+    usable[0, :50] = True
+    usable[1] = True
     hits = torch.zeros(100)
     for _ in range(400):
-        hits[draw_rays(count, 50, priority=False, generator=g)] += 1
+        hits[draw_rays(usable, 50, "uniform", generator=g)] += 1
     assert abs(hits[:50].mean() / hits[50:].mean() - 1.0) < 0.05
-    assert set(draw_rays(count, 50, priority=True, generator=g).tolist()) == set(range(50))
 
 
-def test_renderer_draws_depth_labelled_rays_first():
-    """Depth on the top row only, normals everywhere: 5 rays per sample all land on the top row."""
-    r = renderer(AuxConfig(semantics=None), rays_per_sample=5).train()
-    T, K = camera()
-    depth = torch.zeros(1, 1, 5, 5)
-    depth[..., 0, :] = 3.0
-    normals = F.normalize(torch.ones(1, 1, 3, 5, 5), dim=2)
-    batch = {"cam2ego": T, "label_intrinsics": K, "depth": depth, "normals": normals}
-    seen = []
-    orig = r.heads["depth"].loss
+def spy_on(r, name, seen):
+    orig = r.heads[name].loss
 
     def spy(rendered, target, ctx=None):
-        seen.append(target.clone())
+        seen.append((target.clone(), None if ctx is None else ctx.keep.clone()))
         return orig(rendered, target, ctx)
 
-    r.heads["depth"].loss = spy
-    _, info = r(torch.zeros(1, 4, 40, 40, 10), batch)
-    assert info["num_rays"] == 5 and torch.all(seen[0] == 3.0)
-    r.cfg.ray_draw = "uniform"
-    torch.manual_seed(0)
-    for _ in range(5):
-        r(torch.zeros(1, 4, 40, 40, 10), batch)
-    assert any(bool((s == 0).any()) for s in seen[1:])  # the uniform draw also takes unlabelled-depth rays
+    r.heads[name].loss = spy
 
 
-def test_beyond_grid_labels_are_ignored():
-    """Pixels whose LiDAR depth lies beyond the grid's far face do not count in the semantic and
-    normal losses: equal to the losses with those pixels unlabelled; 'supervise' keeps them."""
+def test_dense_only_pixels_are_drawn_beside_lidar_ones():
+    """A wall 3 m away; LiDAR points (depth and semantics) in image columns 0, 2 and 4, dense semantics
+    everywhere: the LiDAR surface, closed by one voxel, covers the wall, so the dense-only pixels of
+    columns 1 and 3 are kept. With 6 rays, 'per_head' draws dense-only pixels; 'most_labelled' spends
+    every ray on the LiDAR columns (labelled by both heads) and never draws one."""
+    from h3o.model.heads.semantics import DenseSemanticHeadConfig
+
+    aux = AuxConfig(depth=None, normals=None, semantics=SemanticHeadConfig(class_weighted=False),
+                    semantics_dense=DenseSemanticHeadConfig(class_weighted=False))
+    T, K = camera()
+    lidar = torch.zeros(1, 1, 5, 5, dtype=torch.bool)
+    lidar[..., [0, 2, 4]] = True
+    depth = torch.where(lidar, 3.0 / torch.ones(1), torch.zeros(1))
+    sem = torch.full((1, 1, 5, 5), 255).masked_fill(lidar, 1)
+    batch = {"cam2ego": T, "label_intrinsics": K, "depth": depth, "semantics": sem, "semantics_dense": torch.full((1, 1, 5, 5), 2)}
+    dense_only = {}
+    for mode in ("per_head", "most_labelled"):
+        r = renderer(aux, rays_per_sample=6, ray_draw=mode, surface_closing=1).train()
+        assert bool(r.kept_pixels(batch).all())
+        seen = []
+        spy_on(r, "semantics", seen)
+        dense_only[mode] = 0
+        for _ in range(10):
+            seen.clear()
+            _, info = r(torch.zeros(1, 4, 40, 40, 10), batch)
+            assert info["num_rays"] == 6 and info["rays/semantics_dense"] == 6
+            dense_only[mode] += 6 - info["rays/semantics"]
+        if mode == "per_head":
+            assert info["rays/semantics"] >= 3
+    assert dense_only["per_head"] > 0 and dense_only["most_labelled"] == 0
+
+
+def test_beyond_grid_rule_for_lidar_and_dense_labels():
+    """The left column's LiDAR points lie 40 m away (the grid ends within 9 m): semantics and normals
+    ignore them, and the depth head takes them as free-space rays (target: where the ray leaves the
+    grid). A dense pixel (no LiDAR point) is kept when its ray enters a voxel of the LiDAR surface:
+    the middle column between two LiDAR columns of a 3 m wall, once the surface is closed by a voxel."""
     torch.manual_seed(0)
     aux = AuxConfig(semantics=SemanticHeadConfig(class_weighted=False))
-    r = renderer(aux)
+    r = renderer(aux, surface_closing=0)
     feats = torch.randn(1, 4, 40, 40, 10) * 0.5
     T, K = camera()
     depth = torch.full((1, 1, 5, 5), 3.0)
     far = torch.zeros(1, 1, 5, 5, dtype=torch.bool)
-    far[..., :, 0] = True  # the left column: labelled 40 m away, the grid ends within 9 m
+    far[..., :, 0] = True
     depth[far] = 40.0
     sem = torch.randint(0, 5, (1, 1, 5, 5))
     normals = F.normalize(torch.randn(1, 1, 3, 5, 5), dim=2)
     batch = {"cam2ego": T, "label_intrinsics": K, "depth": depth, "semantics": sem, "normals": normals}
+    assert torch.equal(r.kept_pixels(batch), ~far)
     with torch.no_grad():
-        lo, _ = r(feats, batch)
-        ref_batch = dict(batch, semantics=sem.masked_fill(far, 255), normals=normals * (~far).unsqueeze(2), depth=depth * ~far)
+        lo, info = r(feats, batch)
+        ref_batch = dict(batch, semantics=sem.masked_fill(far, 255), normals=normals * (~far).unsqueeze(2))
         ref, _ = r(feats, ref_batch)
-        r.cfg.beyond_grid = "supervise"
-        sup, _ = r(feats, batch)
-    for k in ("depth", "semantics", "normals"):
-        assert torch.allclose(lo[k], ref[k], atol=1e-6), k
-    assert not torch.allclose(sup["semantics"], lo["semantics"]) and not torch.allclose(sup["normals"], lo["normals"])
-    assert torch.allclose(sup["depth"], lo["depth"])  # depth has its own inside_grid_only
+    assert torch.allclose(lo["semantics"], ref["semantics"], atol=1e-6) and torch.allclose(lo["normals"], ref["normals"], atol=1e-6)
+    assert info["rays/depth"] == 25 and info["rays/depth_free"] == 5 and info["rays/semantics"] == 20
+    dense = dict(batch, depth=torch.zeros(1, 1, 5, 5))
+    dense["depth"][..., [1, 3]] = 3.0  # LiDAR points in columns 1 and 3 only: column 2 and the outer ones are dense-only
+    kept = r.kept_pixels(dense)
+    assert not bool(kept[..., 2].any()) and not bool(kept[..., 0].any())  # their rays cross no LiDAR voxel
+    r.cfg.surface_closing = 1
+    kept = r.kept_pixels(dense)
+    assert bool(kept[..., 2].all()) and not bool(kept[..., 0].any())  # the closed wall holds column 2's rays only
+    r.cfg.beyond_grid = "supervise"
+    assert r.kept_pixels(batch) is None
+
+
+def test_free_space_rays_pull_the_volume_empty():
+    """A sky pixel (depth -1) and a LiDAR point beyond the grid: the rendered depth with the background
+    term equals t_far for an empty volume (zero loss), and a volume with density along the ray gets a
+    positive loss whose gradient lowers the density. With free_rays off neither ray is supervised."""
+    T, K = camera()
+    depth = torch.zeros(1, 1, 5, 5)
+    depth[..., 2, 2] = -1.0  # the axis pixel: sky
+    depth[..., 2, 3] = 50.0  # beside it: a point beyond the grid
+    batch = {"cam2ego": T, "label_intrinsics": K, "depth": depth}
+    r = renderer(AuxConfig(semantics=None, normals=None), distortion_weight=0.0).train()
+    feats = torch.zeros(1, 4, 40, 40, 10)
+    with torch.no_grad():
+        r.density_head.weight.zero_()
+        r.density_head.bias.fill_(-30.0)
+    losses, info = r(feats, batch)
+    assert info["rays/depth"] == 2 and info["rays/depth_free"] == 2 and losses["depth"].item() < 1e-9
+    with torch.no_grad():
+        r.density_head.bias.fill_(-1.0)
+    losses, _ = r(feats, batch)
+    assert losses["depth"].item() > 1.0
+    (gb,) = torch.autograd.grad(losses["depth"], r.density_head.bias)
+    assert gb.item() > 0  # descending the loss lowers the density
+    off = renderer(AuxConfig(semantics=None, normals=None, depth=DepthHeadConfig(free_rays=False)))
+    _, info = off(feats, batch)
+    assert info["num_rays"] == 0
+
+
+def test_drawn_rays_all_reach_a_loss():
+    """Rays are drawn after the beyond-grid rule: no drawn ray is masked out of every loss."""
+    torch.manual_seed(0)
+    r = renderer(AuxConfig(semantics=SemanticHeadConfig(class_weighted=False), depth=DepthHeadConfig(free_rays=False)),
+                 rays_per_sample=10).train()
+    T, K = camera()
+    depth = torch.full((1, 1, 5, 5), 3.0)
+    depth[..., :, :3] = 40.0  # 15 of 25 pixels beyond the grid
+    batch = {"cam2ego": T, "label_intrinsics": K, "depth": depth, "semantics": torch.randint(0, 5, (1, 1, 5, 5)),
+             "normals": F.normalize(torch.randn(1, 1, 3, 5, 5), dim=2)}
+    for _ in range(5):
+        _, info = r(torch.randn(1, 4, 40, 40, 10), batch)
+        assert info["num_rays"] == 10 and info["rays/semantics"] == 10 and info["rays/normals"] == 10 and info["rays/depth"] == 10
 
 
 def test_semantic_loss_uses_class_weights():

@@ -101,6 +101,9 @@ def test_lidar_depth_and_semantics_match_render(sim):
     assert (err <= tol).mean() > 0.95
     assert (s["semantics"][m] == s["sem_lab"][m]).mean() > 0.9
     assert (s["semantics"][~m] == 255).all()
+    sky = s["depth"] < 0  # marked sky: no LiDAR point there, and the pixel's centre ray meets no surface
+    assert sky.sum() > 500 and (s["depth"][sky] == -1.0).all() and np.isinf(s["depth_lab"][sky]).all()
+    assert ((s["depth"] == 0) & np.isinf(s["depth_lab"])).sum() == 0
 
 
 def test_normals_unit_and_facing_camera(sim):
@@ -166,7 +169,7 @@ def test_prepared_dataset_contract(data):
         assert tuple(s[k].shape) == shape and s[k].dtype == dtype, k
     assert s["token"] == "syn_train_000000"
     assert s["occ"].max() <= 17 and ((s["semantics"] <= 16) | (s["semantics"] == 255)).all()
-    assert (s["depth"] >= 0).all() and (s["depth"] > 0).any()
+    assert ((s["depth"] >= 0) | (s["depth"] == -1.0)).all() and (s["depth"] > 0).any() and (s["depth"] < 0).any()
 
 
 def test_file_labels_are_the_simulated_ones(data):

@@ -14,7 +14,7 @@ from h3o.core.io import atomic_write_text
 from h3o.data.aux_labels import DEFAULT_LABELS
 from h3o.data.contract import collate
 from h3o.data.dataset import PreparedDataset, occ_budget_tokens
-from h3o.data.prepared import read_meta, read_split
+from h3o.data.prepared import has_occ_labels, read_meta, read_split
 from h3o.data.synthetic import SyntheticConfig, ensure_dataset
 from h3o.data.transforms import Transform, TransformConfig
 
@@ -85,8 +85,15 @@ class EpochSampler(torch.utils.data.Sampler):
     a multiple of ``world``, as DistributedSampler), so the Trainer must not wrap it
     (``use_distributed_sampler=False``: Lightning's wrapper would not forward ``set_epoch``)."""
 
-    def __init__(self, n: int, shuffle: bool, seed: int):
+    def __init__(self, n: int, shuffle: bool, seed: int, pool: list[int] | None = None):
+        """``pool``: draw the epoch's ``n`` indices from these only (a shuffled pass over the pool, then
+        another, until ``n``), e.g. the 3D-labelled samples of a 3D-only model under a 3D-label
+        budget: its epoch then has as many batches, so as many optimiser updates, as a model that
+        learns from every sample."""
+        if pool is not None and not pool:
+            raise ValueError("EpochSampler: the pool to draw from is empty")
         self.n, self.shuffle, self.seed, self.epoch = n, shuffle, seed, 0
+        self.pool = None if pool is None else list(pool)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -102,8 +109,14 @@ class EpochSampler(torch.utils.data.Sampler):
         return -(-self.n // self._world()[1])
 
     def __iter__(self):
-        if self.shuffle:
-            g = torch.Generator().manual_seed(self.seed * 100003 + self.epoch)
+        g = torch.Generator().manual_seed(self.seed * 100003 + self.epoch)
+        if self.pool is not None:
+            order = []
+            while len(order) < self.n:
+                perm = torch.randperm(len(self.pool), generator=g).tolist() if self.shuffle else range(len(self.pool))
+                order += [self.pool[i] for i in perm]
+            order = order[: self.n]
+        elif self.shuffle:
             order = torch.randperm(self.n, generator=g).tolist()
         else:
             order = list(range(self.n))
@@ -136,11 +149,17 @@ class H3ODataModule(L.LightningDataModule):
     config), the 2D label maps the reader loads and the transforms flip; the default reads the paper's
     three."""
 
-    def __init__(self, cfg: DataConfig, labels=DEFAULT_LABELS):
+    def __init__(self, cfg: DataConfig, labels=DEFAULT_LABELS, only_3d_labelled: bool = False):
+        """``only_3d_labelled``: the training batches come from the samples that keep 3D labels (a model
+        that learns from 3D labels only, under ``data.occ_label_fraction`` < 1), an epoch as long as
+        the whole split's: every batch then trains, and such a model makes as many optimiser updates
+        as one trained on every sample for the same epochs."""
         super().__init__()
         self.cfg = cfg
         self.labels = tuple(labels)
+        self.only_3d_labelled = only_3d_labelled
         self.meta = None
+        self.train_pool: list[int] | None = None
 
     def prepare_data(self) -> None:
         prepare_data_root(self.cfg)
@@ -155,6 +174,14 @@ class H3ODataModule(L.LightningDataModule):
             self.train_set = PreparedDataset(c.root, c.train_split, train_tf, c.limit_train, occ_tokens=kept, labels=self.labels)
             if kept is not None:
                 self._record_budget(kept)
+            self.train_pool = None
+            if self.only_3d_labelled and kept is not None:
+                self.train_pool = [i for i, t in enumerate(self.train_set.tokens) if t in kept and has_occ_labels(c.root, t)]
+                if not self.train_pool:
+                    raise ValueError(f"data.occ_label_fraction={c.occ_label_fraction}: no training sample keeps 3D labels, "
+                                     "and the model learns from 3D labels only")
+                print(f"[h3o] 3D labels only: each epoch draws its {len(self.train_set)} training samples from the "
+                      f"{len(self.train_pool)} with 3D labels (as many updates as a model learning from every sample)", flush=True)
         self.val_set = PreparedDataset(c.root, c.val_split, Transform(c.transform, train=False, labels=self.labels), c.limit_val,
                                        require_occ=True, labels=self.labels)
 
@@ -181,7 +208,7 @@ class H3ODataModule(L.LightningDataModule):
         )
 
     def train_dataloader(self):
-        sampler = EpochSampler(len(self.train_set), shuffle=True, seed=torch.initial_seed() % (2**31))
+        sampler = EpochSampler(len(self.train_set), shuffle=True, seed=torch.initial_seed() % (2**31), pool=self.train_pool)
         return self._loader(EpochDataset(self.train_set), self.cfg.batch_size, False, sampler)
 
     def val_dataloader(self):

@@ -1,5 +1,5 @@
 """Statistics of a training split's labels: the class frequencies behind ``model.class_weighting: log_inverse``
-(3D labels, or 2D semantic pixels when no sample keeps 3D labels), the per-layer histograms behind the
+(the 3D labels that train), the per-layer histograms behind the
 height baseline, and how many samples keep 3D labels under a budget."""
 
 from __future__ import annotations
@@ -9,10 +9,9 @@ import itertools
 
 import torch
 
-from h3o.data.classes import IGNORE_INDEX
 from h3o.data.datamodule import occ_label_tokens
 from h3o.data.dataset import occ_budget_tokens
-from h3o.data.prepared import has_occ_labels, load_labels2d, load_occ_labels, read_meta, read_split
+from h3o.data.prepared import has_occ_labels, load_occ_labels, read_meta, read_split
 from h3o.metrics.baseline import height_baseline_from_histograms, layer_histograms
 
 
@@ -72,39 +71,15 @@ def train_label_counts(data_cfg) -> dict[str, int]:
     return {"samples": len(tokens), "with_3d_labels": labelled}
 
 
-def semantic_frequencies_2d(data_cfg, limit: int = 200) -> torch.Tensor:
-    """(K,) float64 frequency of each class among the labelled pixels of the 2D semantic maps
-    (``semantics`` in labels2d.npz; 255 = no label) of up to ``limit`` training samples."""
-    meta = read_meta(data_cfg.root)
-    counts = torch.zeros(meta.num_classes, dtype=torch.float64)
-    tokens = read_split(data_cfg.root, data_cfg.train_split)[:limit]
-    for t in tokens:
-        maps = load_labels2d(data_cfg.root, t, ["semantics"])
-        if maps is None:
-            continue
-        sem = torch.as_tensor(maps["semantics"].astype("int64")).flatten()
-        sem = sem[sem != IGNORE_INDEX]
-        if sem.numel() and int(sem.max()) >= meta.num_classes:
-            raise ValueError(f"sample {t}: 2D semantic label {int(sem.max())} is not a class (dataset has {meta.num_classes})")
-        counts += torch.bincount(sem, minlength=meta.num_classes).double()
-    if counts.sum() == 0:
-        raise ValueError(f"data.root={data_cfg.root}: no training sample has 3D labels nor labelled 2D semantic pixels "
-                         "to weight the classes by; set model.class_weighting=none")
-    return counts / counts.sum()
-
-
-def log_inverse_class_weights(data_cfg) -> tuple[list[float], str]:
-    """``model.class_weighting: log_inverse``'s weights and what they were counted on: the classes of the
-    training samples' 3D labels (inside mask_camera), or, when no training sample keeps 3D labels
-    (``data.occ_label_fraction: 0``), of their 2D semantic pixels. No pixel is ever labelled free,
-    so free then gets the smallest weight of the other classes: it fills most of any grid, and its
-    weight tilts the occupancy logits of ``density_from: occupancy`` (the logit adjustment)."""
-    if train_label_counts(data_cfg)["with_3d_labels"]:
-        return log_inverse_weights(class_frequencies(data_cfg)), "the training samples' 3D labels"
-    free_id = read_meta(data_cfg.root).free_id
-    w = log_inverse_weights(semantic_frequencies_2d(data_cfg))
-    w[free_id] = min(v for c, v in enumerate(w) if c != free_id)
-    return w, "the 2D semantic labels (no training sample keeps 3D labels; free takes the smallest weight)"
+def log_inverse_class_weights(data_cfg) -> tuple[list[float] | None, str]:
+    """``model.class_weighting: log_inverse``'s weights, counted on the classes of the 3D labels that train
+    (inside mask_camera, the training samples as ``data.limit_train`` and ``data.occ_label_fraction``
+    leave them), and what they were counted on; None when no training sample keeps 3D labels: no 3D
+    loss trains then, and weights counted on anything else would only tilt the rendered density
+    (``density_from: occupancy``'s logit adjustment) and the 2D losses by an arbitrary prior."""
+    if not train_label_counts(data_cfg)["with_3d_labels"]:
+        return None, "nothing: no training sample keeps 3D labels, so the model trains unweighted"
+    return log_inverse_weights(class_frequencies(data_cfg)), "the training samples' 3D labels"
 
 
 def apply_class_weights(cfg) -> str | None:
@@ -114,5 +89,6 @@ def apply_class_weights(cfg) -> str | None:
     weights were counted on, or None when nothing was filled."""
     if cfg.model.class_weighting != "log_inverse" or cfg.model.class_weights:
         return None
-    cfg.model.class_weights, source = log_inverse_class_weights(cfg.data)
+    weights, source = log_inverse_class_weights(cfg.data)
+    cfg.model.class_weights = weights
     return source

@@ -22,6 +22,7 @@ from h3o.metrics import lidar_origin
 from h3o.metrics.reconstruction import build_reconstruction_metrics, reconstruction_results, update_from_maps
 from h3o.metrics.suite import OccupancySuite
 from h3o.model.decision import decide
+from h3o.model.density import start_nearly_empty
 from h3o.model.net import H3ONet, ModelConfig, build_renderer
 
 
@@ -47,6 +48,11 @@ class H3OModule(L.LightningModule):
         self.renderer = build_renderer(model, extra_heads, free_id)
         cw = torch.tensor(model.class_weights, dtype=torch.float32) if model.class_weights else None
         self.register_buffer("class_weights", cw, persistent=False)
+        rc = model.renderer
+        start_nearly_empty(  # the same start with or without rendered heads (a checkpoint overwrites it)
+            self.renderer.density_head.bias if self.renderer is not None and self.renderer.density_head is not None else None,
+            self.net.occ_head.classifier.bias if rc.density_from == "occupancy" else None,
+            rc.initial_density, model.grid.voxel_size, free_id, cw)
         g = model.grid
         self.val_scores = OccupancySuite(model.num_classes, free_id, g.voxel_size, g.range_min, full=False)
         """The 3D scores of a validation: mIoU, and after ``enable_full_eval`` every score of the suite."""
@@ -57,6 +63,13 @@ class H3OModule(L.LightningModule):
         self._window_live = False  # a batch since the last optimiser step contributed a loss
         self.skipped_steps = 0
         """Training steps skipped as non-finite (``optim.on_nonfinite=skip``), over every resume."""
+        self.updates = 0
+        """Optimiser updates made (steps that changed the weights), over every resume: the learning-rate
+        schedule advances on these only."""
+        self.supervision: dict[str, int] = {}
+        """What reached each loss over the updates made, summed (this process's batches): ``occ_voxels``,
+        ``num_rays``, ``rays/<head>``, ... (``h3o.lit.objective.loss_terms``' counts)."""
+        self._stepped = False
 
     def label_specs(self) -> list:
         """The ``LabelSpec`` of each auxiliary head, in the renderer's order."""
@@ -92,9 +105,10 @@ class H3OModule(L.LightningModule):
         """``h3o.lit.objective.occupancy_terms`` with this module's config and class weights."""
         return occupancy_terms(logits, batch, self.model_cfg, self.class_weights)
 
-    def compute_losses(self, batch: dict, render: bool = True) -> dict[str, torch.Tensor]:
-        """Unweighted loss terms and the weighted total: {"occ": ..., head: ..., "total": ...} (``h3o.lit.objective.loss_terms``)."""
-        return loss_terms(self.net, self.renderer, batch, self.model_cfg, self.class_weights, render)
+    def compute_losses(self, batch: dict, render: bool = True, counts: dict | None = None) -> dict[str, torch.Tensor]:
+        """Unweighted loss terms and the weighted total: {"occ": ..., head: ..., "total": ...} (``h3o.lit.objective.loss_terms``);
+        ``counts`` receives what reached each loss."""
+        return loss_terms(self.net, self.renderer, batch, self.model_cfg, self.class_weights, render, counts)
 
     def training_step(self, batch, batch_idx):
         """The weighted loss of one batch, or a skipped step: on a 3D-only model a batch without any
@@ -110,7 +124,8 @@ class H3OModule(L.LightningModule):
         if unlabelled and not distributed:
             return None  # nothing supervises this batch: no forward pass either
         saved = save_buffers(self)
-        terms = self.compute_losses(batch, render=True)
+        counts: dict = {}
+        terms = self.compute_losses(batch, render=True, counts=counts)
         bad, bad_buffers = nonfinite_terms(terms, self)
         local_bad = bool(bad or bad_buffers)
         any_bad, any_unlabelled = skip_verdict(self.device, local_bad, unlabelled, distributed)
@@ -118,6 +133,13 @@ class H3OModule(L.LightningModule):
             bs = batch["images"].shape[0]
             for k, v in terms.items():
                 self.log(f"train/{k}", v.detach(), batch_size=bs, prog_bar=k in ("total", "occ"))
+            for k, v in counts.items():  # what reached each loss: rays per head, 3D voxels, the rendered depth
+                self.log(f"train/{k}", float(v), batch_size=bs)
+            self._accumulate_counts(counts)
+            if self.global_step == 0 and "depth/rendered_m" in counts and not getattr(self, "_reported_start", False):
+                self._reported_start = True
+                print(f"[h3o] untrained volume: rendered depth {counts['depth/rendered_m']:.2f} m against LiDAR {counts['depth/lidar_m']:.2f} m "
+                      f"on the first batch's depth rays (model.renderer.initial_density={self.model_cfg.renderer.initial_density:g})", flush=True)
             self._window_live = True
             return terms["total"]
         restore_buffers(self, saved)
@@ -146,7 +168,20 @@ class H3OModule(L.LightningModule):
             return result
 
         optimizer.step(closure=closure)
+        self._stepped = self._window_live
+        self.updates += int(self._stepped)
         self._window_live = False
+
+    def lr_scheduler_step(self, scheduler, metric):
+        """The schedule advances on optimiser updates only: a skipped step (no 3D label on a 3D-only
+        model, a non-finite loss) does not spend the learning rate of the update it did not make."""
+        if self._stepped:
+            scheduler.step() if metric is None else scheduler.step(metric)
+
+    def _accumulate_counts(self, counts: dict) -> None:
+        for k, v in counts.items():
+            if isinstance(v, int):
+                self.supervision[k] = self.supervision.get(k, 0) + v
 
     def validation_step(self, batch, batch_idx):
         if "has_occ" in batch and not bool(batch["has_occ"].all()):
@@ -225,10 +260,14 @@ class H3OModule(L.LightningModule):
             raise FloatingPointError(f"refusing to write a checkpoint: {', '.join(bad[:5])} not finite")
         checkpoint["h3o_train_time_s"] = self.train_time_s()
         checkpoint["h3o_skipped_steps"] = self.skipped_steps
+        checkpoint["h3o_updates"] = self.updates
+        checkpoint["h3o_supervision"] = dict(self.supervision)
 
     def on_load_checkpoint(self, checkpoint):
         self._train_time_before = float(checkpoint.get("h3o_train_time_s", 0.0))
         self.skipped_steps = int(checkpoint.get("h3o_skipped_steps", 0))
+        self.updates = int(checkpoint.get("h3o_updates", checkpoint.get("global_step", 0)))
+        self.supervision = {k: int(v) for k, v in checkpoint.get("h3o_supervision", {}).items()}
         rebase_lrs(checkpoint, self.optim_cfg)  # a resume trains with the current optim.lr / weight_decay
 
     def configure_optimizers(self):

@@ -45,6 +45,7 @@ import torch
 from torch import Tensor
 from torchmetrics import Metric
 
+from h3o.core.voxel_walk import first_hit
 from h3o.data.classes import IGNORE_INDEX, SEMANTICKITTI_CLASSES
 from h3o.metrics.iou import iou_from_counts
 from h3o.metrics.occ3d import check_label_grids
@@ -100,7 +101,7 @@ def rays_in_voxel_units(origins: Tensor, directions: Tensor, range_min, voxel_si
 
 
 def cast_rays(occupied: Tensor, origins: Tensor, directions: Tensor):
-    """First occupied voxel along each ray, by exact voxel traversal.
+    """First occupied voxel along each ray, by exact voxel traversal (``h3o.core.voxel_walk.first_hit``).
 
     Args:
         occupied: (X, Y, Z) bool grid.
@@ -111,47 +112,10 @@ def cast_rays(occupied: Tensor, origins: Tensor, directions: Tensor):
         voxel, or the last voxel inside the grid when there is no hit;
         index: (N, 3) int64 that voxel; hit: (N,) bool.
     """
-    if occupied.dim() != 3 or origins.shape != directions.shape or origins.shape[-1] != 3:
-        raise ValueError(
-            f"cast_rays: expected occupied (X, Y, Z) and origins/directions (N, 3), got "
-            f"{tuple(occupied.shape)}, {tuple(origins.shape)}, {tuple(directions.shape)}"
-        )
-    dev = occupied.device
-    size = torch.tensor(occupied.shape, device=dev)
-    o = origins.to(dev, torch.float64)
-    d = directions.to(dev, torch.float64)
-    n = o.shape[0]
-    v = o.floor().long()
-    if ((v < 0) | (v >= size)).any():
-        raise ValueError("cast_rays: every ray origin must lie inside the grid")
-    step = torch.where(d >= 0, 1, -1)
-    inf = torch.tensor(float("inf"), dtype=torch.float64, device=dev)
-    tmax = torch.where(d != 0, (v + (step > 0).long() - o) / d, inf)
-    tdelta = torch.where(d != 0, step / d, inf)
-    strides = torch.tensor([occupied.shape[1] * occupied.shape[2], occupied.shape[2], 1], device=dev)
-    occ_flat = occupied.reshape(-1).bool()
-
-    depth = torch.zeros(n, dtype=torch.float64, device=dev)
-    index = torch.zeros(n, 3, dtype=torch.long, device=dev)
-    hit = torch.zeros(n, dtype=torch.bool, device=dev)
-    ray = torch.arange(n, device=dev)
-    while ray.numel():
-        tx, ty, tz = tmax.unbind(1)
-        axis = torch.where(tx < ty, torch.where(tx < tz, 0, 2), torch.where(ty < tz, 1, 2))[:, None]
-        t_exit = tmax.gather(1, axis)[:, 0]
-        is_occ = occ_flat[(v * strides).sum(1)]
-        v_next = v.scatter_add(1, axis, step.gather(1, axis))
-        inside = ((v_next >= 0) & (v_next < size)).all(1)
-        done = is_occ | ~inside
-        if done.any():
-            r = ray[done]
-            depth[r] = t_exit[done]
-            index[r] = v[done]
-            hit[r] = is_occ[done]
-        keep = ~done
-        ray, v, step = ray[keep], v_next[keep], step[keep]
-        tmax = tmax.scatter_add(1, axis, tdelta.gather(1, axis))[keep]
-        tdelta = tdelta[keep]
+    try:
+        _, depth, index, hit = first_hit(occupied, origins, directions)
+    except ValueError as e:
+        raise ValueError(str(e).replace("first_hit", "cast_rays")) from None
     return depth, index, hit
 
 

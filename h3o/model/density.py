@@ -3,6 +3,8 @@ head's output (``features``), or the occupied probability of the occupancy logit
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -35,3 +37,29 @@ def occupancy_density(logits: Tensor, free_id: int, voxel_size: float, class_wei
     if class_weights is not None:
         lg = lg - class_weights.to(lg).log().view(1, -1, *([1] * (lg.dim() - 2)))
     return (lg.logsumexp(dim=1, keepdim=True) - lg[:, free_id : free_id + 1]) / voxel_size
+
+
+def start_nearly_empty(density_bias: Tensor | None, classifier_bias: Tensor | None, initial_density: float, voxel_size: float,
+                       free_id: int | None, class_weights: Tensor | None = None) -> None:
+    """Set the biases that make an untrained volume's density ``initial_density`` (per metre) where the
+    features are zero (``model.renderer.initial_density``), in place.
+
+    Args:
+        density_bias: (1,) bias of the density head (``density_from: features``): softplus^-1 of the density.
+        classifier_bias: (K,) bias of the occupancy classifier (``density_from: occupancy``): 0 for every
+            class but free, whose bias makes the free probability of the logits adjusted by ``class_weights``
+            (``occupancy_density``) equal ``exp(-initial_density * voxel_size)``.
+    """
+    if initial_density <= 0:
+        return
+    with torch.no_grad():
+        if density_bias is not None:
+            density_bias.fill_(math.log(math.expm1(initial_density)))
+        if classifier_bias is not None:
+            K = classifier_bias.numel()
+            w = torch.ones(K, dtype=torch.float64) if class_weights is None else class_weights.detach().double().cpu()
+            p = math.exp(-initial_density * voxel_size)
+            others = torch.cat([w[:free_id], w[free_id + 1:]])
+            b = math.log(w[free_id]) + math.log(p / (1.0 - p)) + float(torch.logsumexp(-others.log(), 0))
+            classifier_bias.zero_()
+            classifier_bias[free_id] = b

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from h3o.core.voxel_walk import first_hit
+
 
 def ray_box_intersect(origins: Tensor, dirs: Tensor, box_min, box_max, near: float = 0.0):
     """Slab test of rays against an axis-aligned box.
@@ -47,34 +49,46 @@ def point_voxel_grid(points: Tensor, range_min, voxel_size: float, shape) -> Ten
 
 
 def first_occupied_depth(origins: Tensor, dirs: Tensor, depth: Tensor, occupied: Tensor, range_min, range_max,
-                         voxel_size: float, step: float) -> Tensor:
-    """Where each ray first enters a voxel of ``occupied``, found at a fixed step (in units of t).
+                         voxel_size: float) -> Tensor:
+    """Where each ray first enters a voxel of ``occupied``, by the exact voxel walk
+    (``h3o.core.voxel_walk.first_hit``, the traversal RayIoU uses), in units of t.
 
     Args:
         origins, dirs: (R, 3) rays ``o + t d``; depth: (R,) t of each ray's labelled point (<= 0: none).
-        occupied: (X, Y, Z) bool, e.g. the voxels holding the sample's LiDAR points (``point_voxel_grid``).
-        step: metric sampling step.
+        occupied: (X, Y, Z) bool, e.g. the voxels holding the sample's LiDAR points (``lidar_surface``).
     Returns:
-        (R,) the t of the first sample inside an occupied voxel, less half a step (about where the ray
-        crosses into it), capped at ``depth``; ``depth`` itself where no sample before it is occupied.
-        A volume whose occupied voxels are exactly those holding the surface (the Occ3D convention)
-        ends a ray there: a ray grazing the road enters the ground layer well before the point.
+        (R,) the t at which the ray crosses into its first occupied voxel (its entry into the grid if
+        it starts in one), capped at ``depth``; ``depth`` itself where no voxel before it is occupied;
+        0 where there is no label. A volume whose occupied voxels are exactly those holding the
+        surface (the Occ3D convention) ends a ray there: a ray grazing the road enters the ground
+        layer well before the point.
     """
-    t_near, t_far = ray_box_intersect(origins, dirs, range_min, range_max)
-    step_t = step / dirs.norm(dim=-1).clamp(min=1e-12)
-    span = (torch.minimum(t_far, depth) - t_near).clamp(min=0)
-    M = int(torch.ceil((span / step_t).max()).item()) + 1 if len(depth) else 1
-    t, _, valid = fixed_step_samples(t_near, torch.minimum(t_far, depth), step_t, M)
-    lo = origins.new_tensor(range_min)
-    idx = torch.floor((origins[:, None] + t[..., None] * dirs[:, None] - lo) / voxel_size).long()
-    dims = torch.tensor(occupied.shape, device=origins.device)
-    inside = valid & ((idx >= 0) & (idx < dims)).all(-1)
-    flat = (idx[..., 0].clamp(0, dims[0] - 1) * dims[1] + idx[..., 1].clamp(0, dims[1] - 1)) * dims[2] + idx[..., 2].clamp(0, dims[2] - 1)
-    hit = inside & occupied.reshape(-1)[flat]
-    first = torch.where(hit.any(1), hit.float().argmax(1), torch.full_like(depth, -1, dtype=torch.long))
-    t_hit = t.gather(1, first.clamp(min=0).unsqueeze(1)).squeeze(1) - 0.5 * step_t
-    out = torch.where(first >= 0, torch.minimum(t_hit.clamp(min=0), depth), depth)
+    t_hit, hit = first_entry(origins, dirs, occupied, range_min, range_max, voxel_size)
+    out = torch.where(hit, torch.minimum(t_hit, depth), depth)
     return torch.where(depth > 0, out, torch.zeros_like(depth))
+
+
+def first_entry(origins: Tensor, dirs: Tensor, occupied: Tensor, range_min, range_max, voxel_size: float):
+    """(R,) t at which each ray ``o + t d`` (R, 3) first enters a voxel of ``occupied`` (X, Y, Z) inside
+    the grid's box, and (R,) bool whether it does before leaving the box (t is inf where not)."""
+    lab_dtype = dirs.dtype
+    t_near, t_far = ray_box_intersect(origins, dirs, range_min, range_max)
+    o, d = origins.double(), dirs.double()
+    t_near, t_far = t_near.double().clamp(min=0.0), t_far.double()
+    crosses = t_far > t_near
+    t_hit = torch.full_like(t_near, float("inf"))
+    hit = torch.zeros_like(crosses)
+    if crosses.any():
+        lo = o.new_tensor(range_min)
+        size = o.new_tensor(occupied.shape)
+        n = d[crosses].norm(dim=-1, keepdim=True)
+        start = (o[crosses] + t_near[crosses, None] * d[crosses] - lo) / voxel_size  # voxel units
+        start = torch.minimum(start.clamp(min=0.0), size - 1e-9)
+        t_in, _, _, h = first_hit(occupied, start, d[crosses] / n)
+        t = t_near[crosses] + t_in * voxel_size / n[:, 0]
+        hit[crosses] = h & (t < t_far[crosses])
+        t_hit[crosses] = torch.where(hit[crosses], t, torch.full_like(t, float("inf")))
+    return t_hit.to(lab_dtype), hit
 
 
 def fixed_step_samples(t_near: Tensor, t_far: Tensor, step_t: Tensor, max_samples: int, jitter: Tensor | None = None):

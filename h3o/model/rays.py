@@ -8,27 +8,65 @@ import torch
 from torch import Tensor
 
 from h3o.core.geometry import grid_shape, pixel_rays
-from h3o.model.raymarch import point_voxel_grid, ray_box_intersect
+from h3o.model.raymarch import first_entry, point_voxel_grid, ray_box_intersect
+
+DRAW_MODES = ("per_head", "most_labelled", "uniform")
 
 
-def draw_rays(count: Tensor, k: int, priority: bool, generator: torch.Generator | None = None) -> Tensor:
-    """Indices of at most ``k`` pixels drawn at random among those with ``count > 0``.
+def draw_rays(usable: Tensor, k: int, mode: str = "per_head", generator: torch.Generator | None = None) -> Tensor:
+    """Indices of at most ``k`` pixels drawn at random among those some head may use.
 
     Args:
-        count: (P,) number of heads that label each pixel.
-        k: rays to draw (0 = every labelled pixel).
-        priority: draw pixels with the largest count first (random within a count), else uniformly.
+        usable: (H, P) bool: pixel p is supervised by head h (labelled, and kept by the beyond-grid rule).
+        k: rays to draw (0 = every usable pixel).
+        mode: 'per_head' (each head's usable pixels get an equal share, ``k // H`` rays at least where
+            it has that many: a head whose pixels are also another's is not crowded out, and one whose
+            pixels are few keeps all of them, the rest of its share going to the others),
+            'most_labelled' (pixels used by the most heads first, random within a count) or
+            'uniform' (at random among pixels used by any head).
     Returns:
-        (min(k, labelled),) int64 pixel indices (all labelled pixels, in index order, when k = 0 or
-        there are at most k of them).
+        (min(k, usable pixels),) int64 pixel indices (every usable pixel, in index order, when k = 0
+        or there are at most k of them).
     """
-    idx = (count > 0).nonzero().squeeze(1)
+    if usable.dim() == 1:
+        usable = usable[None]
+    any_usable = usable.any(0)
+    idx = any_usable.nonzero().squeeze(1)
     if not k or idx.numel() <= k:
         return idx
-    key = torch.rand(idx.numel(), device=idx.device, generator=generator)
-    if priority:
-        key = key - count[idx].to(key.dtype)  # a larger count always sorts first; ties at random
-    return idx[key.argsort()[:k]]
+    key = torch.rand(usable.shape[1], device=usable.device, generator=generator)
+    if mode == "uniform":
+        return idx[key[idx].argsort()[:k]]
+    if mode == "most_labelled":
+        count = usable.sum(0)
+        order = (key[idx] - count[idx].to(key.dtype)).argsort()  # a larger count always sorts first; ties at random
+        return idx[order[:k]]
+    if mode != "per_head":
+        raise ValueError(f"model.renderer.ray_draw must be one of {DRAW_MODES}, got {mode!r}")
+    # per head: its pixels in key order; heads take turns, each its next not yet drawn pixel, so that
+    # every head ends with a share of k / H (or all of its pixels, when it has fewer)
+    H = usable.shape[0]
+    taken = torch.zeros(usable.shape[1], dtype=torch.bool, device=usable.device)
+    chosen = []
+    remaining = k
+    active = list(range(H))
+    while remaining > 0 and active:
+        share = max(1, remaining // len(active))
+        still = []
+        for h in active:
+            cand = (usable[h] & ~taken).nonzero().squeeze(1)
+            if cand.numel() == 0:
+                continue
+            pick = cand[key[cand].argsort()[: min(share, remaining)]]
+            taken[pick] = True
+            chosen.append(pick)
+            remaining -= pick.numel()
+            if cand.numel() > pick.numel():
+                still.append(h)
+            if remaining <= 0:
+                break
+        active = still
+    return torch.cat(chosen).sort().values
 
 
 def span_order(origins: Tensor, dirs: Tensor, range_min, range_max, near: float) -> Tensor:
@@ -65,23 +103,43 @@ def camera_rays(cam2ego: Tensor, intrinsics: Tensor, size: tuple[int, int], idx:
 
 
 def inside_grid(origins: Tensor, dirs: Tensor, depth: Tensor, range_min, range_max, near: float) -> Tensor:
-    """(R,) bool for rays (R, 3) with LiDAR depths (R,): no LiDAR label (depth 0), or its point before
-    the ray leaves the grid's box: the pixels ``beyond_grid: ignore`` keeps."""
+    """(R,) bool for rays (R, 3) with LiDAR depths (R,): no LiDAR point (depth <= 0), or its point before
+    the ray leaves the grid's box."""
     _, t_far = ray_box_intersect(origins, dirs, range_min, range_max, near)
     return (depth <= 0) | (depth <= t_far)
 
 
-def kept_pixel_mask(batch: dict, range_min, range_max, near: float) -> Tensor:
-    """(B, N, h, w) bool: ``inside_grid`` at every pixel of the batch's LiDAR ``depth`` maps (B, N, h, w),
-    cast with ``cam2ego`` (B, N, 4, 4) and ``label_intrinsics`` (B, N, 3, 3)."""
+def kept_pixel_mask(batch: dict, range_min, range_max, near: float, surface: Tensor | None = None) -> Tensor:
+    """(B, N, h, w) bool: the pixels whose labels the volume can explain, cast with ``cam2ego`` (B, N, 4, 4)
+    and ``label_intrinsics`` (B, N, 3, 3) (``model.renderer.beyond_grid: ignore``):
+
+    - a pixel with a LiDAR point (``depth`` (B, N, h, w) > 0): the point lies before the ray leaves the grid;
+    - a pixel without one (a dense label: segmenter semantics, foundation-model normals): its ray enters
+      a voxel of ``surface`` (B, X, Y, Z) (the sample's LiDAR surface, ``lidar_surface``) inside the
+      grid: a ray that crosses no voxel the LiDAR saw occupied most likely ends beyond the grid, and its
+      label would paint a far-away class onto the grid's edge. Without ``surface`` such pixels are kept;
+    - a sky pixel (``depth`` < 0: the ray meets no surface) has no surface label to keep.
+    """
     depth = batch["depth"]
     B, N, h, w = depth.shape
     out = []
     for b in range(B):
         origins, dirs = pixel_rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w))
-        out.append(inside_grid(origins.reshape(-1, 3), dirs.reshape(-1, 3), depth[b].reshape(-1).to(dirs.dtype),
-                               range_min, range_max, near).view(N, h, w))
+        origins, dirs = origins.reshape(-1, 3), dirs.reshape(-1, 3)
+        d = depth[b].reshape(-1).to(dirs.dtype)
+        keep = inside_grid(origins, dirs, d, range_min, range_max, near) & (d >= 0)
+        if surface is not None:
+            dense = (d == 0).nonzero().squeeze(1)
+            if dense.numel():
+                _, hit = first_entry(origins[dense], dirs[dense], surface[b], range_min, range_max, voxel_size_of(range_min, range_max, surface.shape[1:]))
+                keep[dense] = hit
+        out.append(keep.view(N, h, w))
     return torch.stack(out)
+
+
+def voxel_size_of(range_min, range_max, shape) -> float:
+    """The voxel edge of a grid of ``shape`` over the box (cubic voxels)."""
+    return (float(range_max[0]) - float(range_min[0])) / int(shape[0])
 
 
 def lidar_voxels(batch: dict, range_min, range_max, voxel_size: float) -> Tensor:
@@ -98,3 +156,23 @@ def lidar_voxels(batch: dict, range_min, range_max, voxel_size: float) -> Tensor
         pts = origins.reshape(-1, 3)[on] + d[on, None] * dirs.reshape(-1, 3)[on]
         out.append(point_voxel_grid(pts, range_min, voxel_size, shape))
     return torch.stack(out)
+
+
+def close_layers(occupied: Tensor, radius: int) -> Tensor:
+    """(B, X, Y, Z) bool closed in each z layer (dilation then erosion by a (2r+1)^2 square in the
+    x-y plane): gaps of up to 2r voxels between occupied voxels of a layer fill, the outline does not
+    grow. The LiDAR label points of a far road are a few voxels apart; closing makes them a surface."""
+    if radius <= 0:
+        return occupied
+    B, X, Y, Z = occupied.shape
+    x = occupied.permute(0, 3, 1, 2).reshape(B * Z, 1, X, Y).float()
+    k, p = 2 * radius + 1, radius
+    dil = torch.nn.functional.max_pool2d(x, k, 1, p)
+    closed = -torch.nn.functional.max_pool2d(-dil, k, 1, p)
+    return (closed > 0.5).view(B, Z, X, Y).permute(0, 2, 3, 1) | occupied
+
+
+def lidar_surface(batch: dict, range_min, range_max, voxel_size: float, closing: int) -> Tensor:
+    """(B, X, Y, Z) bool: ``lidar_voxels`` closed per layer by ``closing`` voxels (``close_layers``):
+    the surface the voxel-entry depth and the beyond-grid rule of dense labels walk to."""
+    return close_layers(lidar_voxels(batch, range_min, range_max, voxel_size), closing)

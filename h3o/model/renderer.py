@@ -22,7 +22,7 @@ from h3o.model.raymarch import (
     rays_to_grid_coords,
     render_weights,
 )
-from h3o.model.rays import camera_rays, draw_rays, inside_grid, kept_pixel_mask, lidar_voxels
+from h3o.model.rays import DRAW_MODES, camera_rays, draw_rays, kept_pixel_mask, lidar_surface
 from h3o.model.sampling import batch_entries, sample_grid, sample_stencil, stencil_gather, trilinear_stencil
 
 
@@ -78,15 +78,33 @@ class RendererConfig:
     weighted classes, and unadjusted free space would render as fog. ``density_shift`` applies to
     'features' only."""
     beyond_grid: str = "ignore"
-    """Labels of pixels whose LiDAR depth lies beyond where the ray leaves the grid: 'ignore' (no
-    head supervises them: the volume cannot explain a point outside it; the depth head also has its
-    own ``inside_grid_only``) or 'supervise' (semantics and normals still use them). Needs the
-    batch's ``depth`` map; pixels without a depth label are always kept."""
-    ray_draw: str = "most_labelled"
-    """How ``rays_per_sample`` rays are drawn from the labelled pixels: 'most_labelled' (at random
-    among the pixels labelled by the most heads first, then by fewer: on the synthetic and nuScenes
-    data about half of the normal-labelled pixels carry no LiDAR label, so a uniform draw spends half
-    the rays on normals alone) or 'uniform' (at random among pixels labelled by any head)."""
+    """Labels of pixels whose surface lies beyond where the ray leaves the grid: 'ignore' (semantics and
+    normals do not supervise them: the volume cannot explain a surface outside it; the depth head
+    turns a LiDAR point beyond the grid into a free-space ray, ``model.aux.depth.free_rays``) or
+    'supervise'. A pixel with a LiDAR point is beyond when its point is; one without (dense labels)
+    when its ray enters no voxel of the sample's LiDAR surface (``surface_closing``) inside the grid
+    (``h3o.model.rays.kept_pixel_mask``). Needs the batch's ``depth`` map; without it every pixel is kept."""
+    ray_draw: str = "per_head"
+    """How ``rays_per_sample`` rays are drawn among the pixels some head supervises (labelled, and kept
+    by ``beyond_grid``; drawn after that rule, so no drawn ray is masked out of every loss): 'per_head'
+    (each head's pixels get an equal share of the rays: with LiDAR-projected and dense 2D semantics,
+    the dense-only pixels are drawn too), 'most_labelled' (pixels labelled by the most heads first: on
+    the synthetic data every ray then goes to LiDAR pixels, and a dense-only pixel is never drawn) or
+    'uniform' (at random among the supervised pixels)."""
+    surface_closing: int = 1
+    """The LiDAR surface that ``model.aux.depth.target: voxel_entry`` and the beyond-grid rule of dense
+    labels walk to: the voxels holding a back-projected LiDAR label point, closed in each z layer by
+    this many voxels (``h3o.model.rays.close_layers``; 0 = the point voxels only, whose far road is
+    a sparse pattern that grazing rays pass through)."""
+    initial_density: float = 0.01
+    """Density (per metre) of the untrained volume where its features are zero: the volume starts
+    nearly empty in either ``density_from`` (0.01/m: a ray keeps 78 % of its light over 25 m), so the
+    rendered depth of an untrained model lies near the grid's far side instead of in fog near the
+    camera. 'features': the density head's bias starts at softplus^-1 of it; 'occupancy': the
+    occupancy classifier's free-class bias starts so that the (class-weight adjusted) free probability
+    is exp(-initial_density x voxel_size) (the same model in every arm of an ablation, rendered or not).
+    0 = PyTorch's default initialisation (a 'features' volume then starts at 0.69/m, an 'occupancy'
+    one at p_free of about 1/K: fog)."""
     sampler: str = "auto"
     """How the volumes are read at the ray samples (the same trilinear values either way):
     'stencil' (``h3o.model.sampling.trilinear_stencil``: the 8 corner rows of each volume laid out
@@ -104,12 +122,16 @@ class RendererConfig:
             raise ValueError(f"distortion_weight, min_weight and near must be >= 0, got {self.distortion_weight}, {self.min_weight}, {self.near}")
         if self.rays_per_sample < 0 or self.ray_chunk < 1:
             raise ValueError(f"rays_per_sample must be >= 0 and ray_chunk >= 1, got {self.rays_per_sample}, {self.ray_chunk}")
+        if self.surface_closing < 0 or self.initial_density < 0:
+            raise ValueError(f"surface_closing and initial_density must be >= 0, got {self.surface_closing}, {self.initial_density}")
+        if self.density_from == "occupancy" and self.density_shift != 0:
+            raise ValueError("density_shift acts on density_from=features only; under density_from=occupancy use initial_density")
         if self.beyond_grid not in ("ignore", "supervise"):
             raise ValueError(f"beyond_grid must be 'ignore' or 'supervise', got {self.beyond_grid!r}")
         if self.density_from not in ("features", "occupancy"):
             raise ValueError(f"density_from must be 'features' or 'occupancy', got {self.density_from!r}")
-        if self.ray_draw not in ("most_labelled", "uniform"):
-            raise ValueError(f"ray_draw must be 'most_labelled' or 'uniform', got {self.ray_draw!r}")
+        if self.ray_draw not in DRAW_MODES:
+            raise ValueError(f"ray_draw must be one of {DRAW_MODES}, got {self.ray_draw!r}")
         if self.sampler not in ("auto", "stencil", "grid_sample"):
             raise ValueError(f"sampler must be 'auto', 'stencil' or 'grid_sample', got {self.sampler!r}")
 
@@ -213,7 +235,11 @@ class VolumeRenderer(nn.Module):
 
     def forward(self, feats: Tensor, batch: dict, rays_per_sample: int | None = None, class_weights: Tensor | None = None,
                 logits: Tensor | None = None):
-        """Render the labelled pixels of a batch and return the unweighted losses.
+        """Render the supervised pixels of a batch and return the unweighted losses.
+
+        Each head supervises its labelled pixels that the beyond-grid rule keeps (``AuxHead.supervised``);
+        ``rays_per_sample`` rays are drawn among those (``ray_draw``), so every drawn ray reaches at
+        least one loss.
 
         Args:
             feats: (B, C, X, Y, Z) occupancy-head features.
@@ -224,7 +250,9 @@ class VolumeRenderer(nn.Module):
             class_weights: (K,) per-class weights of the 3D loss, for heads that weight their classes.
             logits: (B, K, X, Y, Z) occupancy logits (needed by ``density_from: occupancy``).
         Returns:
-            {head name: loss, "distortion": loss (if its weight > 0)}, {"num_rays": int}.
+            {head name: loss, "distortion": loss (if its weight > 0)}, and the counts of what reached
+            them: {"num_rays": rays rendered, "rays/<head>": rays each head's loss used, plus what a
+            head reports of its rays (``AuxHead.ray_stats``)}.
         """
         volumes = self._volumes(feats, logits, class_weights)
         labels = {name: batch[head.label_key] for name, head in self.heads.items()}
@@ -233,34 +261,32 @@ class VolumeRenderer(nn.Module):
         for name, lab in labels.items():
             if lab.shape[:2] != (B, N) or lab.shape[-2:] != (h, w):
                 raise ValueError(f"renderer: label '{self.heads[name].label_key}' has shape {tuple(lab.shape)}, expected (B={B}, N={N}, ..., {h}, {w})")
-        count = torch.zeros(B, N, h, w, dtype=torch.int64, device=feats.device)
-        for name, head in self.heads.items():
-            count += head.labelled(labels[name])
+        surface = self.lidar_surface(batch) if self._needs_surface() else None
+        kept = self.kept_pixels(batch, surface)
+        usable = torch.stack([head.supervised(labels[name], kept) for name, head in self.heads.items()])  # (H, B, N, h, w)
         k = self.cfg.rays_per_sample if rays_per_sample is None else rays_per_sample
-        drop_beyond = self.cfg.beyond_grid == "ignore" and batch.get("depth") is not None
         outs = {name: [] for name in self.heads}
         targets = {name: [] for name in self.heads}
-        keep = []
+        used = {name: [] for name in self.heads}
         entry = []
+        wants_entry = any(getattr(hd, "wants_entry_depth", False) for hd in self.heads.values())
         lidar_depth = batch.get("depth")  # (B, N, h, w) camera-z metres, 0 = no label
-        occupied = self.lidar_voxels(batch) if any(getattr(h, "wants_entry_depth", False) for h in self.heads.values()) else None
         dist = []
         use_ckpt = self.cfg.checkpoint and torch.is_grad_enabled()
         for b in range(B):
-            idx = draw_rays(count[b].flatten(), k, self.cfg.ray_draw == "most_labelled")
+            flat = usable[:, b].reshape(len(self.heads), -1)
+            idx = draw_rays(flat, k, self.cfg.ray_draw)
             if idx.numel() == 0:
                 continue
             idx, origins, dirs, cam_rot, jitter = self._rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w), idx,
                                                         jitter=self.cfg.jitter and self.training)
-            d = lidar_depth[b].reshape(-1)[idx].to(dirs.dtype) if lidar_depth is not None else None
-            if drop_beyond:
-                keep.append(self._inside_grid(origins, dirs, d))
-            if occupied is not None:
-                entry.append(first_occupied_depth(origins, dirs, d, occupied[b], self.range_min, self.range_max,
-                                                  self.voxel_size, self.cfg.step_ratio * self.voxel_size))
-            for name in self.heads:
+            if wants_entry:
+                d = lidar_depth[b].reshape(-1)[idx].to(dirs.dtype)
+                entry.append(first_occupied_depth(origins, dirs, d, surface[b], self.range_min, self.range_max, self.voxel_size))
+            for j, name in enumerate(self.heads):
                 lab = pixels_last(labels[name])[b]
                 targets[name].append(lab.reshape(N * h * w, *lab.shape[3:])[idx])
+                used[name].append(flat[j, idx])
             for res in self._render_rays(origins, dirs, cam_rot, jitter, *volumes[b], use_ckpt):
                 for name, r in zip(self.heads, res[:-1]):
                     outs[name].append(r)
@@ -268,33 +294,42 @@ class VolumeRenderer(nn.Module):
         losses = {}
         if not dist:
             zero = feats.sum() * 0.0
-            return {name: zero for name in self.heads} | ({"distortion": zero} if self.cfg.distortion_weight > 0 else {}), {"num_rays": 0}
-        ctx = LossContext(keep=torch.cat(keep) if keep else None, class_weights=class_weights,
-                          entry_depth=torch.cat(entry) if entry else None)
+            info = {"num_rays": 0} | {f"rays/{name}": 0 for name in self.heads}
+            return {name: zero for name in self.heads} | ({"distortion": zero} if self.cfg.distortion_weight > 0 else {}), info
+        info = {"num_rays": int(sum(d.numel() for d in dist))}
+        entry_depth = torch.cat(entry) if entry else None
         for name, head in self.heads.items():
-            # losses in fp32: under autocast a head's MLP output is bf16
-            losses[name] = head.loss(at_least_fp32(torch.cat(outs[name])), torch.cat(targets[name]), ctx)
+            ctx = LossContext(keep=torch.cat(used[name]), class_weights=class_weights, entry_depth=entry_depth)
+            rendered, target = at_least_fp32(torch.cat(outs[name])), torch.cat(targets[name])  # losses in fp32: under autocast a head's MLP output is bf16
+            losses[name] = head.loss(rendered, target, ctx)
+            info[f"rays/{name}"] = int(ctx.keep.sum())
+            info |= head.ray_stats(name, rendered.detach(), target, ctx)
         if self.cfg.distortion_weight > 0:
             losses["distortion"] = at_least_fp32(torch.cat(dist)).mean()
-        return losses, {"num_rays": int(sum(d.numel() for d in dist))}
+        return losses, info
 
-    def kept_pixels(self, batch: dict) -> Tensor | None:
-        """(B, N, h, w) bool: the label pixels every head may supervise and is scored on, or None (all):
-        with ``beyond_grid: ignore`` and a LiDAR ``depth`` map (B, N, h, w) in the batch, False where
-        the pixel's LiDAR point lies beyond where its ray leaves the grid (a pixel without a depth
-        label is kept). Training (``forward``, on its drawn rays) and the validation scores use this one rule."""
+    def _needs_surface(self) -> bool:
+        """The LiDAR surface is walked to by the voxel-entry depth and by the beyond-grid rule of dense labels."""
+        return any(getattr(hd, "wants_entry_depth", False) for hd in self.heads.values()) or self.cfg.beyond_grid == "ignore"
+
+    def kept_pixels(self, batch: dict, surface: Tensor | None = None) -> Tensor | None:
+        """(B, N, h, w) bool: the label pixels whose surface lies inside the grid, which the heads
+        supervise and are scored on (``h3o.model.rays.kept_pixel_mask``), or None (all) without
+        ``beyond_grid: ignore`` or a LiDAR ``depth`` map (B, N, h, w) in the batch. ``surface``: the
+        batch's ``lidar_surface`` if already built. Training (``forward``) and the validation scores
+        use this one rule."""
         if self.cfg.beyond_grid != "ignore" or batch.get("depth") is None:
             return None
-        return kept_pixel_mask(batch, self.range_min, self.range_max, self.cfg.near)
+        if surface is None:
+            surface = self.lidar_surface(batch)
+        return kept_pixel_mask(batch, self.range_min, self.range_max, self.cfg.near, surface)
 
-    def _inside_grid(self, origins: Tensor, dirs: Tensor, depth: Tensor) -> Tensor:
-        """``kept_pixels``' rule (``h3o.model.rays.inside_grid``), applied by ``forward`` to the drawn rays only."""
-        return inside_grid(origins, dirs, depth, self.range_min, self.range_max, self.cfg.near)
-
-    def lidar_voxels(self, batch: dict) -> Tensor | None:
-        """(B, X, Y, Z) bool: the voxels holding a point of a sample's LiDAR depth labels
-        (``h3o.model.rays.lidar_voxels``), or None without a ``depth`` map."""
-        return None if batch.get("depth") is None else lidar_voxels(batch, self.range_min, self.range_max, self.voxel_size)
+    def lidar_surface(self, batch: dict) -> Tensor | None:
+        """(B, X, Y, Z) bool: the voxels holding a point of a sample's LiDAR depth labels, closed per layer
+        by ``surface_closing`` (``h3o.model.rays.lidar_surface``), or None without a ``depth`` map."""
+        if batch.get("depth") is None:
+            return None
+        return lidar_surface(batch, self.range_min, self.range_max, self.voxel_size, self.cfg.surface_closing)
 
     def loss_weights(self) -> dict[str, float]:
         w = {name: float(head.weight) for name, head in self.heads.items()}

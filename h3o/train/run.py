@@ -86,7 +86,8 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
     check_against_dataset(cfg)
     source = apply_class_weights(cfg)
     if source is not None:
-        print(f"[h3o] class weights (log_inverse, from {source}): {[round(w, 2) for w in cfg.model.class_weights]}", flush=True)
+        shown = [round(w, 2) for w in cfg.model.class_weights] if cfg.model.class_weights else "none"
+        print(f"[h3o] class weights (log_inverse, from {source}): {shown}", flush=True)
     resume_step = int(ck["global_step"]) if ck else None
     if ck is not None:
         drop_untracked_best(ck, ckpt_path.parent)
@@ -100,7 +101,8 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(dcfg))
     module = build_module(cfg)
-    dm = H3ODataModule(cfg.data, labels=module.data_label_specs())  # the 2D labels of the module's heads
+    # the 2D labels of the module's heads; a 3D-only model draws its batches from the 3D-labelled samples
+    dm = H3ODataModule(cfg.data, labels=module.data_label_specs(), only_3d_labelled=module.renderer is None)
     with warnings.catch_warnings():
         # H3OModule.training_step returns None on purpose (a 3D-only batch without 3D labels, or a
         # non-finite loss it warns about itself); Lightning's generic warning about it would mislead
@@ -124,13 +126,15 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
     results = evaluate_module_on_split(cfg, best, trainer=trainer)
     results["train_time_s"] = train_time
     results["skipped_steps"] = module.skipped_steps
-    results["train_steps"] = int(trainer.global_step)
+    results["train_steps"] = module.updates  # optimiser updates made; batches that changed nothing are not steps
+    results["train_batches"] = int(trainer.global_step)
+    results["supervision"] = dict(module.supervision)
     results["peak_mem_bytes"] = _peak_memory_bytes()
     results["code_version"] = code_version()  # of the code that finished it (a resumed run may have started on older code)
     if trainer.is_global_zero:
         atomic_write_json(run_dir / "results.json", results)
         if module.skipped_steps:  # the last word of the run, so no sweep or reader misses it
-            print(f"[h3o] warning: {module.skipped_steps} of {module.skipped_steps + int(trainer.global_step)} training steps were "
+            print(f"[h3o] warning: {module.skipped_steps} of {int(trainer.global_step)} training steps were "
                   "skipped as non-finite (optim.on_nonfinite=skip): these scores come from a model that trained on the rest only; "
                   "lower optim.lr or inspect the warnings above", file=sys.stderr, flush=True)
     return results

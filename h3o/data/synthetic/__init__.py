@@ -27,11 +27,12 @@ GRID_PRESETS = {
     "occ3d": dict(range_min=[-40.0, -40.0, -1.0], range_max=[40.0, 40.0, 5.4], voxel_size=0.4),
 }
 
-GENERATOR_VERSION = 3
+GENERATOR_VERSION = 4
 """Stored in ``meta.json`` (``extra.generator_version``); bumped whenever the same config would give
 other scenes or files. 2: objects placed on their road (version 1 rotated road-frame positions the
 wrong way, putting kerbs, vehicles and poles up to ~4 m off their road and sidewalk). 3: labels2d.npz
-also holds ``semantics_dense``, segmenter-like dense 2D semantics (same scenes as version 2)."""
+also holds ``semantics_dense``, segmenter-like dense 2D semantics (same scenes as version 2). 4: the depth
+map marks sky pixels (no surface along the ray) with -1 (same scenes)."""
 
 
 @dataclass

@@ -30,6 +30,17 @@ LIDAR_RANGE = 70.0
 """Maximum range of a return (m)."""
 
 
+SKY_DEPTH = -1.0
+"""The depth label of a pixel whose ray meets no surface (sky; docs/FORMAT.md): every such pixel of the
+label map, as a segmenter's sky class marks them (the LiDAR gives no return there)."""
+
+
+def sky_marked(depth: np.ndarray, sky: np.ndarray) -> np.ndarray:
+    """(N, h, w) float32 LiDAR depth with ``SKY_DEPTH`` where the pixel's centre ray meets no surface and
+    no LiDAR point landed (a point near a silhouette may land in a pixel whose centre sees the sky)."""
+    return np.where(sky & (depth <= 0), SKY_DEPTH, depth).astype(np.float32)
+
+
 def token_of(split: str, index: int) -> str:
     return f"syn_{split}_{index:06d}"
 
@@ -210,7 +221,7 @@ def simulate(cfg, split: str, index: int, grid: GridConfig) -> dict:
         "depth_lab": hit_lab["t"].reshape(N, h, w), "sem_lab": hit_lab["cls"].reshape(N, h, w),
         "normals_lab": normals.astype(np.float32),
         "points": points, "point_cls": point_cls, "point_visible": point_visible,
-        "depth": depth.reshape(N, h, w), "semantics": sem2d.reshape(N, h, w), "semantics_dense": sem_dense,
+        "depth": sky_marked(depth.reshape(N, h, w), sky.reshape(N, h, w)), "semantics": sem2d.reshape(N, h, w), "semantics_dense": sem_dense,
         "semantics3d": sem3d, "semantics3d_noisy": noisy, "objects3d": obj3d,
         "mask_lidar": mask_lidar, "mask_camera": mask_camera,
     }

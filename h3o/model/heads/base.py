@@ -68,13 +68,14 @@ class LossContext:
     """What a head's loss may use besides its rendered values and labels, for the R rays of a batch.
 
     Attributes:
-        keep: (R,) bool or None: rays whose labels may be supervised; False where the pixel's LiDAR
-            depth says its labelled point lies beyond where the ray leaves the grid (the volume
-            cannot explain such a label; see ``RendererConfig.beyond_grid``). None = every ray.
+        keep: (R,) bool or None: the rays this head supervises (its ``supervised`` pixels: labelled, and
+            kept by ``RendererConfig.beyond_grid``); the renderer draws rays for every head together, so
+            a ray may carry another head's label only. None = every ray.
         class_weights: (K,) or None: the 3D loss's per-class weights (``model.class_weights``).
         entry_depth: (R,) or None: for rays with a LiDAR depth label, the depth at which the ray first
             enters a voxel holding a LiDAR point of the sample (``h3o.model.raymarch.first_occupied_depth``),
-            else 0; computed only for a head with ``wants_entry_depth``.
+            else 0; computed only for a head with ``wants_entry_depth`` (the walk to the sample's LiDAR
+            surface, ``h3o.model.rays.lidar_surface``).
     """
 
     keep: Tensor | None = None
@@ -118,6 +119,17 @@ class AuxHead(nn.Module):
     def labelled(self, labels: Tensor) -> Tensor:
         """(B, N, h, w) bool: pixels with a label (whose rays this head needs)."""
         return self.labels.labelled(labels)
+
+    def supervised(self, labels: Tensor, kept: Tensor | None) -> Tensor:
+        """(B, N, h, w) bool: the pixels this head's loss uses, given its labels and the beyond-grid
+        rule's ``kept`` (B, N, h, w) bool (None = every pixel): its labelled pixels that are kept."""
+        has = self.labelled(labels)
+        return has if kept is None else has & kept
+
+    def ray_stats(self, name: str, rendered: Tensor, target: Tensor, ctx: LossContext) -> dict[str, float]:
+        """What the head reports of the rays it supervised in one batch, beyond their count (logged
+        beside the losses as ``train/<key>``), e.g. the depth head's free-space rays; none by default."""
+        return {}
 
     def render(self, fields: RayFields, volume: Tensor | None) -> Tensor:
         """(R, D) rendered values for the chunk's rays; ``volume`` is this head's prepared

@@ -1,4 +1,5 @@
-"""Rendered depth: ``D = sum_i w_i t_i`` (t = camera-z depth), L1 against LiDAR depth."""
+"""Rendered depth: ``D = sum_i w_i t_i (+ T_end t_far)`` (t = camera-z depth), L1 against LiDAR depth, and
+free-space rays (sky, LiDAR points beyond the grid) pulled to the grid's far side."""
 
 from __future__ import annotations
 
@@ -33,6 +34,15 @@ class DepthHeadConfig:
     'lidar' only a volume whose ground lies a layer too low renders its depth. Validation scores the
     rendered depth against the LiDAR depth either way."""
 
+    free_rays: bool = True
+    """Rays that meet no surface inside the grid supervise the volume as empty along them: sky pixels
+    (a depth label < 0: the ray meets no surface, as the synthetic benchmark marks them) and LiDAR
+    points beyond where the ray leaves the grid. The rendered depth then composites the light that
+    leaves the grid at the grid's far side, ``D = sum_i w_i t_i + T_end t_far`` (NeRF's background
+    term), and such a ray's target is ``t_far``: its loss ``sum_i w_i (t_far - t_i)`` is zero only for
+    an empty ray. In 2D-only training these rays are the only evidence that a voxel is free. False:
+    the paper's ``D = sum_i w_i t_i`` on LiDAR points inside the grid only."""
+
     def check(self) -> None:
         """Value checks run when the config is loaded (``h3o.config.load.load_config``)."""
         if self.target not in ("lidar", "voxel_entry"):
@@ -54,20 +64,53 @@ class DepthHead(AuxHead):
         self.wants_entry_depth = cfg.target == "voxel_entry"  # the renderer computes LossContext.entry_depth
         self.cfg = cfg
 
+    def supervised(self, labels: Tensor, kept: Tensor | None) -> Tensor:
+        """Every LiDAR point (one beyond the grid is a free-space ray, decided per ray against where it
+        leaves the grid), and the sky pixels with ``free_rays``; the beyond-grid rule of the other heads
+        does not apply. Without ``free_rays``: the LiDAR points inside the grid (``kept``'s rule for them)."""
+        if self.cfg.free_rays:
+            return labels != 0
+        has = labels > 0
+        return has & kept if kept is not None and self.cfg.inside_grid_only else has
+
     def render(self, fields: RayFields, volume: Tensor | None) -> Tensor:
         s = fields.samples
         depth = composite(s.weights, s.t.unsqueeze(-1)).squeeze(-1)
-        return torch.stack([depth, s.t_far], dim=-1)
+        if self.cfg.free_rays:
+            depth = depth + s.transmittance_end.to(depth.dtype) * s.t_far.to(depth.dtype)
+        return torch.stack([depth, s.t_far.to(depth.dtype)], dim=-1)
+
+    def _split(self, rendered: Tensor, target: Tensor, ctx: LossContext | None):
+        """(R,) bool surface rays and free-space rays among the supervised ones."""
+        t_far = rendered[:, 1]
+        surf = target > 0 if ctx is None else ctx.mask(target > 0)
+        if self.cfg.inside_grid_only or self.cfg.free_rays:
+            surf = surf & (target <= t_far)
+        free = torch.zeros_like(surf)
+        if self.cfg.free_rays:
+            free = (target < 0) | (target > t_far)
+            free = free if ctx is None else ctx.mask(free)
+        return surf, free
 
     def loss(self, rendered: Tensor, target: Tensor, ctx: LossContext | None = None) -> Tensor:
-        valid = target > 0 if ctx is None else ctx.mask(target > 0)
-        if self.cfg.inside_grid_only:
-            valid = valid & (target <= rendered[:, 1])
+        surf, free = self._split(rendered, target, ctx)
         if self.cfg.target == "voxel_entry":
             if ctx is None or ctx.entry_depth is None:
                 raise ValueError("model.aux.depth.target=voxel_entry needs the rays' voxel entry depths (the renderer's LossContext)")
-            target = ctx.entry_depth.to(target.dtype)
-        return depth_l1(rendered[:, 0], target, valid)
+            goal = ctx.entry_depth.to(target.dtype)
+        else:
+            goal = target
+        goal = torch.where(free, rendered[:, 1].to(goal.dtype), goal)
+        return depth_l1(rendered[:, 0], goal, surf | free)
+
+    def ray_stats(self, name: str, rendered: Tensor, target: Tensor, ctx: LossContext) -> dict[str, float]:
+        """Free-space rays supervised, and the mean rendered and LiDAR depth (m) of the surface rays."""
+        surf, free = self._split(rendered, target, ctx)
+        out = {f"rays/{name}_free": int(free.sum())}
+        if surf.any():
+            out[f"{name}/rendered_m"] = float(rendered[surf, 0].mean())
+            out[f"{name}/lidar_m"] = float(target[surf].float().mean())
+        return out
 
     def score_metric(self, num_classes: int, free_id: int) -> DepthScores:
         return DepthScores()

@@ -29,9 +29,10 @@ class SemanticHeadConfig:
     alpha in (0, 1]); M is the ray's own sample count, not its chunk's padded one."""
     class_weighted: bool = True
     """Weight the 2D cross-entropy with the 3D loss's class weights (``model.class_weights``, e.g.
-    ``class_weighting: log_inverse``), as the 3D cross-entropy is: objects are a few percent of the
-    2D labels each, and unweighted the rendered semantics learn road, vegetation and buildings only.
-    No effect when the model has no class weights."""
+    ``class_weighting: log_inverse``, counted on the 3D labels that train), as the 3D cross-entropy
+    is: objects are a few percent of the labels each. Without 3D labels in training there are no
+    class weights (``h3o.eval.label_stats.log_inverse_class_weights``) and the 2D loss is unweighted
+    either way. False: unweighted."""
     from_occupancy: bool = False
     """Render the occupancy head's own logits instead of a separate per-voxel semantic head's (the
     paper's): the 2D semantic labels then train the 3D classifier directly, also on samples without
@@ -81,7 +82,8 @@ class SemanticHead(AuxHead):
     def __init__(self, cfg: SemanticHeadConfig, feat_channels: int, num_classes: int, labels: LabelSpec = SEMANTIC_LABELS):
         super().__init__(cfg.weight)
         self.labels = labels
-        check_values(cfg, "model.aux.semantics")  # the checks load_config runs, for direct use too
+        key = "model.aux.semantics_dense" if isinstance(cfg, DenseSemanticHeadConfig) else "model.aux.semantics"
+        check_values(cfg, key)  # the checks load_config runs, for direct use too
         self.cfg = cfg
         self.head = None if cfg.from_occupancy else nn.Conv3d(feat_channels, num_classes, 1)
         self.input = "occupancy_logits" if cfg.from_occupancy else "features"
