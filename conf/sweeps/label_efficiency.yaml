@@ -1,7 +1,8 @@
 # Label efficiency: how much of the full-label mIoU do the rendered 2D labels keep as the 3D labels
 # get scarce? 3D-label fraction {0, 0.05, 0.2, 1} x {3D only (not at 0), all three heads with the
-# LiDAR-projected 2D semantics, all three heads with dense segmenter-like 2D semantics}; 11 variants
-# x 3 seeds. The kept scenes of a fraction are the same for every seed and variant (occ_label_seed 0);
+# LiDAR-projected 2D semantics, all three heads with dense segmenter-like 2D semantics}, and the same
+# three at fraction 1 on noisy training 3D labels (conf/experiments/label_noise.yaml); 14 variants x 3
+# seeds. A 3D-only run draws its batches from its 3D-labelled scenes, so every arm makes 256 updates. The kept scenes of a fraction are the same for every seed and variant (occ_label_seed 0);
 # validation labels are complete and exact.
 #   python -m h3o.sweep conf/sweeps/label_efficiency.yaml [--dry-run] [--out DIR] [--seeds 0] [--set key=value]
 # Sized to about 6 minutes a run on 2 idle cores: the demo config (conf/synthetic.yaml, 128 scenes) at
@@ -43,3 +44,9 @@ variants:
   f1_lidar2d: []
   f1_dense2d:
     conf: [conf/experiments/dense_semantics.yaml]
+  noisy_3d_only:
+    conf: [conf/experiments/3d_only.yaml, conf/experiments/label_noise.yaml]
+  noisy_lidar2d:
+    conf: [conf/experiments/label_noise.yaml]
+  noisy_dense2d:
+    conf: [conf/experiments/dense_semantics.yaml, conf/experiments/label_noise.yaml]

@@ -91,7 +91,7 @@ class RendererConfig:
     the dense-only pixels are drawn too), 'most_labelled' (pixels labelled by the most heads first: on
     the synthetic data every ray then goes to LiDAR pixels, and a dense-only pixel is never drawn) or
     'uniform' (at random among the supervised pixels)."""
-    surface_closing: int = 1
+    surface_closing: int = 2
     """The LiDAR surface that ``model.aux.depth.target: voxel_entry`` and the beyond-grid rule of dense
     labels walk to: the voxels holding a back-projected LiDAR label point, closed in each z layer by
     this many voxels (``h3o.model.rays.close_layers``; 0 = the point voxels only, whose far road is

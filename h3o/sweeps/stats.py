@@ -28,6 +28,12 @@ def flat_metrics(results: dict) -> dict[str, float]:
         out["baseline_miou"] = results["baseline"].get("miou")
     if isinstance(results.get("train_samples"), dict):
         out["train_3d_labelled"] = results["train_samples"].get("with_3d_labels")
+    # what reached each loss, per optimiser update (h3o.lit.objective.loss_terms' counts, summed over training)
+    updates = results.get("train_steps")
+    if isinstance(results.get("supervision"), dict) and updates:
+        for k, v in results["supervision"].items():
+            if k == "occ_voxels" or k.startswith("rays/"):
+                out[f"{k} per update"] = v / updates
     # the rendered maps' scores: whatever keys the enabled heads' score_results gave (results.json
     # "reconstruction"), a column each, titled by its key
     rec = results.get("reconstruction") or {}
@@ -45,7 +51,7 @@ def metric_keys(dicts) -> list[str]:
 def digits_of(key: str) -> int:
     """Decimals of a summary column: 1 for seconds and MiB, 3 for the reconstruction scores (AbsRel
     is a fraction near 0.1), 2 for the percentages."""
-    return 0 if key in ("skipped_steps", "train_3d_labelled") else 1 if key in ("train_time_s", "peak_mem_mib") else 2 if key in SUMMARY_TITLES else 3
+    return 0 if key in ("skipped_steps", "train_3d_labelled", "train_steps") or key.endswith(" per update") else 1 if key in ("train_time_s", "peak_mem_mib") else 2 if key in SUMMARY_TITLES else 3
 
 
 def aggregate(runs: list[Run]) -> list[dict]:
@@ -78,6 +84,7 @@ SUMMARY_METRICS = [  # (results.json key, column title); then the heads' reconst
     ("recall", "recall"),
     ("rayiou", "RayIoU"),
     ("train_time_s", "train time (s)"),
+    ("train_steps", "updates"),
     ("skipped_steps", "skipped steps"),
     ("train_3d_labelled", "3D-labelled samples"),
     ("peak_mem_mib", "peak mem (MiB)"),
