@@ -1,7 +1,8 @@
 """``python -m h3o.sweep conf/sweeps/NAME.yaml [--dry-run] [--out DIR] [--seeds S ...] [--set k=v]``: ablation sweeps.
 
 A sweep file (docs/SWEEPS.md) names base config files, named variants (extra config files and/or
-``key=value`` overrides) and seeds. Every (variant, seed) run goes through ``h3o.train.run.fit`` with
+``key=value`` overrides) and seeds. ``--publish`` then writes the sweep's summary into the docs
+(``h3o.sweeps.publish``). Every (variant, seed) run goes through ``h3o.train.run.fit`` with
 ``out_dir=<out>/runs`` and ``name=<variant>-seed<k>``; a run whose folder already holds
 ``results.json`` is skipped, one with ``checkpoints/last.ckpt`` but no results is resumed. Every
 variant's config is validated before the first run starts. A run that crashes is recorded as failed
@@ -21,8 +22,14 @@ from pathlib import Path
 
 from h3o.sweeps.execute import other_code, read_results, run_sweep
 from h3o.sweeps.plan import SweepError, load_sweep, plan_runs
+from h3o.sweeps.publish import publish
 from h3o.sweeps.stats import aggregate
-from h3o.sweeps.tables import markdown_table
+from h3o.sweeps.tables import markdown_table, write_tables
+
+
+def _publish(out: Path, name: str) -> None:
+    for path in publish(out / "results.csv", name, Path.cwd()):
+        print(f"published: {path}")
 
 
 def main(argv=None) -> int:
@@ -33,6 +40,8 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, nargs="+", help="replace the file's seeds (e.g. a quick one-seed pass)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra override of every run, after the file's common ones (repeatable)")
     p.add_argument("--in-process", action="store_true", help="train in this process (peak memory then accumulates over runs)")
+    p.add_argument("--publish", action="store_true", help="afterwards copy results.csv to docs/results/<name>.csv and rewrite the "
+                   "sweep's marker blocks in README.md and docs/SWEEPS.md (h3o.sweeps.publish); with --dry-run: from the results so far")
     args = p.parse_args(argv)
     try:
         sweep = load_sweep(args.sweep)
@@ -48,6 +57,11 @@ def main(argv=None) -> int:
                 note = f"  ({note})" if note else ""
                 print(f"{r.variant:<20} seed {r.seed:<4} {state:<9} {r.run_dir}{note}")
             print(f"{len(runs)} runs, all configs valid")
+            if args.publish:
+                out = Path(args.out or sweep.out_dir)
+                write_tables(sweep, [replace(r, results=read_results(r.run_dir), status="skipped" if read_results(r.run_dir) else "pending")
+                                     for r in runs], out)
+                _publish(out, sweep.name)
             return 0
         runs = run_sweep(sweep, args.out, isolate=not args.in_process)
     except SweepError as e:
@@ -56,6 +70,8 @@ def main(argv=None) -> int:
     out = Path(args.out or sweep.out_dir)
     print(markdown_table(sweep, aggregate(runs)))
     print(f"tables: {out / 'results.md'}, {out / 'results.csv'}, {out / 'runs.csv'}")
+    if args.publish:
+        _publish(out, sweep.name)
     return 1 if any(r.status == "failed" for r in runs) else 0
 
 
