@@ -176,3 +176,63 @@ def test_3d_only_takes_no_optimiser_step_on_a_batch_without_3d_labels(monkeypatc
     assert torch.is_tensor(m.training_step(b, 0))  # one labelled sample: a step
     b["has_occ"][0] = False
     assert m.training_step(b, 0) is None  # none: Lightning skips the optimiser step
+
+
+def test_epoch_sampler_draws_a_full_epoch_from_a_pool():
+    """A 3D-only model under a budget: an epoch of n indices, all from the 3D-labelled pool, each pool
+    member as often as the others (within one), different orders per epoch."""
+    from collections import Counter
+
+    from h3o.data.datamodule import EpochSampler
+
+    s = EpochSampler(10, shuffle=True, seed=3, pool=[1, 4, 7])
+    first = [i for _, i in s]
+    assert len(first) == 10 and set(first) == {1, 4, 7}
+    assert max(Counter(first).values()) - min(Counter(first).values()) <= 1
+    s.set_epoch(1)
+    assert [i for _, i in s] != first
+    with pytest.raises(ValueError, match="empty"):
+        EpochSampler(4, True, 0, pool=[])
+
+
+def test_3d_only_datamodule_draws_from_the_kept_samples(tmp_path, capsys):
+    make_dataset(tmp_path / "data", no_occ=())
+    cfg = DataConfig(root=str(tmp_path / "data"), occ_label_fraction=0.6)
+    heads = H3ODataModule(cfg)
+    heads.setup("fit")
+    assert heads.train_pool is None
+    only = H3ODataModule(cfg, labels=(), only_3d_labelled=True)
+    only.setup("fit")
+    kept = occ_label_tokens(cfg)
+    assert {only.train_set.tokens[i] for i in only.train_pool} == kept
+    assert len(list(only.train_dataloader())) == len(list(heads.train_dataloader()))  # as many batches, so updates
+    batches = list(only.train_dataloader())
+    assert all(bool(b["has_occ"].all()) for b in batches)
+    assert "each epoch draws its" in capsys.readouterr().out
+
+
+def test_skipped_steps_do_not_advance_the_schedule_nor_count_as_updates(monkeypatch):
+    """The learning-rate schedule steps on optimiser updates only, and ``updates`` counts them."""
+    from test_lit_reconstruction import tiny_cfg
+
+    from h3o.lit.module import H3OModule, OptimConfig
+
+    m = H3OModule(tiny_cfg(), OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)])
+    calls = []
+
+    class Sched:
+        def step(self, *a):
+            calls.append(a)
+
+    class Opt:
+        def step(self, closure=None):
+            closure()
+
+        def zero_grad(self, set_to_none=True):
+            pass
+
+    for live in (True, False, True):
+        m._window_live = live
+        m.optimizer_step(0, 0, Opt(), lambda: 1.0)
+        m.lr_scheduler_step(Sched(), None)
+    assert m.updates == 2 and len(calls) == 2
