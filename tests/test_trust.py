@@ -194,7 +194,7 @@ def test_rejected_step_leaves_batchnorm_statistics(setup, monkeypatch, loss):
     module, bn = _bn_module(cfg)
     before = {k: v.clone() for k, v in module.named_buffers() if v is not None}
 
-    def fake_losses(batch, render=True):  # a forward pass that overflows the BatchNorm statistics
+    def fake_losses(batch, render=True, counts=None):  # a forward pass that overflows the BatchNorm statistics
         bn(torch.full((2, bn.num_features, 2, 2), 1e30) * torch.tensor([1.0, -1.0]).view(2, 1, 1, 1))
         return {"occ": torch.tensor(loss), "total": torch.tensor(loss)}
 
