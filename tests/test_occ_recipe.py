@@ -130,6 +130,7 @@ def test_density_from_occupancy_makes_a_voxel_as_opaque_as_it_is_occupied():
     depth = r.double().render_maps(feats, T.double(), Kc.double(), (5, 5), logits)["depth"][0, 0, 2, 2, 0].item()
     s = math.sqrt(q)
     want = sum(s**i * (1 - s) * (i + 0.5) * 0.2 for i in range(40))
+    want += s**40 * 8.0  # free_rays' background term: the light left where the ray leaves the grid (t = 8)
     assert depth == pytest.approx(want, rel=1e-9)
     with pytest.raises(ValueError, match="needs the occupancy logits"):
         r.render_maps(feats, T.double(), Kc.double(), (5, 5))

@@ -258,15 +258,18 @@ def test_label_efficiency_plot_reads_the_sweep_table(tmp_path):
 
 
 def test_label_efficiency_sweep_variants(tmp_path):
-    """11 variants: 3D only has no rendered head (not re-enabled by the base's depth setting), the
-    others render depth to the first LiDAR voxel, and the dense ones swap the LiDAR semantics out."""
+    """11 variants on clean labels and 3 at fraction 1 on noisy ones: 3D only has no rendered head (not
+    re-enabled by the base's depth setting), the others render depth to the first LiDAR voxel, and the
+    dense ones swap the LiDAR semantics out; the noisy ones read the noisy dataset."""
     runs = plan_runs(load_sweep(REPO / "conf/sweeps/label_efficiency.yaml"), tmp_path)
     by = {r.variant: r.cfg for r in runs if r.seed == 0}
-    assert len(by) == 11 and len(runs) == 33
+    assert len(by) == 14 and len(runs) == 42
     for name, cfg in by.items():
         aux = cfg.model.aux
-        frac = float(name.split("_")[0][1:])
+        noisy = name.startswith("noisy")
+        frac = 1.0 if noisy else float(name.split("_")[0][1:])
         assert cfg.data.occ_label_fraction == frac and cfg.trainer.max_epochs == 4, name
+        assert (cfg.data.synthetic.label_noise > 0) == noisy and (cfg.data.root != "data/synthetic_cpu") == noisy, name
         if name.endswith("3d_only"):
             assert aux.depth is None and aux.semantics is None and aux.normals is None, name
         else:

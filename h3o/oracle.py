@@ -1,0 +1,57 @@
+"""``python -m h3o.oracle --conf FILE [--scenes 4] [--steps 300] [key=value ...]``: the ceiling of the 2D labels.
+
+Fits a free per-voxel logit volume to each of the first validation scenes' 2D labels through the config's
+renderer and rendered losses (no network, no 3D label; ``h3o.eval.oracle``) and prints the mIoU inside
+mask_camera that the fitted volume reaches, per scene and on average. The config's ray budget
+(``model.renderer.rays_per_sample``), label sources (``model.aux``) and free-space rules apply, so
+``model.renderer.rays_per_sample=0`` or ``--conf conf/experiments/dense_semantics.yaml`` measure the
+ceiling under those settings. ``--json`` writes the results.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import asdict
+
+from h3o.config.cli import add_config_args, parse_config_args, user_errors
+from h3o.config.schema import to_object
+from h3o.core.io import atomic_write_json
+from h3o.data.aux_labels import DEPTH_LABELS
+from h3o.data.dataset import PreparedDataset
+from h3o.data.prepared import read_meta
+from h3o.eval.oracle import fit_oracle
+from h3o.model.heads import label_specs
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m h3o.oracle", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_config_args(p)
+    p.add_argument("--scenes", type=int, default=4, help="validation scenes to fit (the first N)")
+    p.add_argument("--steps", type=int, default=300, help="Adam steps per scene")
+    p.add_argument("--lr", type=float, default=0.1)
+    p.add_argument("--json", help="write the per-scene results and their mean here")
+    args, dcfg = parse_config_args(p, argv)
+    cfg = to_object(dcfg)
+    with user_errors(p):
+        meta = read_meta(cfg.data.root)
+        specs = label_specs(cfg.model.aux)
+        if cfg.model.renderer.beyond_grid == "ignore" and DEPTH_LABELS.key not in {s.key for s in specs}:
+            specs = [*specs, DEPTH_LABELS]  # the beyond-grid rule reads the LiDAR depth
+        ds = PreparedDataset(cfg.data.root, cfg.data.val_split, None, args.scenes, require_occ=True, labels=specs)
+        results = []
+        for i in range(len(ds)):
+            _, r = fit_oracle(ds[i], cfg.model, meta.free_id, args.steps, args.lr, cfg.seed)
+            results.append(r)
+            print(f"{r.token}: mIoU {r.miou:.2f}  (loss {r.first_loss:.4f} -> {r.last_loss:.4f}, {r.rays_per_step:.0f} rays a step)", flush=True)
+    mean = sum(r.miou for r in results) / len(results)
+    print(f"oracle mIoU over {len(results)} scenes: {mean:.2f} (rays_per_sample={cfg.model.renderer.rays_per_sample}, "
+          f"heads {[k for k in ('depth', 'semantics', 'semantics_dense', 'normals') if getattr(cfg.model.aux, k, None) is not None]})")
+    if args.json:
+        atomic_write_json(args.json, {"scenes": [asdict(r) for r in results], "miou_mean": mean, "steps": args.steps,
+                                      "rays_per_sample": cfg.model.renderer.rays_per_sample})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
