@@ -1,16 +1,21 @@
-"""Evaluation: ``python -m h3o.evaluate --pred-dir P --gt-dir G [--nusc-root R] [--json OUT]`` scores saved
-predictions; ``python -m h3o.evaluate --conf FILE --ckpt CKPT [key=value ...] [--json OUT] [--viz N]`` scores a
-checkpoint on the config's validation split (through ``Trainer.validate``, exact under DDP).
+"""Evaluation: ``python -m h3o.evaluate --pred-dir P --gt-dir G [--split S | --tokens FILE] [--nusc-root R] [--json OUT]``
+scores saved predictions; ``python -m h3o.evaluate --conf FILE --ckpt CKPT [key=value ...] [--json OUT] [--viz N]``
+scores a checkpoint on the config's validation split (through ``Trainer.validate``, exact under DDP).
 
-Scores a folder of predictions in the Occ3D submission format (``P/<token>.npz`` holding an integer
-(200, 200, 16) array under ``semantics`` or ``arr_0``) against Occ3D ground truth
-(``G/**/<token>/labels.npz`` with ``semantics`` and ``mask_camera``): per-class IoU and mIoU inside the
-camera mask, reconstruction precision / recall / F-score (the official Occ3D definition), and RayIoU,
-cast from SparseOcc's keyframe origins when ``--nusc-root`` gives the nuScenes tables and from one origin
-otherwise (``rayiou_origins`` in the results says which).
+Saved predictions: a folder of ``P/<token>.npz`` files in the Occ3D submission format (an integer (X, Y, Z)
+array under ``semantics`` or ``arr_0``), scored against the ground truth ``G``: a prepared dataset (its
+``meta.json`` gives the grid, the classes and the free id, ``splits/*.txt`` the splits) or an Occ3D folder
+(``G/**/<token>/labels.npz`` with ``semantics`` and ``mask_camera``; the grid is Occ3D's unless
+``--range-min/--range-max/--voxel-size`` say otherwise, and nuScenes' scene lists name its splits). The samples
+scored are those of ``--split`` (default ``val`` where the layout names splits, else every sample) or of
+``--tokens FILE``; each must have a prediction, and predictions of other samples are left out. The scores are
+validation's: per-class IoU and mIoU inside the camera mask, reconstruction precision / recall / F-score (the
+official Occ3D definition), RayIoU, and SemanticKITTI's SSC scores for its labels. RayIoU is cast from
+SparseOcc's keyframe origins when ``--nusc-root`` gives the nuScenes tables and from one origin otherwise
+(``rayiou_origins`` in the results says which).
 
-This file parses the arguments; the scoring is ``h3o.metrics.saved`` (``score_samples``, the folder readers),
-the model-based mode ``h3o.eval.validate``, the report and JSON ``h3o.metrics.report``.
+This file parses the arguments; the ground truth is ``h3o.metrics.ground_truth``, the scoring
+``h3o.metrics.saved``, the model-based mode ``h3o.eval.validate``, the report and JSON ``h3o.metrics.report``.
 """
 
 from __future__ import annotations
@@ -21,22 +26,17 @@ from pathlib import Path
 
 import torch.distributed as dist
 
-from h3o.config.cli import user_errors
+from h3o.config.cli import load_run_config, user_errors
 from h3o.config.dataset_match import check_against_dataset
-from h3o.config.load import load_config
-from h3o.config.schema import to_object
 from h3o.core.geometry import grid_shape
-from h3o.core.hardware import resolve_and_report
-from h3o.core.structured import ConfigError
-from h3o.data.classes import OCC3D_CLASSES, OCC3D_FREE
-from h3o.data.prepared import read_meta
-from h3o.eval.loading import load_module, prepare_for_inference
+from h3o.eval.loading import load_module, prepare_for_inference, training_data_of
 from h3o.eval.validate import evaluate_module_on_split, write_viz
 from h3o.lit.checkpoints import read_compatible
+from h3o.metrics.ground_truth import choose_tokens, read_ground_truth
 from h3o.metrics.report import print_report, write_json
 from h3o.metrics.saved import (
     EvaluationInputError,
-    baseline_from_gt_dir,
+    baseline_from_ground_truth,
     keyframe_ray_origins,
     load_pred_dir_samples,
     scan_pred_dir,
@@ -50,7 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Score Occ3D-format predictions (mIoU, precision/recall/F-score, RayIoU).",
     )
     p.add_argument("--pred-dir", type=Path, help="folder of <token>.npz predictions (uint8 X x Y x Z)")
-    p.add_argument("--gt-dir", type=Path, help="Occ3D GT folder holding **/<token>/labels.npz")
+    p.add_argument("--gt-dir", type=Path, help="the ground truth: a prepared dataset (meta.json) or an Occ3D folder holding **/<token>/labels.npz")
+    p.add_argument("--split", help="score this split of --gt-dir (default: val where the layout names splits, else every sample)")
+    p.add_argument("--tokens", type=Path, metavar="FILE", help="score the samples listed in FILE (one token a line) instead of a split")
     p.add_argument("--conf", action="append", default=[], help="config of the run (model-based mode; repeatable, then key=value overrides)")
     p.add_argument("--ckpt", type=Path, help="checkpoint written by h3o.fit (model-based mode)")
     p.add_argument("--json", type=Path, help="also write the results (percent) to this JSON file")
@@ -58,11 +60,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--nusc-root", type=Path,
                    help="nuScenes root with the JSON tables: RayIoU from SparseOcc's keyframe origins (else one origin)")
     p.add_argument("--nusc-version", help="table folder under --nusc-root (default: the only <version>/sample.json)")
-    p.add_argument("--limit", type=int, help="score only the first N prediction tokens (sorted)")
-    p.add_argument("--baseline-gt-dir", type=Path, help="training GT folder: also score the height baseline")
-    p.add_argument("--range-min", type=float, nargs=3, default=[-40.0, -40.0, -1.0], metavar=("X", "Y", "Z"))
-    p.add_argument("--range-max", type=float, nargs=3, default=[40.0, 40.0, 5.4], metavar=("X", "Y", "Z"))
-    p.add_argument("--voxel-size", type=float, default=0.4)
+    p.add_argument("--limit", type=int, help="score only the first N (sorted) samples that have a prediction")
+    p.add_argument("--baseline-gt-dir", type=Path,
+                   help="GT folder to fit the height baseline on (its train split where it names splits) and score it too")
+    p.add_argument("--range-min", type=float, nargs=3, metavar=("X", "Y", "Z"), help="grid of an Occ3D folder (default -40 -40 -1)")
+    p.add_argument("--range-max", type=float, nargs=3, metavar=("X", "Y", "Z"), help="grid of an Occ3D folder (default 40 40 5.4)")
+    p.add_argument("--voxel-size", type=float, help="grid of an Occ3D folder (default 0.4)")
     p.add_argument("--viz", type=int, default=0, metavar="N", help="model-based mode: also write h3o.viz.figures pictures of the first N samples")
     p.add_argument("--viz-dir", type=Path, help="folder of the --viz pictures (default: viz/ in the checkpoint's run folder)")
     p.add_argument("--debug", action="store_true", help="show the full traceback of an error")
@@ -82,25 +85,32 @@ def main(argv=None) -> dict:
         parser.error("--pred-dir and --gt-dir go together")
     if args.limit is not None and args.limit < 1:
         parser.error("--limit must be >= 1")
+    if args.split is not None and args.tokens is not None:
+        parser.error("give --split or --tokens, not both")
+    if args.range_min is not None or args.range_max is not None or args.voxel_size is not None:
+        try:
+            grid_shape(args.range_min or [-40.0, -40.0, -1.0], args.range_max or [40.0, 40.0, 5.4], args.voxel_size or 0.4)
+        except ValueError as e:
+            parser.error(str(e))
     try:
-        shape = grid_shape(args.range_min, args.range_max, args.voxel_size)
-    except ValueError as e:
-        parser.error(str(e))
-    class_names, free_id = OCC3D_CLASSES, OCC3D_FREE
-    try:
-        pairs = scan_pred_dir(args.pred_dir, args.gt_dir, shape, args.limit)
+        gt = read_ground_truth(args.gt_dir, args.range_min, args.range_max, args.voxel_size)
+        tokens, what = choose_tokens(gt, args.split, args.tokens)
+        pairs, left_out = scan_pred_dir(args.pred_dir, gt, tokens, args.limit)
+        if left_out:
+            print(f"[h3o.evaluate] {len(left_out)} prediction(s) of samples outside {what} are not scored", file=sys.stderr)
         origins = None
         if args.nusc_root is not None and not args.no_rayiou:
             origins = keyframe_ray_origins(args.nusc_root, args.nusc_version, [t for t, *_ in pairs])
         layers = None
         if args.baseline_gt_dir is not None:
-            layers = baseline_from_gt_dir(args.baseline_gt_dir, shape, len(class_names), free_id)
+            base_gt = read_ground_truth(args.baseline_gt_dir, args.range_min, args.range_max, args.voxel_size)
+            layers = baseline_from_ground_truth(base_gt, gt.shape)
         results = score_samples(
-            load_pred_dir_samples(pairs, len(class_names), origins),
-            class_names=class_names,
-            free_id=free_id,
-            voxel_size=args.voxel_size,
-            range_min=args.range_min,
+            load_pred_dir_samples(pairs, len(gt.class_names), origins),
+            class_names=gt.class_names,
+            free_id=gt.free_id,
+            voxel_size=gt.voxel_size,
+            range_min=gt.range_min,
             compute_rayiou=not args.no_rayiou,
             baseline_layers=layers,
             progress=sys.stderr.isatty(),
@@ -109,7 +119,9 @@ def main(argv=None) -> dict:
         parser.error(str(e))
     if origins is not None and results.get("rayiou_origins") == "given":
         results["rayiou_origins"] = "sparseocc_keyframes"
-    print_report(results, class_names)
+    results["scored"] = what
+    print(f"[h3o.evaluate] {results['num_samples']} samples: {what}")
+    print_report(results, gt.class_names)
     if args.json is not None:
         write_json(results, args.json)
     return results
@@ -122,20 +134,22 @@ def evaluate_checkpoint_cli(parser, args, overrides) -> dict:
     bad = [o for o in overrides if o.startswith("-")]
     if bad:
         parser.error(f"unrecognised arguments: {' '.join(bad)}")
-    try:
-        cfg = to_object(load_config(args.conf, overrides))
-    except ConfigError as e:
-        parser.exit(2, f"error: {e}\n")
-    try:
-        read_meta(cfg.data.root)
-    except (FileNotFoundError, ValueError) as e:
-        parser.exit(2, f"error: data.root: {e}\n")
-    # before any work: 'auto' -> the device's precision (an emulated bf16 warns)
-    cfg.trainer.precision, _ = resolve_and_report(cfg.trainer.precision, cfg.trainer.accelerator)
+    if args.split is not None or args.tokens is not None:
+        parser.error("--split and --tokens choose saved predictions' samples; the model-based mode scores data.val_split")
+    cfg, precision = load_run_config(parser, args.conf, overrides)
+    cfg.trainer.precision = precision
     with user_errors(parser, args.debug):
         check_against_dataset(cfg)
         module = prepare_for_inference(load_module(read_compatible(args.ckpt, cfg.model)))  # the file is read once, safely
-        results = evaluate_module_on_split(cfg, args.ckpt, module=module, rayiou=not args.no_rayiou)
+        # the training split as the checkpoint's run saw it (its 3D-label budget), not as this command's config says
+        train_data, changed, run_config = training_data_of(args.ckpt, cfg.data)
+        if run_config is None:
+            print(f"[h3o] no config.yaml of a run beside {args.ckpt}: the training-split counts and the height baseline "
+                  "follow this command's data.* settings", flush=True)
+        elif changed:
+            print(f"[h3o] the checkpoint's run trained with {', '.join(changed)} ({run_config}): the training-split counts "
+                  "and the height baseline follow it", flush=True)
+        results = evaluate_module_on_split(cfg, args.ckpt, module=module, rayiou=not args.no_rayiou, train_data=train_data)
         if args.json is not None:
             if not (dist.is_available() and dist.is_initialized()) or dist.get_rank() == 0:
                 write_json(results, args.json)

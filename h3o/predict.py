@@ -14,11 +14,11 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from h3o.config.cli import add_config_args, parse_config_args, user_errors
-from h3o.config.schema import to_object
-from h3o.core.hardware import resolve_and_report
+from h3o.config.cli import add_config_args, load_run_config, user_errors
+from h3o.config.dataset_match import check_against_dataset
 from h3o.core.io import save_npz_atomic
 from h3o.eval.loading import dataset_for, load_module, predict_split, prepare_for_inference, with_decision
+from h3o.lit.checkpoints import read_compatible
 
 
 def main(argv=None) -> int:
@@ -27,14 +27,16 @@ def main(argv=None) -> int:
     parser.add_argument("--ckpt", required=True, help="checkpoint written by h3o.fit")
     parser.add_argument("--out", required=True, type=Path, help="output folder for <token>.npz files")
     parser.add_argument("--split", default=None, help="split to predict (default: data.val_split)")
-    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--device", default="cpu", help="device to run the model on (cpu, cuda[:i])")
     parser.add_argument("--debug", action="store_true", help="show the full traceback of an error")
-    args, dcfg = parse_config_args(parser, argv)
-    cfg = to_object(dcfg)
-    # before any work: 'auto' -> the device's precision (an emulated bf16 warns)
-    precision, _ = resolve_and_report(cfg.trainer.precision, "cuda" if args.device.startswith("cuda") else "cpu")
+    args, overrides = parser.parse_known_args(argv)
+    bad = [o for o in overrides if o.startswith("-")]
+    if bad:
+        parser.error(f"unrecognised arguments: {' '.join(bad)}")
+    cfg, precision = load_run_config(parser, args.conf, overrides, args.device, "--device")
     with user_errors(parser, args.debug):  # an unsafe/non-finite checkpoint or a corrupt sample: one line
-        module = with_decision(prepare_for_inference(load_module(args.ckpt)), cfg.model.decision)
+        check_against_dataset(cfg)
+        module = with_decision(prepare_for_inference(load_module(read_compatible(args.ckpt, cfg.model))), cfg.model.decision)
         ds = dataset_for(cfg.data, args.split)
         args.out.mkdir(parents=True, exist_ok=True)
         todo = [i for i, t in enumerate(ds.tokens) if not (args.out / f"{t}.npz").is_file()]

@@ -14,12 +14,7 @@ import argparse
 import time
 from pathlib import Path
 
-from h3o.config.cli import user_errors
-from h3o.config.load import load_config
-from h3o.config.schema import to_object
-from h3o.core.hardware import resolve_and_report
-from h3o.core.structured import ConfigError
-from h3o.data.prepared import read_meta
+from h3o.config.cli import load_run_config, user_errors
 from h3o.eval.viewer_sources import checkpoint_payloads, folder_payloads
 from h3o.viz.viewer_page import write_viewer
 
@@ -32,8 +27,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", help="checkpoint mode: split to view (default: data.val_split)")
     p.add_argument("--device", default="cpu", help="checkpoint mode: device to run the model on")
     p.add_argument("--pred-dir", type=Path, help="folder of <token>.npz predictions (uint8 X x Y x Z under 'semantics' or 'arr_0')")
-    p.add_argument("--gt-dir", type=Path, help="Occ3D GT folder holding **/<token>/labels.npz")
-    p.add_argument("--data-root", type=Path, help="folder mode: a prepared dataset of these samples (grid, classes, cameras and images)")
+    p.add_argument("--gt-dir", type=Path, help="the ground truth: a prepared dataset (meta.json) or an Occ3D folder holding **/<token>/labels.npz")
+    p.add_argument("--data-root", type=Path,
+                   help="folder mode: a prepared dataset of these samples (grid, classes, cameras and images; default --gt-dir where it is one)")
     p.add_argument("--range-min", type=float, nargs=3, metavar=("X", "Y", "Z"), help="folder mode without --data-root (default Occ3D's)")
     p.add_argument("--range-max", type=float, nargs=3, metavar=("X", "Y", "Z"), help="folder mode without --data-root (default Occ3D's)")
     p.add_argument("--voxel-size", type=float, help="folder mode without --data-root (default 0.4)")
@@ -65,16 +61,7 @@ def main(argv=None) -> list[Path]:
     else:
         if not args.conf or args.ckpt is None:
             parser.error("the checkpoint mode needs both --conf FILE and --ckpt CKPT")
-        try:
-            cfg = to_object(load_config(args.conf, overrides))
-        except ConfigError as e:
-            parser.exit(2, f"error: {e}\n")
-        try:
-            read_meta(cfg.data.root)
-        except (FileNotFoundError, ValueError) as e:
-            parser.exit(2, f"error: data.root: {e}\n")
-        # before any work: 'auto' -> the device's precision (an emulated bf16 warns)
-        precision, _ = resolve_and_report(cfg.trainer.precision, "cuda" if args.device.startswith("cuda") else "cpu")
+        cfg, precision = load_run_config(parser, args.conf, overrides, args.device, "--device")
         payloads = checkpoint_payloads(cfg, args.ckpt, split=args.split, tokens=args.tokens, limit=args.limit, device=args.device,
                                        precision=precision, images=args.images)
     written = []

@@ -5,8 +5,13 @@ from __future__ import annotations
 import argparse
 import contextlib
 
+import torch
+
 from h3o.config.load import load_config
+from h3o.config.schema import Config, to_object
+from h3o.core.hardware import accelerator_of, resolve_and_report
 from h3o.core.structured import ConfigError
+from h3o.data.prepared import read_meta
 
 
 @contextlib.contextmanager
@@ -49,3 +54,32 @@ def parse_config_args(parser: argparse.ArgumentParser, argv=None):
     except ConfigError as e:
         parser.exit(2, f"error: {e}\n")
     return args, cfg
+
+
+def load_run_config(parser: argparse.ArgumentParser, conf: list[str], overrides: list[str], device: str | None = None,
+                    device_key: str = "trainer.accelerator") -> tuple[Config, str]:
+    """The block every command that runs a trained model on a dataset starts with: the validated config of
+    ``--conf`` files and ``key=value`` overrides, its ``data.root`` checked to hold a prepared dataset, and
+    ``trainer.precision`` resolved for the device the command computes on.
+
+    ``device``: that device ('cpu', 'cuda[:i]', 'gpu', 'auto'), set by the option ``device_key`` names:
+    '--device' where the command runs the model itself; None (the default) for ``trainer.accelerator``,
+    where a Lightning Trainer does. Returns (config, resolved precision). A bad config, a missing dataset or a CUDA device without
+    a GPU exits with status 2 and one line naming the key.
+    """
+    try:
+        cfg = to_object(load_config(conf, overrides))
+    except ConfigError as e:
+        parser.exit(2, f"error: {e}\n")
+    try:
+        read_meta(cfg.data.root)
+    except (FileNotFoundError, ValueError) as e:
+        parser.exit(2, f"error: data.root: {e}\n")
+    if device is None:
+        device, device_key = cfg.trainer.accelerator, "trainer.accelerator"
+    accelerator = "cuda" if str(device).startswith(("cuda", "gpu")) else accelerator_of(device)
+    if accelerator == "cuda" and not torch.cuda.is_available():
+        parser.exit(2, f"error: {device_key} {device}: torch sees no GPU on this machine\n")
+    # before any work: 'auto' -> the device's precision (an emulated bf16 warns)
+    precision, _ = resolve_and_report(cfg.trainer.precision, accelerator)
+    return cfg, precision

@@ -193,6 +193,13 @@ def has_occ_labels(root: str | Path, token: str) -> bool:
     return bool(_sample_json(root, token)[1].get("occ"))
 
 
+def occ_labels_path(root: str | Path, token: str) -> Path | None:
+    """The file of a sample's 3D labels as ``sample.json`` names it (it may lie outside the dataset, e.g.
+    in the Occ3D ``gts/`` folder), or None for a sample without them."""
+    sdir, sj = _sample_json(root, token)
+    return _resolve(sdir, sj["occ"]) if sj.get("occ") else None
+
+
 def unlabelled_occ(meta: DatasetMeta) -> dict[str, np.ndarray]:
     """The 3D "labels" of a sample without them: every voxel 255 (ignored), both masks empty, so the
     occupancy loss counts none of its voxels."""

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Iterator
 
 import torch
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from h3o.core.hardware import amp_of_precision, autocast_ctx
 from h3o.core.structured import dataclass_from_dict
@@ -86,6 +89,41 @@ def predict_split(module: H3OModule, dataset: PreparedDataset, batch_size: int =
         pred = pred.to(torch.uint8).cpu()
         for i, tok in enumerate(batch["token"]):
             yield {"token": tok, "pred": pred[i], "gt": batch["occ"][i], "mask_camera": batch["mask_camera"][i]}
+
+
+TRAINING_DATA_KEYS = ("train_split", "limit_train", "occ_label_fraction", "occ_label_seed")
+"""The ``data.*`` keys that say which training labels a model learnt from (the split, its cut, the 3D-label budget)."""
+
+
+def run_config_path(ckpt: str | Path) -> Path | None:
+    """The ``config.yaml`` of the run folder that wrote ``ckpt`` (``<run>/checkpoints/<file>.ckpt``, or a
+    checkpoint beside it), or None."""
+    p = Path(ckpt)
+    for folder in (p.parent.parent, p.parent) if p.parent.name == "checkpoints" else (p.parent,):
+        if (folder / "config.yaml").is_file():
+            return folder / "config.yaml"
+    return None
+
+
+def training_data_of(ckpt: str | Path, data_cfg) -> tuple[object, list[str], Path | None]:
+    """``data_cfg`` (a ``DataConfig``) with the training-label settings (``TRAINING_DATA_KEYS``) of the run that
+    wrote ``ckpt``, read from that run's ``config.yaml``: what the model was trained on, which the training-split
+    counts and the height baseline of an evaluation describe. A checkpoint outside a run folder keeps ``data_cfg``.
+
+    Returns (data config, the keys that differ from ``data_cfg`` as ``"data.<key>=<value>"``, the run config
+    read or None). Raises ValueError naming the run config when it does not parse or holds a wrong type.
+    """
+    path = run_config_path(ckpt)
+    if path is None:
+        return data_cfg, [], None
+    try:
+        data = OmegaConf.load(path).get("data") or {}
+        given = {k: data[k] for k in TRAINING_DATA_KEYS if k in data}
+        trained = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(data_cfg), given))
+    except (OmegaConfBaseException, ValueError, AttributeError) as e:
+        raise ValueError(f"{path} (the config of the run that wrote checkpoint {ckpt}): {e}") from None
+    changes = {k: getattr(trained, k) for k in TRAINING_DATA_KEYS if getattr(trained, k) != getattr(data_cfg, k)}
+    return dataclasses.replace(data_cfg, **changes), [f"data.{k}={v}" for k, v in changes.items()], path
 
 
 def dataset_for(data_cfg, split: str | None = None, limit: int = 0) -> PreparedDataset:

@@ -26,27 +26,31 @@ def evaluation_trainer(cfg) -> L.Trainer:
     return L.Trainer(**trainer_device_args(cfg.trainer), logger=False, enable_checkpointing=False)
 
 
-def evaluate_module_on_split(cfg, ckpt_path: str | Path | None, trainer: L.Trainer | None = None, module=None, rayiou: bool = True, baseline: bool = True) -> dict:
+def evaluate_module_on_split(cfg, ckpt_path: str | Path | None, trainer: L.Trainer | None = None, module=None, rayiou: bool = True,
+                             baseline: bool = True, train_data=None) -> dict:
     """Score a checkpoint (or ``module``) on ``cfg.data.val_split``; returns the results dict (percent).
 
     ``trainer``: an existing Trainer to reuse (e.g. the one that trained); otherwise one is built from
     ``cfg.trainer`` without loggers or checkpoints (``evaluation_trainer``).
+    ``train_data``: the data config the model was trained with (``h3o.eval.loading.training_data_of``), which
+    the training-split counts and the height baseline describe; default ``cfg.data``.
     """
+    train_data = cfg.data if train_data is None else train_data
     if module is None:  # loaded here, so nobody trains it again: norms folded for inference
         module = prepare_for_inference(load_module(ckpt_path))
     with_decision(module, cfg.model.decision)  # the command's decision rule (weights unchanged)
     layers = None
     try:  # scoring the validation split must not depend on the training split being intact
-        counts = train_label_counts(cfg.data)
+        counts = train_label_counts(train_data)
     except (FileNotFoundError, ValueError) as e:
         counts = None
         print(f"[h3o] warning: training split unreadable ({one_line(e)})", file=sys.stderr, flush=True)
     if baseline and counts is not None and not counts["with_3d_labels"]:
         print(f"[h3o] height baseline skipped: none of the {counts['samples']} training samples has 3D labels to fit it on "
-              f"(data.occ_label_fraction={cfg.data.occ_label_fraction:g})", flush=True)
+              f"(data.occ_label_fraction={train_data.occ_label_fraction:g})", flush=True)
     elif baseline:
         try:
-            layers = train_baseline_layers(cfg.data)
+            layers = train_baseline_layers(train_data)
         except (FileNotFoundError, ValueError) as e:
             print(f"[h3o] warning: height baseline skipped (training labels unreadable: {one_line(e)})", file=sys.stderr, flush=True)
     module.enable_full_eval(rayiou=rayiou, baseline_layers=layers)

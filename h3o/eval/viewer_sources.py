@@ -11,19 +11,14 @@ from pathlib import Path
 import torch
 
 from h3o.config.dataset_match import check_against_dataset
-from h3o.core.geometry import grid_shape
 from h3o.core.io import load_npz
-from h3o.data.classes import OCC3D_CLASSES, OCC3D_FREE
 from h3o.data.prepared import load_raw_sample, read_meta
 from h3o.data.rig import nuscenes_rig
 from h3o.eval.loading import dataset_for, load_module, predict_split, prepare_for_inference, with_decision
 from h3o.lit.checkpoints import read_compatible
+from h3o.metrics.ground_truth import read_ground_truth
 from h3o.metrics.saved import GT_KEYS, EvaluationInputError, scan_pred_dir
 from h3o.viz.viewer_scene import ViewerConfig, camera_payload, scene_payload
-
-OCC3D_RANGE_MIN = (-40.0, -40.0, -1.0)
-OCC3D_RANGE_MAX = (40.0, 40.0, 5.4)
-OCC3D_VOXEL_SIZE = 0.4
 
 
 def pick(tokens: list[str], wanted: list[str] | None, limit: int, where: str) -> list[int]:
@@ -48,7 +43,7 @@ def checkpoint_payloads(cfg, ckpt, *, split: str | None = None, tokens: list[str
     """Run the checkpoint on samples of ``split`` (default ``cfg.data.val_split``) and yield their pages' data.
 
     Args:
-        cfg: the run's ``h3o.config.Config`` (its data and model settings; ``model.decision`` applies).
+        cfg: the run's ``h3o.config.schema.Config`` (its data and model settings; ``model.decision`` applies).
         tokens: the samples to show, else the first ``limit`` of the split.
         precision: a resolved Lightning precision (``h3o.core.hardware.resolve_and_report``).
         images: embed the camera images (scaled down, JPEG) on the frustums.
@@ -72,30 +67,35 @@ def folder_payloads(pred_dir, gt_dir, *, tokens: list[str] | None = None, limit:
                     range_min=None, range_max=None, voxel_size: float | None = None, images: bool = True,
                     viewer: ViewerConfig | None = None) -> Iterator[dict]:
     """Yield the pages' data of saved predictions: ``pred_dir/<token>.npz`` (``semantics`` or ``arr_0``)
-    against ``gt_dir/**/<token>/labels.npz`` (``semantics``, ``mask_camera``), as ``h3o.evaluate --pred-dir``
-    reads them.
+    against the ground truth ``gt_dir`` (a prepared dataset, or ``gt_dir/**/<token>/labels.npz`` with
+    ``semantics``, ``mask_camera``), as ``h3o.evaluate --pred-dir`` reads them (``h3o.metrics.ground_truth``).
 
     Args:
         tokens: the samples to show, else the first ``limit`` prediction tokens (sorted).
         data_root: a prepared dataset holding these samples: its grid, classes, cameras and images are
-            used. Without it the grid is Occ3D-nuScenes' (or the given ``range_min``, ``range_max``,
-            ``voxel_size``), the classes Occ3D's and the frustums those of the nominal nuScenes rig.
+            used (``gt_dir`` itself where it is one). Without one the grid is Occ3D-nuScenes' (or the given
+            ``range_min``, ``range_max``, ``voxel_size``), the classes Occ3D's and the frustums those of the
+            nominal nuScenes rig.
     """
+    gt_dir = Path(gt_dir)
+    if data_root is None and (gt_dir / "meta.json").is_file():
+        data_root = gt_dir
     meta = read_meta(data_root) if data_root is not None else None
-    rmin = list(range_min or (meta.range_min if meta else OCC3D_RANGE_MIN))
-    rmax = list(range_max or (meta.range_max if meta else OCC3D_RANGE_MAX))
-    vsize = float(voxel_size or (meta.voxel_size if meta else OCC3D_VOXEL_SIZE))
-    names, free_id = (meta.class_names, meta.free_id) if meta else (OCC3D_CLASSES, OCC3D_FREE)
-    shape = grid_shape(rmin, rmax, vsize)
+    if meta is not None and (range_min, range_max, voxel_size) != (None, None, None):
+        raise EvaluationInputError(f"--range-min, --range-max and --voxel-size are for an Occ3D folder; {data_root}/meta.json gives the grid")
+    gt = read_ground_truth(gt_dir, range_min, range_max, voxel_size)
+    if meta is not None and gt.prepared_root is None:  # a folder of a prepared dataset's labels: that dataset's grid and classes
+        gt.class_names, gt.free_id = list(meta.class_names), meta.free_id
+        gt.range_min, gt.range_max, gt.voxel_size = list(meta.range_min), list(meta.range_max), meta.voxel_size
+    names, free_id = gt.class_names, gt.free_id
     all_preds = sorted(p.stem for p in Path(pred_dir).glob("*.npz"))
     wanted = [all_preds[i] for i in pick(all_preds, tokens, limit, f"prediction folder {pred_dir}")] if all_preds else []
-    scan_limit = (len(all_preds) if tokens else limit) or None  # only the files shown are checked, all of them at once
-    pairs = {tok: (p, key, g) for tok, p, key, g in scan_pred_dir(pred_dir, gt_dir, shape, limit=scan_limit)}
+    pairs = {tok: (p, key, g) for tok, p, key, g in scan_pred_dir(pred_dir, gt, wanted or None)[0]}
     rig = None if meta else nuscenes_rig()
     for tok in wanted:
         pred_path, key, gt_path = pairs[tok]
         pred = load_npz(pred_path, [key])[key]
-        gt = load_npz(gt_path, list(GT_KEYS))
+        gt_arrays = load_npz(gt_path, list(GT_KEYS))
         if pred.size and (pred.min() < 0 or pred.max() >= len(names)):
             raise EvaluationInputError(f"{pred_path}: labels must be in [0, {len(names)}), got [{pred.min()}, {pred.max()}]")
         if meta:
@@ -106,6 +106,6 @@ def folder_payloads(pred_dir, gt_dir, *, tokens: list[str] | None = None, limit:
         else:
             cams = camera_payload(rig.cam2ego, rig.cam2img, rig.image_size, rig.camera_names, None, viewer)
             frustums = "frustums of the nominal nuScenes rig"
-        yield scene_payload(gt["semantics"], pred, class_names=names, free_id=free_id, range_min=rmin, voxel_size=vsize,
-                            token=tok, mask=gt["mask_camera"].astype(bool), cameras=cams,
+        yield scene_payload(gt_arrays["semantics"], pred, class_names=names, free_id=free_id, range_min=gt.range_min,
+                            voxel_size=gt.voxel_size, token=tok, mask=gt_arrays["mask_camera"].astype(bool), cameras=cams,
                             source=f"prediction {pred_path}; ground truth {gt_path}; {frustums}", cfg=viewer)

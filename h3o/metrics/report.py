@@ -96,6 +96,11 @@ def print_report(results: dict, class_names=OCC3D_CLASSES, file=None) -> None:
         lines.append(f"RayIoU {_fmt(results['rayiou']).strip()}  ({at})")
         if "rayiou_origins" in results:
             lines.append("RayIoU rays: " + RAY_ORIGIN_TEXT.get(results["rayiou_origins"], results["rayiou_origins"]))
+    ssc = results.get("ssc")
+    if ssc:
+        lines.append(f"SSC (SemanticKITTI, valid voxels): mIoU {_fmt(ssc['miou']).strip()}  completion IoU "
+                     f"{_fmt(ssc['completion_iou']).strip()}  (precision {_fmt(ssc['completion_precision']).strip()}, "
+                     f"recall {_fmt(ssc['completion_recall']).strip()})")
     if base:
         lines.append("baseline: one class per height: " + ", ".join(base["layer_classes"]))
     lines += reconstruction_lines(results.get("reconstruction"))

@@ -1,5 +1,6 @@
 """Scoring saved Occ3D predictions: ``score_samples`` (sample dicts -> results dict, percent) and the
-readers of prediction and ground-truth folders it is fed from (``python -m h3o.evaluate --pred-dir``).
+reader of a prediction folder it is fed from (``python -m h3o.evaluate --pred-dir``); the ground truth beside
+it is ``h3o.metrics.ground_truth``'s.
 
 All inputs are scanned and their array headers checked before any scoring starts (``scan_pred_dir``),
 so a wrong shape, a missing token or a corrupt file fails at once, naming the file or token.
@@ -19,15 +20,15 @@ from tqdm import tqdm
 from h3o.core.io import load_npz
 from h3o.data.classes import OCC3D_CLASSES, OCC3D_FREE
 from h3o.data.nuscenes.poses import KeyframeOrigins
-from h3o.metrics import height_baseline, lidar_origin
-from h3o.metrics.suite import OccupancySuite
+from h3o.metrics import height_baseline
+from h3o.metrics.ground_truth import EvaluationInputError, GroundTruth, listing
+from h3o.metrics.suite import evaluation_suite
 
 PRED_KEYS = ("semantics", "arr_0")
 GT_KEYS = ("semantics", "mask_camera")
 
-
-class EvaluationInputError(ValueError):
-    """Bad evaluation input (missing folder or token, wrong shape or dtype, corrupt file)."""
+__all__ = ["EvaluationInputError", "score_samples", "scan_pred_dir", "load_pred_dir_samples", "keyframe_ray_origins",
+           "baseline_from_ground_truth", "npz_header", "PRED_KEYS", "GT_KEYS"]
 
 
 def score_samples(
@@ -53,10 +54,11 @@ def score_samples(
         dict, values in percent: ``miou``, ``per_class_iou`` {name: IoU or NaN for an absent class}
         (free excluded), ``precision``, ``recall``, ``fscore``, ``num_samples``, and when computed
         ``rayiou``, ``rayiou_at`` {"1": ..., "2": ..., "4": ...}, ``baseline`` {``miou``,
-        ``per_class_iou``, ``layer_classes``}.
+        ``per_class_iou``, ``layer_classes``}, and for SemanticKITTI-style labels (``free_id`` 0) ``ssc``
+        {``miou``, ``completion_iou``, ``completion_precision``, ``completion_recall``}.
     """
-    suite = OccupancySuite(len(class_names), free_id, voxel_size, range_min, rayiou=compute_rayiou,
-                           ray_origin=lidar_origin(class_names), baseline_layers=baseline_layers)  # the benchmark's LiDAR, as in validation
+    # as validation: RayIoU from the benchmark's LiDAR, SemanticKITTI's SSC scores for its labels (free id 0)
+    suite = evaluation_suite(class_names, free_id, voxel_size, range_min, rayiou=compute_rayiou, baseline_layers=baseline_layers)
     n = 0
     it = samples
     if progress:
@@ -97,59 +99,52 @@ def npz_header(path: Path, keys) -> tuple[str, tuple, np.dtype]:
     raise EvaluationInputError(f"{path}: no array named {' or '.join(keys)} (has {sorted(members)})")
 
 
-def _listing(items, n: int = 5) -> str:
-    items = sorted(items)
-    more = f" and {len(items) - n} more" if len(items) > n else ""
-    return ", ".join(items[:n]) + more
+def scan_pred_dir(pred_dir, gt: GroundTruth, tokens: list[str] | None = None,
+                  limit: int | None = None) -> tuple[list[tuple[str, Path, str, Path]], list[str]]:
+    """Match and validate prediction and GT files of the samples ``tokens`` (None: every sample of ``gt``).
 
+    Returns the sorted (token, pred_path, pred_key, gt_path) of the samples scored, and the prediction
+    tokens left out because they are not among ``tokens``. With ``limit`` only the first ``limit``
+    (sorted) tokens that have a prediction are scored, and the others may lack one.
 
-def scan_pred_dir(pred_dir, gt_dir, shape, limit: int | None = None) -> list[tuple[str, Path, str, Path]]:
-    """Match and validate prediction and GT files; returns sorted (token, pred_path, pred_key, gt_path).
-
-    Raises EvaluationInputError for a missing folder, an empty prediction folder, a prediction token
-    without GT, a GT token without prediction (unless ``limit`` is set), duplicate GT tokens, or a file
-    with a wrong shape, a non-integer dtype or a corrupt archive; every problem found is listed.
+    Raises EvaluationInputError for a missing or empty prediction folder, a prediction token without GT,
+    a token of ``tokens`` without prediction (unless ``limit`` is set), or a file with a wrong shape, a
+    non-integer dtype or a corrupt archive; every problem found is listed.
     """
-    pred_dir, gt_dir = Path(pred_dir), Path(gt_dir)
-    for what, d in (("prediction", pred_dir), ("ground-truth", gt_dir)):
-        if not d.is_dir():
-            raise EvaluationInputError(f"{what} folder {d} does not exist")
+    pred_dir = Path(pred_dir)
+    if not pred_dir.is_dir():
+        raise EvaluationInputError(f"prediction folder {pred_dir} does not exist")
     preds = {p.stem: p for p in sorted(pred_dir.glob("*.npz"))}
     if not preds:
         raise EvaluationInputError(f"prediction folder {pred_dir} holds no <token>.npz file")
-    gts: dict[str, Path] = {}
-    for g in sorted(gt_dir.rglob("labels.npz")):
-        tok = g.parent.name
-        if tok in gts:
-            raise EvaluationInputError(f"GT token {tok} appears twice: {gts[tok]} and {g}")
-        gts[tok] = g
-    no_gt = preds.keys() - gts.keys()
+    no_gt = [t for t in preds if not gt.has(t)]
     if no_gt:
-        raise EvaluationInputError(
-            f"{len(no_gt)} prediction token(s) have no {gt_dir}/**/<token>/labels.npz: {_listing(no_gt)}"
-        )
-    tokens = sorted(preds)
+        raise EvaluationInputError(f"{len(no_gt)} prediction token(s) have no ground truth in {gt.where}: {listing(no_gt)}")
+    chosen = gt.tokens() if tokens is None else list(tokens)
+    wanted = set(chosen)
+    scored = sorted(t for t in wanted if t in preds)
     if limit is not None:
-        tokens = tokens[:limit]
+        scored = scored[:limit]
     else:
-        no_pred = gts.keys() - preds.keys()
+        no_pred = [t for t in chosen if t not in preds]
         if no_pred:
             raise EvaluationInputError(
-                f"{len(no_pred)} GT token(s) under {gt_dir} have no prediction {pred_dir}/<token>.npz: "
-                f"{_listing(no_pred)}"
-            )
+                f"{len(no_pred)} of the {len(chosen)} sample(s) to score have no prediction {pred_dir}/<token>.npz: {listing(no_pred)}")
+    if not scored:
+        raise EvaluationInputError(f"none of the {len(preds)} prediction(s) in {pred_dir} is among the samples to score")
     problems, out = [], []
-    shape = tuple(shape)
-    for tok in tokens:
+    shape = tuple(gt.shape)
+    for tok in scored:
         try:
             key, s, dt = npz_header(preds[tok], PRED_KEYS)
             if tuple(s) != shape or dt.kind not in "ui":
-                problems.append(f"{preds[tok]}: '{key}' is {dt} {tuple(s)}, expected uint8 {shape}")
+                problems.append(f"{preds[tok]}: '{key}' is {dt} {tuple(s)}, expected uint8 {shape} (the grid of {gt.where})")
+            gpath = gt.labels_path(tok)
             for gkey in GT_KEYS:
-                _, gs, _ = npz_header(gts[tok], (gkey,))
+                _, gs, _ = npz_header(gpath, (gkey,))
                 if tuple(gs) != shape:
-                    problems.append(f"{gts[tok]}: '{gkey}' has shape {tuple(gs)}, expected {shape}")
-            out.append((tok, preds[tok], key, gts[tok]))
+                    problems.append(f"{gpath}: '{gkey}' has shape {tuple(gs)}, expected {shape}")
+            out.append((tok, preds[tok], key, gpath))
         except EvaluationInputError as e:
             problems.append(str(e))
     if problems:
@@ -157,7 +152,7 @@ def scan_pred_dir(pred_dir, gt_dir, shape, limit: int | None = None) -> list[tup
         raise EvaluationInputError(
             f"{len(problems)} bad input file(s):\n  " + "\n  ".join(problems[:10]) + more
         )
-    return out
+    return out, sorted(set(preds) - wanted)
 
 
 def load_pred_dir_samples(pairs, num_classes: int, ray_origins: dict | None = None) -> Iterator[dict]:
@@ -190,20 +185,29 @@ def keyframe_ray_origins(nusc_root, version, tokens) -> dict:
         raise EvaluationInputError(f"--nusc-root {nusc_root}: a table record lacks the key {e}") from e
 
 
-def baseline_from_gt_dir(gt_dir, shape, num_classes: int, free_id: int):
-    """Height-baseline layer classes from every ``labels.npz`` under a training GT folder."""
-    files = sorted(Path(gt_dir).rglob("labels.npz"))
-    if not files:
-        raise EvaluationInputError(f"baseline GT folder {gt_dir} holds no **/labels.npz")
+def baseline_from_ground_truth(gt: GroundTruth, shape):
+    """Height-baseline layer classes fitted on the training samples of a GT folder: its ``train`` split where
+    the layout names splits, else every sample."""
+    if gt.splits is not None and "train" not in gt.splits:
+        raise EvaluationInputError(f"baseline GT folder {gt.where} has no split 'train' to fit the baseline on "
+                                   f"(it has {', '.join(sorted(gt.splits))})")
+    tokens = gt.splits["train"] if gt.splits is not None else gt.tokens()
+    if not tokens:
+        raise EvaluationInputError(f"baseline GT folder {gt.where} holds no training sample")
+    if tuple(gt.shape) != tuple(shape):
+        raise EvaluationInputError(f"baseline GT folder {gt.where} has grid {gt.shape}, the scored samples {tuple(shape)}")
 
     def pairs():
-        for f in files:
+        for tok in tokens:
+            f = gt.labels_path(tok, required=False)
+            if f is None:  # a training sample with 2D labels only
+                continue
             try:
                 g = load_npz(f, list(GT_KEYS))
             except (KeyError, ValueError, FileNotFoundError) as e:
                 raise EvaluationInputError(str(e)) from e
             if g["semantics"].shape != tuple(shape):
-                raise EvaluationInputError(f"{f}: semantics has shape {g['semantics'].shape}, expected {shape}")
+                raise EvaluationInputError(f"{f}: semantics has shape {g['semantics'].shape}, expected {tuple(shape)}")
             yield g["semantics"], g["mask_camera"].astype(bool)
 
-    return height_baseline(pairs(), num_classes, free_id)
+    return height_baseline(pairs(), len(gt.class_names), gt.free_id)

@@ -16,7 +16,7 @@ from torch import Tensor, nn
 from h3o.metrics.baseline import expand_baseline
 from h3o.metrics.fscore import ReconstructionFScore
 from h3o.metrics.occ3d import Occ3DMIoU
-from h3o.metrics.rayiou import RayIoU
+from h3o.metrics.rayiou import RayIoU, lidar_origin
 from h3o.metrics.report import results_from_metrics, ssc_results
 from h3o.metrics.ssc import SSCMetric
 
@@ -76,3 +76,13 @@ class OccupancySuite(nn.Module):
         for metric in (self.miou, self.fscore, self.rayiou, self.ssc, self.baseline):
             if metric is not None:
                 metric.reset()
+
+
+def evaluation_suite(class_names: Sequence[str], free_id: int, voxel_size: float, range_min: Sequence[float], *,
+                     rayiou: bool = True, baseline_layers: Tensor | None = None) -> OccupancySuite:
+    """The full suite of an evaluation of the benchmark that ``class_names`` and ``free_id`` name, as validation
+    builds it (``h3o.lit.module.H3OModule.enable_full_eval``): RayIoU cast from that benchmark's LiDAR
+    (``h3o.metrics.rayiou.lidar_origin``), and SemanticKITTI's SSC scores for SemanticKITTI-style labels
+    (free id 0, "empty")."""
+    return OccupancySuite(len(class_names), free_id, voxel_size, range_min, full=True, rayiou=rayiou,
+                          ray_origin=lidar_origin(class_names), ssc=free_id == 0, baseline_layers=baseline_layers)
