@@ -72,6 +72,49 @@ def test_sample_iou_equals_the_evaluation_metric():
     assert len(per_class) == 18
 
 
+def test_unknown_ground_truth_is_not_a_class_and_not_scored():
+    """GT 255 (SemanticKITTI's invalid voxels, inside mask_camera): drawn as no GT class, counted as outside
+    the mask, listed only where the prediction occupies it; the sample's IoU ignores it as the metric does."""
+    gt = np.full((2, 2, 2), FREE, np.uint8)
+    pred = gt.copy()
+    gt[0, 0, 0] = pred[0, 0, 0] = CAR  # correct
+    gt[0, 0, 1], pred[0, 0, 1] = 255, CAR  # unknown GT, predicted car
+    gt[1, 1, 1] = 255  # unknown GT, predicted free: nothing to draw
+    mask = np.ones(gt.shape, bool)
+    v = union_voxels(gt, pred, FREE, mask)
+    assert v["index"].tolist() == [0, 1] and v["gt"].tolist() == [CAR, FREE] and v["mask"].tolist() == [1, 0]
+    miou, per_class = sample_iou(gt, pred, 18, FREE, mask)
+    assert miou == 100.0 and per_class[CAR] == 100.0  # the car on the unknown voxel is no false positive
+    scene = scene_payload(gt, pred, class_names=OCC3D_CLASSES, free_id=FREE, range_min=(0, 0, 0), voxel_size=1.0, token="t")
+    assert scene["has_mask"] and scene["miou"] == 100.0  # the page offers the switch that hides the unknown voxels
+
+
+def test_folder_mode_on_semantickitti_style_labels_equals_the_evaluation(tmp_path):
+    """A prepared SemanticKITTI-style dataset (free 0, GT 255 inside the mask) as --gt-dir: the page is written
+    with the dataset's grid and camera, and its mIoU is the one h3o.evaluate gives the same files."""
+    from test_evaluate_preddir import write_prepared
+
+    from h3o.data.classes import SEMANTICKITTI_CLASSES
+    from h3o.evaluate import main as evaluate
+    from h3o.view import main
+
+    rng = np.random.default_rng(0)
+    gt = rng.choice([0, 0, 0, 1, 9, 255], size=(8, 8, 2)).astype(np.uint8)
+    pred = np.where(rng.random(gt.shape) < 0.7, gt, rng.choice([0, 1, 9, 15], size=gt.shape)).astype(np.uint8)
+    pred[pred == 255] = 1
+    root = tmp_path / "kitti"
+    write_prepared(root, SEMANTICKITTI_CLASSES, 0, {"08_000000": (gt, np.ones_like(gt))}, {"val": ["08_000000"]}, images=True)
+    save_npz_atomic(tmp_path / "pred" / "08_000000.npz", semantics=pred)
+    written = main(["--pred-dir", str(tmp_path / "pred"), "--gt-dir", str(root), "--out", str(tmp_path / "out")])
+    p = _Tags()
+    p.feed(written[0].read_text())
+    scene = json.loads(p.scripts["h3o-scene"])
+    assert scene["grid"]["shape"] == [8, 8, 2] and scene["classes"]["free_id"] == 0 and scene["cameras"][0]["name"] == "front"
+    assert 255 not in decode(scene, "gt").tolist()
+    res = evaluate(["--pred-dir", str(tmp_path / "pred"), "--gt-dir", str(root), "--no-rayiou"])
+    assert 0 < res["miou"] < 100 and scene["miou"] == pytest.approx(res["miou"], abs=0.005)
+
+
 def test_frustum_corners_known_answer():
     K = np.array([[[100.0, 0, 49.5], [0, 100.0, 29.5], [0, 0, 1]]])
     c2e = np.eye(4)[None].copy()

@@ -4,7 +4,11 @@ optionally its cameras) into a JSON-able dict that ``h3o.viz.viewer_page`` embed
 numpy only (plus the metric and colour helpers of h3o); nothing here draws. Voxels are listed once, as
 the union of those occupied in the ground truth or the prediction, each with its linear index, both
 classes, its error code (``h3o.viz.figures.bev_errors``: 1 correct, 2 false occupied, 3 missed, 4 wrong class)
-and whether it is inside ``mask_camera``; the page groups them into layers.
+and whether it is scored (inside ``mask_camera`` and not unknown); the page groups them into layers.
+
+Ground truth 255 (``IGNORE_INDEX``: unknown, e.g. SemanticKITTI's invalid voxels) is not drawn as a class:
+such a voxel counts as outside the mask, as the metrics ignore it, and is listed only where the prediction
+occupies it.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import numpy as np
 import torch
 from PIL import Image
 
+from h3o.data.classes import IGNORE_INDEX
 from h3o.data.colours import as_numpy, palette
 from h3o.metrics.occ3d import confusion_matrix, iou_from_confusion
 from h3o.viz.figures import ERROR_NAMES, ERROR_RGB, bev_errors
@@ -60,11 +65,13 @@ def union_voxels(gt, pred, free_id: int, mask=None) -> dict[str, np.ndarray]:
     """The voxels occupied in ``gt`` or ``pred``, in C order of the grid.
 
     Args:
-        gt, pred: (X, Y, Z) class ids.
+        gt, pred: (X, Y, Z) class ids; ``gt`` may hold 255 (unknown).
         mask: optional (X, Y, Z) bool (``mask_camera``); None counts every voxel as inside.
     Returns:
         ``index`` (V,) uint32 linear index ``(x * Y + y) * Z + z``, ``gt`` and ``pred`` (V,) uint8
-        classes, ``error`` (V,) uint8 codes of ``bev_errors`` (never 0), ``mask`` (V,) uint8 0/1.
+        classes, ``error`` (V,) uint8 codes of ``bev_errors`` (never 0), ``mask`` (V,) uint8 0/1: 1 where
+        the voxel is scored (inside ``mask`` and its GT known). An unknown GT voxel is listed with GT
+        ``free_id`` (nothing drawn in the GT layer) and mask 0, and only where ``pred`` occupies it.
     """
     gt, pred = as_numpy(gt).astype(np.int64), as_numpy(pred).astype(np.int64)
     if gt.ndim != 3 or pred.shape != gt.shape:
@@ -75,6 +82,8 @@ def union_voxels(gt, pred, free_id: int, mask=None) -> dict[str, np.ndarray]:
     for name, a in (("gt", gt), ("pred", pred)):
         if a.size and (a.min() < 0 or a.max() > 255):
             raise ValueError(f"union_voxels: {name} class ids must be in [0, 255], got [{a.min()}, {a.max()}]")
+    unknown = gt == IGNORE_INDEX
+    gt = np.where(unknown, free_id, gt)
     index = np.flatnonzero((gt != free_id) | (pred != free_id))
     g, p = gt.reshape(-1)[index], pred.reshape(-1)[index]
     return {
@@ -82,15 +91,17 @@ def union_voxels(gt, pred, free_id: int, mask=None) -> dict[str, np.ndarray]:
         "gt": g.astype(np.uint8),
         "pred": p.astype(np.uint8),
         "error": bev_errors(p, g, free_id).astype(np.uint8),
-        "mask": mask.reshape(-1)[index].astype(np.uint8),
+        "mask": (mask & ~unknown).reshape(-1)[index].astype(np.uint8),
     }
 
 
 def sample_iou(gt, pred, num_classes: int, free_id: int, mask=None) -> tuple[float, list[float | None]]:
-    """This sample's Occ3D mIoU and per-class IoU (percent, inside ``mask``; None for a class in
-    neither grid), from the evaluation's own confusion matrix. gt, pred, mask: (X, Y, Z)."""
+    """This sample's Occ3D mIoU and per-class IoU (percent, inside ``mask``, GT 255 ignored; None for a class
+    in neither grid), from the evaluation's own confusion matrix. gt, pred, mask: (X, Y, Z)."""
     g, p = torch.as_tensor(as_numpy(gt)).long(), torch.as_tensor(as_numpy(pred)).long()
-    valid = None if mask is None else torch.as_tensor(as_numpy(mask)).bool()
+    valid = g != IGNORE_INDEX  # unknown: ignored, as Occ3DMIoU does
+    if mask is not None:
+        valid &= torch.as_tensor(as_numpy(mask)).bool()
     iou = iou_from_confusion(confusion_matrix(p, g, num_classes, valid)) * 100
     per_class = [None if torch.isnan(v) else round(float(v), 2) for v in iou]
     kept = [v for i, v in enumerate(per_class) if i != free_id and v is not None]
@@ -154,7 +165,8 @@ def scene_payload(gt, pred, *, class_names, free_id: int, range_min, voxel_size:
         class_names: all class names by id, free included.
         range_min: (3,) grid corner in metres; voxel ``[i, j, k]`` has its centre at
             ``range_min + ([i, j, k] + 0.5) * voxel_size``.
-        mask: optional (X, Y, Z) bool ``mask_camera`` (None: the page offers no mask switch).
+        mask: optional (X, Y, Z) bool ``mask_camera`` (None: every voxel is scored; the page offers a mask
+            switch only where some voxel is not, outside ``mask`` or of unknown GT 255).
         cameras: from ``camera_payload``, or None.
         source: one line saying where the prediction came from (checkpoint, folder).
     """
@@ -174,7 +186,7 @@ def scene_payload(gt, pred, *, class_names, free_id: int, range_min, voxel_size:
         "classes": {"names": names, "colours": palette(len(names)).tolist(), "free_id": int(free_id)},
         "errors": {"codes": [1, 2, 3, 4], "names": [ERROR_NAMES[c] for c in (1, 2, 3, 4)],
                    "colours": [ERROR_RGB[c].tolist() for c in (1, 2, 3, 4)]},
-        "has_mask": mask is not None,
+        "has_mask": mask is not None or bool((as_numpy(gt) == IGNORE_INDEX).any()),
         "voxels": {"count": int(len(vox["index"])), **{k: b64(v) for k, v in vox.items()}},
         "miou": None if np.isnan(miou) else miou,
         "per_class_iou": per_class,
