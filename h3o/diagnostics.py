@@ -18,6 +18,7 @@ import torch
 from h3o.config.cli import add_config_args, parse_config_args, user_errors
 from h3o.config.schema import to_object
 from h3o.data.datamodule import H3ODataModule, prepare_data_root
+from h3o.eval.label_stats import apply_class_weights
 from h3o.eval.loading import load_weights_into
 from h3o.lit.gradients import average_shares, feature_gradient_shares
 from h3o.train.run import build_module
@@ -44,6 +45,9 @@ def main(argv=None) -> int:
     torch.manual_seed(cfg.seed)
     with user_errors(p):
         prepare_data_root(cfg.data)
+        source = apply_class_weights(cfg)  # the objective fit trains: the same class weights
+        if source is not None:
+            print(f"[h3o] class weights (log_inverse, from {source}): {[round(w, 2) for w in cfg.model.class_weights]}")
         module = build_module(cfg)
         if args.ckpt:
             for d in load_weights_into(module, args.ckpt):

@@ -76,3 +76,28 @@ def test_a_checkpoint_is_diagnosed_under_the_commands_loss_weights(tmp_path):
     assert any(d.startswith("model.aux.normals") for d in load_weights_into(fewer, ckpt))
     with pytest.raises(CheckpointError, match="no weights for"):
         load_weights_into(make(), _saved(make(enabled=("depth",)), tmp_path / "depth_only.ckpt"))
+
+
+def test_the_command_diagnoses_the_objective_fit_trains(tmp_path, monkeypatch, capsys):
+    """``model.class_weighting: log_inverse``: the module diagnosed carries the class weights fit computes
+    (it was built without them, so its 3D loss was not the trained one)."""
+    from pathlib import Path
+
+    from test_trust import make_dataset, overrides
+
+    from h3o import diagnostics
+    from h3o.config.load import load_config
+    from h3o.config.schema import to_object
+    from h3o.eval.label_stats import log_inverse_class_weights
+
+    monkeypatch.chdir(Path(__file__).resolve().parents[1])
+    make_dataset(tmp_path / "data")
+    argv = ["--conf", "conf/synthetic.yaml", *overrides(tmp_path), "model.class_weighting=log_inverse", "--batches", "1"]
+    seen, shares = [], diagnostics.feature_gradient_shares
+    monkeypatch.setattr(diagnostics, "feature_gradient_shares", lambda module, batch: (seen.append(module), shares(module, batch))[1])
+    assert diagnostics.main(argv) == 0
+    expected, _ = log_inverse_class_weights(to_object(load_config(["conf/synthetic.yaml"], argv[2:-2])).data)
+    assert len(seen) == 1 and seen[0].class_weights is not None
+    assert seen[0].class_weights.tolist() == pytest.approx(expected) and len(set(expected)) > 1
+    out = capsys.readouterr().out
+    assert "class weights (log_inverse" in out and "mean over 1 training batches" in out
