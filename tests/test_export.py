@@ -55,3 +55,38 @@ def test_check_detects_a_different_model(tmp_path):
 def test_opset_below_20_is_refused(tmp_path):
     with pytest.raises(ValueError, match="opset 20"):
         export_onnx(torch.nn.Identity(), (), tmp_path / "x.onnx", opset=17)
+
+
+def test_exported_labels_follow_the_decision_rule(tmp_path):
+    """Under ``model.decision.rule: occupancy`` the graph's labels are what h3o.predict decides (the rule with
+    the model's class weights), not the argmax; checked with onnxruntime against the module's own decision."""
+    import onnxruntime as ort
+
+    from h3o.data.classes import OCC3D_CLASSES
+    from h3o.eval.loading import with_decision
+    from h3o.lit.module import H3OModule, OptimConfig
+    from h3o.model.decision import DecisionConfig
+
+    model = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(ModelConfig), TINY["model"]))
+    model.class_weights = torch.linspace(0.5, 2.0, 18).tolist()
+    torch.manual_seed(0)
+    module = H3OModule(model, OptimConfig(), free_id=17, class_names=OCC3D_CLASSES).eval()
+    with torch.no_grad():
+        module.net.occ_head.classifier.bias[17] += 3.0  # free is the argmax almost everywhere
+    ckpt = tmp_path / "m.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams), "global_step": 0}, ckpt)
+    conf = tmp_path / "tiny.yaml"
+    conf.write_text(OmegaConf.to_yaml(TINY))
+    out = tmp_path / "m.onnx"
+    res = main(["--conf", str(conf), "--ckpt", str(ckpt), "--out", str(out), "--cams", "2",
+                "model.decision.rule=occupancy", "model.decision.free_threshold=0.9"])
+    assert res["ok"] and res["decision"] == "occupancy"
+    inputs = synthetic_inputs(2, (32, 64))
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    (labels,) = sess.run(["labels"], {i.name: t.numpy() for i, t in zip(sess.get_inputs(), inputs)})
+    with_decision(module, DecisionConfig(rule="occupancy", free_threshold=0.9))
+    with torch.no_grad():
+        feats, logits = module.net.features(*inputs)
+        expected = module.predict_labels(feats, logits).numpy()
+    assert (labels == expected).mean() > 0.999
+    assert (expected != logits.argmax(1).numpy()).mean() > 0.05  # the rule decides differently from the argmax

@@ -2,7 +2,8 @@
 onnxruntime beside PyTorch. Used by the ``h3o.export`` command and the bench's ONNX Runtime job.
 
 The exported graph maps images (1, N, 3, H, W), intrinsics (1, N, 3, 3) and cam2ego (1, N, 4, 4) to
-occupancy logits (1, K, X, Y, Z) and labels (1, X, Y, Z) (int64 argmax). Shapes are static (the
+occupancy logits (1, K, X, Y, Z) and labels (1, X, Y, Z) (int64 class ids under ``model.decision``, as
+``h3o.predict`` decides them: the argmax, or the 'occupancy' rule with the model's class weights). Shapes are static (the
 voxel grid and the camera rig's size are fixed by the config). The lifter's grid sampling needs
 ONNX GridSample, whose 5D form needs opset 20. The dynamo exporter (needs onnxscript) is tried
 first; if it fails the legacy TorchScript exporter is used, and the result says which.
@@ -17,31 +18,46 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from h3o.model.decision import DecisionConfig, decide
+
 
 class OccupancyGraph(nn.Module):
-    """The deployable graph: H3ONet plus the argmax, as one module with two outputs."""
+    """The deployable graph: H3ONet plus its decision rule, as one module with two outputs.
 
-    def __init__(self, net: nn.Module):
+    ``decision``: the rule of ``h3o.model.decision.decide`` (None: the argmax); ``free_id`` and
+    ``class_weights`` (K,) are the model's, which the 'occupancy' rule needs."""
+
+    def __init__(self, net: nn.Module, decision: DecisionConfig | None = None, free_id: int | None = None,
+                 class_weights: Tensor | None = None):
         super().__init__()
         self.net = net
+        self.decision = decision or DecisionConfig()
+        if self.decision.rule != "argmax" and free_id is None:
+            raise ValueError(f"model.decision.rule={self.decision.rule!r} needs the dataset's free id")
+        self.free_id = free_id
+        self.register_buffer("class_weights", None if class_weights is None else class_weights.detach().float().clone(), persistent=False)
 
     def forward(self, images: Tensor, intrinsics: Tensor, cam2ego: Tensor):
         logits = self.net(images, intrinsics, cam2ego)
-        return logits, logits.argmax(dim=1)
+        if self.decision.rule == "argmax":
+            return logits, logits.argmax(dim=1)
+        return logits, decide(logits, self.free_id, self.decision, self.class_weights)
 
 
 INPUT_NAMES = ["images", "intrinsics", "cam2ego"]
 OUTPUT_NAMES = ["logits", "labels"]
 
 
-def export_onnx(net: nn.Module, inputs: tuple, out: str | Path, opset: int = 20, exporter: str = "auto") -> str:
+def export_onnx(net: nn.Module, inputs: tuple, out: str | Path, opset: int = 20, exporter: str = "auto",
+                graph: OccupancyGraph | None = None) -> str:
     """Write ``net`` (an eval-mode H3ONet) to ``out``; returns the exporter used ('dynamo' or 'legacy').
 
     exporter: 'dynamo', 'legacy' or 'auto' (dynamo, falling back to legacy on failure).
+    graph: the ``OccupancyGraph`` of ``net`` to write (its decision rule); default the argmax.
     """
     if opset < 20:
         raise ValueError(f"opset {opset} < 20: ONNX 5D GridSample (and so the lifter) needs opset 20 or newer")
-    graph = OccupancyGraph(net).eval()
+    graph = (graph if graph is not None else OccupancyGraph(net)).eval()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp")
@@ -66,13 +82,14 @@ def export_onnx(net: nn.Module, inputs: tuple, out: str | Path, opset: int = 20,
     raise RuntimeError("ONNX export failed: " + "; ".join(errors))
 
 
-def check_onnx(path: str | Path, net: nn.Module, inputs: tuple) -> dict:
-    """Run the ONNX file with onnxruntime (CPU) and compare with PyTorch on the same inputs."""
+def check_onnx(path: str | Path, net: nn.Module, inputs: tuple, graph: OccupancyGraph | None = None) -> dict:
+    """Run the ONNX file with onnxruntime (CPU) and compare with PyTorch (``graph``, default the argmax
+    ``OccupancyGraph`` of ``net``) on the same inputs."""
     # deferred: optional and heavy, needed only to check an exported file
     import onnxruntime as ort
 
     with torch.no_grad():
-        ref_logits, ref_labels = OccupancyGraph(net).eval()(*inputs)
+        ref_logits, ref_labels = (graph if graph is not None else OccupancyGraph(net)).eval()(*inputs)
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     feed = {i.name: t.detach().cpu().numpy() for i, t in zip(sess.get_inputs(), inputs)}
     logits, labels = sess.run(None, feed)
