@@ -368,6 +368,46 @@ def test_evaluate_does_not_need_an_intact_training_split(setup, tmp_path, capsys
     assert res.get("baseline") is None
 
 
+def test_evaluate_describes_the_training_split_the_checkpoint_saw(setup, capsys):
+    """A checkpoint of a run trained on 2D labels only (its config.yaml: data.occ_label_fraction=0) scored
+    under a config that keeps every 3D label: the training-split counts and the height baseline follow the
+    checkpoint's run, not the command's data config."""
+    import shutil
+
+    from omegaconf import OmegaConf
+
+    tmp, cfg, good = setup
+    run = tmp / "runs" / "two_d"
+    (run / "checkpoints").mkdir(parents=True)
+    shutil.copy(good, run / "checkpoints" / "last.ckpt")
+    trained = OmegaConf.merge(OmegaConf.structured(cfg), {"data": {"occ_label_fraction": 0.0}})
+    (run / "config.yaml").write_text(OmegaConf.to_yaml(trained))
+    from h3o.evaluate import main
+
+    args = ["--conf", "conf/synthetic.yaml", *overrides(tmp), "--no-rayiou"]
+    res = main([*args, "--ckpt", str(run / "checkpoints" / "last.ckpt")])
+    out = capsys.readouterr().out
+    assert res["train_samples"] == {"samples": 2, "with_3d_labels": 0} and "baseline" not in res
+    assert "data.occ_label_fraction=0.0" in out and "height baseline skipped" in out
+    alone = main([*args, "--ckpt", str(good)])  # no run folder around it: the command's data config
+    assert alone["train_samples"] == {"samples": 2, "with_3d_labels": 2} and "baseline" in alone
+    assert alone["miou"] == res["miou"]  # the same weights, the same validation scores
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without a GPU")
+@pytest.mark.parametrize("command, key", [("view", "--device"), ("predict", "--device"), ("evaluate", "trainer.accelerator")])
+def test_a_cuda_device_without_a_gpu_is_refused_naming_its_key(setup, tmp_path, capsys, command, key):
+    tmp, _, good = setup
+    from h3o import evaluate, predict, view
+
+    conf = ["--conf", "conf/synthetic.yaml", *overrides(tmp), "--ckpt", str(good)]
+    argv = {"view": [*conf, "--out", str(tmp_path / "v"), "--device", "cuda"],
+            "predict": [*conf, "--out", str(tmp_path / "p"), "--device", "cuda"],
+            "evaluate": [*conf, "trainer.accelerator=gpu"]}[command]
+    code, err = run_main({"view": view.main, "predict": predict.main, "evaluate": evaluate.main}[command], argv, capsys)
+    assert code == 2 and err.startswith(f"error: {key}") and "no GPU" in err, err
+
+
 # -------------------------------------------------------------------------------- epochs in workers
 
 
