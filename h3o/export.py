@@ -19,7 +19,7 @@ import sys
 import torch
 
 from h3o.bench.inputs import synthetic_inputs
-from h3o.bench.run import input_size
+from h3o.bench.run import camera_count, input_size
 from h3o.config.cli import add_config_args, parse_config_args, user_errors
 from h3o.config.schema import to_object
 from h3o.data.prepared import read_meta
@@ -36,7 +36,7 @@ def main(argv=None) -> dict:
     p.add_argument("--out", required=True, help="the .onnx file to write")
     p.add_argument("--opset", type=int, default=20, help="ONNX opset (>= 20)")
     p.add_argument("--exporter", choices=["auto", "dynamo", "legacy"], default="auto")
-    p.add_argument("--cams", type=int, default=6, help="cameras of the exported graph (rig order)")
+    p.add_argument("--cams", type=int, help="cameras of the exported graph (default: those of the prepared dataset at data.root, else 6)")
     p.add_argument("--tol", type=float, default=1e-4, help="max abs logit difference accepted")
     args, dcfg = parse_config_args(p, argv)
     if not args.conf and not args.ckpt:
@@ -59,9 +59,12 @@ def main(argv=None) -> dict:
                 free_id = read_meta(cfg.data.root).free_id  # the rule's free class is the dataset's
     with user_errors(p):
         graph = OccupancyGraph(net, decision, free_id, class_weights)
-    inputs = synthetic_inputs(args.cams, input_size(cfg))
+    with user_errors(p):
+        cams, cams_from = camera_count(cfg, args.cams)
+    print(f"[h3o.export] {cams} camera(s), from {cams_from}")
+    inputs = synthetic_inputs(cams, input_size(cfg))
     used = export_onnx(net, inputs, args.out, args.opset, args.exporter, graph=graph)
-    res = {"out": str(args.out), "exporter": used, "opset": args.opset, "decision": decision.rule,
+    res = {"out": str(args.out), "exporter": used, "opset": args.opset, "decision": decision.rule, "cams": cams,
            **check_onnx(args.out, net, inputs, graph=graph)}
     ok = res["max_abs_diff_logits"] <= args.tol and res["confident_label_mismatches"] == 0
     res["ok"] = ok

@@ -90,3 +90,22 @@ def test_exported_labels_follow_the_decision_rule(tmp_path):
         expected = module.predict_labels(feats, logits).numpy()
     assert (labels == expected).mean() > 0.999
     assert (expected != logits.argmax(1).numpy()).mean() > 0.05  # the rule decides differently from the argmax
+
+
+def test_the_graph_takes_the_datasets_cameras(tmp_path):
+    """Export and bench build their inputs with the prepared dataset's camera count (SemanticKITTI: 1),
+    else the nuScenes rig's 6; ``--cams`` overrides."""
+    from test_evaluate_preddir import write_prepared
+
+    from h3o.bench.run import camera_count
+    from h3o.config.load import load_config
+    from h3o.config.schema import to_object
+    from h3o.data.classes import SEMANTICKITTI_CLASSES
+
+    write_prepared(tmp_path / "kitti", SEMANTICKITTI_CLASSES, 0, {}, {"val": []})
+    cfg = to_object(load_config([], [f"data.root={tmp_path / 'kitti'}"]))
+    assert camera_count(cfg)[0] == 1 and camera_count(cfg, 2) == (2, "--cams")
+    cfg.data.root = str(tmp_path / "none")
+    assert camera_count(cfg)[0] == 6
+    with pytest.raises(ValueError, match="1 to 6"):
+        camera_count(cfg, 7)

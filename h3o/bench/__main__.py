@@ -38,6 +38,7 @@ def main(argv=None) -> dict:
     p.add_argument("--side-by-side", action="store_true",
                    help="also measure inference in the other of fp32 / bf16: one table of fp32, bf16, ONNX Runtime")
     p.add_argument("--no-onnx", action="store_true", help="skip the ONNX export and ONNX Runtime latency")
+    p.add_argument("--cams", type=int, help="cameras per sample (default: those of the prepared dataset at data.root, else 6)")
     p.add_argument("--no-fold-bn", action="store_true",
                    help="time PyTorch inference with its batch norms unfolded (default: folded into the convolutions)")
     args, dcfg = parse_config_args(p, argv)
@@ -50,7 +51,7 @@ def main(argv=None) -> dict:
         p.error("give --compile (every stage) or --compile-stages, not both")
     res = run_bench(cfg, args.device, args.repeats, args.quick, args.amp, args.compile_stages or args.compile, not args.no_isolate,
                     args.label_size, not args.no_train, not args.no_scaling, log, ckpt=args.ckpt,
-                    onnx=not args.no_onnx, side_by_side=args.side_by_side, fold_bn=not args.no_fold_bn)
+                    onnx=not args.no_onnx, side_by_side=args.side_by_side, fold_bn=not args.no_fold_bn, n_cams=args.cams)
     res["command"] = "python -m h3o.bench " + " ".join(sys.argv[1:] if argv is None else argv)
     md = markdown(res)
     print(md)

@@ -13,6 +13,8 @@ from h3o.bench.counting import count_params, model_macs
 from h3o.bench.markdown import bf16_summary
 from h3o.bench.measure import amp_dtype, device_info, matmul_rate, run_job, spec_for
 from h3o.core.hardware import Machine, amp_of_precision, choose_precision, describe_machine, emulated_bf16_warning
+from h3o.data.prepared import read_meta
+from h3o.data.rig import nuscenes_rig
 from h3o.eval.loading import load_module
 from h3o.model.net import H3ONet
 
@@ -38,6 +40,23 @@ def input_size(cfg) -> tuple[int, int]:
     if len(size) != 2 or size[0] <= 0:
         raise ValueError("the config sets no input size: set data.transform.image_size=[H,W]")
     return size
+
+
+def camera_count(cfg, given: int | None = None) -> tuple[int, str]:
+    """(cameras of the measured or exported graph, where the number comes from): ``given``, else the camera
+    rig of the prepared dataset at ``cfg.data.root`` (SemanticKITTI: 1), else the nuScenes rig's 6. The
+    inputs are the first cameras of the nuScenes rig either way (``h3o.bench.inputs``)."""
+    rig = len(nuscenes_rig().camera_names)
+    if given is not None:
+        n, source = int(given), "--cams"
+    else:
+        try:
+            n, source = len(read_meta(cfg.data.root).camera_names), f"the cameras of {cfg.data.root}"
+        except (FileNotFoundError, ValueError):
+            n, source = rig, "the nuScenes rig (no prepared dataset at data.root)"
+    if not 1 <= n <= rig:
+        raise ValueError(f"{source}: {n} cameras, the synthetic inputs have 1 to {rig}")
+    return n, source
 
 
 RUNTIMES = {"none": "PyTorch fp32", "bf16": "PyTorch bf16 autocast", "fp16": "PyTorch fp16 autocast"}
@@ -84,7 +103,7 @@ def bench_amp(amp: str, machine: Machine, side_by_side: bool, log=print) -> tupl
 def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, amp: str = "auto",
               compile: bool = False, isolate: bool = True, label_size=None, train: bool = True,
               scaling: bool = True, log=print, ckpt: str | None = None, onnx: bool = True,
-              side_by_side: bool = False, fold_bn: bool = True) -> dict:
+              side_by_side: bool = False, fold_bn: bool = True, n_cams: int | None = None) -> dict:
     """Measure everything for ``cfg`` (a full ``h3o.config.schema.Config``); returns the result dict.
 
     ckpt: weights of an ``h3o.fit`` checkpoint (its own model config replaces ``cfg.model``).
@@ -93,6 +112,7 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
     fold_bn: PyTorch inference with the batch norms folded into the convolutions (``h3o.model.fold``;
     ONNX Runtime folds them itself). amp: 'auto' (the device's precision), 'none', 'bf16', 'fp16'; on
     a CPU without native bf16 no bf16 is measured (``bench_amp``; ``res["bf16"]`` says so).
+    n_cams: cameras per sample (default ``camera_count``: the dataset's, else 6).
     """
     machine = describe_machine("cuda" if device.startswith("cuda") else "cpu")
     amp, side_by_side, bf16_note = bench_amp(amp, machine, side_by_side, log)
@@ -100,7 +120,8 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
     if ckpt:
         model = load_module(ckpt).net.cfg
     image_size = input_size(cfg)
-    n_cams = 6
+    n_cams, cams_from = camera_count(cfg, n_cams)
+    log(f"[bench] {n_cams} camera(s), from {cams_from}")
     label_size = tuple(label_size) if label_size else (image_size[0] // 4, image_size[1] // 4)
     if quick:
         repeats = 1
