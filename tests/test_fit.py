@@ -172,3 +172,36 @@ def test_fit_main_missing_dataset_names_data_root(tmp_path, capsys):
     assert e.value.code == 2 and "data.root" in capsys.readouterr().err
 
 
+
+
+def test_saved_predictions_score_as_the_checkpoint_that_wrote_them(trained, capsys):
+    """The README's commands as written: predict the validation split, score the folder against the
+    prepared dataset (its val split and grid from its own files): every score equals the run's own."""
+    from h3o.evaluate import main as evaluate
+    from h3o.predict import main as predict
+
+    tmp, _ = trained
+    best = sorted((tmp / "runs" / "smoke" / "checkpoints").glob("best-*.ckpt"))[0]
+    pred = tmp / "pred_of_best"
+    assert call(predict, "--conf", "conf/synthetic.yaml", "--ckpt", str(best), "--out", str(pred), *tiny(tmp)) == 0
+    saved = evaluate(["--pred-dir", str(pred), "--gt-dir", str(tmp / "data")])
+    fit = json.loads((tmp / "runs" / "smoke" / "results.json").read_text())
+    keys = ("miou", "per_class_iou", "precision", "recall", "fscore", "rayiou", "rayiou_at")
+    assert json.dumps({k: saved[k] for k in keys}, sort_keys=True) == json.dumps({k: fit[k] for k in keys}, sort_keys=True)
+    assert saved["num_samples"] == 3 and "split 'val'" in saved["scored"]
+    capsys.readouterr()
+
+
+def test_export_and_bench_on_the_demo_config(trained, tmp_path):
+    """The demo's checkpoint exported (its 6 cameras, 64x64x8 grid, 18 classes) and benched on its rig."""
+    from h3o.bench.__main__ import main as bench
+    from h3o.bench.counting import count_params
+    from h3o.eval.loading import load_module
+    from h3o.export import main as export
+
+    tmp, _ = trained
+    ckpt = str(tmp / "runs" / "smoke" / "checkpoints" / "last.ckpt")
+    res = export(["--conf", "conf/synthetic.yaml", *tiny(tmp), "--ckpt", ckpt, "--out", str(tmp_path / "m.onnx")])
+    assert res["ok"] and res["cams"] == 6 and res["logits_shape"] == [1, 18, 64, 64, 8] and res["labels_equal_fraction"] > 0.999
+    b = bench(["--conf", "conf/synthetic.yaml", *tiny(tmp), "--ckpt", ckpt, "--quick", "--no-isolate", "--no-train", "--no-scaling", "--no-onnx"])
+    assert b["n_cams"] == 6 and b["grid_shape"] == [64, 64, 8] and b["params"] == count_params(load_module(ckpt).net)
