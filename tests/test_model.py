@@ -108,7 +108,12 @@ def test_inference_path_calls_no_renderer(nusc_sample, monkeypatch):
         monkeypatch.setattr(module.renderer, "render_maps", render_maps)
         module.validation_step(batch, 0)
     assert logits.shape == (2, 18, 16, 16, 4)
-    assert module.val_scores.miou.compute()["miou"] >= 0
+    # validation scores the inference graph's own argmax (the default decision), inside mask_camera
+    from h3o.metrics import Occ3DMIoU
+
+    ref = Occ3DMIoU(18, 17)
+    ref.update(logits.argmax(1), batch["occ"], batch["mask_camera"])
+    assert torch.equal(module.val_scores.miou.confusion, ref.confusion) and ref.confusion.sum() == batch["mask_camera"].sum()
 
 
 def test_shape_errors_name_the_input(nusc_sample):
@@ -206,14 +211,29 @@ def test_ssc_metrics_for_empty_id_zero(nusc_sample):
     module = H3OModule(cfg, OptimConfig(), free_id=0, class_names=[str(i) for i in range(20)]).eval()
     module.enable_full_eval(rayiou=False)
     batch = make_batch(meta, 1, 1)
-    batch["occ"] = batch["occ"] % 20
+    batch["occ"] = torch.where(batch["occ"] < 9, 0, batch["occ"] % 20)  # half empty
+    batch["occ"][0, 0] = 255  # unknown voxels inside the mask
     with torch.no_grad():
         module.validation_step(batch, 0)
+        pred = module.predict_labels(*module.net.features(batch["images"], batch["intrinsics"], batch["cam2ego"]))
     module.log = lambda *a, **k: None
     module.on_validation_epoch_end()
     ssc = module.eval_results["ssc"]
     assert set(ssc) == {"miou", "completion_iou", "completion_precision", "completion_recall"}
-    assert 0.0 <= ssc["completion_iou"] <= 100.0
+    # completion by hand: occupied = not empty, over the valid voxels (inside the mask, GT known)
+    gt, p = batch["occ"][0], pred[0]
+    valid = batch["mask_camera"][0] & (gt != 255)
+    g_occ, p_occ = (gt != 0) & valid, (p != 0) & valid
+    tp = (g_occ & p_occ).sum().item()
+    assert ssc["completion_iou"] == pytest.approx(100 * tp / (g_occ | p_occ).sum().item())
+    assert ssc["completion_precision"] == pytest.approx(100 * tp / p_occ.sum().item())
+    # the saved-prediction path scores the same prediction the same way
+    from h3o.metrics.saved import score_samples
+
+    saved = score_samples([{"pred": p.numpy(), "gt": gt.numpy(), "mask_camera": batch["mask_camera"][0].numpy(), "token": "t0"}],
+                          class_names=[str(i) for i in range(20)], free_id=0, voxel_size=cfg.grid.voxel_size,
+                          range_min=cfg.grid.range_min, compute_rayiou=False)
+    assert saved["ssc"] == pytest.approx(ssc) and saved["miou"] == pytest.approx(module.eval_results["miou"])
 
 
 # ------------------------------------------------------------------ bf16 on CPU against fp32
