@@ -1,7 +1,9 @@
-"""The user documentation holds current facts a reader can check: no words about how the project is
-developed (README.md, docs/, notebooks/), every relative link and image of README.md and docs/*.md
-resolves (anchors included), every ``python -m h3o.X`` command shown in README.md accepts ``--help``,
-and every config file named in README.md and docs/ exists."""
+"""The user documentation holds current facts a reader can check: no history of how the project was built
+(sessions, helpers, issue numbers; README.md, docs/, notebooks/), while saying what is not measured, not
+supported or below a goal stays allowed; every number README.md quotes from a results file equals that file;
+the test count it gives is the suite's; every relative link and image of README.md and docs/*.md resolves
+(anchors included), every ``python -m h3o.X`` command shown in README.md accepts ``--help``, and every
+config file named in README.md and docs/ exists."""
 
 import json
 import re
@@ -17,20 +19,17 @@ DOC_PAGES = [README, *sorted((ROOT / "docs").glob("*.md"))]
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 DIARY_FILES = [README, *sorted((ROOT / "docs").rglob("*.md")), *NOTEBOOKS]
 
-# Words that describe the making of the project rather than the project (case-insensitive).
+# Words that tell the history of how the project was built rather than the project (case-insensitive).
+# Saying what is not measured, not supported, pending or below a goal is a current fact and allowed.
 DIARY = {
     "a numbered session": r"\bsessions? \d",
     "a working session": r"\b(this|next|previous|earlier|last|that) session\b",
     "a helper": r"(?<!pose )(?<!autocast )\bhelpers?\b",
     "an engineer": r"\bengineers?\b",
     "an issue number": r"\bissues? #?\d",
-    "targets met or missed": r"\btargets?\b[^.\n]{0,60}\b(met|missed)\b",
-    "a met / missed verdict": r"\|\s*\**(met|missed|not met)\**\s*\|",
     "superseded text": r"\bsuperseded\b",
     "what landed when": r"\blanded (this|in|since|on)\b",
     "development notes": r"LIBRARY-NOTES|\bdevelopment (VM|machine)\b",
-    "unfinished work": r"\bto be measured\b|\bmeasured yet\b|\bnot yet (been )?(run|measured|swept)\b|\bTODO\b|\bFIXME\b",
-    "a run in progress": r"(?<!`)\bpending\b(?!`)",
 }
 DIARY_RE = {what: re.compile(p, re.IGNORECASE) for what, p in DIARY.items()}
 
@@ -100,12 +99,13 @@ def diary_hits(text: str) -> list[str]:
 
 def test_diary_patterns_catch_what_they_are_for():
     for phrase in ["Measured in session 4", "sessions 4-5", "issue 11's targets", "see issue #7", "the helper's run",
-                   "four other engineers' jobs", "(target 2×: **missed**)", "| all heads ≤ 1.5× | 1.31× | met |",
-                   "superseded by the section above", "to be measured", "f0_dense2d | 1/3 (2 pending)", "This session found"]:
+                   "four other engineers' jobs", "superseded by the section above", "This session found", "landed in the last round"]:
         assert diary_hits(phrase), phrase
     for phrase in ["the ONNX Runtime session is created", "pose helpers", "one autocast helper", "`pending`",
                    "model.aux.depth.target: voxel_entry", "errors: correct / false occupied / missed / wrong class",
-                   "the SSC target of the official completion evaluation"]:
+                   "the SSC target of the official completion evaluation", "GPU latency: not yet measured",
+                   "f0_dense2d | 1/3 (2 pending)", "(target 2×: **missed**)", "| all heads ≤ 1.5× | 1.31× | met |",
+                   "to be measured on a GPU", "not supported on Windows"]:
         assert not diary_hits(phrase), phrase
 
 
@@ -121,6 +121,87 @@ def test_docs_pages_exist():
     names = {p.name for p in (ROOT / "docs").glob("*.md")}
     assert {"MODEL.md", "DATASETS.md", "FORMAT.md", "EFFICIENCY.md", "SWEEPS.md"} <= names
     assert "REFACTOR-CHECK.md" not in names
+
+
+# ------------------------------------------------------------------ numbers quoted from results files
+
+NUMBER = r"(-?\d+(?:\.\d+)?)"
+QUOTES = {
+    # results file -> [(README text holding the numbers, one (group) each, the keys of the file they quote)]
+    "runs/synthetic_demo/results.json": [
+        (r"\| default: 5 epochs, 320 steps \|[^|\n]*\|[^|\n]*\| [^|\n]*\| \*\*N\*\* \| N \| N \| N \|",
+         ["miou", "per_class_iou.car", "fscore", "rayiou"]),
+        (r"\| H3O, CPU demo [^|\n]*\| \*\*N\*\* \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \|",
+         ["miou"] + [f"per_class_iou.{c}" for c in ("driveable_surface", "other_flat", "sidewalk", "terrain", "manmade", "vegetation",
+                                                 "car", "truck", "construction_vehicle", "motorcycle", "barrier", "others",
+                                                 "pedestrian", "bicycle", "traffic_cone", "bus")]),
+        (r"\| trivial baseline: one class per height, fitted on the training labels \| N \|", ["baseline.miou"]),
+        (r"Precision N, recall N", ["precision", "recall"]),
+        (r"depth AbsRel N, RMSE N m, δ<1.25 N %; 2D semantic mIoU N; normals\s+N° mean angle, N % within 30°",
+         ["reconstruction.depth_abs_rel", "reconstruction.depth_rmse", "reconstruction.depth_delta1",
+          "reconstruction.semantics_miou", "reconstruction.normals_mean_angle_deg", "reconstruction.normals_within_30deg"]),
+    ],
+    "runs/2d_only/results.json": [
+        (r"seed 0\): N mIoU, F-score N, RayIoU N", ["miou", "fscore", "rayiou"]),
+    ],
+}
+"""Where README.md quotes a results file of a run (``runs/`` is not in the repository: a quote is checked
+where that run's file exists, e.g. on the machine that made it)."""
+
+
+def value_at(results: dict, key: str) -> float:
+    for part in key.split("."):
+        results = results[part]
+    return float(results)
+
+
+def quote_mismatches(text: str, results: dict, quotes: list) -> list[str]:
+    """The quotes of ``results`` in ``text`` that are missing or differ from the file's value rounded to the
+    decimals written ("N" in a pattern is one number)."""
+    bad = []
+    for pattern, keys in quotes:
+        m = re.search(pattern.replace("N", NUMBER), text)
+        if m is None:
+            bad.append(f"no text matches {pattern!r}")
+            continue
+        assert len(m.groups()) == len(keys), (pattern, keys)
+        for written, key in zip(m.groups(), keys):
+            decimals = len(written.partition(".")[2])
+            if round(value_at(results, key), decimals) != float(written):
+                bad.append(f"{key}: README says {written}, the file {value_at(results, key):.{decimals + 2}f}")
+    return bad
+
+
+def test_the_quote_check_catches_a_wrong_number():
+    quotes = [(r"Precision N, recall N", ["precision", "recall"]), (r"mIoU \*\*N\*\*", ["per_class_iou.car"])]
+    results = {"precision": 74.04, "recall": 95.66, "per_class_iou": {"car": 25.864}}
+    assert quote_mismatches("Precision 74.0, recall 95.7; mIoU **25.86**", results, quotes) == []
+    assert quote_mismatches("Precision 74.1, recall 95.7; mIoU **25.86**", results, quotes) == [
+        "precision: README says 74.1, the file 74.040"]
+    assert quote_mismatches("Precision 74.0, recall 95.7", results, quotes)[0].startswith("no text matches")
+
+
+@pytest.mark.parametrize("source", sorted(QUOTES))
+def test_readme_numbers_equal_the_results_file_they_quote(source):
+    text = README.read_text(encoding="utf-8")
+    unmatched = [pattern for pattern, _ in QUOTES[source] if not re.search(pattern.replace("N", NUMBER), text)]
+    assert not unmatched, f"README.md no longer holds these quotes of {source} (update QUOTES with the text): {unmatched}"
+    path = ROOT / source
+    if not path.is_file():
+        pytest.skip(f"{source} is not here (runs/ is not in the repository); its quotes are checked where the run exists")
+    bad = quote_mismatches(text, json.loads(path.read_text()), QUOTES[source])
+    assert not bad, f"README.md quotes {source} wrongly:\n" + "\n".join(bad)
+
+
+def test_readme_test_count_is_the_suites(request):
+    """The number of tests README.md says the suite runs is the number collected, checked when the whole
+    suite is collected (``make test``)."""
+    files = {Path(str(item.fspath)).name for item in request.session.items}
+    if files != {p.name for p in (ROOT / "tests").glob("test_*.py")}:
+        pytest.skip("only part of the suite is collected")
+    m = re.search(r"it ran (\d+) tests", README.read_text(encoding="utf-8"))
+    assert m, "README.md no longer says how many tests the suite runs"
+    assert int(m.group(1)) == len(request.session.items), f"README.md says {m.group(1)} tests, the suite has {len(request.session.items)}"
 
 
 @pytest.mark.parametrize("page", DOC_PAGES, ids=lambda p: rel(p))
