@@ -72,7 +72,7 @@ def check_values(obj, key: str = "") -> None:
 
     Each ``check()`` sits next to its dataclass and raises ValueError starting with the field name;
     this prefixes the full key, so the user reads e.g. ``model.renderer.step_ratio must be > 0``.
-    Run by ``h3o.config.schema.load_config`` and by constructors given a config directly (``H3OModule``).
+    Run by ``h3o.config.load.load_config`` and by constructors given a config directly (``H3OModule``).
     """
     if not is_dataclass(obj):
         return

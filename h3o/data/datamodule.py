@@ -45,7 +45,7 @@ class DataConfig:
     """Use only the first N validation samples (0 = all)."""
     occ_label_fraction: float = 1.0
     """3D-label budget: the share of training samples that keep their 3D labels (a seeded choice,
-    ``h3o.data.prepared.occ_budget_tokens``); the others train on their 2D labels only. Validation is
+    ``h3o.data.dataset.occ_budget_tokens``); the others train on their 2D labels only. Validation is
     unaffected. 1.0 = all."""
     occ_label_seed: int = 0
     """Seed of the choice of ``occ_label_fraction``'s kept training samples."""

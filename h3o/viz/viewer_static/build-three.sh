@@ -14,7 +14,7 @@ npm install --no-audit --no-fund --silent "three@$THREE_VERSION" "esbuild@$ESBUI
 cp "$here/three-entry.mjs" entry.mjs
 {
   echo "/*! three.js $THREE_VERSION (npm three@$THREE_VERSION) with OrbitControls, bundled by esbuild $ESBUILD_VERSION"
-  echo " *  (h3o/viewer/static/build-three.sh). MIT licence: LICENSE-three.txt beside this file. */"
+  echo " *  (h3o/viz/viewer_static/build-three.sh). MIT licence: LICENSE-three.txt beside this file. */"
   ./node_modules/.bin/esbuild entry.mjs --bundle --minify --format=iife --global-name=THREE --legal-comments=inline --target=es2020 --log-level=warning
 } > "$here/three.min.js"
 cp node_modules/three/LICENSE "$here/LICENSE-three.txt"

@@ -1,4 +1,4 @@
-/* h3o occupancy viewer: draws the scene of the JSON in #h3o-scene (h3o.viewer.scene.scene_payload) with
+/* h3o occupancy viewer: draws the scene of the JSON in #h3o-scene (h3o.viz.viewer_scene.scene_payload) with
  * three.js (the global THREE of three.min.js). Voxels are grouped by (layer, class, error code, inside
  * mask_camera); each group is one mesh of its voxels' visible faces, so every switch of the panel only flips
  * visibilities. */
