@@ -18,8 +18,12 @@ import torch
 from h3o.config.cli import add_config_args, parse_config_args, user_errors
 from h3o.config.schema import to_object
 from h3o.data.datamodule import H3ODataModule, prepare_data_root
+from h3o.data.prepared import read_meta
+from h3o.data.synthetic import grid_preset
+from h3o.data.synthetic.sample import exact_depth
 from h3o.eval.label_stats import apply_class_weights
 from h3o.eval.loading import load_weights_into
+from h3o.eval.supervision import dataset_supervision
 from h3o.lit.gradients import average_shares, feature_gradient_shares
 from h3o.train.run import build_module
 
@@ -34,12 +38,46 @@ def format_shares(shares: dict[str, dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
+def supervision_of(cfg, n: int) -> dict[str, dict]:
+    """``h3o.eval.supervision.dataset_supervision`` of the train and val splits under ``cfg``'s renderer rules."""
+    meta = read_meta(cfg.data.root)
+    g = cfg.model.grid
+    synth = (meta.extra or {}).get("generator_version") is not None and cfg.data.synthetic is not None
+    out = {}
+    for split in (cfg.data.train_split, cfg.data.val_split):
+        truth = (lambda i, s=split: exact_depth(cfg.data.synthetic, s, i, grid_preset(cfg.data.synthetic.grid))) if synth else None
+        out[split] = dataset_supervision(cfg.data.root, split, n, g.range_min, g.range_max, g.voxel_size, cfg.model.renderer.surface_closing, truth)
+    return out
+
+
+def format_supervision(counts: dict[str, dict]) -> str:
+    lines = []
+    for split, c in counts.items():
+        px = c["pixels"]
+        lines.append(f"{split}: {c['samples']} samples, {px} label pixels")
+        lines.append(f"  LiDAR points {c['lidar'] / px:.1%}, of them beyond the grid {c['lidar_beyond_grid'] / max(1, c['lidar']):.1%}; sky {c['sky'] / px:.1%}")
+        if "dense" in c:
+            lines.append(f"  dense labels {c['dense'] / px:.1%}; dense-only {c['dense_only'] / px:.1%}, kept by the beyond-grid rule "
+                         f"{c['dense_only_kept'] / max(1, c['dense_only']):.1%}")
+            if "dense_only_inside" in c:
+                lines.append(f"  rule against the exact depth: {c['dense_only_inside'] / max(1, c['dense_only']):.1%} of the dense-only pixels lie in the grid; "
+                             f"of the kept ones {c['dense_only_kept_inside'] / max(1, c['dense_only_kept']):.1%} do; "
+                             f"{c['dense_only_kept_inside'] / max(1, c['dense_only_inside']):.1%} of those in the grid are kept")
+        if "road_voxels" in c:
+            lines.append(f"  driveable voxels inside mask_camera on the LiDAR surface: {c['road_voxels_on_surface'] / max(1, c['road_voxels']):.1%}")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m h3o.diagnostics", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_config_args(p)
     p.add_argument("--ckpt", help="checkpoint whose weights to diagnose, under this command's config and key=value overrides "
                    "(loss weights, renderer, heads; the network itself must match); default: a freshly initialised model")
     p.add_argument("--batches", type=int, default=4, help="training batches to average over")
+    p.add_argument("--supervision", type=int, default=0, metavar="N",
+                   help="instead: count what the rendered supervision can reach on the first N samples of each split "
+                   "(labelled pixels per source, sky and beyond-grid rays, the dense pixels the beyond-grid rule keeps, the "
+                   "ground the LiDAR surface covers; on the synthetic benchmark also the rule against the exact depth)")
     args, dcfg = parse_config_args(p, argv)
     cfg = to_object(dcfg)
     torch.manual_seed(cfg.seed)
@@ -47,7 +85,11 @@ def main(argv=None) -> int:
         prepare_data_root(cfg.data)
         source = apply_class_weights(cfg)  # the objective fit trains: the same class weights
         if source is not None:
-            print(f"[h3o] class weights (log_inverse, from {source}): {[round(w, 2) for w in cfg.model.class_weights]}")
+            shown = [round(w, 2) for w in cfg.model.class_weights] if cfg.model.class_weights else "none"
+            print(f"[h3o] class weights (log_inverse, from {source}): {shown}")
+        if args.supervision:
+            print(format_supervision(supervision_of(cfg, args.supervision)))
+            return 0
         module = build_module(cfg)
         if args.ckpt:
             for d in load_weights_into(module, args.ckpt):

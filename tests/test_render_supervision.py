@@ -335,3 +335,27 @@ def test_semantics_alpha_per_ray_independent_of_chunk(sampler):
         full = r1._render_chunk(origins[1:], dirs[1:], rot[:1], jitter[:1], density1, *volumes1)[0]
     torch.testing.assert_close(both, torch.cat(alone), rtol=1e-5, atol=1e-6)
     assert not torch.allclose(alone[1], full, atol=1e-3)
+
+
+def test_supervision_counts_by_hand():
+    """``h3o.eval.supervision.sample_supervision`` on the 5x5 camera: LiDAR points in columns 1 and 3 at a
+    3 m wall, one of them moved beyond the grid, a sky pixel, dense labels everywhere else; the exact depth
+    says column 0 lies beyond the grid."""
+    from h3o.eval.supervision import sample_supervision
+
+    T, K = camera()
+    depth = torch.zeros(1, 1, 5, 5)
+    depth[..., [1, 3]] = 3.0
+    depth[..., 4, 3] = 40.0  # beyond the grid
+    depth[..., 0, 0] = -1.0  # sky
+    dense = torch.full((1, 1, 5, 5), 2)
+    dense[..., 0, 0] = 255
+    truth = torch.full((1, 5, 5), 3.0)
+    truth[:, :, 0] = 40.0
+    s = {"cam2ego": T, "label_intrinsics": K, "depth": depth, "semantics_dense": dense}
+    c = sample_supervision(s, RMIN, RMAX, VOX, closing=1, true_depth=truth.numpy())
+    assert (c["pixels"], c["lidar"], c["sky"], c["lidar_beyond_grid"]) == (25, 10, 1, 1)
+    assert (c["dense"], c["dense_only"]) == (24, 14)
+    # the closed wall holds column 2's rays except the bottom row's, whose layer lost column 3's point to
+    # beyond the grid (4 pixels); columns 0 and 4 see no LiDAR voxel
+    assert c["dense_only_kept"] == 4 and c["dense_only_inside"] == 10 and c["dense_only_kept_inside"] == 4

@@ -227,6 +227,11 @@ def simulate(cfg, split: str, index: int, grid: GridConfig) -> dict:
     }
 
 
+def exact_depth(cfg, split: str, index: int, grid: GridConfig) -> np.ndarray:
+    """(N, h, w) the exact camera-z depth of every label pixel's surface (inf = sky) of a generated sample."""
+    return simulate(cfg, split, index, grid)["depth_lab"]
+
+
 def png_bytes(image: np.ndarray) -> bytes:
     """PNG without timestamps or other varying chunks."""
     buf = io.BytesIO()
