@@ -167,7 +167,7 @@ def test_view_pages_score_what_the_evaluation_scores(trained, tmp_path):
 
 def test_export_of_the_paper_setting(occ3d, tmp_path):
     """The ONNX graph of the Occ3D-nuScenes checkpoint: 6 cameras, the 200x200x16 grid, 18 classes, checked
-    against PyTorch by onnxruntime. (SemanticKITTI's 256x256x32 graph takes the exporter about 15 s on two
+    against PyTorch by onnxruntime. (SemanticKITTI's 256x256x32 graph takes the exporter 16 to 30 s on two loaded
     cores; its camera count is checked in tests/test_export.py.)"""
     from h3o.export import main as export
 
