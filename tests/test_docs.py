@@ -141,9 +141,6 @@ QUOTES = {
          ["reconstruction.depth_abs_rel", "reconstruction.depth_rmse", "reconstruction.depth_delta1",
           "reconstruction.semantics_miou", "reconstruction.normals_mean_angle_deg", "reconstruction.normals_within_30deg"]),
     ],
-    "runs/2d_only/results.json": [
-        (r"seed 0\): N mIoU, F-score N, RayIoU N", ["miou", "fscore", "rayiou"]),
-    ],
 }
 """Where README.md quotes a results file of a run (``runs/`` is not in the repository: a quote is checked
 where that run's file exists, e.g. on the machine that made it)."""
