@@ -18,8 +18,9 @@ class DecisionConfig:
     """'argmax' over all classes, free included (what the 3D cross-entropy trains), or 'occupancy'
     (RenderOcc's way for rendered supervision): a voxel is occupied when its probability of free is
     below ``free_threshold``, and then takes the most likely non-free class. The probability of free
-    is the one the renderer's density is made of (``density_from: occupancy``): the softmax of the
-    logits after the class weights' logit adjustment. Without 3D labels a volume that renders the
+    is the softmax of the logits after the class weights' logit adjustment: under
+    ``density_from: occupancy`` the one the renderer's density is made of; under ``density_from:
+    features`` the density has its own head and this is the classifier's alone. Without 3D labels a volume that renders the
     right depth can keep p_free above every single class's probability at its surface voxels (18
     classes share the rest): argmax then calls them free, 'occupancy' does not."""
     free_threshold: float = 0.5
