@@ -1,0 +1,53 @@
+"""The 2D-label ceiling (``python -m h3o.oracle``): a free logit volume fitted to one scene's 2D labels."""
+
+import json
+
+import pytest
+
+from h3o.data.aux_labels import DEPTH_LABELS, NORMAL_LABELS, SEMANTIC_LABELS
+from h3o.data.dataset import PreparedDataset
+from h3o.data.synthetic import SyntheticConfig, ensure_dataset
+from h3o.eval.oracle import fit_oracle, oracle_model_config
+from h3o.model.net import ModelConfig
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("oracle") / "data"
+    ensure_dataset(SyntheticConfig(train=1, val=1, image_size=[48, 88], label_size=[24, 44]), root)
+    return root
+
+
+def model_config():
+    m = ModelConfig(num_classes=18)
+    m.grid.range_min, m.grid.range_max, m.grid.voxel_size = [-25.6, -25.6, -1.0], [25.6, 25.6, 5.4], 0.8
+    m.renderer.rays_per_sample = 0
+    return m
+
+
+def test_oracle_config_reads_the_volume_as_logits_and_features():
+    m = oracle_model_config(model_config())
+    assert m.renderer.density_from == "occupancy" and m.aux.semantics.from_occupancy and m.occ_head.channels == 18
+
+
+def test_fitted_volume_learns_the_scene_from_its_2d_labels(tiny):
+    """From a nearly empty volume (every voxel free: mIoU 0 inside mask_camera), a few steps of 1024
+    rays of one scene lower the rendered losses; the score is the argmax of the volume inside the mask."""
+    ds = PreparedDataset(str(tiny), "val", None, 1, require_occ=True, labels=(DEPTH_LABELS, SEMANTIC_LABELS, NORMAL_LABELS))
+    m = model_config()
+    m.renderer.rays_per_sample = 1024
+    vol, r = fit_oracle(ds[0], m, free_id=17, steps=6, lr=0.1)
+    assert vol.shape == (1, 18, 64, 64, 8) and r.token == "syn_val_000000"
+    assert r.last_loss < 0.95 * r.first_loss and r.rays_per_step == 1024
+    assert r.miou == 0.0 and bool((vol.argmax(1) == 17).float().mean() > 0.99)  # still nearly empty after 6 steps: all free
+
+
+def test_oracle_command(tiny, tmp_path, capsys):
+    from h3o.oracle import main
+
+    out = tmp_path / "o.json"
+    assert main(["--conf", "conf/synthetic.yaml", f"data.root={tiny}", "data.synthetic=null", "--scenes", "1", "--steps", "3",
+                 "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert len(res["scenes"]) == 1 and res["steps"] == 3 and res["rays_per_sample"] == 1024
+    assert "oracle mIoU over 1 scenes" in capsys.readouterr().out
