@@ -72,7 +72,8 @@ def test_initial_density_starts_both_density_modes_nearly_empty(weighted):
 
 def test_module_starts_nearly_empty_and_reports_it(tmp_path):
     """The module applies initial_density to the occupancy classifier under density_from=occupancy,
-    rendered heads or not (the 3D-only arm of an ablation starts as the heads arm does)."""
+    rendered heads or not (the 3D-only arm of an ablation starts as the heads arm does); 0, the
+    default, leaves PyTorch's initialisation."""
     from h3o.lit.module import H3OModule
     from h3o.lit.optim import OptimConfig
     from h3o.model.net import ModelConfig
@@ -80,10 +81,14 @@ def test_module_starts_nearly_empty_and_reports_it(tmp_path):
     for aux in (AuxConfig(), AuxConfig(depth=None, semantics=None, normals=None)):
         mc = ModelConfig(num_classes=5, aux=aux)
         mc.renderer.density_from = "occupancy"
+        mc.renderer.initial_density = 0.01
         m = H3OModule(mc, OptimConfig(), free_id=4, class_names=[str(i) for i in range(5)])
         bias = m.net.occ_head.classifier.bias.detach()
         p_free = torch.softmax(bias, 0)[4].item()
         assert p_free == pytest.approx(math.exp(-0.01 * mc.grid.voxel_size), rel=1e-6)
+    torch.manual_seed(0)
+    default = H3OModule(ModelConfig(num_classes=5), OptimConfig(), free_id=4, class_names=[str(i) for i in range(5)])
+    assert 0.0 < float(torch.softmax(default.net.occ_head.classifier.bias.detach(), 0)[4]) < 0.5  # about 1/K: untouched
 
 
 def test_draw_rays_modes():

@@ -96,15 +96,17 @@ class RendererConfig:
     labels walk to: the voxels holding a back-projected LiDAR label point, closed in each z layer by
     this many voxels (``h3o.model.rays.close_layers``; 0 = the point voxels only, whose far road is
     a sparse pattern that grazing rays pass through)."""
-    initial_density: float = 0.01
-    """Density (per metre) of the untrained volume where its features are zero: the volume starts
-    nearly empty in either ``density_from`` (0.01/m: a ray keeps 78 % of its light over 25 m), so the
-    rendered depth of an untrained model lies near the grid's far side instead of in fog near the
-    camera. 'features': the density head's bias starts at softplus^-1 of it; 'occupancy': the
-    occupancy classifier's free-class bias starts so that the (class-weight adjusted) free probability
-    is exp(-initial_density x voxel_size) (the same model in every arm of an ablation, rendered or not).
-    0 = PyTorch's default initialisation (a 'features' volume then starts at 0.69/m, an 'occupancy'
-    one at p_free of about 1/K: fog)."""
+    initial_density: float = 0.0
+    """Density (per metre) of the untrained volume where its features are zero, in either
+    ``density_from``: 'features' through the density head's bias (softplus^-1 of it), 'occupancy'
+    through the occupancy classifier's free-class bias, so that the (class-weight adjusted) free
+    probability is exp(-initial_density x voxel_size) (applied with or without rendered heads, so every
+    arm of an ablation starts alike). 0 = PyTorch's default initialisation: a 'features' volume starts
+    at 0.69/m, an 'occupancy' one at p_free of about 1/K, i.e. fog (an untrained demo model renders
+    depth ~1 m against ~10 m of LiDAR). A nearly empty start (0.01/m: a ray keeps 78 % of its light over
+    25 m) trained worse where only the 2D labels act: without 3D labels the demo recipe (4 epochs, seed 0,
+    ``conf/sweeps/initial_density.yaml``) predicted almost every voxel free, since at p_free near 1 the
+    density's gradient with respect to the logits vanishes (d tau / d logit ~ 1 - p_free)."""
     sampler: str = "auto"
     """How the volumes are read at the ray samples (the same trilinear values either way):
     'stencil' (``h3o.model.sampling.trilinear_stencil``: the 8 corner rows of each volume laid out
