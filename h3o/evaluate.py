@@ -26,13 +26,13 @@ from pathlib import Path
 
 import torch.distributed as dist
 
-from h3o.config.cli import load_run_config, user_errors
+from h3o.config.cli import add_grid_args, load_run_config, user_errors
 from h3o.config.dataset_match import check_against_dataset
 from h3o.core.geometry import grid_shape
 from h3o.eval.loading import load_module, prepare_for_inference, training_data_of
 from h3o.eval.validate import evaluate_module_on_split, write_viz
 from h3o.lit.checkpoints import read_compatible
-from h3o.metrics.ground_truth import choose_tokens, read_ground_truth
+from h3o.metrics.ground_truth import OCC3D_RANGE_MAX, OCC3D_RANGE_MIN, OCC3D_VOXEL_SIZE, choose_tokens, read_ground_truth
 from h3o.metrics.report import print_report, write_json
 from h3o.metrics.saved import (
     EvaluationInputError,
@@ -63,9 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--limit", type=int, help="score only the first N (sorted) samples that have a prediction")
     p.add_argument("--baseline-gt-dir", type=Path,
                    help="GT folder to fit the height baseline on (its train split where it names splits) and score it too")
-    p.add_argument("--range-min", type=float, nargs=3, metavar=("X", "Y", "Z"), help="grid of an Occ3D folder (default -40 -40 -1)")
-    p.add_argument("--range-max", type=float, nargs=3, metavar=("X", "Y", "Z"), help="grid of an Occ3D folder (default 40 40 5.4)")
-    p.add_argument("--voxel-size", type=float, help="grid of an Occ3D folder (default 0.4)")
+    add_grid_args(p, "grid of an Occ3D --gt-dir")
     p.add_argument("--viz", type=int, default=0, metavar="N", help="model-based mode: also write h3o.viz.figures pictures of the first N samples")
     p.add_argument("--viz-dir", type=Path, help="folder of the --viz pictures (default: viz/ in the checkpoint's run folder)")
     p.add_argument("--debug", action="store_true", help="show the full traceback of an error")
@@ -89,7 +87,7 @@ def main(argv=None) -> dict:
         parser.error("give --split or --tokens, not both")
     if args.range_min is not None or args.range_max is not None or args.voxel_size is not None:
         try:
-            grid_shape(args.range_min or [-40.0, -40.0, -1.0], args.range_max or [40.0, 40.0, 5.4], args.voxel_size or 0.4)
+            grid_shape(args.range_min or OCC3D_RANGE_MIN, args.range_max or OCC3D_RANGE_MAX, args.voxel_size or OCC3D_VOXEL_SIZE)
         except ValueError as e:
             parser.error(str(e))
     try:

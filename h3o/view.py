@@ -14,7 +14,7 @@ import argparse
 import time
 from pathlib import Path
 
-from h3o.config.cli import load_run_config, user_errors
+from h3o.config.cli import add_grid_args, load_run_config, user_errors
 from h3o.eval.viewer_sources import checkpoint_payloads, folder_payloads
 from h3o.viz.viewer_page import write_viewer
 
@@ -30,9 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gt-dir", type=Path, help="the ground truth: a prepared dataset (meta.json) or an Occ3D folder holding **/<token>/labels.npz")
     p.add_argument("--data-root", type=Path,
                    help="folder mode: a prepared dataset of these samples (grid, classes, cameras and images; default --gt-dir where it is one)")
-    p.add_argument("--range-min", type=float, nargs=3, metavar=("X", "Y", "Z"), help="folder mode without --data-root (default Occ3D's)")
-    p.add_argument("--range-max", type=float, nargs=3, metavar=("X", "Y", "Z"), help="folder mode without --data-root (default Occ3D's)")
-    p.add_argument("--voxel-size", type=float, help="folder mode without --data-root (default 0.4)")
+    add_grid_args(p, "folder mode without --data-root")
     p.add_argument("--tokens", nargs="+", metavar="TOKEN", help="the samples to view (default: the first --limit)")
     p.add_argument("--limit", type=int, default=1, help="view the first N samples (default 1)")
     p.add_argument("--no-images", dest="images", action="store_false", help="do not embed the camera images")

@@ -12,6 +12,7 @@ from h3o.config.schema import Config, to_object
 from h3o.core.hardware import accelerator_of, resolve_and_report
 from h3o.core.structured import ConfigError
 from h3o.data.prepared import read_meta
+from h3o.metrics.ground_truth import OCC3D_RANGE_MAX, OCC3D_RANGE_MIN, OCC3D_VOXEL_SIZE
 
 
 @contextlib.contextmanager
@@ -54,6 +55,18 @@ def parse_config_args(parser: argparse.ArgumentParser, argv=None):
     except ConfigError as e:
         parser.exit(2, f"error: {e}\n")
     return args, cfg
+
+
+def add_grid_args(parser: argparse.ArgumentParser, scope: str) -> None:
+    """``--range-min``, ``--range-max`` and ``--voxel-size``: the grid of a bare Occ3D folder (a prepared dataset
+    names its own in meta.json), used where ``scope`` says; None when not given (then Occ3D's)."""
+    xyz = {"type": float, "nargs": 3, "metavar": ("X", "Y", "Z")}
+    def corner(v) -> str:
+        return " ".join(f"{x:g}" for x in v)
+
+    parser.add_argument("--range-min", **xyz, help=f"{scope}: the grid's lower corner (default {corner(OCC3D_RANGE_MIN)})")
+    parser.add_argument("--range-max", **xyz, help=f"{scope}: the grid's upper corner (default {corner(OCC3D_RANGE_MAX)})")
+    parser.add_argument("--voxel-size", type=float, help=f"{scope}: the voxel edge in metres (default {OCC3D_VOXEL_SIZE:g})")
 
 
 def load_run_config(parser: argparse.ArgumentParser, conf: list[str], overrides: list[str], device: str | None = None,
