@@ -17,11 +17,10 @@ from dataclasses import asdict
 from h3o.config.cli import add_config_args, parse_config_args, user_errors
 from h3o.config.schema import to_object
 from h3o.core.io import atomic_write_json
-from h3o.data.aux_labels import DEPTH_LABELS
 from h3o.data.dataset import PreparedDataset
 from h3o.data.prepared import read_meta
 from h3o.eval.oracle import fit_oracle
-from h3o.model.heads import label_specs
+from h3o.model.heads import data_label_specs, label_specs
 
 
 def main(argv=None) -> int:
@@ -35,9 +34,7 @@ def main(argv=None) -> int:
     cfg = to_object(dcfg)
     with user_errors(p):
         meta = read_meta(cfg.data.root)
-        specs = label_specs(cfg.model.aux)
-        if cfg.model.renderer.beyond_grid == "ignore" and DEPTH_LABELS.key not in {s.key for s in specs}:
-            specs = [*specs, DEPTH_LABELS]  # the beyond-grid rule reads the LiDAR depth
+        specs = data_label_specs(label_specs(cfg.model.aux), cfg.model.renderer)
         ds = PreparedDataset(cfg.data.root, cfg.data.val_split, None, args.scenes, require_occ=True, labels=specs)
         results = []
         for i in range(len(ds)):

@@ -59,8 +59,8 @@ def main(argv=None) -> int:
             print(f"{len(runs)} runs, all configs valid")
             if args.publish:
                 out = Path(args.out or sweep.out_dir)
-                write_tables(sweep, [replace(r, results=read_results(r.run_dir), status="skipped" if read_results(r.run_dir) else "pending")
-                                     for r in runs], out)
+                read = [(r, read_results(r.run_dir)) for r in runs]
+                write_tables(sweep, [replace(r, results=res, status="skipped" if res else "pending") for r, res in read], out)
                 _publish(out, sweep.name)
             return 0
         runs = run_sweep(sweep, args.out, isolate=not args.in_process)

@@ -13,7 +13,6 @@ import torch
 
 from h3o.core.geometry import full_precision
 from h3o.core.structured import check_values
-from h3o.data.aux_labels import DEPTH_LABELS
 from h3o.lit.checkpoints import nonfinite_tensors
 from h3o.lit.guard import nonfinite_message, nonfinite_terms, restore_buffers, save_buffers, skip_verdict, world_size, zero_loss
 from h3o.lit.objective import loss_terms, occupancy_terms
@@ -23,6 +22,7 @@ from h3o.metrics.reconstruction import build_reconstruction_metrics, reconstruct
 from h3o.metrics.suite import OccupancySuite
 from h3o.model.decision import decide
 from h3o.model.density import start_nearly_empty
+from h3o.model.heads import data_label_specs
 from h3o.model.net import H3ONet, ModelConfig, build_renderer
 
 
@@ -77,14 +77,8 @@ class H3OModule(L.LightningModule):
 
     def data_label_specs(self) -> list:
         """The 2D label maps its datamodule must read (``H3ODataModule(data, labels=module.data_label_specs())``):
-        the heads' (``label_specs``), plus the LiDAR depth map when no head reads it but
-        ``renderer.beyond_grid: ignore`` needs it to drop the labels of pixels whose point lies beyond
-        the grid. Every combination of heads then filters the same pixels (a semantics-only run would
-        otherwise supervise the ones the all-heads run ignores)."""
-        specs = self.label_specs()
-        if specs and self.model_cfg.renderer.beyond_grid == "ignore" and DEPTH_LABELS.key not in {s.key for s in specs}:
-            specs.append(DEPTH_LABELS)
-        return specs
+        the heads' (``label_specs``) and what the renderer's rules need (``h3o.model.heads.data_label_specs``)."""
+        return data_label_specs(self.label_specs(), self.model_cfg.renderer)
 
     def enable_full_eval(self, rayiou: bool = True, baseline_layers: torch.Tensor | None = None) -> None:
         """Also compute F-score, RayIoU and the height baseline in the next validation run

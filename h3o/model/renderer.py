@@ -271,7 +271,7 @@ class VolumeRenderer(nn.Module):
         targets = {name: [] for name in self.heads}
         used = {name: [] for name in self.heads}
         entry = []
-        wants_entry = any(getattr(hd, "wants_entry_depth", False) for hd in self.heads.values())
+        wants_entry = self._wants_entry_depth()
         lidar_depth = batch.get("depth")  # (B, N, h, w) camera-z metres, 0 = no label
         dist = []
         use_ckpt = self.cfg.checkpoint and torch.is_grad_enabled()
@@ -310,9 +310,13 @@ class VolumeRenderer(nn.Module):
             losses["distortion"] = at_least_fp32(torch.cat(dist)).mean()
         return losses, info
 
+    def _wants_entry_depth(self) -> bool:
+        """A head's loss needs the rays' voxel-entry depths (``LossContext.entry_depth``)."""
+        return any(getattr(hd, "wants_entry_depth", False) for hd in self.heads.values())
+
     def _needs_surface(self) -> bool:
         """The LiDAR surface is walked to by the voxel-entry depth and by the beyond-grid rule of dense labels."""
-        return any(getattr(hd, "wants_entry_depth", False) for hd in self.heads.values()) or self.cfg.beyond_grid == "ignore"
+        return self._wants_entry_depth() or self.cfg.beyond_grid == "ignore"
 
     def kept_pixels(self, batch: dict, surface: Tensor | None = None) -> Tensor | None:
         """(B, N, h, w) bool: the label pixels whose surface lies inside the grid, which the heads

@@ -14,7 +14,7 @@ from typing import Optional
 
 from torch import nn
 
-from h3o.data.aux_labels import LabelSpec
+from h3o.data.aux_labels import DEPTH_LABELS, LabelSpec
 from h3o.model.heads.base import AuxHead
 from h3o.model.heads.depth import DepthHead, DepthHeadConfig
 from h3o.model.heads.normals import NormalHead, NormalHeadConfig
@@ -61,4 +61,15 @@ def label_specs(aux) -> list[LabelSpec]:
     return [cfg.label_spec() for cfg in enabled_heads(aux).values()]
 
 
-__all__ = ["AuxConfig", "AuxHead", "LabelSpec", "build_heads", "enabled_heads", "label_specs", "DepthHead", "SemanticHead", "NormalHead"]
+def data_label_specs(specs: list[LabelSpec], renderer_cfg) -> list[LabelSpec]:
+    """The 2D label maps a dataset must give a renderer with heads of ``specs``: those, plus the LiDAR depth
+    map when no head reads it but ``renderer.beyond_grid: ignore`` needs it to drop the labels of pixels
+    whose surface lies beyond the grid. Every combination of heads then filters the same pixels (a
+    semantics-only run would otherwise supervise the ones the all-heads run ignores). No head: none."""
+    specs = list(specs)
+    if specs and renderer_cfg.beyond_grid == "ignore" and DEPTH_LABELS.key not in {s.key for s in specs}:
+        specs.append(DEPTH_LABELS)
+    return specs
+
+
+__all__ = ["AuxConfig", "AuxHead", "LabelSpec", "build_heads", "enabled_heads", "label_specs", "data_label_specs", "DepthHead", "SemanticHead", "NormalHead"]
