@@ -196,7 +196,7 @@ def test_readme_test_count_is_the_suites(request):
     files = {Path(str(item.fspath)).name for item in request.session.items}
     if files != {p.name for p in (ROOT / "tests").glob("test_*.py")}:
         pytest.skip("only part of the suite is collected")
-    m = re.search(r"it ran (\d+) tests", README.read_text(encoding="utf-8"))
+    m = re.search(r"\bran (\d+) tests in", README.read_text(encoding="utf-8"))
     assert m, "README.md no longer says how many tests the suite runs"
     assert int(m.group(1)) == len(request.session.items), f"README.md says {m.group(1)} tests, the suite has {len(request.session.items)}"
 
