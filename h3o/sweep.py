@@ -20,15 +20,16 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from h3o.sweeps.execute import other_code, read_results, run_sweep
+from h3o.sweeps.execute import other_code, published_result, read_results, run_sweep
 from h3o.sweeps.plan import SweepError, load_sweep, plan_runs
 from h3o.sweeps.publish import publish
+from h3o.sweeps.records import records_dir, write_records
 from h3o.sweeps.stats import aggregate
 from h3o.sweeps.tables import markdown_table, write_tables
 
 
-def _publish(out: Path, name: str) -> None:
-    for path in publish(out / "results.csv", name, Path.cwd()):
+def _publish(out: Path, name: str, runs) -> None:
+    for path in publish(out / "results.csv", name, Path.cwd()) + write_records(runs, name, Path.cwd()):
         print(f"published: {path}")
 
 
@@ -40,30 +41,36 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, nargs="+", help="replace the file's seeds (e.g. a quick one-seed pass)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra override of every run, after the file's common ones (repeatable)")
     p.add_argument("--in-process", action="store_true", help="train in this process (peak memory then accumulates over runs)")
-    p.add_argument("--publish", action="store_true", help="afterwards copy results.csv to docs/results/<name>.csv and rewrite the "
-                   "sweep's marker blocks in README.md and docs/SWEEPS.md (h3o.sweeps.publish); with --dry-run: from the results so far")
+    p.add_argument("--publish", action="store_true", help="afterwards copy results.csv to docs/results/<name>.csv, rewrite the "
+                   "sweep's marker blocks in README.md and docs/SWEEPS.md (h3o.sweeps.publish) and write each finished run's "
+                   "record to docs/results/<name>/<run>.json (h3o.sweeps.records); with --dry-run: from the results so far")
+    p.add_argument("--no-records", action="store_true", help="train every run that has no folder here, even where "
+                   "docs/results/<name>/ holds a record of the same run")
     args = p.parse_args(argv)
     try:
         sweep = load_sweep(args.sweep)
         if args.seeds:
             sweep = replace(sweep, seeds=list(dict.fromkeys(args.seeds)))
         sweep = replace(sweep, overrides=sweep.overrides + args.set)
+        records = None if args.no_records else records_dir(Path.cwd(), sweep.name)
         if args.dry_run:
             runs = plan_runs(sweep, args.out)
             for r in runs:
                 done = read_results(r.run_dir)
-                state = "finished" if done else "resume" if (r.run_dir / "checkpoints" / "last.ckpt").is_file() else "new"
-                note = other_code(done) if done else ""
+                published, why = published_result(r, records) if done is None else (None, "")
+                state = ("finished" if done else "published" if published else
+                         "resume" if (r.run_dir / "checkpoints" / "last.ckpt").is_file() else "new")
+                note = other_code(done) if done else why
                 note = f"  ({note})" if note else ""
                 print(f"{r.variant:<20} seed {r.seed:<4} {state:<9} {r.run_dir}{note}")
+                r.results, r.status, r.error = done or published, "skipped" if done or published else "pending", note.strip(" ()")
             print(f"{len(runs)} runs, all configs valid")
             if args.publish:
                 out = Path(args.out or sweep.out_dir)
-                read = [(r, read_results(r.run_dir)) for r in runs]
-                write_tables(sweep, [replace(r, results=res, status="skipped" if res else "pending") for r, res in read], out)
-                _publish(out, sweep.name)
+                write_tables(sweep, runs, out)
+                _publish(out, sweep.name, runs)
             return 0
-        runs = run_sweep(sweep, args.out, isolate=not args.in_process)
+        runs = run_sweep(sweep, args.out, isolate=not args.in_process, records=records)
     except SweepError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -71,7 +78,7 @@ def main(argv=None) -> int:
     print(markdown_table(sweep, aggregate(runs)))
     print(f"tables: {out / 'results.md'}, {out / 'results.csv'}, {out / 'runs.csv'}")
     if args.publish:
-        _publish(out, sweep.name)
+        _publish(out, sweep.name, runs)
     return 1 if any(r.status == "failed" for r in runs) else 0
 
 

@@ -9,6 +9,7 @@ import pytest
 from h3o.sweep import main
 from h3o.sweeps.execute import run_sweep, stale_keys
 from h3o.sweeps.plan import Run, Sweep, SweepError, load_sweep, parse_sweep, plan_runs
+from h3o.sweeps.records import find_record, records_dir, write_records
 from h3o.sweeps.stats import aggregate, mean_std
 from h3o.sweeps.tables import markdown_table
 from h3o.train.folder import code_version
@@ -177,6 +178,27 @@ def test_sweep_records_failure_goes_on_skips_finished_and_resumes(tmp_path, tiny
     runs = run_sweep(changed, out, isolate=False, log=lambda *_: None)
     assert runs[0].status == "failed" and "trainer.max_steps" in runs[0].error
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+
+    # Its published record stands in for it on a machine without the run folder (runs/ is not in git):
+    # reused without training, the source named; a record of other settings or precision is not.
+    finished = run_sweep(sweep, out, isolate=False, log=lambda *_: None)
+    written = write_records(finished, "t", tmp_path / "repo")
+    assert [p.name for p in written] == ["ok-seed0.json"] and write_records(finished, "t", tmp_path / "repo") == []
+    records = records_dir(tmp_path / "repo", "t")
+    elsewhere = run_sweep(sweep, tmp_path / "fresh", isolate=False, log=lambda *_: None, records=records)
+    got = {r.variant: r for r in elsewhere}
+    assert got["ok"].status == "skipped" and got["ok"].results == status["ok"].results
+    assert got["ok"].error.startswith(f"from {records / 'ok-seed0.json'}")
+    assert not (tmp_path / "fresh" / "runs" / "ok-seed0").exists() and got["crash"].status == "failed"
+    precision = status["ok"].results["device"]["precision"]
+    assert find_record(records / "ok-seed0.json", plan_runs(changed, out)[0].cfg, precision)[1].startswith(
+        f"record {records / 'ok-seed0.json'} has another config (trainer.max_steps")
+    ok_cfg = [r for r in plan_runs(sweep, out) if r.variant == "ok"][0].cfg
+    assert find_record(records / "ok-seed0.json", ok_cfg, precision)[0] == status["ok"].results
+    assert find_record(records / "ok-seed0.json", ok_cfg, "bf16-mixed")[0] is None
+    assert find_record(records / "none.json", ok_cfg, precision) == (None, "")
+    (records / "bad.json").write_text("{not json")
+    assert "unreadable" in find_record(records / "bad.json", ok_cfg, precision)[1]
 
     # A run with a checkpoint but no results is resumed (h3o.fit refuses a fresh start there).
     (ok_dir / "results.json").unlink()

@@ -13,9 +13,10 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from h3o.config.schema import Config
+from h3o.core.hardware import describe_machine, resolve_precision
 from h3o.core.io import atomic_write_text
-from h3o.core.structured import MISSING, config_differences
 from h3o.sweeps.plan import Run, Sweep, plan_runs
+from h3o.sweeps.records import config_stale, find_record
 from h3o.sweeps.tables import write_tables
 from h3o.train.folder import code_version
 from h3o.train.run import fit
@@ -31,23 +32,14 @@ def read_results(run_dir: Path) -> dict | None:
         return None
 
 
-# where a run's files go, not what it trains: a finished run folder copied from another sweep (the
-# same variant at the same seed under another name) counts as done
-
-
-RUN_PLACE_KEYS = ("name", "out_dir")
-
-
 def stale_keys(run_dir: Path, cfg: DictConfig) -> list[str]:
-    """Dotted keys whose value in ``run_dir/config.yaml`` differs from ``cfg`` (keys that the stored
-    config lacks, added to the schema since, and ``RUN_PLACE_KEYS`` are not counted)."""
+    """Dotted keys whose value in ``run_dir/config.yaml`` differs from ``cfg`` (``h3o.sweeps.records.config_stale``);
+    none without that file. A finished run folder copied from another sweep (the same variant at the same seed
+    under another name) is not stale."""
     p = run_dir / "config.yaml"
     if not p.is_file():
         return []
-    stored = OmegaConf.to_container(OmegaConf.load(p), resolve=True)
-    planned = OmegaConf.to_container(cfg, resolve=True)
-    return [key for key, _, now in config_differences(stored, planned)
-            if now is not MISSING and key not in RUN_PLACE_KEYS]
+    return config_stale(OmegaConf.to_container(OmegaConf.load(p), resolve=True), cfg)
 
 
 def other_code(results: dict) -> str:
@@ -74,9 +66,30 @@ def _describe_error(e: BaseException) -> str:
     return f"{type(e).__name__}: {msg[-1] if msg else ''}"[:300]
 
 
-def execute_run(run: Run, isolate: bool = True) -> Run:
+def published_result(run: Run, records: Path | None) -> tuple[dict | None, str]:
+    """(results, note) of ``run``'s published record in ``records`` when the run has no folder here and the
+    record is one of the same run in this machine's precision (``h3o.sweeps.records.find_record``); else
+    (None, why the record was not used, '' when there is none)."""
+    if records is None or run.run_dir.exists():
+        return None, ""
+    precision, _ = resolve_precision(str(run.cfg.trainer.precision), describe_machine(str(run.cfg.trainer.accelerator)))
+    path = records / f"{run.run_dir.name}.json"
+    published, why = find_record(path, run.cfg, precision)
+    if published is None:
+        return None, why
+    note = other_code(published)
+    return published, f"from {path}" + (f"; {note}" if note else "")
+
+
+def execute_run(run: Run, isolate: bool = True, records: Path | None = None) -> Run:
     """Run (or resume, or skip) one run; sets ``status``, ``error`` and ``results``. Never raises
-    for a failing run (KeyboardInterrupt still stops the sweep)."""
+    for a failing run (KeyboardInterrupt still stops the sweep). ``records``: the sweep's folder of
+    published run records (``h3o.sweeps.records``), used for a run that has no folder here."""
+    published, why = published_result(run, records)
+    if published is not None:
+        run.status, run.results, run.error = "skipped", published, why
+        return run
+    run.error = why
     done = read_results(run.run_dir)
     if done is not None:
         stale = stale_keys(run.run_dir, run.cfg)
@@ -91,6 +104,7 @@ def execute_run(run: Run, isolate: bool = True) -> Run:
         run.error = other_code(done)
         return run
     resume = (run.run_dir / "checkpoints" / "last.ckpt").is_file()
+    ignored_record = run.error
     error_file = run.run_dir / "sweep_error.txt"
     error_file.unlink(missing_ok=True)
     if isolate:
@@ -119,18 +133,21 @@ def execute_run(run: Run, isolate: bool = True) -> Run:
     if run.results is None:
         run.status, run.error = "failed", error or "no results.json was written"
     else:
-        run.status = "done"
+        run.status, run.error = "done", ignored_record
     return run
 
 
-def run_sweep(sweep: Sweep, out_dir: str | Path | None = None, isolate: bool = True, log=print) -> list[Run]:
-    """Validate every run, then execute them in order, rewriting the tables after each run."""
+def run_sweep(sweep: Sweep, out_dir: str | Path | None = None, isolate: bool = True, log=print,
+              records: Path | None = None) -> list[Run]:
+    """Validate every run, then execute them in order, rewriting the tables after each run. With ``records``
+    (the sweep's folder of published records, ``h3o.sweeps.records.records_dir``), a run without a folder
+    here reuses its record when that is one of the same run."""
     out = Path(out_dir or sweep.out_dir)
     runs = plan_runs(sweep, out)
     out.mkdir(parents=True, exist_ok=True)
     for i, run in enumerate(runs):
         log(f"[sweep {sweep.name}] run {i + 1}/{len(runs)}: {run.variant} seed {run.seed} -> {run.run_dir}")
-        execute_run(run, isolate=isolate)
+        execute_run(run, isolate=isolate, records=records)
         log(f"[sweep {sweep.name}] {run.variant} seed {run.seed}: {run.status}" + (f" ({run.error})" if run.error else ""))
         write_tables(sweep, runs, out)
     return runs

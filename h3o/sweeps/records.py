@@ -1,0 +1,79 @@
+"""Finished runs kept beside the docs, so a sweep outlives its run folders.
+
+Run folders (``runs/``) are not in the repository and do not survive a move to another machine. With
+``--publish`` the sweep command also writes one record per finished run, ``docs/results/<sweep>/<run>.json``:
+the run's training config, its results (``results.json``) and the precision and machine it trained on.
+A later sweep that finds no folder for a run reuses its record when the config is the same and this
+machine trains in the same precision, and reports where the result came from; any other record is
+ignored and the run trains again (its new record replaces the old one at the next ``--publish``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from h3o.core.io import atomic_write_text
+from h3o.core.structured import MISSING, config_differences
+
+RUN_PLACE_KEYS = ("name", "out_dir")
+"""Where a run's files go, not what it trains: never compared."""
+
+
+def records_dir(repo: Path, sweep_name: str) -> Path:
+    """The folder of a sweep's records, ``repo/docs/results/<sweep_name>``."""
+    return Path(repo) / "docs" / "results" / sweep_name
+
+
+def config_stale(stored: dict, cfg: DictConfig) -> list[str]:
+    """Dotted keys whose value in the ``stored`` config differs from ``cfg`` (keys the stored config lacks,
+    added to the schema since, and ``RUN_PLACE_KEYS`` are not counted)."""
+    planned = OmegaConf.to_container(cfg, resolve=True)
+    return [key for key, _, now in config_differences(stored, planned)
+            if now is not MISSING and key.split(".")[0] not in RUN_PLACE_KEYS]
+
+
+def make_record(variant: str, seed: int, config: dict, results: dict) -> dict:
+    """A record of one finished run (``results`` as ``results.json`` holds them)."""
+    device = results.get("device") or {}
+    return {"variant": variant, "seed": int(seed), "precision": device.get("precision"), "machine": device.get("name"),
+            "code_version": results.get("code_version"), "config": config, "results": results}
+
+
+def write_records(runs, sweep_name: str, repo: Path) -> list[Path]:
+    """Write the record of every finished run of ``runs`` (``h3o.sweeps.plan.Run`` with results) whose folder holds
+    its ``config.yaml`` (a run reused from a record keeps that record). Returns the files written."""
+    written = []
+    for run in runs:
+        cfg_file = Path(run.run_dir) / "config.yaml"
+        if not run.results or not cfg_file.is_file():
+            continue
+        config = OmegaConf.to_container(OmegaConf.load(cfg_file), resolve=True)
+        path = records_dir(repo, sweep_name) / f"{Path(run.run_dir).name}.json"
+        text = json.dumps(make_record(run.variant, run.seed, config, run.results), indent=1, sort_keys=True) + "\n"
+        if not path.is_file() or path.read_text() != text:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(path, text)
+            written.append(path)
+    return written
+
+
+def find_record(path: Path, cfg: DictConfig, precision: str) -> tuple[dict | None, str]:
+    """The results of the record at ``path`` if it is one of the run ``cfg`` describes trained in ``precision``
+    (what ``trainer.precision`` resolves to here), else None; and a note saying why it was not used
+    ('' when there is no record)."""
+    if not path.is_file():
+        return None, ""
+    try:
+        record = json.loads(path.read_text())
+        config, results = record["config"], record["results"]
+    except (json.JSONDecodeError, OSError, KeyError, TypeError) as e:
+        return None, f"record {path} unreadable ({type(e).__name__}), trained again"
+    stale = config_stale(config, cfg)
+    if stale:
+        return None, f"record {path} has another config ({', '.join(stale[:5])}), trained again"
+    if record.get("precision") != precision:
+        return None, f"record {path} trained in {record.get('precision')}, this machine trains in {precision}: trained again"
+    return results, ""
