@@ -204,6 +204,31 @@ def test_beyond_grid_rule_for_lidar_and_dense_labels():
     assert r.kept_pixels(batch) is None
 
 
+def test_label_geometry_is_walked_once_per_sample_and_again_when_the_labels_change():
+    """With tokens the renderer keeps each sample's beyond-grid mask: a second batch of the same sample gives
+    the same mask without a walk (a cache hit), a changed depth map or camera is walked again, and the cached
+    mask equals the one computed without a cache."""
+    aux = AuxConfig(semantics=SemanticHeadConfig(class_weighted=False))
+    T, K = camera()
+    depth = torch.zeros(1, 1, 5, 5)
+    depth[..., [1, 3]] = 3.0
+    batch = {"cam2ego": T, "label_intrinsics": K, "depth": depth, "token": ["s0"]}
+    plain = renderer(aux, surface_closing=1, geometry_cache=0).kept_pixels(batch)
+    r = renderer(aux, surface_closing=1)
+    first = r.kept_pixels(batch)
+    assert torch.equal(first, plain) and (r.geometry.hits, r.geometry.misses) == (0, 1)
+    assert torch.equal(r.kept_pixels(dict(batch)), plain) and (r.geometry.hits, r.geometry.misses) == (1, 1)
+    moved = dict(batch, depth=torch.where(depth > 0, 40.0, 0.0))  # the same sample name, other labels: walked again
+    assert not torch.equal(r.kept_pixels(moved), plain) and r.geometry.misses == 2
+    T2 = T.clone()
+    T2[..., 0, 3] += 1.0
+    r.kept_pixels(dict(batch, cam2ego=T2))
+    assert r.geometry.misses == 3
+    small = renderer(aux, surface_closing=1, geometry_cache=1)
+    small.kept_pixels(batch), small.kept_pixels(moved), small.kept_pixels(batch)
+    assert (small.geometry.hits, small.geometry.misses, len(small.geometry.store)) == (0, 3, 1)  # bounded: the oldest goes
+
+
 def test_free_space_rays_pull_the_volume_empty():
     """A sky pixel (depth -1) and a LiDAR point beyond the grid: the rendered depth with the background
     term equals t_far for an empty volume (zero loss), and a volume with density along the ray gets a

@@ -176,3 +176,46 @@ def lidar_surface(batch: dict, range_min, range_max, voxel_size: float, closing:
     """(B, X, Y, Z) bool: ``lidar_voxels`` closed per layer by ``closing`` voxels (``close_layers``):
     the surface the voxel-entry depth and the beyond-grid rule of dense labels walk to."""
     return close_layers(lidar_voxels(batch, range_min, range_max, voxel_size), closing)
+
+
+def label_geometry_key(batch: dict, b: int) -> tuple | None:
+    """What sample ``b``'s label geometry (``lidar_surface``, ``kept_pixel_mask``) depends on, as a hashable
+    key: its token, camera poses and label intrinsics (which an augmentation's crop or flip changes) and a
+    fingerprint of its LiDAR depth map; None when the batch has no tokens."""
+    tokens = batch.get("token")
+    if tokens is None:
+        return None
+    d = batch["depth"][b]
+    fingerprint = (tuple(d.shape), float(d.double().sum()), int((d != 0).sum()), float((d * d).double().sum()))
+    return (str(tokens[b]), batch["cam2ego"][b].cpu().numpy().tobytes(), batch["label_intrinsics"][b].cpu().numpy().tobytes(), fingerprint)
+
+
+class GeometryCache:
+    """A bounded least-recently-used store of each sample's label geometry (``label_geometry_key`` -> value).
+
+    The LiDAR surface and the beyond-grid mask of a sample depend on its labels and cameras only, not on the
+    model: the voxel walk behind them runs once per sample instead of once per step (about 40 ms a sample at
+    the demo scale on 2 CPU cores). ``size`` entries at most (0 = no caching)."""
+
+    def __init__(self, size: int):
+        from collections import OrderedDict
+
+        self.size = int(size)
+        self.store: OrderedDict = OrderedDict()
+        self.hits = 0
+        self.misses = 0
+
+    def get(self, key, compute):
+        """The value stored under ``key``, else ``compute()`` (stored when ``key`` is not None)."""
+        if key is None or self.size <= 0:
+            return compute()
+        if key in self.store:
+            self.store.move_to_end(key)
+            self.hits += 1
+            return self.store[key]
+        self.misses += 1
+        value = compute()
+        self.store[key] = value
+        if len(self.store) > self.size:
+            self.store.popitem(last=False)
+        return value

@@ -22,7 +22,7 @@ from h3o.model.raymarch import (
     rays_to_grid_coords,
     render_weights,
 )
-from h3o.model.rays import DRAW_MODES, camera_rays, draw_rays, kept_pixel_mask, lidar_surface
+from h3o.model.rays import DRAW_MODES, GeometryCache, camera_rays, draw_rays, kept_pixel_mask, label_geometry_key, lidar_surface
 from h3o.model.sampling import batch_entries, sample_grid, sample_stencil, stencil_gather, trilinear_stencil
 
 
@@ -107,6 +107,11 @@ class RendererConfig:
     25 m) trained worse where only the 2D labels act: without 3D labels the demo recipe (4 epochs, seed 0,
     ``conf/sweeps/initial_density.yaml``) predicted almost every voxel free, since at p_free near 1 the
     density's gradient with respect to the logits vanishes (d tau / d logit ~ 1 - p_free)."""
+    geometry_cache: int = 1024
+    """Samples whose label geometry (LiDAR surface, beyond-grid mask) is kept between steps
+    (``h3o.model.rays.GeometryCache``; 0 = recompute every step). It depends on a sample's labels and
+    cameras only, so a dataset that fits is walked once instead of every epoch. Memory per sample: one
+    bool per label pixel and camera, plus one per voxel where ``model.aux.depth.target: voxel_entry``."""
     sampler: str = "auto"
     """How the volumes are read at the ray samples (the same trilinear values either way):
     'stencil' (``h3o.model.sampling.trilinear_stencil``: the 8 corner rows of each volume laid out
@@ -124,6 +129,8 @@ class RendererConfig:
             raise ValueError(f"distortion_weight, min_weight and near must be >= 0, got {self.distortion_weight}, {self.min_weight}, {self.near}")
         if self.rays_per_sample < 0 or self.ray_chunk < 1:
             raise ValueError(f"rays_per_sample must be >= 0 and ray_chunk >= 1, got {self.rays_per_sample}, {self.ray_chunk}")
+        if self.geometry_cache < 0:
+            raise ValueError(f"geometry_cache must be >= 0, got {self.geometry_cache}")
         if self.surface_closing < 0 or self.initial_density < 0:
             raise ValueError(f"surface_closing and initial_density must be >= 0, got {self.surface_closing}, {self.initial_density}")
         if self.density_from == "occupancy" and self.density_shift != 0:
@@ -155,6 +162,8 @@ class VolumeRenderer(nn.Module):
         if cfg.density_from == "occupancy" and free_id is None:
             raise ValueError("model.renderer.density_from=occupancy needs the dataset's free class id")
         self.density_head = nn.Conv3d(feat_channels, 1, 1) if cfg.density_from == "features" else None
+        self.geometry = GeometryCache(cfg.geometry_cache)
+        """Each sample's label geometry, computed once (``label_geometry``)."""
 
     def _uses_stencil(self, device: torch.device) -> bool:
         return self.cfg.sampler == "stencil" or (self.cfg.sampler == "auto" and device.type != "cuda")
@@ -263,8 +272,7 @@ class VolumeRenderer(nn.Module):
         for name, lab in labels.items():
             if lab.shape[:2] != (B, N) or lab.shape[-2:] != (h, w):
                 raise ValueError(f"renderer: label '{self.heads[name].label_key}' has shape {tuple(lab.shape)}, expected (B={B}, N={N}, ..., {h}, {w})")
-        surface = self.lidar_surface(batch) if self._needs_surface() else None
-        kept = self.kept_pixels(batch, surface)
+        surface, kept = self.label_geometry(batch)
         usable = torch.stack([head.supervised(labels[name], kept) for name, head in self.heads.items()])  # (H, B, N, h, w)
         k = self.cfg.rays_per_sample if rays_per_sample is None else rays_per_sample
         outs = {name: [] for name in self.heads}
@@ -318,17 +326,36 @@ class VolumeRenderer(nn.Module):
         """The LiDAR surface is walked to by the voxel-entry depth and by the beyond-grid rule of dense labels."""
         return self._wants_entry_depth() or self.cfg.beyond_grid == "ignore"
 
-    def kept_pixels(self, batch: dict, surface: Tensor | None = None) -> Tensor | None:
+    def label_geometry(self, batch: dict) -> tuple[Tensor | None, Tensor | None]:
+        """(surface, kept) of a batch: the LiDAR surface (B, X, Y, Z) bool where a rule walks to it
+        (``lidar_surface``; None otherwise) and the kept label pixels (B, N, h, w) bool (``kept_pixels``;
+        None = all), each sample's taken from ``self.geometry`` when seen before."""
+        if batch.get("depth") is None:
+            return None, None
+        needs_surface, needs_kept = self._needs_surface(), self.cfg.beyond_grid == "ignore"
+        if not (needs_surface or needs_kept):
+            return None, None
+        wants_entry = self._wants_entry_depth()
+        per_sample = []
+        for b in range(batch["depth"].shape[0]):
+            one = {k: batch[k][b:b + 1] for k in ("depth", "cam2ego", "label_intrinsics")}
+
+            def compute(one=one):
+                surface = lidar_surface(one, self.range_min, self.range_max, self.voxel_size, self.cfg.surface_closing)
+                kept = kept_pixel_mask(one, self.range_min, self.range_max, self.cfg.near, surface)[0] if needs_kept else None
+                return (surface[0] if wants_entry else None), kept
+
+            per_sample.append(self.geometry.get(label_geometry_key(batch, b), compute))
+        surface = torch.stack([s for s, _ in per_sample]) if wants_entry else None
+        kept = torch.stack([k for _, k in per_sample]) if needs_kept else None
+        return surface, kept
+
+    def kept_pixels(self, batch: dict) -> Tensor | None:
         """(B, N, h, w) bool: the label pixels whose surface lies inside the grid, which the heads
         supervise and are scored on (``h3o.model.rays.kept_pixel_mask``), or None (all) without
-        ``beyond_grid: ignore`` or a LiDAR ``depth`` map (B, N, h, w) in the batch. ``surface``: the
-        batch's ``lidar_surface`` if already built. Training (``forward``) and the validation scores
-        use this one rule."""
-        if self.cfg.beyond_grid != "ignore" or batch.get("depth") is None:
-            return None
-        if surface is None:
-            surface = self.lidar_surface(batch)
-        return kept_pixel_mask(batch, self.range_min, self.range_max, self.cfg.near, surface)
+        ``beyond_grid: ignore`` or a LiDAR ``depth`` map (B, N, h, w) in the batch. Training (``forward``)
+        and the validation scores use this one rule."""
+        return self.label_geometry(batch)[1]
 
     def lidar_surface(self, batch: dict) -> Tensor | None:
         """(B, X, Y, Z) bool: the voxels holding a point of a sample's LiDAR depth labels, closed per layer
