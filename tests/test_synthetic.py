@@ -172,6 +172,32 @@ def test_prepared_dataset_contract(data):
     assert ((s["depth"] >= 0) | (s["depth"] == -1.0)).all() and (s["depth"] > 0).any() and (s["depth"] < 0).any()
 
 
+def test_sample_cache_reads_each_sample_once_unless_augmented(data, monkeypatch):
+    """``cache_mib``: a sample read again comes from memory, equal to the disk read; a random augmentation
+    or a budget below one sample caches nothing."""
+    import h3o.data.dataset as dataset_mod
+    from h3o.data.transforms import Transform, TransformConfig
+
+    reads = []
+    real = dataset_mod.load_raw_sample
+    monkeypatch.setattr(dataset_mod, "load_raw_sample", lambda root, token, *a, **k: reads.append(token) or real(root, token, *a, **k))
+    root = data / "clean"
+    plain = PreparedDataset(root, "train")[1]
+    cached = PreparedDataset(root, "train", Transform(TransformConfig(), train=True), cache_mib=64)
+    first, again = cached[1], cached[1]
+    assert reads == ["syn_train_000001"] * 2 and again is not first  # one read for the plain set, one for the cache
+    for k, v in plain.items():
+        assert (torch.equal(v, again[k]) if isinstance(v, torch.Tensor) else v == again[k]), k
+    reads.clear()
+    flipped = PreparedDataset(root, "train", Transform(TransformConfig(flip_prob=0.5), train=True), cache_mib=64)
+    flipped[0], flipped[0]
+    assert len(reads) == 2 and not flipped.cache
+    reads.clear()
+    tight = PreparedDataset(root, "train", cache_mib=1)  # a sample is ~2 MiB
+    tight[0], tight[0]
+    assert len(reads) == 2 and not tight.cache
+
+
 def test_file_labels_are_the_simulated_ones(data):
     s = simulate(CLEAN, "val", 0, grid_preset("cpu"))
     raw = PreparedDataset(data / "clean", "val").raw(0)

@@ -39,6 +39,11 @@ class DataConfig:
     """Samples per validation batch (per device)."""
     num_workers: int = 0
     """DataLoader worker processes."""
+    cache_mib: int = 0
+    """Keep decoded training and validation samples in memory, up to this many MiB per split (0 = read
+    every sample from disk at each use). Skipped for training under a random augmentation. A split
+    that fits is decoded once: with ``num_workers: 0`` the loading then leaves the training cores
+    after the first epoch (each worker would hold its own cache)."""
     limit_train: int = 0
     """Use only the first N training samples (0 = all)."""
     limit_val: int = 0
@@ -49,6 +54,11 @@ class DataConfig:
     unaffected. 1.0 = all."""
     occ_label_seed: int = 0
     """Seed of the choice of ``occ_label_fraction``'s kept training samples."""
+
+    def check(self) -> None:
+        """Value checks run when the config is loaded (``h3o.config.load.load_config``)."""
+        if self.cache_mib < 0 or self.num_workers < 0:
+            raise ValueError(f"cache_mib and num_workers must be >= 0, got {self.cache_mib}, {self.num_workers}")
 
 
 def occ_label_tokens(cfg: DataConfig) -> set[str] | None:
@@ -171,7 +181,8 @@ class H3ODataModule(L.LightningDataModule):
             grid_range = (self.meta.range_min, self.meta.range_max)  # a flip needs a grid symmetric in y
             kept = occ_label_tokens(c)
             train_tf = Transform(c.transform, train=True, grid_range=grid_range, labels=self.labels)
-            self.train_set = PreparedDataset(c.root, c.train_split, train_tf, c.limit_train, occ_tokens=kept, labels=self.labels)
+            self.train_set = PreparedDataset(c.root, c.train_split, train_tf, c.limit_train, occ_tokens=kept, labels=self.labels,
+                                             cache_mib=c.cache_mib)
             if kept is not None:
                 self._record_budget(kept)
             self.train_pool = None
@@ -183,7 +194,7 @@ class H3ODataModule(L.LightningDataModule):
                 print(f"[h3o] 3D labels only: each epoch draws its {len(self.train_set)} training samples from the "
                       f"{len(self.train_pool)} with 3D labels (as many updates as a model learning from every sample)", flush=True)
         self.val_set = PreparedDataset(c.root, c.val_split, Transform(c.transform, train=False, labels=self.labels), c.limit_val,
-                                       require_occ=True, labels=self.labels)
+                                       require_occ=True, labels=self.labels, cache_mib=c.cache_mib)
 
     def _record_budget(self, kept: set[str]) -> None:
         """Say which training samples keep their 3D labels, and write them to the run folder."""

@@ -42,11 +42,14 @@ class PreparedDataset(torch.utils.data.Dataset):
         require_occ: refuse (ValueError naming it) a sample without 3D labels, e.g. in validation.
         labels: the ``LabelSpec`` of each 2D label map to read (the enabled heads'; default the three
             of the paper); empty reads no 2D labels.
+        cache_mib: keep decoded samples in memory, up to this many MiB (0 = read every sample from disk
+            each time). Only where ``transform`` draws no randomness (``Transform.is_random``): an
+            augmented sample differs at each read. Each DataLoader worker holds its own cache.
     """
 
     def __init__(
         self, root: str | Path, split: str, transform: Callable | None = None, limit: int = 0,
-        occ_tokens: set[str] | None = None, require_occ: bool = False, labels=DEFAULT_LABELS,
+        occ_tokens: set[str] | None = None, require_occ: bool = False, labels=DEFAULT_LABELS, cache_mib: float = 0,
     ):
         self.root = Path(root)
         if not self.root.is_dir():
@@ -63,6 +66,11 @@ class PreparedDataset(torch.utils.data.Dataset):
         self.require_occ = require_occ
         self.labels = tuple(labels)
         label_keys(self.labels)
+        random = transform is not None and getattr(transform, "is_random", lambda: True)()
+        self.cache_bytes = 0 if random else int(cache_mib * 2**20)
+        self.cache: dict[int, dict] = {}
+        """Decoded samples kept in memory (index -> sample), filled as they are read."""
+        self._cached_bytes = 0
 
     def __len__(self) -> int:
         return len(self.tokens)
@@ -79,7 +87,16 @@ class PreparedDataset(torch.utils.data.Dataset):
         return raw
 
     def __getitem__(self, index: int) -> dict:
+        if index in self.cache:
+            return dict(self.cache[index])  # its tensors are shared: collate copies them into the batch
         raw = self.raw(index)
         if self.transform is not None:
             raw = self.transform(raw, index)
-        return to_contract(raw, self.labels)
+        sample = to_contract(raw, self.labels)
+        if self.cache_bytes:
+            size = sum(v.nbytes for v in sample.values() if isinstance(v, torch.Tensor))
+            if self._cached_bytes + size <= self.cache_bytes:
+                self.cache[index] = sample
+                self._cached_bytes += size
+                return dict(sample)
+        return sample

@@ -193,6 +193,12 @@ class Transform:
             if abs(lo + hi) > 1e-6:
                 raise ValueError(f"flip_prob > 0 needs a grid y range symmetric about 0, got [{lo}, {hi}]")
 
+    def is_random(self) -> bool:
+        """Whether a call may return another result for the same sample (a training augmentation is on)."""
+        c = self.cfg
+        return self.train and (list(c.resize_range) != [1.0, 1.0] or c.random_crop or c.flip_prob > 0
+                               or bool(c.brightness or c.contrast or c.saturation))
+
     def set_epoch(self, epoch: int) -> None:
         """Vary the seeded augmentations per epoch."""
         self.epoch = int(epoch)

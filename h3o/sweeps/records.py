@@ -18,8 +18,9 @@ from omegaconf import DictConfig, OmegaConf
 from h3o.core.io import atomic_write_text
 from h3o.core.structured import MISSING, config_differences
 
-RUN_PLACE_KEYS = ("name", "out_dir")
-"""Where a run's files go, not what it trains: never compared."""
+NOT_TRAINING_KEYS = ("name", "out_dir", "data.num_workers", "data.cache_mib", "model.renderer.geometry_cache",
+                     "trainer.progress_bar")
+"""Where a run's files go and how its data is fed, not what it trains: never compared."""
 
 
 def records_dir(repo: Path, sweep_name: str) -> Path:
@@ -29,10 +30,10 @@ def records_dir(repo: Path, sweep_name: str) -> Path:
 
 def config_stale(stored: dict, cfg: DictConfig) -> list[str]:
     """Dotted keys whose value in the ``stored`` config differs from ``cfg`` (keys the stored config lacks,
-    added to the schema since, and ``RUN_PLACE_KEYS`` are not counted)."""
+    added to the schema since, and ``NOT_TRAINING_KEYS`` are not counted)."""
     planned = OmegaConf.to_container(cfg, resolve=True)
     return [key for key, _, now in config_differences(stored, planned)
-            if now is not MISSING and key.split(".")[0] not in RUN_PLACE_KEYS]
+            if now is not MISSING and key not in NOT_TRAINING_KEYS and key.split(".")[0] not in NOT_TRAINING_KEYS]
 
 
 def make_record(variant: str, seed: int, config: dict, results: dict) -> dict:
