@@ -76,6 +76,31 @@ def test_synthetic_labels_are_lidar_sparse_and_normals_dense():
     assert d.min() > 0 and d.max() < 31
 
 
+def test_training_step_on_a_prepared_dataset_at_its_label_density(tmp_path):
+    """Where data.root holds the model's grid the timed step trains on the dataset's first data.batch_size
+    samples at the configured ray count: rays = batch x rays_per_sample, label shares those of the samples."""
+    from h3o.bench.inputs import dataset_train_batch
+    from h3o.bench.measure import train_job
+    from h3o.bench.run import training_data
+    from h3o.config.schema import Config
+    from h3o.data.aux_labels import DEFAULT_LABELS
+    from h3o.data.synthetic import SyntheticConfig, ensure_dataset
+
+    root = tmp_path / "syn"
+    ensure_dataset(SyntheticConfig(train=2, val=1, image_size=[48, 88], label_size=[24, 44]), root)
+    model = tiny_cfg(grid={"range_min": [-25.6, -25.6, -1.0], "range_max": [25.6, 25.6, 5.4], "voxel_size": 0.8})
+    cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), {"data": {"root": str(root), "batch_size": 2}}))
+    data = training_data(cfg, model)
+    assert data["root"] == str(root) and data["batch_size"] == 2 and training_data(cfg, tiny_cfg()) is None  # other grid
+    batch = dataset_train_batch(data, DEFAULT_LABELS)
+    assert batch["images"].shape[:2] == (2, 6) and batch["token"] == ["syn_train_000000", "syn_train_000001"]
+    out = train_job(spec_for(model, image_size=[48, 88], label_size=[1, 1], n_cams=6, device="cpu", amp="none",
+                             repeats=1, data=data, rays_per_sample=64))
+    assert out["num_rays"] == 2 * 64 and out["batch_size"] == 2 and out["label_size"] == [24, 44]
+    assert out["labels"] == pytest.approx(label_stats(batch)) and out["labels"]["depth_fraction"] > 0.2  # not the 7 % of the synthetic batch
+    assert "the first 2 sample(s) of" in out["batch_from"] and out["train_step_s_aux"] > 0
+
+
 def test_bench_quick_writes_json_markdown_and_plot(tmp_path):
     from h3o.bench.__main__ import main
 
@@ -103,7 +128,7 @@ def test_bench_quick_writes_json_markdown_and_plot(tmp_path):
     assert "| resnet18 |" in md and "Ratio aux / 3D-only" in md and "| 8x8x2 |" in md
     # the aux row and the label shares name the enabled heads, from what the training job reports
     assert d["train"]["heads"] == ["depth", "semantics", "normals"] and set(d["train"]["labels"]) == {"depth_fraction", "semantics_fraction", "normals_fraction"}
-    assert "| + depth, semantics, normals on every labelled pixel" in md
+    assert "| + depth, semantics, normals, every labelled pixel (" in md and "a synthetic batch of 1" in md
     assert f"normals {100 * d['train']['labels']['normals_fraction']:.1f}%" in md
     assert (out / "b.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert res["macs_conv"] == d["macs_conv"]

@@ -39,6 +39,12 @@ def main(argv=None) -> dict:
                    help="also measure inference in the other of fp32 / bf16: one table of fp32, bf16, ONNX Runtime")
     p.add_argument("--no-onnx", action="store_true", help="skip the ONNX export and ONNX Runtime latency")
     p.add_argument("--cams", type=int, help="cameras per sample (default: those of the prepared dataset at data.root, else 6)")
+    p.add_argument("--train-rays", type=int, metavar="N",
+                   help="rays per sample of the timed training step (default: the config's model.renderer.rays_per_sample; "
+                        "0 = every labelled pixel)")
+    p.add_argument("--train-synthetic", action="store_true",
+                   help="time the training step on the synthetic batch of 1 even where data.root holds a prepared dataset "
+                        "(default: its first data.batch_size training samples, at their real label density)")
     p.add_argument("--no-fold-bn", action="store_true",
                    help="time PyTorch inference with its batch norms unfolded (default: folded into the convolutions)")
     args, dcfg = parse_config_args(p, argv)
@@ -51,7 +57,8 @@ def main(argv=None) -> dict:
         p.error("give --compile (every stage) or --compile-stages, not both")
     res = run_bench(cfg, args.device, args.repeats, args.quick, args.amp, args.compile_stages or args.compile, not args.no_isolate,
                     args.label_size, not args.no_train, not args.no_scaling, log, ckpt=args.ckpt,
-                    onnx=not args.no_onnx, side_by_side=args.side_by_side, fold_bn=not args.no_fold_bn, n_cams=args.cams)
+                    onnx=not args.no_onnx, side_by_side=args.side_by_side, fold_bn=not args.no_fold_bn, n_cams=args.cams,
+                    train_rays=args.train_rays, train_data=not args.train_synthetic)
     res["command"] = "python -m h3o.bench " + " ".join(sys.argv[1:] if argv is None else argv)
     md = markdown(res)
     print(md)

@@ -115,3 +115,19 @@ def label_stats(batch: dict, labels=DEFAULT_LABELS) -> dict:
             m = s.labelled(batch[s.key])
             out[f"{s.key}_fraction"] = float(m.sum()) / m.numel()
     return out
+
+
+def dataset_train_batch(data: dict, labels, device="cpu") -> dict:
+    """The first ``data["batch_size"]`` samples of a prepared dataset's ``data["split"]`` at ``data["root"]``,
+    through the evaluation transform ``data["transform"]`` (a ``TransformConfig`` dict), collated and on
+    ``device``: a training batch at the dataset's real label density. ``labels``: the 2D label maps to read
+    (``H3OModule.data_label_specs()``)."""
+    from h3o.core.structured import dataclass_from_dict
+    from h3o.data.contract import collate
+    from h3o.data.dataset import PreparedDataset
+    from h3o.data.transforms import Transform, TransformConfig
+
+    tf = Transform(dataclass_from_dict(TransformConfig, data.get("transform"), "data.transform"), train=False, labels=labels)
+    ds = PreparedDataset(data["root"], data["split"], tf, labels=labels)
+    batch = collate([ds[i] for i in range(min(int(data["batch_size"]), len(ds)))])
+    return {k: v.to(device) if isinstance(v, Tensor) else v for k, v in batch.items()}

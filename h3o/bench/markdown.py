@@ -63,14 +63,18 @@ def markdown(res: dict) -> str:
     if tr:
         lab = tr.get("labels", {})  # {<label key>_fraction: share of pixels} of each head's labels
         heads = tr.get("heads") or [k.removesuffix("_fraction") for k in lab]  # results written before "heads"
+        k = tr.get("rays_per_sample", 0)
+        drawn = "every labelled pixel" if not k else f"{k} rays per sample"
         lines += [
-            "| Training step (batch 1, losses + backward) | Time (s) | Peak memory increase (GB) |",
+            f"Training step on {tr.get('batch_from', 'a synthetic batch of 1')}:",
+            "",
+            f"| Training step (batch {tr.get('batch_size', 1)}, losses + backward) | Time (s) | Peak memory increase (GB) |",
             "|---|---|---|",
             f"| 3D loss only | {tr['train_step_s_3d']:.2f} | {_g(tr.get('train_peak_mem_bytes_3d'), fmt='{:.2f}')} |",
         ]
         if tr.get("train_step_ratio_aux_vs_3d") is not None:
             lines += [
-                f"| + {', '.join(heads)} on every labelled pixel ({tr['num_rays']} rays) | "
+                f"| + {', '.join(heads)}, {drawn} ({tr['num_rays']} rays) | "
                 f"{tr['train_step_s_aux']:.2f} | {_g(tr.get('train_peak_mem_bytes_aux'), fmt='{:.2f}')} |",
                 "",
                 f"Ratio aux / 3D-only: **{tr['train_step_ratio_aux_vs_3d']:.2f}x**. Labels at "

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from h3o.bench.inputs import label_stats, synthetic_inputs, synthetic_train_batch
+from h3o.bench.inputs import dataset_train_batch, label_stats, synthetic_inputs, synthetic_train_batch
 from h3o.bench.peak_rss import PeakRSS, release_cpu_heap, trim_cpu_heap
 from h3o.core.hardware import AMP_DTYPES, autocast_ctx, cpu_model_name, describe_cpu
 from h3o.core.structured import dataclass_from_dict
@@ -217,49 +217,68 @@ def inference_job(spec: dict) -> dict:
 
 
 def _training_setup(spec: dict):
-    """The seeded training module of ``spec["model"]`` (all auxiliary heads on every labelled pixel, as
-    the paper) and one synthetic batch, on ``spec["device"]``: what both training jobs measure."""
+    """The seeded training module of ``spec["model"]`` with ``spec["rays_per_sample"]`` rays per sample (0, the
+    default: every labelled pixel, as the paper) and one batch, on ``spec["device"]``: what both training jobs
+    measure. The batch is ``spec["data"]``'s (``h3o.bench.inputs.dataset_train_batch``: real samples at their
+    label density) when given, else the synthetic batch of 1 (``synthetic_train_batch``)."""
     # deferred: Lightning (seconds to import) only in the training jobs' workers
     from h3o.lit.module import H3OModule
 
     device = spec["device"]
     cfg = model_config_from(spec["model"])
-    cfg.renderer.rays_per_sample = 0  # every labelled pixel, as the paper
+    cfg.renderer.rays_per_sample = int(spec.get("rays_per_sample", 0))
     torch.manual_seed(0)
     module = H3OModule(cfg, OptimConfig(), free_id=cfg.num_classes - 1,
                        class_names=[str(i) for i in range(cfg.num_classes)]).to(device).train()
-    batch = synthetic_train_batch(cfg, spec["n_cams"], tuple(spec["image_size"]), tuple(spec["label_size"]),
-                                  spec.get("lidar_fraction", 0.07), device, labels=module.label_specs())
+    if spec.get("data"):
+        batch = dataset_train_batch(spec["data"], module.data_label_specs(), device)
+    else:
+        batch = synthetic_train_batch(cfg, spec["n_cams"], tuple(spec["image_size"]), tuple(spec["label_size"]),
+                                      spec.get("lidar_fraction", 0.07), device, labels=module.label_specs())
     return module, batch
 
 
-def train_job(spec: dict) -> dict:
-    """One training step (losses + backward) with all auxiliary heads on every labelled pixel, against
-    one with the 3D loss only, same module and batch; medians over ``repeats`` after one warm-up each.
+def batch_source(spec: dict) -> str:
+    """Where ``_training_setup``'s batch comes from, in words."""
+    d = spec.get("data")
+    if d:
+        return f"the first {d['batch_size']} sample(s) of {d['root']} split {d['split']}"
+    return f"a synthetic batch of 1 ({100 * spec.get('lidar_fraction', 0.07):.0f}% LiDAR pixels)"
 
-    spec: model (dict), n_cams, image_size, label_size, lidar_fraction, device, amp, repeats.
+
+def train_job(spec: dict) -> dict:
+    """One training step (losses + backward) with the auxiliary heads at ``spec["rays_per_sample"]`` rays per
+    sample (0: every labelled pixel), against one with the 3D loss only, same module and batch; medians over
+    ``repeats`` after one warm-up each (which also fills the renderer's per-sample label-geometry cache, as an
+    epoch of training does).
+
+    spec: model (dict), n_cams, image_size, label_size, lidar_fraction, data (or None), rays_per_sample,
+    device, amp, repeats.
     """
     module, batch = _training_setup(spec)
     device, amp = spec["device"], spec.get("amp", "none")
     has_aux = module.renderer is not None
-    rays = 0
-    if has_aux:
-        masks = [head.labelled(batch[head.label_key]) for head in module.renderer.heads.values()]
-        rays = int(torch.stack(masks).any(0).sum())
 
-    def step(render: bool):
+    def step(render: bool, counts: dict | None = None):
         module.zero_grad(set_to_none=True)
         with autocast_ctx(device, amp):
-            terms = module.compute_losses(batch, render=render)
+            terms = module.compute_losses(batch, render=render, counts=counts)
         terms["total"].backward()
         sync(device)
 
     modes = {"3d": False} | ({"aux": True} if has_aux else {})
-    out = {"num_rays": rays, "heads": list(module.renderer.heads) if has_aux else [],
-           "labels": label_stats(batch, module.label_specs()), "label_size": list(spec["label_size"])}
-    times = {m: [] for m in modes}
+    counts: dict = {}
     for render in modes.values():
-        step(render)  # warm-up
+        step(render, counts)  # warm-up; counts: what reached each loss
+    rays = int(counts.get("num_rays", 0))
+    out = {"num_rays": rays, "rays_per_sample": module.model_cfg.renderer.rays_per_sample,
+           "batch_size": int(batch["images"].shape[0]), "batch_from": batch_source(spec),
+           "heads": list(module.renderer.heads) if has_aux else [],
+           "labels": label_stats(batch, module.label_specs()), "label_size": list(spec["label_size"])}
+    if has_aux:  # the batch's own label maps (a dataset's, or the synthetic ones at spec["label_size"])
+        first = next(iter(module.renderer.heads.values())).label_key
+        out["label_size"] = [int(v) for v in batch[first].shape[-2:]]
+    times = {m: [] for m in modes}
     for _ in range(max(1, spec["repeats"])):
         for m, render in modes.items():
             t = time.perf_counter()

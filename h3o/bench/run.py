@@ -42,6 +42,22 @@ def input_size(cfg) -> tuple[int, int]:
     return size
 
 
+def training_data(cfg, model) -> dict | None:
+    """The training-step batch's source for ``h3o.bench.inputs.dataset_train_batch``: the prepared dataset at
+    ``cfg.data.root`` (its training split, evaluation transform, ``data.batch_size``) when it exists and holds
+    ``model``'s grid; else None (the synthetic batch)."""
+    from dataclasses import asdict
+
+    try:
+        meta = read_meta(cfg.data.root)
+    except (FileNotFoundError, ValueError):
+        return None
+    if tuple(meta.grid_shape) != tuple(model.grid.shape):
+        return None
+    return {"root": str(cfg.data.root), "split": cfg.data.train_split, "transform": asdict(cfg.data.transform),
+            "batch_size": int(cfg.data.batch_size)}
+
+
 def camera_count(cfg, given: int | None = None) -> tuple[int, str]:
     """(cameras of the measured or exported graph, where the number comes from): ``given``, else the camera
     rig of the prepared dataset at ``cfg.data.root`` (SemanticKITTI: 1), else the nuScenes rig's 6. The
@@ -103,7 +119,8 @@ def bench_amp(amp: str, machine: Machine, side_by_side: bool, log=print) -> tupl
 def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, amp: str = "auto",
               compile: bool = False, isolate: bool = True, label_size=None, train: bool = True,
               scaling: bool = True, log=print, ckpt: str | None = None, onnx: bool = True,
-              side_by_side: bool = False, fold_bn: bool = True, n_cams: int | None = None) -> dict:
+              side_by_side: bool = False, fold_bn: bool = True, n_cams: int | None = None,
+              train_rays: int | None = None, train_data: bool = True) -> dict:
     """Measure everything for ``cfg`` (a full ``h3o.config.schema.Config``); returns the result dict.
 
     ckpt: weights of an ``h3o.fit`` checkpoint (its own model config replaces ``cfg.model``).
@@ -113,6 +130,10 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
     ONNX Runtime folds them itself). amp: 'auto' (the device's precision), 'none', 'bf16', 'fp16'; on
     a CPU without native bf16 no bf16 is measured (``bench_amp``; ``res["bf16"]`` says so).
     n_cams: cameras per sample (default ``camera_count``: the dataset's, else 6).
+    train_rays: rays per sample of the training step (default ``cfg.model.renderer.rays_per_sample``, what
+    training renders; 0 = every labelled pixel). train_data: time the training step on the first batch
+    of the prepared dataset at ``cfg.data.root`` (its real label density) where it holds ``model``'s
+    grid (``training_data``), else on the synthetic batch.
     """
     machine = describe_machine("cuda" if device.startswith("cuda") else "cpu")
     amp, side_by_side, bf16_note = bench_amp(amp, machine, side_by_side, log)
@@ -180,9 +201,12 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
     res.update(bf16_summary(rows))
     res["train"], res["train_step_ratio_aux_vs_3d"] = None, None
     if train:
-        log(f"[bench] training steps (aux on every labelled pixel vs 3D only), labels {label_size}")
+        rays = model.renderer.rays_per_sample if train_rays is None else int(train_rays)
+        data = training_data(cfg, model) if train_data else None
+        log(f"[bench] training steps (aux at {rays or 'every labelled pixel'} rays per sample vs 3D only), "
+            + (f"batch from {data['root']}" if data else f"synthetic labels {label_size}"))
         tr = run_job("train", spec_for(model, image_size=list(image_size), label_size=list(label_size),
-                                        lidar_fraction=0.07, **common), isolate)
+                                        lidar_fraction=0.07, data=data, rays_per_sample=rays, **common), isolate)
         res["train"] = tr
         res["train_step_ratio_aux_vs_3d"] = tr["train_step_ratio_aux_vs_3d"]
         res["train_peak_mem_bytes_aux"] = tr.get("train_peak_mem_bytes_aux")
