@@ -18,3 +18,15 @@ SEMANTICKITTI_FREE = 0
 
 IGNORE_INDEX = 255
 """Label value meaning "no label" in every 2D and 3D label map."""
+
+MOVABLE_CLASSES = frozenset({
+    "bicycle", "bus", "car", "construction_vehicle", "motorcycle", "pedestrian", "trailer", "truck",  # Occ3D
+    "other-vehicle", "person", "bicyclist", "motorcyclist",  # SemanticKITTI
+})
+"""Classes whose objects may move between two frames: a neighbouring pose's label of them need not be
+where the current frame's volume holds the object (``data.neighbour_drop_dynamic``)."""
+
+
+def movable_ids(class_names: list[str]) -> list[int]:
+    """The ids of ``class_names`` that name a movable class (``MOVABLE_CLASSES``)."""
+    return [i for i, name in enumerate(class_names) if name in MOVABLE_CLASSES]

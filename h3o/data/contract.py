@@ -23,7 +23,10 @@ def to_contract(raw: dict, labels=DEFAULT_LABELS) -> dict:
     (N, 4, 4), ``occ`` int64 (X, Y, Z), ``mask_camera``/``mask_lidar`` bool (X, Y, Z), the map of each
     spec of ``labels`` in the raw sample (``LabelSpec.to_tensor``: ``depth`` (N, h, w), ``semantics``
     int64 (N, h, w), ``normals`` (N, 3, h, w), ...) with ``label_intrinsics`` (N, 3, 3), ``has_occ``
-    bool scalar (False: no 3D labels, ``occ`` all 255 and masks empty), ``token`` str.
+    bool scalar (False: no 3D labels, ``occ`` all 255 and masks empty), ``token`` str; for a raw sample
+    with ``neighbours`` also ``nb_cam2ego`` (K, N, 4, 4) (each neighbour camera in this sample's ego
+    frame), ``nb_label_intrinsics`` (K, N, 3, 3), ``nb_offsets`` int64 (K,) and ``nb_<key>`` (K, N, [C,] h, w)
+    for each spec.
     """
     img = torch.from_numpy(np.ascontiguousarray(raw["images"])).permute(0, 3, 1, 2).float() / 255.0
     out = {
@@ -41,6 +44,14 @@ def to_contract(raw: dict, labels=DEFAULT_LABELS) -> dict:
             if spec.key in raw:
                 out[spec.key] = spec.to_tensor(raw[spec.key])
         out["label_intrinsics"] = torch.as_tensor(np.asarray(raw["label_intrinsics"], np.float32))
+    nb = raw.get("neighbours")
+    if nb is not None:
+        out["nb_cam2ego"] = torch.as_tensor(np.asarray(nb["cam2ego"], np.float32))
+        out["nb_label_intrinsics"] = torch.as_tensor(np.asarray(nb["label_intrinsics"], np.float32))
+        out["nb_offsets"] = torch.as_tensor(np.asarray(nb["offsets"], np.int64))
+        for spec in labels:
+            if spec.key in nb:
+                out[f"nb_{spec.key}"] = spec.to_tensor(nb[spec.key])
     return out
 
 

@@ -54,11 +54,22 @@ class DataConfig:
     unaffected. 1.0 = all."""
     occ_label_seed: int = 0
     """Seed of the choice of ``occ_label_fraction``'s kept training samples."""
+    neighbour_views: int = 0
+    """Training only: also read the 2D labels of this many neighbouring poses per sample (the nearest in
+    time; docs/FORMAT.md, ``neighbours.npz``), which the renderer casts through the current volume
+    (``model.renderer.neighbour_weight``). 0 = the current cameras only."""
+    neighbour_drop_dynamic: bool = True
+    """In the neighbour views, clear the labels of pixels whose 2D semantics name a movable class (car,
+    pedestrian, ...): such an object may have moved between the frames."""
 
     def check(self) -> None:
         """Value checks run when the config is loaded (``h3o.config.load.load_config``)."""
-        if self.cache_mib < 0 or self.num_workers < 0:
-            raise ValueError(f"cache_mib and num_workers must be >= 0, got {self.cache_mib}, {self.num_workers}")
+        if self.cache_mib < 0 or self.num_workers < 0 or self.neighbour_views < 0:
+            raise ValueError(f"cache_mib, num_workers and neighbour_views must be >= 0, got {self.cache_mib}, {self.num_workers}, "
+                             f"{self.neighbour_views}")
+        if self.neighbour_views and self.transform.flip_prob > 0:
+            raise ValueError("neighbour_views: the horizontal flip (transform.flip_prob > 0) does not mirror neighbour views; "
+                             "set one of them to 0")
 
 
 def occ_label_tokens(cfg: DataConfig) -> set[str] | None:
@@ -182,7 +193,8 @@ class H3ODataModule(L.LightningDataModule):
             kept = occ_label_tokens(c)
             train_tf = Transform(c.transform, train=True, grid_range=grid_range, labels=self.labels)
             self.train_set = PreparedDataset(c.root, c.train_split, train_tf, c.limit_train, occ_tokens=kept, labels=self.labels,
-                                             cache_mib=c.cache_mib)
+                                             cache_mib=c.cache_mib, neighbours=c.neighbour_views,
+                                             drop_dynamic=c.neighbour_drop_dynamic)
             if kept is not None:
                 self._record_budget(kept)
             self.train_pool = None

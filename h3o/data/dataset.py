@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from h3o.data.aux_labels import DEFAULT_LABELS, label_keys
+from h3o.data.classes import movable_ids
 from h3o.data.contract import to_contract
 from h3o.data.prepared import load_raw_sample, read_meta, read_split
 
@@ -25,6 +26,22 @@ def occ_budget_tokens(tokens: list[str], fraction: float, seed: int = 0) -> set[
     k = int(round(float(fraction) * len(ordered)))
     perm = np.random.default_rng(int(seed)).permutation(len(ordered))
     return {ordered[i] for i in perm[:k]}
+
+
+def drop_neighbour_pixels(sample: dict, labels, class_ids: torch.Tensor) -> dict:
+    """``sample`` with every label of the neighbour-view pixels whose semantics (any semantic map among
+    ``labels``: LiDAR-projected or dense) hold one of ``class_ids`` cleared (``LabelSpec.drop``)."""
+    sem_keys = [f"nb_{s.key}" for s in labels if s.key in ("semantics", "semantics_dense") and f"nb_{s.key}" in sample]
+    if not sem_keys:
+        return sample
+    moving = torch.zeros(sample[sem_keys[0]].shape, dtype=torch.bool)
+    for k in sem_keys:
+        moving |= torch.isin(sample[k], class_ids)
+    out = dict(sample)
+    for s in labels:
+        if f"nb_{s.key}" in out:
+            out[f"nb_{s.key}"] = s.drop(out[f"nb_{s.key}"], ~moving)
+    return out
 
 
 class PreparedDataset(torch.utils.data.Dataset):
@@ -42,6 +59,10 @@ class PreparedDataset(torch.utils.data.Dataset):
         require_occ: refuse (ValueError naming it) a sample without 3D labels, e.g. in validation.
         labels: the ``LabelSpec`` of each 2D label map to read (the enabled heads'; default the three
             of the paper); empty reads no 2D labels.
+        neighbours: also read the labels of this many neighbouring poses per sample (``load_neighbours``;
+            the sample contract's ``nb_*`` keys).
+        drop_dynamic: in the neighbour views, clear every label of a pixel whose 2D semantics (LiDAR or
+            dense) name a movable class (``h3o.data.classes.movable_ids``): the object may have moved.
         cache_mib: keep decoded samples in memory, up to this many MiB (0 = read every sample from disk
             each time). Only where ``transform`` draws no randomness (``Transform.is_random``): an
             augmented sample differs at each read. Each DataLoader worker holds its own cache.
@@ -50,6 +71,7 @@ class PreparedDataset(torch.utils.data.Dataset):
     def __init__(
         self, root: str | Path, split: str, transform: Callable | None = None, limit: int = 0,
         occ_tokens: set[str] | None = None, require_occ: bool = False, labels=DEFAULT_LABELS, cache_mib: float = 0,
+        neighbours: int = 0, drop_dynamic: bool = True,
     ):
         self.root = Path(root)
         if not self.root.is_dir():
@@ -66,6 +88,8 @@ class PreparedDataset(torch.utils.data.Dataset):
         self.require_occ = require_occ
         self.labels = tuple(labels)
         label_keys(self.labels)
+        self.neighbours = int(neighbours)
+        self.dynamic_ids = torch.tensor(movable_ids(self.meta.class_names) if drop_dynamic else [], dtype=torch.int64)
         random = transform is not None and getattr(transform, "is_random", lambda: True)()
         self.cache_bytes = 0 if random else int(cache_mib * 2**20)
         self.cache: dict[int, dict] = {}
@@ -78,7 +102,7 @@ class PreparedDataset(torch.utils.data.Dataset):
     def raw(self, index: int) -> dict:
         token = self.tokens[index]
         drop = self.occ_tokens is not None and token not in self.occ_tokens
-        raw = load_raw_sample(self.root, token, self.meta, drop_occ=drop, labels=self.labels)
+        raw = load_raw_sample(self.root, token, self.meta, drop_occ=drop, labels=self.labels, neighbours=self.neighbours)
         if self.require_occ and not raw["has_occ"]:
             raise ValueError(
                 f"sample {token} of split '{self.split}' has no 3D labels (sample.json \"occ\" is null); "
@@ -93,6 +117,8 @@ class PreparedDataset(torch.utils.data.Dataset):
         if self.transform is not None:
             raw = self.transform(raw, index)
         sample = to_contract(raw, self.labels)
+        if self.neighbours and len(self.dynamic_ids):
+            sample = drop_neighbour_pixels(sample, self.labels, self.dynamic_ids)
         if self.cache_bytes:
             size = sum(v.nbytes for v in sample.values() if isinstance(v, torch.Tensor))
             if self._cached_bytes + size <= self.cache_bytes:

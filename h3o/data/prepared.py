@@ -127,6 +127,56 @@ def save_labels2d(path: str | Path, maps: dict, label_intrinsics, labels=DEFAULT
     save_npz_atomic(path, **arrays, label_intrinsics=np.asarray(label_intrinsics, np.float32))
 
 
+def save_neighbours(path: str | Path, views: dict, labels=DEFAULT_LABELS) -> None:
+    """Write ``neighbours.npz``: the 2D labels of K neighbouring poses of a sample (docs/FORMAT.md):
+    ``offsets`` (K,) int64 frame offsets (-1 = the previous frame), ``cam2ego`` (K, N, 4, 4) float32 each
+    neighbour camera's pose in the *current* sample's ego frame, ``label_intrinsics`` (K, N, 3, 3) float32,
+    and each spec's map (K, N, [C,] h, w) in its ``stored_dtype``, atomically."""
+    keys = label_keys(labels)
+    missing = [k for k in keys + ["offsets", "cam2ego", "label_intrinsics"] if k not in views]
+    if missing:
+        raise ValueError(f"{path}: neighbour views lack {missing}")
+    K = len(views["offsets"])
+    for k in keys + ["cam2ego", "label_intrinsics"]:
+        if len(views[k]) != K:
+            raise ValueError(f"{path}: neighbour '{k}' holds {len(views[k])} views, offsets {K}")
+    save_npz_atomic(path, offsets=np.asarray(views["offsets"], np.int64), cam2ego=np.asarray(views["cam2ego"], np.float32),
+                    label_intrinsics=np.asarray(views["label_intrinsics"], np.float32),
+                    **{spec.key: spec.to_stored(views[spec.key]) for spec in labels})
+
+
+def load_neighbours(root: str | Path, token: str, count: int, labels=DEFAULT_LABELS) -> dict | None:
+    """The ``count`` neighbouring poses of a sample nearest in time (by |offset|, the earlier first at a tie),
+    read from its ``neighbours.npz``: ``offsets`` (K,), ``cam2ego`` (K, N, 4, 4), ``label_intrinsics``
+    (K, N, 3, 3) and the map of every spec of ``labels`` (K, N, [C,] h, w). None for ``count`` 0.
+
+    Raises FileNotFoundError / ValueError naming the sample when it has no neighbour file, fewer than
+    ``count`` neighbours, or a file that does not match its cameras."""
+    if count <= 0:
+        return None
+    sdir, sj = _sample_json(root, token)
+    if not sj.get("neighbours"):
+        raise FileNotFoundError(f"sample {token}: data.neighbour_views={count} but the sample has no neighbour views "
+                                f"(sample.json names no \"neighbours\" file; the synthetic generator writes them with "
+                                f"data.synthetic.neighbours)")
+    path = _resolve(sdir, sj["neighbours"])
+    keys = label_keys(labels)
+    nb = _read_npz(path, keys + ["offsets", "cam2ego", "label_intrinsics"], token)
+    offsets = nb["offsets"]
+    if len(offsets) < count:
+        raise ValueError(f"sample {token}: data.neighbour_views={count} but {path} holds {len(offsets)} neighbour views")
+    pick = sorted(range(len(offsets)), key=lambda i: (abs(int(offsets[i])), int(offsets[i])))[:count]
+    out = {k: v[pick] for k, v in nb.items()}
+    n = len(sj["cameras"])
+    if out["cam2ego"].shape != (count, n, 4, 4) or out["label_intrinsics"].shape != (count, n, 3, 3):
+        raise ValueError(f"sample {token}: {path}: cam2ego {out['cam2ego'].shape} / label_intrinsics "
+                         f"{out['label_intrinsics'].shape} do not hold ({count}, {n}) views")
+    for spec in labels:
+        for k in range(count):
+            spec.check(out[spec.key][k], n, f"sample {token}: {path}: ")
+    return out
+
+
 def write_occ_labels(path: str | Path, semantics, mask_lidar, mask_camera) -> None:
     """Write 3D labels in the Occ3D layout: uint8 (X, Y, Z) arrays indexed [x, y, z]."""
     save_npz_atomic(
@@ -144,18 +194,22 @@ def write_sample_json(
     occ_path: str | None = "labels.npz",
     labels2d_path: str | None = "labels2d.npz",
     extra: dict | None = None,
+    neighbours_path: str | None = None,
 ) -> None:
     """Write ``sample.json`` last, atomically: its existence marks the sample complete.
 
     Each camera dict: ``name``, ``image`` (path), ``image_size`` [H, W], ``cam2img`` 3x3 at that size,
     ``cam2ego`` 4x4 (camera x right, y down, z forward -> ego frame of the 3D labels).
-    ``occ_path=None`` writes a sample without 3D labels (2D labels only).
+    ``occ_path=None`` writes a sample without 3D labels (2D labels only). ``neighbours_path``: the
+    sample's neighbouring-pose labels (``save_neighbours``), if it has them.
     """
     for c in cameras:
         missing = {"name", "image", "image_size", "cam2img", "cam2ego"} - set(c)
         if missing:
             raise ValueError(f"sample {token}: camera entry lacks {sorted(missing)}")
     d = {"token": token, "cameras": cameras, "occ": occ_path, "labels2d": labels2d_path}
+    if neighbours_path:
+        d["neighbours"] = neighbours_path
     if extra:
         d["extra"] = extra
     atomic_write_json(sample_dir(root, token) / "sample.json", d)
@@ -271,7 +325,7 @@ def _check_calibration(cams: list[dict], token: str) -> None:
 
 
 def load_raw_sample(root: str | Path, token: str, meta: DatasetMeta, drop_occ: bool = False,
-                    labels=DEFAULT_LABELS) -> dict:
+                    labels=DEFAULT_LABELS, neighbours: int = 0) -> dict:
     """Read one sample as stored, before any resizing or normalisation.
 
     Returns a dict with ``images`` uint8 (N, H, W, 3) numpy, ``intrinsics`` (N, 3, 3),
@@ -279,7 +333,8 @@ def load_raw_sample(root: str | Path, token: str, meta: DatasetMeta, drop_occ: b
     the 2D labels (the map of every spec of ``labels`` under its key, e.g. ``depth``, ``semantics``,
     ``normals``, and ``label_intrinsics``; none when ``labels`` is empty) and ``token``.
     A sample without 3D labels (sample.json "occ" null), or any sample when ``drop_occ`` (a
-    3D-label budget), gets ``unlabelled_occ`` and ``has_occ = False``.
+    3D-label budget), gets ``unlabelled_occ`` and ``has_occ = False``. With ``neighbours`` > 0 it also
+    holds ``neighbours``: the labels of that many neighbouring poses (``load_neighbours``).
     """
     sdir, sj = _sample_json(root, token)
     cams = sj["cameras"]
@@ -318,5 +373,7 @@ def load_raw_sample(root: str | Path, token: str, meta: DatasetMeta, drop_occ: b
         if len(set(sizes.values())) != 1:
             raise ValueError(f"sample {token}: {l2path}: 2D label maps of different sizes {sizes}")
         out.update(l2)
+    if neighbours:
+        out["neighbours"] = load_neighbours(root, token, neighbours, labels)
     return out
 

@@ -134,11 +134,15 @@ RAW_KEYS = frozenset({"token", "images", "intrinsics", "cam2ego", "occ", "mask_c
 
 def flip_sample(raw: dict, labels=DEFAULT_LABELS) -> dict:
     """The 3D horizontal flip: mirror the world in ego y and every image / label map horizontally.
+    A sample with neighbour views is refused (their poses and maps are not mirrored).
 
     ``labels``: the specs of the raw sample's 2D label maps; a map of a key no spec names is refused
     (it would stay unflipped, out of step with its image)."""
+    if raw.get("neighbours") is not None:
+        raise ValueError(f"flip_sample: sample {raw.get('token')} holds neighbour views, which the flip does not mirror "
+                         "(data.transform.flip_prob=0 with data.neighbour_views)")
     specs = {s.key: s for s in labels}
-    unknown = sorted(set(raw) - RAW_KEYS - set(specs))
+    unknown = sorted(set(raw) - RAW_KEYS - set(specs) - {"neighbours"})
     if unknown:
         raise ValueError(f"flip_sample: sample {raw.get('token')} holds {unknown}, which no LabelSpec of {sorted(specs)} "
                          f"says how to flip; pass the heads' specs")

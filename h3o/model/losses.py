@@ -28,24 +28,39 @@ def occupancy_ce(logits: Tensor, target: Tensor, mask: Tensor | None = None, cla
     return F.cross_entropy(logits, target, weight=class_weights, ignore_index=IGNORE_INDEX)
 
 
-def depth_l1(pred: Tensor, target: Tensor, valid: Tensor) -> Tensor:
-    """Mean absolute depth error over valid rays: pred, target (R,), valid (R,) bool."""
+def depth_l1(pred: Tensor, target: Tensor, valid: Tensor, weight: Tensor | None = None) -> Tensor:
+    """Mean absolute depth error over valid rays: pred, target (R,), valid (R,) bool; with ``weight`` (R,)
+    the weighted mean (each ray's error counts ``weight`` times)."""
     if not valid.any():
         return pred.sum() * 0.0
-    return (pred[valid] - target[valid]).abs().mean()
+    err = (pred[valid] - target[valid]).abs()
+    if weight is None:
+        return err.mean()
+    w = weight[valid].to(err.dtype)
+    return (w * err).sum() / w.sum().clamp_min(1e-12)
 
 
-def semantic_ce(logits: Tensor, target: Tensor, class_weights: Tensor | None = None) -> Tensor:
+def semantic_ce(logits: Tensor, target: Tensor, class_weights: Tensor | None = None, weight: Tensor | None = None) -> Tensor:
     """2D semantic cross-entropy over labelled rays: logits (R, K), target (R,) with 255 = no label;
-    optional class_weights (K,) (then the weighted mean, normalised by the labelled rays' weights)."""
+    optional class_weights (K,) (then the weighted mean, normalised by the labelled rays' weights) and
+    per-ray ``weight`` (R,) (each ray's term counts that many times, in the sum and in the normaliser)."""
     if not (target != IGNORE_INDEX).any():
         return logits.sum() * 0.0
     w = None if class_weights is None else class_weights.to(logits.dtype)
-    return F.cross_entropy(logits, target, weight=w, ignore_index=IGNORE_INDEX)
+    if weight is None:
+        return F.cross_entropy(logits, target, weight=w, ignore_index=IGNORE_INDEX)
+    labelled = target != IGNORE_INDEX
+    per_ray = F.cross_entropy(logits, target, weight=w, ignore_index=IGNORE_INDEX, reduction="none")
+    norm = weight.to(logits.dtype) * labelled.to(logits.dtype)
+    if w is not None:
+        norm = norm * w[target.clamp_max(logits.shape[1] - 1)]
+    return (per_ray * weight.to(logits.dtype)).sum() / norm.sum().clamp_min(1e-12)
 
 
-def normal_loss(pred: Tensor, target: Tensor, valid: Tensor, angular_weight: float = 1.0, l1_weight: float = 1.0) -> Tensor:
-    """MonoSDF-style normal loss: ``l1_weight * |n - n*|_1 + angular_weight * (1 - <n, n*>)``.
+def normal_loss(pred: Tensor, target: Tensor, valid: Tensor, angular_weight: float = 1.0, l1_weight: float = 1.0,
+                weight: Tensor | None = None) -> Tensor:
+    """MonoSDF-style normal loss: ``l1_weight * |n - n*|_1 + angular_weight * (1 - <n, n*>)``, the mean over
+    valid rays (weighted by ``weight`` (R,) when given).
 
     Args:
         pred, target: (R, 3) unit normals; valid: (R,) bool.
@@ -53,9 +68,11 @@ def normal_loss(pred: Tensor, target: Tensor, valid: Tensor, angular_weight: flo
     if not valid.any():
         return pred.sum() * 0.0
     p, t = pred[valid], target[valid]
-    l1 = (p - t).abs().sum(dim=-1).mean()
-    ang = (1.0 - (p * t).sum(dim=-1)).mean()
-    return l1_weight * l1 + angular_weight * ang
+    per_ray = l1_weight * (p - t).abs().sum(dim=-1) + angular_weight * (1.0 - (p * t).sum(dim=-1))
+    if weight is None:
+        return per_ray.mean()
+    w = weight[valid].to(per_ray.dtype)
+    return (w * per_ray).sum() / w.sum().clamp_min(1e-12)
 
 
 def lovasz_grad(gt_sorted: Tensor) -> Tensor:

@@ -107,6 +107,11 @@ class RendererConfig:
     25 m) trained worse where only the 2D labels act: without 3D labels the demo recipe (4 epochs, seed 0,
     ``conf/sweeps/initial_density.yaml``) predicted almost every voxel free, since at p_free near 1 the
     density's gradient with respect to the logits vanishes (d tau / d logit ~ 1 - p_free)."""
+    neighbour_weight: float = 0.3
+    """Loss weight of a ray from a neighbouring pose (``data.neighbour_views``: the batch's ``nb_*`` label
+    maps and poses, cast through the current volume like the current cameras' rays and drawn from the
+    same ``rays_per_sample`` budget) against 1 for the current cameras' rays (RenderOcc: 0.3). 0 = the
+    neighbour views are not rendered."""
     geometry_cache: int = 1024
     """Samples whose label geometry (LiDAR surface, beyond-grid mask) is kept between steps
     (``h3o.model.rays.GeometryCache``; 0 = recompute every step). It depends on a sample's labels and
@@ -129,8 +134,8 @@ class RendererConfig:
             raise ValueError(f"distortion_weight, min_weight and near must be >= 0, got {self.distortion_weight}, {self.min_weight}, {self.near}")
         if self.rays_per_sample < 0 or self.ray_chunk < 1:
             raise ValueError(f"rays_per_sample must be >= 0 and ray_chunk >= 1, got {self.rays_per_sample}, {self.ray_chunk}")
-        if self.geometry_cache < 0:
-            raise ValueError(f"geometry_cache must be >= 0, got {self.geometry_cache}")
+        if self.geometry_cache < 0 or self.neighbour_weight < 0:
+            raise ValueError(f"geometry_cache and neighbour_weight must be >= 0, got {self.geometry_cache}, {self.neighbour_weight}")
         if self.surface_closing < 0 or self.initial_density < 0:
             raise ValueError(f"surface_closing and initial_density must be >= 0, got {self.surface_closing}, {self.initial_density}")
         if self.density_from == "occupancy" and self.density_shift != 0:
@@ -266,6 +271,9 @@ class VolumeRenderer(nn.Module):
             head reports of its rays (``AuxHead.ray_stats``)}.
         """
         volumes = self._volumes(feats, logits, class_weights)
+        n_current = batch["cam2ego"].shape[1]
+        batch, view_weight = self.with_neighbours(batch)
+        neighbour_rays = 0
         labels = {name: batch[head.label_key] for name, head in self.heads.items()}
         B, N = batch["cam2ego"].shape[:2]
         h, w = next(iter(labels.values())).shape[-2:]
@@ -282,6 +290,7 @@ class VolumeRenderer(nn.Module):
         wants_entry = self._wants_entry_depth()
         lidar_depth = batch.get("depth")  # (B, N, h, w) camera-z metres, 0 = no label
         dist = []
+        ray_weight = []
         use_ckpt = self.cfg.checkpoint and torch.is_grad_enabled()
         for b in range(B):
             flat = usable[:, b].reshape(len(self.heads), -1)
@@ -293,6 +302,9 @@ class VolumeRenderer(nn.Module):
             if wants_entry:
                 d = lidar_depth[b].reshape(-1)[idx].to(dirs.dtype)
                 entry.append(first_occupied_depth(origins, dirs, d, surface[b], self.range_min, self.range_max, self.voxel_size))
+            if view_weight is not None:
+                ray_weight.append(view_weight[b, idx // (h * w)])
+                neighbour_rays += int((idx // (h * w) >= n_current).sum())
             for j, name in enumerate(self.heads):
                 lab = pixels_last(labels[name])[b]
                 targets[name].append(lab.reshape(N * h * w, *lab.shape[3:])[idx])
@@ -308,14 +320,18 @@ class VolumeRenderer(nn.Module):
             return {name: zero for name in self.heads} | ({"distortion": zero} if self.cfg.distortion_weight > 0 else {}), info
         info = {"num_rays": int(sum(d.numel() for d in dist))}
         entry_depth = torch.cat(entry) if entry else None
+        weight = torch.cat(ray_weight) if ray_weight else None
+        if weight is not None:
+            info["rays/neighbour"] = neighbour_rays
         for name, head in self.heads.items():
-            ctx = LossContext(keep=torch.cat(used[name]), class_weights=class_weights, entry_depth=entry_depth)
+            ctx = LossContext(keep=torch.cat(used[name]), class_weights=class_weights, entry_depth=entry_depth, weight=weight)
             rendered, target = at_least_fp32(torch.cat(outs[name])), torch.cat(targets[name])  # losses in fp32: under autocast a head's MLP output is bf16
             losses[name] = head.loss(rendered, target, ctx)
             info[f"rays/{name}"] = int(ctx.keep.sum())
             info |= head.ray_stats(name, rendered.detach(), target, ctx)
         if self.cfg.distortion_weight > 0:
-            losses["distortion"] = at_least_fp32(torch.cat(dist)).mean()
+            d = at_least_fp32(torch.cat(dist))
+            losses["distortion"] = d.mean() if weight is None else (weight.to(d.dtype) * d).sum() / weight.sum().clamp_min(1e-12)
         return losses, info
 
     def _wants_entry_depth(self) -> bool:
@@ -325,6 +341,25 @@ class VolumeRenderer(nn.Module):
     def _needs_surface(self) -> bool:
         """The LiDAR surface is walked to by the voxel-entry depth and by the beyond-grid rule of dense labels."""
         return self._wants_entry_depth() or self.cfg.beyond_grid == "ignore"
+
+    def with_neighbours(self, batch: dict) -> tuple[dict, Tensor | None]:
+        """The batch with its neighbour views (``nb_cam2ego`` (B, K, N, 4, 4), ``nb_label_intrinsics``, ``nb_<key>``
+        (B, K, N, ..., h, w)) appended as K x N more cameras after the N current ones, and each camera's ray
+        weight (B, N (1 + K)): 1 for a current camera, ``neighbour_weight`` for a neighbour's; (batch, None)
+        without neighbour views or with ``neighbour_weight`` 0."""
+        if "nb_cam2ego" not in batch or self.cfg.neighbour_weight <= 0:
+            return batch, None
+        B, N = batch["cam2ego"].shape[:2]
+        K = batch["nb_cam2ego"].shape[1]
+        merged = dict(batch)
+        for key in ["cam2ego", "label_intrinsics"] + sorted({hd.label_key for hd in self.heads.values()} | {"depth"}):
+            if key in batch and f"nb_{key}" in batch:
+                merged[key] = torch.cat([batch[key], batch[f"nb_{key}"].flatten(1, 2)], dim=1)
+            elif key in batch:
+                raise ValueError(f"renderer: the batch has neighbour views but no 'nb_{key}' for its '{key}' labels")
+        weight = torch.full((B, N * (1 + K)), float(self.cfg.neighbour_weight), device=batch["cam2ego"].device)
+        weight[:, :N] = 1.0
+        return merged, weight
 
     def label_geometry(self, batch: dict) -> tuple[Tensor | None, Tensor | None]:
         """(surface, kept) of a batch: the LiDAR surface (B, X, Y, Z) bool where a rule walks to it

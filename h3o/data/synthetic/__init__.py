@@ -61,6 +61,12 @@ class SyntheticConfig:
     seg_confusion: float = 0.05
     """Dense 2D semantics: probability that a region (an object, or a stuff class in one camera) is
     labelled as the class a segmenter confuses it with (car as truck, terrain as vegetation, ...)."""
+    neighbours: int = 0
+    """Neighbouring poses per sample whose 2D labels are rendered too (``neighbours.npz``,
+    ``h3o.data.synthetic.neighbours``): an even number, as many poses behind as ahead (6: t-3 .. t+3).
+    0 = none. The current pose's files do not change with it."""
+    neighbour_step_m: float = 2.5
+    """Metres the ego drives along its street between two neighbouring poses (2.5: 0.5 s at 18 km/h)."""
 
     def check(self) -> None:
         """Value checks run when the config is loaded (``h3o.config.load.load_config``)."""
@@ -96,6 +102,10 @@ def validate(cfg: SyntheticConfig) -> None:
         raise ValueError(f"seg_confusion: must lie in [0, 1], got {cfg.seg_confusion!r}")
     if not 0.0 <= float(cfg.seg_boundary_px) <= 32.0:
         raise ValueError(f"seg_boundary_px: must lie in [0, 32] pixels, got {cfg.seg_boundary_px!r}")
+    if not isinstance(cfg.neighbours, int) or cfg.neighbours < 0 or cfg.neighbours % 2 or cfg.neighbours > 12:
+        raise ValueError(f"neighbours: an even integer in [0, 12] (as many poses behind as ahead), got {cfg.neighbours!r}")
+    if not 0.0 < float(cfg.neighbour_step_m) <= 10.0:
+        raise ValueError(f"neighbour_step_m: must lie in (0, 10] metres, got {cfg.neighbour_step_m!r}")
 
 
 def tokens(cfg: SyntheticConfig) -> dict[str, list[str]]:
@@ -110,6 +120,7 @@ def _config_dict(cfg: SyntheticConfig) -> dict:
     d["label_noise"] = float(d["label_noise"])
     d["seg_boundary_px"] = float(d["seg_boundary_px"])
     d["seg_confusion"] = float(d["seg_confusion"])
+    d["neighbour_step_m"] = float(d["neighbour_step_m"])
     d["generator_version"] = GENERATOR_VERSION
     return d
 
@@ -133,7 +144,9 @@ def differing_fields(root: str | Path, cfg: SyntheticConfig) -> list[str] | None
     if stored is None:
         raise ValueError(f"out: {root} holds a dataset that was not made by the synthetic generator")
     want = _config_dict(cfg)
-    differ = [f.name for f in fields(SyntheticConfig) if stored.get(f.name) != want[f.name]]
+    # a field added since a dataset was written holds its default there (what that dataset was made with)
+    default = _config_dict(SyntheticConfig())
+    differ = [f.name for f in fields(SyntheticConfig) if stored.get(f.name, default[f.name]) != want[f.name]]
     if stored.get("generator_version", 1) != GENERATOR_VERSION:
         differ.append(f"generator_version ({stored.get('generator_version', 1)}, this code writes {GENERATOR_VERSION})")
     return differ

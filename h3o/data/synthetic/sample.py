@@ -12,9 +12,10 @@ from PIL import Image
 from h3o.core.geometry import GridConfig, pixel_rays, project_points, scale_intrinsics, voxel_centres
 from h3o.core.io import atomic_write_bytes
 from h3o.data.aux_labels import DEFAULT_LABELS, DENSE_SEMANTIC_LABELS
-from h3o.data.prepared import sample_dir, save_labels2d, write_occ_labels, write_sample_json
+from h3o.data.prepared import sample_dir, save_labels2d, save_neighbours, write_occ_labels, write_sample_json
 from h3o.data.rig import Rig, nuscenes_rig
 from h3o.data.synthetic.labels import point_voxels, visibility_mask, voxelise
+from h3o.data.synthetic.neighbours import ego_shift, moved_rig, neighbour_offsets, render_neighbour
 from h3o.data.synthetic.noise import corrupt
 from h3o.data.synthetic.raycast import camera_rects, candidate_pairs, cast, lidar_rects, prim_corners
 from h3o.data.synthetic.scene import sample_scene
@@ -164,7 +165,8 @@ def simulate(cfg, split: str, index: int, grid: GridConfig) -> dict:
     ``depth_lab``, ``sem_lab``, ``normals_lab`` (N, 3, h, w) camera frame), the LiDAR ``points`` (P, 3)
     ego frame with ``point_cls``, their per-camera visibility ``point_visible`` (N, P) bool, the sparse
     2D labels ``depth``, ``semantics``, the 3D labels ``semantics3d`` (clean), ``semantics3d_noisy``,
-    ``mask_lidar``, ``mask_camera`` and the object ids ``objects3d``.
+    ``mask_lidar``, ``mask_camera``, the object ids ``objects3d`` and ``neighbours`` (None, or with
+    ``cfg.neighbours``: the label maps of the neighbouring poses, ``h3o.data.prepared.save_neighbours``' arrays).
     """
     rng = sample_rng(cfg.seed, split, index)
     H, W = cfg.image_size
@@ -215,7 +217,21 @@ def simulate(cfg, split: str, index: int, grid: GridConfig) -> dict:
         centres = voxel_centres(grid.range_min, grid.voxel_size, grid.shape, dtype=torch.float64).numpy()
         noisy = corrupt(sem3d, obj3d, mask_lidar, centres, cfg.label_noise, sample_rng(cfg.seed, split, index, 3))
 
+    neighbours = None
+    if getattr(cfg, "neighbours", 0):
+        offsets = neighbour_offsets(cfg.neighbours)
+        views = []
+        for j, off in enumerate(offsets):
+            moved = moved_rig(rig, ego_shift(scene.ground.yaw, off * float(cfg.neighbour_step_m)))
+            maps = render_neighbour(scene, moved, K_lab, (H, W), (h, w), (_lidar_scan, _lidar_in_cameras, _rays, _camera_cells, sky_marked),
+                                    sample_rng(cfg.seed, split, index, 10 + j), cfg.seg_boundary_px, cfg.seg_confusion)
+            views.append((moved.cam2ego, maps))
+        neighbours = {"offsets": np.asarray(offsets, np.int64), "cam2ego": np.stack([c for c, _ in views]),
+                      "label_intrinsics": np.repeat(K_lab[None], len(offsets), 0),
+                      **{k: np.stack([m[k] for _, m in views]) for k in views[0][1]}}
+
     return {
+        "neighbours": neighbours,
         "rig": rig, "label_K": K_lab, "scene": scene, "images": images,
         "depth_img": hit_img["t"].reshape(N, H, W), "sem_img": hit_img["cls"].reshape(N, H, W),
         "depth_lab": hit_lab["t"].reshape(N, h, w), "sem_lab": hit_lab["cls"].reshape(N, h, w),
@@ -253,9 +269,12 @@ def write_sample(root: Path, token: str, s: dict) -> None:
     write_occ_labels(sdir / "labels.npz", s["semantics3d_noisy"], s["mask_lidar"], s["mask_camera"])
     maps = {"depth": s["depth"], "semantics": s["semantics"], "normals": s["normals_lab"], "semantics_dense": s["semantics_dense"]}
     save_labels2d(sdir / "labels2d.npz", maps, s["label_K"], (*DEFAULT_LABELS, DENSE_SEMANTIC_LABELS))
+    nb = s.get("neighbours")
+    if nb is not None:
+        save_neighbours(sdir / "neighbours.npz", nb, (*DEFAULT_LABELS, DENSE_SEMANTIC_LABELS))
     counts = np.bincount(s["semantics3d_noisy"].ravel(), minlength=18)
     write_sample_json(root, token, cams, extra={
         "lidar2ego": np.round(rig.lidar2ego, 10).tolist(),
         "lidar_points": int(len(s["points"])),
         "voxels_per_class": counts[:17].astype(int).tolist(),
-    })
+    }, neighbours_path="neighbours.npz" if nb is not None else None)

@@ -76,11 +76,14 @@ class LossContext:
             enters a voxel holding a LiDAR point of the sample (``h3o.model.raymarch.first_occupied_depth``),
             else 0; computed only for a head with ``wants_entry_depth`` (the walk to the sample's LiDAR
             surface, ``h3o.model.rays.lidar_surface``).
+        weight: (R,) or None: each ray's weight in the loss's mean (a neighbouring pose's rays count
+            ``model.renderer.neighbour_weight``, the current cameras' 1); None = all 1.
     """
 
     keep: Tensor | None = None
     class_weights: Tensor | None = None
     entry_depth: Tensor | None = None
+    weight: Tensor | None = None
 
     def mask(self, valid: Tensor) -> Tensor:
         """``valid`` (R,) bool restricted to the kept rays."""

@@ -101,7 +101,7 @@ class DepthHead(AuxHead):
         else:
             goal = target
         goal = torch.where(free, rendered[:, 1].to(goal.dtype), goal)
-        return depth_l1(rendered[:, 0], goal, surf | free)
+        return depth_l1(rendered[:, 0], goal, surf | free, ctx.weight if ctx is not None else None)
 
     def ray_stats(self, name: str, rendered: Tensor, target: Tensor, ctx: LossContext) -> dict[str, float]:
         """Free-space rays supervised, and the mean rendered and LiDAR depth (m) of the surface rays."""

@@ -74,7 +74,7 @@ class NormalHead(AuxHead):
         valid = (target != 0).any(dim=-1)
         if ctx is not None:
             valid = ctx.mask(valid)
-        return normal_loss(rendered, target, valid, self.cfg.angular_weight, self.cfg.l1_weight)
+        return normal_loss(rendered, target, valid, self.cfg.angular_weight, self.cfg.l1_weight, ctx.weight if ctx is not None else None)
 
     def score_metric(self, num_classes: int, free_id: int) -> NormalScores:
         return NormalScores()

@@ -102,7 +102,7 @@ class SemanticHead(AuxHead):
             return semantic_ce(rendered, target)
         if ctx.keep is not None:
             target = target.masked_fill(~ctx.keep, IGNORE_INDEX)
-        return semantic_ce(rendered, target, ctx.class_weights if self.cfg.class_weighted else None)
+        return semantic_ce(rendered, target, ctx.class_weights if self.cfg.class_weighted else None, ctx.weight)
 
     def score_metric(self, num_classes: int, free_id: int) -> SemanticScores2D:
         return SemanticScores2D(num_classes, free_id)
