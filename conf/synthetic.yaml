@@ -5,7 +5,8 @@
 # - no native bf16 (AVX2 only, e.g. AMD Zen 3): fp32, where a step costs several times more, so
 #   5 epochs = 320 steps (trainer.by_precision below; give trainer.max_epochs=16
 #   trainer.check_val_every_n_epoch=16 for the full recipe, about 25 minutes there).
-# 128 training scenes, 1024 rays per sample drawn from the most-labelled pixels first, one validation
+# 128 training scenes decoded once into memory (no loader workers: they would share the 2 cores with
+# training), 1024 rays per sample shared equally by the heads' supervised pixels, one validation
 # at the end (it renders the full reconstruction maps), and four options beyond the paper
 # (docs/MODEL.md): density and 2D semantics rendered from the occupancy logits, a Lovasz-softmax
 # term, voxel coordinates and a half-resolution level in the 3D head.
@@ -21,7 +22,8 @@ data:
     image_size: [96, 176]
     label_size: [48, 88]
   batch_size: 2
-  num_workers: 2
+  num_workers: 0
+  cache_mib: 1024
 model:
   num_classes: 18
   grid: {range_min: [-25.6, -25.6, -1.0], range_max: [25.6, 25.6, 5.4], voxel_size: 0.8}

@@ -389,3 +389,34 @@ def test_supervision_counts_by_hand():
     # the closed wall holds column 2's rays except the bottom row's, whose layer lost column 3's point to
     # beyond the grid (4 pixels); columns 0 and 4 see no LiDAR voxel
     assert c["dense_only_kept"] == 4 and c["dense_only_inside"] == 10 and c["dense_only_kept_inside"] == 4
+
+
+def test_class_balanced_draw_weights_and_prefers_rare_classes():
+    """RenderOcc's weights exp(0.005 (max N_c / N_c - 1)) by hand, and a class 1000 times rarer than the road
+    weighing e^(0.005 * 999) = 148 times as much per pixel (uniform: the same)."""
+    from h3o.model.rays import class_balanced_weights
+
+    classes = torch.tensor([0, 0, 0, 1, 255, 1])
+    cand = torch.tensor([True, True, True, True, True, False])
+    w = class_balanced_weights(classes, cand)
+    assert torch.allclose(w, torch.tensor([1.0, 1.0, 1.0, math.exp(0.005 * 2), 1.0, 0.0], dtype=torch.float64))
+    classes = torch.cat([torch.zeros(10000, dtype=torch.long), torch.ones(10, dtype=torch.long)])
+    usable = torch.ones(1, classes.numel(), dtype=torch.bool)
+    g = torch.Generator().manual_seed(0)
+    rare = {m: sum(int((draw_rays(usable, 100, m, g, classes) >= 10000).sum()) for _ in range(40)) for m in ("balanced", "uniform")}
+    # a rare pixel's share of the weight is e^(0.005 * 999) / (10000 + 10 e^(0.005 * 999)) = 1.29 %: drawn in 100
+    # draws without replacement with probability about 1 - (1 - 0.0129)^100 = 0.72, so ~7.2 of the 10 per draw
+    # (uniform: 100 / 10010 each, 0.1 per draw)
+    assert 230 < rare["balanced"] < 350 and rare["uniform"] < 20
+    idx = draw_rays(usable, 100, "balanced", g, classes)
+    assert idx.numel() == 100 and idx.unique().numel() == 100  # without replacement
+    with pytest.raises(ValueError, match="balanced needs a semantic"):
+        draw_rays(usable, 10, "balanced")
+    r = renderer(AuxConfig(semantics=SemanticHeadConfig(class_weighted=False)), rays_per_sample=8, ray_draw="balanced").train()
+    T, K = camera()
+    sem = torch.zeros(1, 1, 5, 5, dtype=torch.long)
+    sem[..., 0, 0] = 3  # one pixel of a rare class
+    batch = {"cam2ego": T, "label_intrinsics": K, "depth": torch.full((1, 1, 5, 5), 3.0), "semantics": sem,
+             "normals": F.normalize(torch.randn(1, 1, 3, 5, 5), dim=2)}
+    _, info = r(torch.zeros(1, 4, 40, 40, 10), batch)
+    assert info["num_rays"] == 8 and info["rays/semantics"] == 8

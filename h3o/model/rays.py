@@ -10,10 +10,28 @@ from torch import Tensor
 from h3o.core.geometry import grid_shape, pixel_rays
 from h3o.model.raymarch import first_entry, point_voxel_grid, ray_box_intersect
 
-DRAW_MODES = ("per_head", "most_labelled", "uniform")
+DRAW_MODES = ("per_head", "most_labelled", "uniform", "balanced")
+
+BALANCE_STRENGTH = 0.005
+"""lambda of the class-balanced draw's weight exp(lambda (max_c N_c / N_c - 1)) (RenderOcc's value)."""
 
 
-def draw_rays(usable: Tensor, k: int, mode: str = "per_head", generator: torch.Generator | None = None) -> Tensor:
+def class_balanced_weights(classes: Tensor, candidates: Tensor, strength: float = BALANCE_STRENGTH) -> Tensor:
+    """(P,) float draw weights of the ``candidates`` (P,) bool pixels from their classes (P,) int64 (255 = none):
+    ``exp(strength x (max_c N_c / N_c - 1))`` with N_c the candidates of class c, so the most frequent class
+    weighs 1 and a class k times rarer ``exp(strength (k - 1))``; a pixel without a class weighs 1, one
+    outside the candidates 0."""
+    labelled = candidates & (classes != 255)
+    w = candidates.to(torch.float64)
+    if labelled.any():
+        counts = torch.bincount(classes[labelled], minlength=int(classes[labelled].max()) + 1).to(torch.float64)
+        ratio = counts.max() / counts.clamp_min(1.0)
+        w[labelled] = torch.exp(strength * (ratio[classes[labelled]] - 1.0))
+    return w
+
+
+def draw_rays(usable: Tensor, k: int, mode: str = "per_head", generator: torch.Generator | None = None,
+              classes: Tensor | None = None) -> Tensor:
     """Indices of at most ``k`` pixels drawn at random among those some head may use.
 
     Args:
@@ -22,8 +40,10 @@ def draw_rays(usable: Tensor, k: int, mode: str = "per_head", generator: torch.G
         mode: 'per_head' (each head's usable pixels get an equal share, ``k // H`` rays at least where
             it has that many: a head whose pixels are also another's is not crowded out, and one whose
             pixels are few keeps all of them, the rest of its share going to the others),
-            'most_labelled' (pixels used by the most heads first, random within a count) or
-            'uniform' (at random among pixels used by any head).
+            'most_labelled' (pixels used by the most heads first, random within a count),
+            'uniform' (at random among pixels used by any head) or 'balanced' (without replacement with
+            probability proportional to ``class_balanced_weights``: rare classes more often, RenderOcc's draw).
+        classes: (P,) int64 class of each pixel (255 = none), for 'balanced'.
     Returns:
         (min(k, usable pixels),) int64 pixel indices (every usable pixel, in index order, when k = 0
         or there are at most k of them).
@@ -37,6 +57,11 @@ def draw_rays(usable: Tensor, k: int, mode: str = "per_head", generator: torch.G
     key = torch.rand(usable.shape[1], device=usable.device, generator=generator)
     if mode == "uniform":
         return idx[key[idx].argsort()[:k]]
+    if mode == "balanced":
+        if classes is None:
+            raise ValueError("model.renderer.ray_draw=balanced needs a semantic label map (semantics or semantics_dense)")
+        w = class_balanced_weights(classes.reshape(-1), any_usable)
+        return torch.multinomial(w, k, replacement=False, generator=generator).sort().values
     if mode == "most_labelled":
         count = usable.sum(0)
         order = (key[idx] - count[idx].to(key.dtype)).argsort()  # a larger count always sorts first; ties at random

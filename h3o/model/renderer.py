@@ -89,8 +89,10 @@ class RendererConfig:
     by ``beyond_grid``; drawn after that rule, so no drawn ray is masked out of every loss): 'per_head'
     (each head's pixels get an equal share of the rays: with LiDAR-projected and dense 2D semantics,
     the dense-only pixels are drawn too), 'most_labelled' (pixels labelled by the most heads first: on
-    the synthetic data every ray then goes to LiDAR pixels, and a dense-only pixel is never drawn) or
-    'uniform' (at random among the supervised pixels)."""
+    the synthetic data every ray then goes to LiDAR pixels, and a dense-only pixel is never drawn),
+    'uniform' (at random among the supervised pixels) or 'balanced' (rare classes more often: without
+    replacement, probability exp(0.005 (max_c N_c / N_c - 1)) of the pixel's class count N_c in the sample,
+    RenderOcc's; the class from the dense 2D semantics where the batch has them, else the LiDAR ones)."""
     surface_closing: int = 2
     """The LiDAR surface that ``model.aux.depth.target: voxel_entry`` and the beyond-grid rule of dense
     labels walk to: the voxels holding a back-projected LiDAR label point, closed in each z layer by
@@ -294,7 +296,7 @@ class VolumeRenderer(nn.Module):
         use_ckpt = self.cfg.checkpoint and torch.is_grad_enabled()
         for b in range(B):
             flat = usable[:, b].reshape(len(self.heads), -1)
-            idx = draw_rays(flat, k, self.cfg.ray_draw)
+            idx = draw_rays(flat, k, self.cfg.ray_draw, classes=self._pixel_classes(batch, b))
             if idx.numel() == 0:
                 continue
             idx, origins, dirs, cam_rot, jitter = self._rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w), idx,
@@ -341,6 +343,17 @@ class VolumeRenderer(nn.Module):
     def _needs_surface(self) -> bool:
         """The LiDAR surface is walked to by the voxel-entry depth and by the beyond-grid rule of dense labels."""
         return self._wants_entry_depth() or self.cfg.beyond_grid == "ignore"
+
+    def _pixel_classes(self, batch: dict, b: int) -> Tensor | None:
+        """(N h w,) int64 class of each label pixel of sample ``b`` for the class-balanced draw: the dense 2D
+        semantics where the batch has them (every surface pixel), else the LiDAR ones; None unless
+        ``ray_draw: balanced``."""
+        if self.cfg.ray_draw != "balanced":
+            return None
+        for key in ("semantics_dense", "semantics"):
+            if key in batch:
+                return batch[key][b].reshape(-1)
+        return None
 
     def with_neighbours(self, batch: dict) -> tuple[dict, Tensor | None]:
         """The batch with its neighbour views (``nb_cam2ego`` (B, K, N, 4, 4), ``nb_label_intrinsics``, ``nb_<key>``

@@ -26,6 +26,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--jitter-rig", action="store_true", help="perturb the camera calibration per sample")
     p.add_argument("--seg-boundary-px", type=float, default=d.seg_boundary_px, help="dense 2D semantics: largest boundary displacement (label pixels)")
     p.add_argument("--seg-confusion", type=float, default=d.seg_confusion, help="dense 2D semantics: probability of a region's class confusion, 0..1")
+    p.add_argument("--neighbours", type=int, default=d.neighbours,
+                   help="also render the 2D labels of this many neighbouring poses per sample (even: as many behind as ahead)")
+    p.add_argument("--neighbour-step-m", type=float, default=d.neighbour_step_m, help="metres the ego drives between two poses")
     p.add_argument("--workers", type=int, default=1, help="parallel processes")
     p.add_argument("--preview", action="store_true", help="also write PNG mosaics of a few samples to OUT/preview/")
     return p.parse_args(argv)
@@ -40,7 +43,8 @@ def main(argv=None) -> int:
     a = parse(argv)
     cfg = SyntheticConfig(train=a.train, val=a.val, seed=a.seed, grid=a.grid, image_size=list(a.image_size),
                           label_size=list(a.label_size), label_noise=a.label_noise, jitter_rig=a.jitter_rig,
-                          seg_boundary_px=a.seg_boundary_px, seg_confusion=a.seg_confusion)
+                          seg_boundary_px=a.seg_boundary_px, seg_confusion=a.seg_confusion, neighbours=a.neighbours,
+                          neighbour_step_m=a.neighbour_step_m)
     out = Path(a.out)
     try:
         validate(cfg)

@@ -1,0 +1,31 @@
+# Neighbouring views in RenderOcc's ablation form (its Table III), 2D labels only: dense 2D semantics
+# alone -> + rendered depth -> + rays from K = 2 and 6 neighbouring poses -> + the class-balanced draw;
+# then the K = 6 setting with the balanced draw at 3D-label fractions 0.2 and 1 against the same
+# without neighbours. All on the synthetic benchmark with 6 neighbour views per sample
+# (conf/experiments/neighbour_views.yaml's folder; K = 0 arms ignore them), 3 seeds.
+#   python -m h3o.sweep conf/sweeps/neighbour_views.yaml [--dry-run] [--seeds 0] [--publish]
+# The demo config at 4 epochs (256 updates), rays drawn from one budget of 1024 per sample over all views.
+name: neighbour_views
+description: >
+  2D-only: semantics / + depth / + neighbours K=2, 6 / + balanced draw; K=6 + balanced at 3D-label
+  fractions 0.2 and 1 against K=0; synthetic benchmark with neighbour labels, demo config at 4 epochs.
+base: [conf/synthetic.yaml, conf/experiments/depth_voxel_entry.yaml, conf/experiments/dense_semantics.yaml,
+       conf/experiments/neighbour_views.yaml]
+overrides:
+  - trainer.max_epochs=4
+  - trainer.check_val_every_n_epoch=4
+  - trainer.log_every_n_steps=8
+  - trainer.progress_bar=false
+seeds: [0, 1, 2]
+out_dir: runs/sweeps/neighbour_views
+variants:
+  f0_sem: [data.occ_label_fraction=0.0, data.neighbour_views=0, model.aux.depth=null, model.aux.normals=null]
+  f0_sem_depth: [data.occ_label_fraction=0.0, data.neighbour_views=0, model.aux.normals=null]
+  f0_sem_depth_nb2: [data.occ_label_fraction=0.0, data.neighbour_views=2, model.aux.normals=null]
+  f0_sem_depth_nb6: [data.occ_label_fraction=0.0, data.neighbour_views=6, model.aux.normals=null]
+  f0_sem_depth_nb6_bal: [data.occ_label_fraction=0.0, data.neighbour_views=6, model.aux.normals=null,
+                         model.renderer.ray_draw=balanced]
+  f0.2_nb0: [data.occ_label_fraction=0.2, data.neighbour_views=0]
+  f0.2_nb6_bal: [data.occ_label_fraction=0.2, data.neighbour_views=6, model.renderer.ray_draw=balanced]
+  f1_nb0: [data.occ_label_fraction=1.0, data.neighbour_views=0]
+  f1_nb6_bal: [data.occ_label_fraction=1.0, data.neighbour_views=6, model.renderer.ray_draw=balanced]
