@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 import torch
 from PIL import Image
 from tqdm import tqdm
@@ -169,6 +170,25 @@ def run_conversion(
             f"stopped at a bad sample (rerun to resume, or pass --skip-bad): {stop}", summary
         )
     return summary
+
+
+def nearest_offsets(count: int, before: int, after: int) -> list[int]:
+    """The ``count`` frame offsets nearest to the current frame, taken in the order -1, +1, -2, +2, ...
+    from those that exist (``before`` frames before it, ``after`` after it), sorted ascending. At a
+    sequence's edge the other side makes up the count; fewer come back only when ``before + after < count``."""
+    if count < 0:
+        raise ValueError(f"neighbours: a count >= 0, got {count}")
+    order = [o for m in range(1, max(before, after) + 1) for o in (-m, m) if -before <= o <= after]
+    return sorted(order[:count])
+
+
+def neighbour_views(offsets: list[int], cam2ego: list[np.ndarray], label_intrinsics: list[np.ndarray],
+                    maps: list[dict]) -> dict:
+    """The arrays of ``h3o.data.prepared.save_neighbours`` from K views: ``offsets`` (K,) int64,
+    ``cam2ego`` (K, N, 4, 4) each view's cameras in the current ego frame, ``label_intrinsics``
+    (K, N, 3, 3), and every key of ``maps`` (K dicts of (N, [C,] h, w) maps) stacked to (K, N, [C,] h, w)."""
+    return {"offsets": np.asarray(offsets, np.int64), "cam2ego": np.stack(cam2ego),
+            "label_intrinsics": np.stack(label_intrinsics), **{k: np.stack([m[k] for m in maps]) for k in maps[0]}}
 
 
 def convert_splits(

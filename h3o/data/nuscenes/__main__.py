@@ -18,12 +18,15 @@ def main(argv=None) -> int:
     p.add_argument("--version", default="v1.0-trainval", choices=sorted(VERSION_SPLITS))
     p.add_argument("--out", required=True, help="prepared-dataset folder to write")
     p.add_argument("--sweeps", type=int, default=0, help="also project K previous LiDAR sweeps (depth only)")
+    p.add_argument("--neighbours", type=int, default=0, help="also write neighbours.npz: the 2D labels of the K nearest "
+                   "keyframes of the scene (-1, +1, -2, ...), their cameras in the current ego frame")
     p.add_argument("--seg-dir", help="per-camera 2D semantic maps in Occ3D classes (a segmenter's output), laid out "
                    "like --normals-dir: D/<sample_data filename without suffix>.png|.npy -> labels2d.npz semantics_dense")
     add_conversion_args(p, DEFAULT_LABEL_SIZE, "precomputed normal maps (see docs/DATASETS.md)")
     a = p.parse_args(argv)
     return run_cli(lambda: convert(a.nusc_root, a.occ3d_gts, a.version, a.out, tuple(a.label_size),
-                                   a.normals_dir, a.sweeps, a.skip_bad, a.workers, a.limit, a.seg_dir), a.verbose)
+                                   a.normals_dir, a.sweeps, a.skip_bad, a.workers, a.limit, a.seg_dir,
+                                   a.neighbours), a.verbose)
 
 
 if __name__ == "__main__":

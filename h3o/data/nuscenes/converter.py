@@ -1,7 +1,8 @@
 """Occ3D-nuScenes converter: nuScenes JSON tables + Occ3D ground truth -> the prepared format.
 
     python -m h3o.data.nuscenes --nusc-root R --occ3d-gts G --version v1.0-trainval --out PREPARED \
-        [--label-size 225 400] [--normals-dir D] [--seg-dir D] [--sweeps K] [--skip-bad] [--workers K] [--limit N]
+        [--label-size 225 400] [--normals-dir D] [--seg-dir D] [--sweeps K] [--neighbours K] [--skip-bad] \
+        [--workers K] [--limit N]
 
 Reads nuScenes' own tables (``R/<version>/{scene,sample,sample_data,calibrated_sensor,ego_pose,
 sensor,category,lidarseg}.json``) without nuscenes-devkit. Images and the Occ3D ``labels.npz`` are
@@ -10,6 +11,13 @@ referenced in place (absolute paths in ``sample.json``); only the 2D labels are 
 Frames: the 3D grid of Occ3D lives in the ego frame at the keyframe's LiDAR timestamp, so each
 camera's ``cam2ego`` is ``inv(ego2global_lidar) @ ego2global_cam @ cam2ego_calib`` (the cameras fire
 up to ~40 ms apart from the LiDAR while the car moves). See docs/DATASETS.md.
+
+Neighbours (``--neighbours K``): ``neighbours.npz`` holds the 2D labels of the K keyframes of the scene
+nearest to the sample (offsets -1, +1, -2, +2, ... along ``sample.prev`` / ``sample.next``; near a
+scene's start or end the other side makes up the K, and a scene with fewer than K other keyframes gives
+fewer views, no file when it has none). Each is made as that keyframe's own ``labels2d.npz`` is, its
+cameras' ``cam2ego`` carried into the current ego frame: ``inv(ego2global_key) @ ego2global_nb @
+cam2ego_nb``, both ego2global those of the keyframes' LIDAR_TOP.
 """
 
 from __future__ import annotations
@@ -27,6 +35,8 @@ from h3o.data.convert import (
     SampleError,
     convert_splits,
     image_size,
+    nearest_offsets,
+    neighbour_views,
 )
 from h3o.data.lidar2d import (
     estimate_normals,
@@ -41,6 +51,7 @@ from h3o.data.prepared import (
     DatasetMeta,
     sample_dir,
     save_labels2d,
+    save_neighbours,
     write_meta,
     write_sample_json,
 )
@@ -96,6 +107,8 @@ class NuScenesConverter:
     normals_dir: Path | None = None
     sweeps: int = 0
     seg_dir: Path | None = None
+    neighbours: int = 0
+    """Write ``neighbours.npz``: the 2D labels of this many nearest keyframes of the scene (0: none)."""
 
     def occ_path(self, token: str) -> Path:
         return self.occ3d_gts / self.scene_of[token] / token / "labels.npz"
@@ -151,7 +164,10 @@ class NuScenesConverter:
             prev = s["prev"]
         return np.concatenate(xyz), np.concatenate(lab)
 
-    def camera(self, token: str, ch: str, key_e2g: np.ndarray) -> dict:
+    def camera_pose(self, token: str, ch: str, ref_e2g: np.ndarray) -> dict:
+        """Camera ``ch`` of keyframe ``token`` without its image: ``name``, ``cam2img`` (3, 3), ``cam2ego``
+        (4, 4) to the ego frame whose ego2global is ``ref_e2g`` (4, 4), ``image_size`` [H, W] as
+        sample_data records it, ``sample_data_token``, ``timestamp`` and ``_filename``."""
         T = self.tables
         sd_tok = T.keyframe_sd.get((token, ch))
         if sd_tok is None:
@@ -163,17 +179,22 @@ class NuScenesConverter:
             raise SampleError(f"sample {token}: calibrated_sensor {cs['token']} ({ch}) camera_intrinsic "
                               f"has shape {K.shape}, expected (3, 3)")
         c2e, c_e2g = T.sd_pose(sd_tok)
-        cam2keyego = inv_rigid(key_e2g) @ c_e2g @ c2e
-        path = (T.root / sd["filename"]).resolve()
+        cam2refego = inv_rigid(ref_e2g) @ c_e2g @ c2e
+        size = [sd["height"], sd["width"]] if sd.get("width") and sd.get("height") else None
+        return {"name": ch, "image_size": size, "cam2img": K.tolist(), "cam2ego": cam2refego.tolist(),
+                "sample_data_token": sd_tok, "timestamp": sd["timestamp"], "_filename": sd["filename"]}
+
+    def camera(self, token: str, ch: str, key_e2g: np.ndarray) -> dict:
+        """``camera_pose`` with the image: its absolute path, and its size read from the file (checked
+        against sample_data)."""
+        c = self.camera_pose(token, ch, key_e2g)
+        path = (self.tables.root / c["_filename"]).resolve()
         W, H = image_size(path, f"sample {token}: ")
-        if sd.get("width") and (sd["width"], sd["height"]) != (W, H):
+        if c["image_size"] and c["image_size"] != [H, W]:
             raise SampleError(f"sample {token}: image {path} is {W}x{H}, sample_data says "
-                              f"{sd['width']}x{sd['height']}")
-        return {
-            "name": ch, "image": str(path), "image_size": [H, W], "cam2img": K.tolist(),
-            "cam2ego": cam2keyego.tolist(), "sample_data_token": sd_tok, "timestamp": sd["timestamp"],
-            "_filename": sd["filename"],
-        }
+                              f"{c['image_size'][1]}x{c['image_size'][0]}")
+        name, rest = c.pop("name"), c
+        return {"name": name, "image": str(path), **rest, "image_size": [H, W]}
 
     def normals(self, token, cams, depth, label_K, notes) -> np.ndarray:
         if self.normals_dir is None:
@@ -187,18 +208,21 @@ class NuScenesConverter:
         return camera_maps(self.seg_dir, token, cams, (".png", ".npy"),
                            lambda p, what: load_label_map(p, self.label_size, OCC3D_FREE, what))
 
-    def __call__(self, token: str) -> list[str]:
-        T = self.tables
-        notes: list[str] = []
-        occ_path = self.check_occ(token)
-        lidar_sd = T.keyframe_sd.get((token, "LIDAR_TOP"))
+    def lidar_pose(self, token: str) -> tuple[str, np.ndarray]:
+        """(LIDAR_TOP keyframe sample_data token, its ego2global (4, 4)) of keyframe ``token``."""
+        lidar_sd = self.tables.keyframe_sd.get((token, "LIDAR_TOP"))
         if lidar_sd is None:
             raise SampleError(f"sample {token}: no LIDAR_TOP keyframe in sample_data.json")
-        _, key_e2g = T.sd_pose(lidar_sd)
-        cams = [self.camera(token, ch, key_e2g) for ch in CAMERAS]
+        return lidar_sd, self.tables.sd_pose(lidar_sd)[1]
+
+    def labels2d(self, token: str, lidar_sd: str, cams: list[dict], notes: list[str]):
+        """The 2D labels of keyframe ``token`` in its cameras ``cams`` (their ``cam2ego`` in the ego frame
+        of its LiDAR): ``maps`` (every spec's (N, [C,] h, w) map), ``label_K`` (N, 3, 3), the specs and the
+        LiDAR points per camera (N,)."""
         xyz, labels = self.points(token, lidar_sd, notes)
         cam2ego = np.stack([np.asarray(c["cam2ego"]) for c in cams])
-        label_K = np.stack([label_intrinsics_for(c["cam2img"], c["image_size"], self.label_size) for c in cams])
+        sizes = [c["image_size"] or self.image_size_of(token, c) for c in cams]
+        label_K = np.stack([label_intrinsics_for(c["cam2img"], hw, self.label_size) for c, hw in zip(cams, sizes)])
         depth, sem, counts = project_lidar_labels(xyz, labels, cam2ego, label_K, self.label_size)
         normals = self.normals(token, cams, depth, label_K, notes)
         maps = {"depth": depth, "semantics": sem, "normals": normals}
@@ -206,19 +230,77 @@ class NuScenesConverter:
         if self.seg_dir is not None:
             maps["semantics_dense"] = self.dense_semantics(token, cams)
             specs = (*DEFAULT_LABELS, DENSE_SEMANTIC_LABELS)
+        return maps, label_K, specs, counts
+
+    def image_size_of(self, token: str, cam: dict) -> list[int]:
+        """[H, W] of a camera whose sample_data record gives no size: read from its image."""
+        W, H = image_size((self.tables.root / cam["_filename"]).resolve(), f"sample {token}: ")
+        return [H, W]
+
+    def scene_neighbours(self, token: str) -> list[tuple[int, str]]:
+        """(offset, keyframe token) of the ``neighbours`` keyframes of ``token``'s scene nearest to it,
+        along the samples' ``prev`` / ``next`` chain (``nearest_offsets``), in ascending offset."""
+        chains = {}
+        for side, key in ((-1, "prev"), (1, "next")):
+            chain, tok = [], self.tables.samples[token][key]
+            while tok and len(chain) < self.neighbours:
+                if tok not in self.tables.samples:
+                    raise SampleError(f"sample {token}: its {key} chain names {tok}, not in sample.json")
+                chain.append(tok)
+                tok = self.tables.samples[tok][key]
+            chains[side] = chain
+        offsets = nearest_offsets(self.neighbours, len(chains[-1]), len(chains[1]))
+        return [(o, chains[1 if o > 0 else -1][abs(o) - 1]) for o in offsets]
+
+    def neighbour_views(self, token: str, key_e2g: np.ndarray, notes: list[str]) -> dict | None:
+        """The ``save_neighbours`` arrays of keyframe ``token`` (ego2global ``key_e2g`` (4, 4)): each
+        neighbouring keyframe's LiDAR (and lidarseg) projected into its own cameras as its own 2D labels are,
+        with its cameras' ``cam2ego`` (N, 4, 4) carried into ``token``'s ego frame through both ego poses.
+        None when the scene has no other keyframe."""
+        picked = self.scene_neighbours(token)
+        if len(picked) < self.neighbours:
+            notes.append(f"scene with fewer than --neighbours {self.neighbours} other keyframes: fewer neighbour views")
+        elif [o for o, _ in picked] != nearest_offsets(self.neighbours, self.neighbours, self.neighbours):
+            notes.append("keyframe near a scene's start or end: the other side makes up its neighbours")
+        if not picked:
+            return None
+        poses, intrinsics, maps = [], [], []
+        for _, nb in picked:
+            nb_lidar, nb_e2g = self.lidar_pose(nb)
+            cams = [self.camera_pose(nb, ch, nb_e2g) for ch in CAMERAS]
+            nb_notes: list[str] = []
+            m, label_K, _, _ = self.labels2d(nb, nb_lidar, cams, nb_notes)
+            notes.extend(sorted({f"neighbour keyframe: {n}" for n in nb_notes}))
+            nb2key = inv_rigid(key_e2g) @ nb_e2g
+            poses.append(np.stack([nb2key @ np.asarray(c["cam2ego"]) for c in cams]))
+            intrinsics.append(label_K)
+            maps.append(m)
+        return neighbour_views([o for o, _ in picked], poses, intrinsics, maps)
+
+    def __call__(self, token: str) -> list[str]:
+        T = self.tables
+        notes: list[str] = []
+        occ_path = self.check_occ(token)
+        lidar_sd, key_e2g = self.lidar_pose(token)
+        cams = [self.camera(token, ch, key_e2g) for ch in CAMERAS]
+        maps, label_K, specs, counts = self.labels2d(token, lidar_sd, cams, notes)
         save_labels2d(sample_dir(self.out, token) / "labels2d.npz", maps, label_K, specs)
+        views = self.neighbour_views(token, key_e2g, notes) if self.neighbours else None
+        if views is not None:
+            save_neighbours(sample_dir(self.out, token) / "neighbours.npz", views, specs)
         for c, n in zip(cams, counts):
             c.pop("_filename")
             c["lidar_points"] = int(n)
         sample = T.samples[token]
-        write_sample_json(
-            self.out, token, cams, occ_path=str(occ_path.resolve()), labels2d_path="labels2d.npz",
-            extra={"scene": self.scene_of[token], "timestamp": sample["timestamp"],
-                   "lidar_sample_data_token": lidar_sd, "sweeps": self.sweeps,
-                   "lidarseg": lidar_sd in T.lidarseg,
-                   "normals": "precomputed" if self.normals_dir else "estimated_from_lidar",
-                   "semantics_dense": self.seg_dir is not None},
-        )
+        extra = {"scene": self.scene_of[token], "timestamp": sample["timestamp"],
+                 "lidar_sample_data_token": lidar_sd, "sweeps": self.sweeps,
+                 "lidarseg": lidar_sd in T.lidarseg,
+                 "normals": "precomputed" if self.normals_dir else "estimated_from_lidar",
+                 "semantics_dense": self.seg_dir is not None}
+        if views is not None:
+            extra["neighbour_offsets"] = views["offsets"].tolist()
+        write_sample_json(self.out, token, cams, occ_path=str(occ_path.resolve()), labels2d_path="labels2d.npz",
+                          extra=extra, neighbours_path="neighbours.npz" if views is not None else None)
         return notes
 
 
@@ -242,9 +324,12 @@ def collect_samples(tables: NuScenesTables) -> tuple[dict[str, list[str]], dict[
 
 
 def convert(nusc_root, occ3d_gts, version, out, label_size=DEFAULT_LABEL_SIZE, normals_dir=None,
-            sweeps=0, skip_bad=False, workers=1, limit=0, seg_dir=None):
+            sweeps=0, skip_bad=False, workers=1, limit=0, seg_dir=None, neighbours=0):
     """Prepare Occ3D-nuScenes; returns the ``Summary``. Raises ``ConversionError`` on a bad sample
-    unless ``skip_bad``."""
+    unless ``skip_bad``. ``neighbours`` K > 0 also writes each keyframe's ``neighbours.npz``: the 2D
+    labels of the K keyframes of its scene nearest to it (``NuScenesConverter.neighbour_views``)."""
+    if neighbours < 0:
+        raise ValueError(f"--neighbours {neighbours}: a count >= 0")
     if version not in VERSION_SPLITS:
         raise ValueError(f"unknown --version {version!r}; expected one of {sorted(VERSION_SPLITS)}")
     occ3d_gts = Path(occ3d_gts)
@@ -264,12 +349,13 @@ def convert(nusc_root, occ3d_gts, version, out, label_size=DEFAULT_LABEL_SIZE, n
         name="occ3d-nuscenes", class_names=list(OCC3D_CLASSES), free_id=OCC3D_FREE,
         range_min=OCC3D_RANGE_MIN, range_max=OCC3D_RANGE_MAX, voxel_size=OCC3D_VOXEL,
         camera_names=list(CAMERAS),
-        extra={"version": version, "label_size": list(label_size), "sweeps": sweeps,
+        extra={"version": version, "label_size": list(label_size), "sweeps": sweeps, "neighbours": neighbours,
                "normals": "precomputed" if normals_dir else "estimated_from_lidar",
                "semantics_dense": "seg_dir" if seg_dir else None,
                "nusc_root": str(Path(nusc_root).resolve()), "occ3d_gts": str(occ3d_gts.resolve())},
     ))
     conv = NuScenesConverter(tables, occ3d_gts, out, scene_of, tuple(label_size),
-                             Path(normals_dir) if normals_dir else None, sweeps, Path(seg_dir) if seg_dir else None)
+                             Path(normals_dir) if normals_dir else None, sweeps, Path(seg_dir) if seg_dir else None,
+                             neighbours)
     return convert_splits(splits, conv, out, skip_bad=skip_bad, workers=workers, desc="nuScenes",
                           estimated_normals=normals_dir is None)
