@@ -1,7 +1,7 @@
 """SemanticKITTI SSC reader and converter -> the prepared format.
 
     python -m h3o.data.semantickitti --root R --out PREPARED [--label-size 192 640]
-        [--normals-dir D] [--skip-bad] [--workers K] [--limit N]
+        [--normals-dir D] [--neighbours K] [--neighbour-step S] [--skip-bad] [--workers K] [--limit N]
 
 ``R`` is the folder holding ``sequences/XX/{image_2/, calib.txt, poses.txt, voxels/, velodyne/,
 labels/}`` (KITTI odometry colour images + calibration merged with SemanticKITTI's voxels and
@@ -12,6 +12,12 @@ The "ego" frame of h3o is the velodyne frame of frame NNNNNN, the frame of the v
 The camera is the left colour camera (image_2): ``cam2img = P2[:, :3]``, ``cam2ego = inv(T2 @ Tr)``
 with ``Tr`` velodyne -> rectified camera 0 and ``T2 = [I | inv(K2) P2[:, 3]]`` rectified camera 0 ->
 camera 2.
+
+Neighbours (``--neighbours K``): ``neighbours.npz`` holds the 2D labels of the K scans nearest to the
+frame, ``--neighbour-step`` S frames apart (offsets -S, +S, -2S, ... in frames; near a sequence's start
+or end the other side makes up the K). Each is that frame's velodyne scan and point labels projected into
+its own image_2 camera, whose pose in the current velodyne frame is ``inv(P_i @ Tr) @ P_j @ Tr @ cam2ego``
+with ``P`` the camera-0 poses of ``poses.txt``.
 """
 
 from __future__ import annotations
@@ -23,18 +29,22 @@ from pathlib import Path
 
 import numpy as np
 
+from h3o.data.aux_labels import DEPTH_LABELS, NORMAL_LABELS, SEMANTIC_LABELS
 from h3o.data.classes import IGNORE_INDEX, SEMANTICKITTI_CLASSES, SEMANTICKITTI_FREE
 from h3o.data.convert import (
     SampleError,
     add_conversion_args,
     convert_splits,
     image_size,
+    nearest_offsets,
+    neighbour_views,
     run_cli,
 )
 from h3o.data.lidar2d import estimate_normals, label_intrinsics_for, load_normal_map, project_lidar_labels
 from h3o.data.prepared import (
     DatasetMeta,
     sample_dir,
+    save_neighbours,
     write_labels2d,
     write_meta,
     write_occ_labels,
@@ -184,6 +194,72 @@ class KittiConverter:
     out: Path
     label_size: tuple[int, int] = DEFAULT_LABEL_SIZE
     normals_dir: Path | None = None
+    neighbours: int = 0
+    """Write ``neighbours.npz``: the 2D labels of this many nearest scans of the sequence (0: none)."""
+    neighbour_step: int = 1
+    """Frames between two neighbour scans (offsets -step, +step, -2 step, ...)."""
+
+    def scan_labels2d(self, seq: str, frame: str, K: np.ndarray, cam2ego: np.ndarray, image_hw, notes: list[str]):
+        """The 2D labels of frame ``frame``'s scan (and point labels) in its own image_2 camera (``K`` (3, 3),
+        ``cam2ego`` (4, 4) to its velodyne frame, images ``image_hw`` (H, W)): ``maps`` {depth (1, h, w),
+        semantics (1, h, w), normals (1, 3, h, w)}, the label intrinsics (1, 3, 3) and the points per camera (1,)."""
+        sdir = self.root / "sequences" / seq
+        what = f"sample {seq}_{frame}: "
+        scan = read_scan(sdir / "velodyne" / f"{frame}.bin", what)
+        lpath = sdir / "labels" / f"{frame}.label"
+        if lpath.is_file():
+            labels = read_point_labels(lpath, len(scan), what)
+        else:
+            labels = np.full(len(scan), IGNORE_INDEX, np.uint8)
+            notes.append("no point labels: 2D semantics are 255 (depth only)")
+        LK = label_intrinsics_for(K[None], image_hw, self.label_size)
+        depth, sem, counts = project_lidar_labels(scan[:, :3], labels, cam2ego[None], LK, self.label_size)
+        if self.normals_dir is None:
+            notes.append("normals estimated from densified LiDAR depth (weaker than foundation-model normals)")
+            normals = estimate_normals(depth, LK)
+        else:
+            stem = self.normals_dir / "sequences" / seq / "image_2" / frame
+            cand = [stem.with_suffix(".npy"), stem.with_suffix(".png")]
+            path = next((p for p in cand if p.is_file()), cand[0])
+            try:
+                normals = load_normal_map(path, self.label_size, what)[None]
+            except (FileNotFoundError, ValueError) as e:
+                raise SampleError(str(e)) from e
+        return {"depth": depth, "semantics": sem, "normals": normals}, LK, counts
+
+    def neighbour_views(self, seq: str, frame: str, calib: dict, K: np.ndarray, cam2ego: np.ndarray, image_hw,
+                        notes: list[str]) -> dict | None:
+        """The ``save_neighbours`` arrays of frame ``frame``: the scans ``neighbour_step`` frames apart nearest
+        to it (``nearest_offsets``, offsets in frames), each projected into its own camera as the frame's own
+        labels are, that camera's pose carried into this frame's velodyne frame through ``poses.txt``:
+        ``inv(P_i @ Tr) @ P_j @ Tr @ cam2ego``. None when the sequence has no other frame."""
+        what = f"sample {seq}_{frame}: "
+        try:
+            poses = read_poses(self.root / "sequences" / seq / "poses.txt")
+        except (FileNotFoundError, ValueError) as e:
+            raise SampleError(f"{what}--neighbours needs the poses: {e}") from e
+        i, S = int(frame), self.neighbour_step
+        if i >= len(poses):
+            raise SampleError(f"{what}poses.txt has {len(poses)} poses, none for frame {i}")
+        steps = nearest_offsets(self.neighbours, i // S, (len(poses) - 1 - i) // S)
+        if len(steps) < self.neighbours:
+            notes.append(f"sequence with fewer than --neighbours {self.neighbours} other scans: fewer neighbour views")
+        elif steps != nearest_offsets(self.neighbours, self.neighbours, self.neighbours):
+            notes.append("frame near a sequence's start or end: the other side makes up its neighbours")
+        if not steps:
+            return None
+        Tr = calib["Tr"]
+        key_inv = np.linalg.inv(poses[i] @ Tr)
+        cams, intrinsics, maps = [], [], []
+        for o in steps:
+            j = i + o * S
+            nb_notes: list[str] = []
+            m, LK, _ = self.scan_labels2d(seq, f"{j:0{len(frame)}d}", K, cam2ego, image_hw, nb_notes)
+            notes.extend(sorted({f"neighbour scan: {n}" for n in nb_notes}))
+            cams.append((key_inv @ poses[j] @ Tr @ cam2ego)[None])
+            intrinsics.append(LK)
+            maps.append(m)
+        return neighbour_views([o * S for o in steps], cams, intrinsics, maps)
 
     def __call__(self, token: str) -> list[str]:
         seq, frame = token.split("_")
@@ -202,31 +278,15 @@ class KittiConverter:
         valid = (invalid == 0).astype(np.uint8)
         img = (sdir / "image_2" / f"{frame}.png").resolve()
         W, H = image_size(img, what)
-        scan = read_scan(sdir / "velodyne" / f"{frame}.bin", what)
-        lpath = sdir / "labels" / f"{frame}.label"
-        if lpath.is_file():
-            labels = read_point_labels(lpath, len(scan), what)
-        else:
-            labels = np.full(len(scan), IGNORE_INDEX, np.uint8)
-            notes.append("no point labels: 2D semantics are 255 (depth only)")
-        LK = label_intrinsics_for(K[None], (H, W), self.label_size)
-        depth, sem, counts = project_lidar_labels(scan[:, :3], labels, cam2ego[None], LK, self.label_size)
-        if self.normals_dir is None:
-            notes.append("normals estimated from densified LiDAR depth (weaker than foundation-model normals)")
-            normals = estimate_normals(depth, LK)
-        else:
-            stem = self.normals_dir / "sequences" / seq / "image_2" / frame
-            cand = [stem.with_suffix(".npy"), stem.with_suffix(".png")]
-            path = next((p for p in cand if p.is_file()), cand[0])
-            try:
-                normals = load_normal_map(path, self.label_size, what)[None]
-            except (FileNotFoundError, ValueError) as e:
-                raise SampleError(str(e)) from e
+        maps, LK, counts = self.scan_labels2d(seq, frame, K, cam2ego, (H, W), notes)
+        views = self.neighbour_views(seq, frame, calib, K, cam2ego, (H, W), notes) if self.neighbours else None
         d = sample_dir(self.out, token)
         # SSC protocol (evaluate_completion.py's get_eval_mask): voxels whose target is 255 or that are
         # invalid are ignored; both masks = "not invalid" (no camera-visibility mask in SemanticKITTI)
         write_occ_labels(d / "labels.npz", occ, valid, valid)
-        write_labels2d(d / "labels2d.npz", depth, sem, normals, LK)
+        write_labels2d(d / "labels2d.npz", maps["depth"], maps["semantics"], maps["normals"], LK)
+        if views is not None:
+            save_neighbours(d / "neighbours.npz", views, (DEPTH_LABELS, SEMANTIC_LABELS, NORMAL_LABELS))
         cams = [{"name": "image_2", "image": str(img), "image_size": [H, W], "cam2img": K.tolist(),
                  "cam2ego": cam2ego.tolist(), "lidar_points": int(counts[0])}]
         extra = {"sequence": seq, "frame": frame}
@@ -237,7 +297,10 @@ class KittiConverter:
             if i < len(poses):
                 Tr = calib["Tr"]
                 extra["velo2world"] = (np.linalg.inv(Tr) @ poses[i] @ Tr).tolist()
-        write_sample_json(self.out, token, cams, occ_path="labels.npz", labels2d_path="labels2d.npz", extra=extra)
+        if views is not None:
+            extra["neighbour_offsets"] = views["offsets"].tolist()
+        write_sample_json(self.out, token, cams, occ_path="labels.npz", labels2d_path="labels2d.npz", extra=extra,
+                          neighbours_path="neighbours.npz" if views is not None else None)
         return notes
 
 
@@ -246,8 +309,13 @@ def list_frames(root: Path, seq: str) -> list[str]:
     return sorted(p.stem for p in vdir.glob("*.label"))
 
 
-def convert(root, out, label_size=DEFAULT_LABEL_SIZE, normals_dir=None, skip_bad=False, workers=1, limit=0):
-    """Prepare SemanticKITTI SSC; returns the ``Summary``."""
+def convert(root, out, label_size=DEFAULT_LABEL_SIZE, normals_dir=None, skip_bad=False, workers=1, limit=0,
+            neighbours=0, neighbour_step=1):
+    """Prepare SemanticKITTI SSC; returns the ``Summary``. ``neighbours`` K > 0 also writes each frame's
+    ``neighbours.npz``: the 2D labels of the K scans nearest to it, ``neighbour_step`` frames apart
+    (``KittiConverter.neighbour_views``)."""
+    if neighbours < 0 or neighbour_step < 1:
+        raise ValueError(f"--neighbours {neighbours} --neighbour-step {neighbour_step}: a count >= 0 and a step >= 1")
     root, out = Path(root), Path(out)
     if not (root / "sequences").is_dir():
         raise FileNotFoundError(f"--root {root}: no sequences/ folder")
@@ -267,9 +335,10 @@ def convert(root, out, label_size=DEFAULT_LABEL_SIZE, normals_dir=None, skip_bad
         name="semantickitti", class_names=list(SEMANTICKITTI_CLASSES), free_id=SEMANTICKITTI_FREE,
         range_min=RANGE_MIN, range_max=RANGE_MAX, voxel_size=VOXEL, camera_names=["image_2"],
         extra={"label_size": list(label_size), "normals": "precomputed" if normals_dir else "estimated_from_lidar",
+               "neighbours": neighbours, "neighbour_step": neighbour_step,
                "root": str(root.resolve()), "masks": "mask_camera = mask_lidar = not invalid"},
     ))
-    conv = KittiConverter(root, out, tuple(label_size), Path(normals_dir) if normals_dir else None)
+    conv = KittiConverter(root, out, tuple(label_size), Path(normals_dir) if normals_dir else None, neighbours, neighbour_step)
     return convert_splits(splits, conv, out, skip_bad=skip_bad, workers=workers, desc="SemanticKITTI",
                           estimated_normals=normals_dir is None)
 
@@ -278,9 +347,13 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m h3o.data.semantickitti", description=__doc__.split("\n")[0])
     p.add_argument("--root", required=True, help="folder with sequences/XX/...")
     p.add_argument("--out", required=True)
+    p.add_argument("--neighbours", type=int, default=0, help="also write neighbours.npz: the 2D labels of the K nearest "
+                   "scans of the sequence, their camera in the current velodyne frame (needs poses.txt)")
+    p.add_argument("--neighbour-step", type=int, default=1, help="frames between neighbour scans")
     add_conversion_args(p, DEFAULT_LABEL_SIZE, "D/sequences/XX/image_2/NNNNNN.npy|png")
     a = p.parse_args(argv)
-    return run_cli(lambda: convert(a.root, a.out, tuple(a.label_size), a.normals_dir, a.skip_bad, a.workers, a.limit), a.verbose)
+    return run_cli(lambda: convert(a.root, a.out, tuple(a.label_size), a.normals_dir, a.skip_bad, a.workers, a.limit,
+                                   a.neighbours, a.neighbour_step), a.verbose)
 
 
 if __name__ == "__main__":
