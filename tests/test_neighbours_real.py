@@ -339,3 +339,10 @@ def test_kitti_no_neighbours_by_default_and_poses_required(kitti, tmp_path):
     write_kitti(tmp_path / "dataset", with_poses=False)
     with pytest.raises(ConversionError, match="08_000000.*--neighbours needs the poses.*poses.txt"):
         kitti_convert(tmp_path / "dataset", tmp_path / "out", label_size=sk.LABEL, neighbours=2)
+
+
+def test_kitti_missing_neighbour_scan_names_the_sample_and_file(tmp_path):
+    write_kitti(tmp_path / "dataset")
+    (tmp_path / "dataset/sequences/08/velodyne/000004.bin").unlink()
+    with pytest.raises(ConversionError, match="08_000005: neighbour scan -1: .*000004.bin"):
+        kitti_convert(tmp_path / "dataset", tmp_path / "out", label_size=sk.LABEL, neighbours=2)

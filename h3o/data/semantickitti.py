@@ -254,7 +254,10 @@ class KittiConverter:
         for o in steps:
             j = i + o * S
             nb_notes: list[str] = []
-            m, LK, _ = self.scan_labels2d(seq, f"{j:0{len(frame)}d}", K, cam2ego, image_hw, nb_notes)
+            try:
+                m, LK, _ = self.scan_labels2d(seq, f"{j:0{len(frame)}d}", K, cam2ego, image_hw, nb_notes)
+            except SampleError as e:
+                raise SampleError(f"{what}neighbour scan {o * S:+d}: {e}") from e
             notes.extend(sorted({f"neighbour scan: {n}" for n in nb_notes}))
             cams.append((key_inv @ poses[j] @ Tr @ cam2ego)[None])
             intrinsics.append(LK)

@@ -265,11 +265,14 @@ class NuScenesConverter:
         if not picked:
             return None
         poses, intrinsics, maps = [], [], []
-        for _, nb in picked:
+        for offset, nb in picked:
             nb_lidar, nb_e2g = self.lidar_pose(nb)
             cams = [self.camera_pose(nb, ch, nb_e2g) for ch in CAMERAS]
             nb_notes: list[str] = []
-            m, label_K, _, _ = self.labels2d(nb, nb_lidar, cams, nb_notes)
+            try:
+                m, label_K, _, _ = self.labels2d(nb, nb_lidar, cams, nb_notes)
+            except SampleError as e:
+                raise SampleError(f"sample {token}: neighbour keyframe {offset:+d}: {e}") from e
             notes.extend(sorted({f"neighbour keyframe: {n}" for n in nb_notes}))
             nb2key = inv_rigid(key_e2g) @ nb_e2g
             poses.append(np.stack([nb2key @ np.asarray(c["cam2ego"]) for c in cams]))
