@@ -158,7 +158,7 @@ def load_neighbours(root: str | Path, token: str, count: int, labels=DEFAULT_LAB
     if not sj.get("neighbours"):
         raise FileNotFoundError(f"sample {token}: data.neighbour_views={count} but the sample has no neighbour views "
                                 f"(sample.json names no \"neighbours\" file; the synthetic generator writes them with "
-                                f"data.synthetic.neighbours)")
+                                f"data.synthetic.neighbours, the nuScenes and SemanticKITTI converters with --neighbours K)")
     path = _resolve(sdir, sj["neighbours"])
     keys = label_keys(labels)
     nb = _read_npz(path, keys + ["offsets", "cam2ego", "label_intrinsics"], token)
