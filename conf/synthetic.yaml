@@ -3,7 +3,7 @@
 # in about 10 minutes on 2 CPU cores. Precision and length follow the CPU (trainer.precision: auto):
 # - native bf16 (AMX or AVX512-BF16): bf16-mixed, 16 epochs = 1024 steps of batch 2;
 # - no native bf16 (AVX2 only, e.g. AMD Zen 3): fp32, where a step costs several times more, so
-#   5 epochs = 320 steps (trainer.by_precision below; give trainer.max_epochs=16
+#   7 epochs = 448 steps (trainer.by_precision below; give trainer.max_epochs=16
 #   trainer.check_val_every_n_epoch=16 for the full recipe, about 25 minutes there).
 # 128 training scenes decoded once into memory (no loader workers: they would share the 2 cores with
 # training), 1024 rays per sample shared equally by the heads' supervised pixels, one validation
@@ -45,7 +45,7 @@ trainer:
   max_epochs: 16
   precision: auto
   by_precision:
-    32-true: {max_epochs: 5, check_val_every_n_epoch: 5}
+    32-true: {max_epochs: 7, check_val_every_n_epoch: 7}
   accelerator: cpu
   devices: 1
   check_val_every_n_epoch: 16
