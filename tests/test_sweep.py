@@ -61,7 +61,8 @@ def test_a_run_copied_under_another_name_is_not_stale(tmp_path):
     run_dir.mkdir()
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(a.cfg))
     renamed = OmegaConf.merge(a.cfg, {"name": "elsewhere-seed0", "out_dir": str(tmp_path / "other"),
-                                      "data": {"num_workers": 2, "cache_mib": 100}, "trainer": {"progress_bar": True}})
+                                      "data": {"num_workers": 2, "cache_mib": 100},
+                                      "trainer": {"progress_bar": True, "by_precision": {"32-true": {"max_epochs": 9}}}})
     assert stale_keys(run_dir, renamed) == []  # nor how its data is fed
     assert stale_keys(run_dir, b.cfg) == ["model.aux.depth.weight"]
 

@@ -19,8 +19,10 @@ from h3o.core.io import atomic_write_text
 from h3o.core.structured import MISSING, config_differences
 
 NOT_TRAINING_KEYS = ("name", "out_dir", "data.num_workers", "data.cache_mib", "model.renderer.geometry_cache",
-                     "trainer.progress_bar")
-"""Where a run's files go and how its data is fed, not what it trains: never compared."""
+                     "trainer.progress_bar", "trainer.by_precision")
+"""Where a run's files go and how its data is fed, not what it trains: never compared (with every key under
+them). ``trainer.by_precision`` is merged into the trainer keys when a config is loaded, so those keys
+carry its effect."""
 
 
 def records_dir(repo: Path, sweep_name: str) -> Path:
@@ -33,7 +35,7 @@ def config_stale(stored: dict, cfg: DictConfig) -> list[str]:
     added to the schema since, and ``NOT_TRAINING_KEYS`` are not counted)."""
     planned = OmegaConf.to_container(cfg, resolve=True)
     return [key for key, _, now in config_differences(stored, planned)
-            if now is not MISSING and key not in NOT_TRAINING_KEYS and key.split(".")[0] not in NOT_TRAINING_KEYS]
+            if now is not MISSING and not any(key == k or key.startswith(k + ".") for k in NOT_TRAINING_KEYS)]
 
 
 def make_record(variant: str, seed: int, config: dict, results: dict) -> dict:
