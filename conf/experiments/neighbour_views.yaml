@@ -6,6 +6,7 @@
 name: neighbour_views
 data:
   root: data/synthetic_cpu_nb6
+  transform: {flip_prob: 0.0}  # the horizontal flip does not mirror neighbour views
   synthetic: {neighbours: 6}
   neighbour_views: 6
 model:

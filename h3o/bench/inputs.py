@@ -15,8 +15,12 @@ import torch
 from torch import Tensor
 
 from h3o.core.geometry import pixel_rays
+from h3o.core.structured import dataclass_from_dict
 from h3o.data.aux_labels import DEFAULT_LABELS, SceneView, label_keys
+from h3o.data.contract import collate
+from h3o.data.dataset import PreparedDataset
 from h3o.data.rig import nuscenes_rig
+from h3o.data.transforms import Transform, TransformConfig
 
 GROUND_CLASS = 11  # Occ3D driveable_surface
 WALL_CLASS = 15  # Occ3D manmade
@@ -122,11 +126,6 @@ def dataset_train_batch(data: dict, labels, device="cpu") -> dict:
     through the evaluation transform ``data["transform"]`` (a ``TransformConfig`` dict), collated and on
     ``device``: a training batch at the dataset's real label density. ``labels``: the 2D label maps to read
     (``H3OModule.data_label_specs()``)."""
-    from h3o.core.structured import dataclass_from_dict
-    from h3o.data.contract import collate
-    from h3o.data.dataset import PreparedDataset
-    from h3o.data.transforms import Transform, TransformConfig
-
     tf = Transform(dataclass_from_dict(TransformConfig, data.get("transform"), "data.transform"), train=False, labels=labels)
     ds = PreparedDataset(data["root"], data["split"], tf, labels=labels)
     batch = collate([ds[i] for i in range(min(int(data["batch_size"]), len(ds)))])

@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import copy
+from dataclasses import asdict
 
 import torch
 
@@ -46,8 +47,6 @@ def training_data(cfg, model) -> dict | None:
     """The training-step batch's source for ``h3o.bench.inputs.dataset_train_batch``: the prepared dataset at
     ``cfg.data.root`` (its training split, evaluation transform, ``data.batch_size``) when it exists and holds
     ``model``'s grid; else None (the synthetic batch)."""
-    from dataclasses import asdict
-
     try:
         meta = read_meta(cfg.data.root)
     except (FileNotFoundError, ValueError):

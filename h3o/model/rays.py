@@ -4,6 +4,8 @@ the rays of a camera's pixels in the order they are rendered, and the beyond-gri
 
 from __future__ import annotations
 
+from collections import OrderedDict
+
 import torch
 from torch import Tensor
 
@@ -223,8 +225,6 @@ class GeometryCache:
     the demo scale on 2 CPU cores). ``size`` entries at most (0 = no caching)."""
 
     def __init__(self, size: int):
-        from collections import OrderedDict
-
         self.size = int(size)
         self.store: OrderedDict = OrderedDict()
         self.hits = 0
