@@ -129,7 +129,7 @@ NUMBER = r"(-?\d+(?:\.\d+)?)"
 QUOTES = {
     # results file -> [(README text holding the numbers, one (group) each, the keys of the file they quote)]
     "runs/synthetic_demo/results.json": [
-        (r"\| default: 5 epochs, 320 steps \|[^|\n]*\|[^|\n]*\| [^|\n]*\| \*\*N\*\* \| N \| N \| N \|",
+        (r"\| default: 7 epochs, 448 steps \|[^|\n]*\|[^|\n]*\| [^|\n]*\| \*\*N\*\* \| N \| N \| N \|",
          ["miou", "per_class_iou.car", "fscore", "rayiou"]),
         (r"\| H3O, CPU demo [^|\n]*\| \*\*N\*\* \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \|",
          ["miou"] + [f"per_class_iou.{c}" for c in ("driveable_surface", "other_flat", "sidewalk", "terrain", "manmade", "vegetation",
