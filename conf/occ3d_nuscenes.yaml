@@ -21,7 +21,8 @@ model:
   grid: {range_min: [-40.0, -40.0, -1.0], range_max: [40.0, 40.0, 5.4], voxel_size: 0.4}
   backbone: {name: resnet101, out_indices: [2, 3, 4], channels: 64, stride: 16, weights: null}
   occ_head: {channels: 64, num_blocks: 3}
-  renderer: {step_ratio: 0.5, distortion_weight: 0.005, rays_per_sample: 0, ray_chunk: 16384, checkpoint: false}
+  # geometry_cache 0: 28k training samples never fit a cache, whose least-recently-used entry is always the next one
+  renderer: {step_ratio: 0.5, distortion_weight: 0.005, rays_per_sample: 0, ray_chunk: 16384, checkpoint: false, geometry_cache: 0}
   aux:
     depth: {weight: 0.05}
     semantics: {weight: 0.05}

@@ -18,7 +18,8 @@ model:
   grid: {range_min: [0.0, -25.6, -2.0], range_max: [51.2, 25.6, 4.4], voxel_size: 0.2}
   backbone: {name: resnet101, out_indices: [2, 3, 4], channels: 64, stride: 16}
   occ_head: {channels: 64, num_blocks: 2}
-  renderer: {step_ratio: 0.5, distortion_weight: 0.005}
+  # geometry_cache 0: the training scans do not fit a cache, whose least-recently-used entry is always the next one
+  renderer: {step_ratio: 0.5, distortion_weight: 0.005, geometry_cache: 0}
   aux:
     depth: {weight: 0.05}
     semantics: {weight: 0.05}

@@ -118,7 +118,9 @@ class RendererConfig:
     """Samples whose label geometry (LiDAR surface, beyond-grid mask) is kept between steps
     (``h3o.model.rays.GeometryCache``; 0 = recompute every step). It depends on a sample's labels and
     cameras only, so a dataset that fits is walked once instead of every epoch. Memory per sample: one
-    bool per label pixel and camera, plus one per voxel where ``model.aux.depth.target: voxel_entry``."""
+    bool per label pixel and camera, plus one per voxel where ``model.aux.depth.target: voxel_entry``.
+    A training split larger than the cache gains nothing (each epoch evicts a sample before it comes
+    back): set 0 there, as the shipped nuScenes and SemanticKITTI configs do."""
     sampler: str = "auto"
     """How the volumes are read at the ray samples (the same trilinear values either way):
     'stencil' (``h3o.model.sampling.trilinear_stencil``: the 8 corner rows of each volume laid out
