@@ -61,9 +61,8 @@ def main(argv=None) -> int:
                 state = ("finished" if done else "published" if published else
                          "resume" if (r.run_dir / "checkpoints" / "last.ckpt").is_file() else "new")
                 note = other_code(done) if done else why
-                note = f"  ({note})" if note else ""
-                print(f"{r.variant:<20} seed {r.seed:<4} {state:<9} {r.run_dir}{note}")
-                r.results, r.status, r.error = done or published, "skipped" if done or published else "pending", note.strip(" ()")
+                print(f"{r.variant:<20} seed {r.seed:<4} {state:<9} {r.run_dir}" + (f"  ({note})" if note else ""))
+                r.results, r.status, r.error = done or published, "skipped" if done or published else "pending", note
             print(f"{len(runs)} runs, all configs valid")
             if args.publish:
                 out = Path(args.out or sweep.out_dir)

@@ -307,8 +307,9 @@ class VolumeRenderer(nn.Module):
                 d = lidar_depth[b].reshape(-1)[idx].to(dirs.dtype)
                 entry.append(first_occupied_depth(origins, dirs, d, surface[b], self.range_min, self.range_max, self.voxel_size))
             if view_weight is not None:
-                ray_weight.append(view_weight[b, idx // (h * w)])
-                neighbour_rays += int((idx // (h * w) >= n_current).sum())
+                view = idx // (h * w)  # the camera of each drawn pixel
+                ray_weight.append(view_weight[b, view])
+                neighbour_rays += int((view >= n_current).sum())
             for j, name in enumerate(self.heads):
                 lab = pixels_last(labels[name])[b]
                 targets[name].append(lab.reshape(N * h * w, *lab.shape[3:])[idx])
@@ -382,9 +383,9 @@ class VolumeRenderer(nn.Module):
         None = all), each sample's taken from ``self.geometry`` when seen before."""
         if batch.get("depth") is None:
             return None, None
-        needs_surface, needs_kept = self._needs_surface(), self.cfg.beyond_grid == "ignore"
-        if not (needs_surface or needs_kept):
+        if not self._needs_surface():  # both rules walk to the LiDAR surface
             return None, None
+        needs_kept = self.cfg.beyond_grid == "ignore"
         wants_entry = self._wants_entry_depth()
         per_sample = []
         for b in range(batch["depth"].shape[0]):
@@ -406,13 +407,6 @@ class VolumeRenderer(nn.Module):
         ``beyond_grid: ignore`` or a LiDAR ``depth`` map (B, N, h, w) in the batch. Training (``forward``)
         and the validation scores use this one rule."""
         return self.label_geometry(batch)[1]
-
-    def lidar_surface(self, batch: dict) -> Tensor | None:
-        """(B, X, Y, Z) bool: the voxels holding a point of a sample's LiDAR depth labels, closed per layer
-        by ``surface_closing`` (``h3o.model.rays.lidar_surface``), or None without a ``depth`` map."""
-        if batch.get("depth") is None:
-            return None
-        return lidar_surface(batch, self.range_min, self.range_max, self.voxel_size, self.cfg.surface_closing)
 
     def loss_weights(self) -> dict[str, float]:
         w = {name: float(head.weight) for name, head in self.heads.items()}

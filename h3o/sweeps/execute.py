@@ -89,7 +89,6 @@ def execute_run(run: Run, isolate: bool = True, records: Path | None = None) -> 
     if published is not None:
         run.status, run.results, run.error = "skipped", published, why
         return run
-    run.error = why
     done = read_results(run.run_dir)
     if done is not None:
         stale = stale_keys(run.run_dir, run.cfg)
@@ -104,7 +103,6 @@ def execute_run(run: Run, isolate: bool = True, records: Path | None = None) -> 
         run.error = other_code(done)
         return run
     resume = (run.run_dir / "checkpoints" / "last.ckpt").is_file()
-    ignored_record = run.error
     error_file = run.run_dir / "sweep_error.txt"
     error_file.unlink(missing_ok=True)
     if isolate:
@@ -133,7 +131,7 @@ def execute_run(run: Run, isolate: bool = True, records: Path | None = None) -> 
     if run.results is None:
         run.status, run.error = "failed", error or "no results.json was written"
     else:
-        run.status, run.error = "done", ignored_record
+        run.status, run.error = "done", why  # why a record of this run, if any, was not reused
     return run
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -218,7 +219,7 @@ def simulate(cfg, split: str, index: int, grid: GridConfig) -> dict:
         noisy = corrupt(sem3d, obj3d, mask_lidar, centres, cfg.label_noise, sample_rng(cfg.seed, split, index, 3))
 
     neighbours = None
-    if getattr(cfg, "neighbours", 0):
+    if cfg.neighbours:
         offsets = neighbour_offsets(cfg.neighbours)
         views = []
         for j, off in enumerate(offsets):
@@ -245,7 +246,7 @@ def simulate(cfg, split: str, index: int, grid: GridConfig) -> dict:
 
 def exact_depth(cfg, split: str, index: int, grid: GridConfig) -> np.ndarray:
     """(N, h, w) the exact camera-z depth of every label pixel's surface (inf = sky) of a generated sample."""
-    return simulate(cfg, split, index, grid)["depth_lab"]
+    return simulate(replace(cfg, neighbours=0), split, index, grid)["depth_lab"]  # the current pose's, alike with or without neighbours
 
 
 def png_bytes(image: np.ndarray) -> bytes:
