@@ -122,6 +122,46 @@ def test_sigterm_saves_a_resumable_checkpoint_and_exits_143(data, tmp_path):
     assert sorted(train_steps()) == list(range(step + 2))
 
 
+LATE_SIGTERM = """
+import os, signal, sys
+import lightning as L
+import h3o.train.run as run_mod
+
+class LateSigterm(L.Callback):  # after LastCheckpoint's hook, before Lightning's check at the batch's end
+    def on_train_batch_end(self, trainer, *args):
+        if trainer.global_step == int(sys.argv[1]):
+            os.kill(os.getpid(), signal.SIGTERM)
+
+build = run_mod.build_trainer
+run_mod.build_trainer = lambda cfg, run_dir, extra_callbacks=(), resume_step=None: build(
+    cfg, run_dir, extra_callbacks=(*extra_callbacks, LateSigterm()), resume_step=resume_step)
+if __name__ == "__main__":
+    from h3o.fit import main
+    sys.exit(main(sys.argv[2:]))
+"""
+
+
+def test_sigterm_after_the_step_hook_still_saves_that_step(data, tmp_path):
+    """SIGTERM in the window after LastCheckpoint's on_train_batch_end and before Lightning's own check
+    (made certain by a callback that signals there at step 3): last.ckpt holds step 3, not the step-0
+    state, and --resume logs every step once."""
+    script = tmp_path / "late_sigterm.py"
+    script.write_text(LATE_SIGTERM)
+    args = ["--conf", "conf/synthetic.yaml", *tiny(data, "late_sigterm"), "trainer.max_epochs=50",
+            "trainer.check_val_every_n_epoch=50", "trainer.ckpt_every_n_steps=0", "data.batch_size=1"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    p = subprocess.run([sys.executable, str(script), "3", *args], cwd=ROOT, capture_output=True, text=True, timeout=600, env=env)
+    run_dir = data / "runs" / "late_sigterm"
+    last = run_dir / "checkpoints" / "last.ckpt"
+    assert p.returncode == 143, p.stderr[-3000:]
+    assert torch.load(last, map_location="cpu", weights_only=True)["global_step"] == 3
+    assert f"[h3o] stopped by SIGTERM: {last} holds step 3 " in p.stderr
+    run("h3o.fit", *args, "--resume", "trainer.max_steps=5", "--no-eval")
+    assert torch.load(last, map_location="cpu", weights_only=True)["global_step"] == 5
+    with open(run_dir / "csv" / "metrics.csv", newline="") as f:
+        assert sorted(int(r["step"]) for r in csv.DictReader(f) if r.get("train/total")) == [0, 1, 2, 3, 4]
+
+
 def test_last_checkpoint_on_sigterm(tmp_path):
     """LastCheckpoint with a stand-in trainer (ckpt_every_n_steps=0): normally step 5's end writes nothing
     new; with SIGTERM received it writes step 5 at once; a state refused as non-finite keeps the last

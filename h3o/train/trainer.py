@@ -105,7 +105,8 @@ class LastCheckpoint(L.Callback):
     step): the state after that step is written at once, at the usual save point (the step's end,
     where Lightning's loops resume from), without waiting for a next step to prove it: the steps
     since the last checkpoint are worth more than the proof (a non-finite state is still refused,
-    and the last written one kept). A SIGTERM during a validation writes the pending state, if any.
+    and the last written one kept). A SIGTERM during a validation writes the pending state, if any;
+    one that lands after this hook at a step's end and before Lightning's check writes that step's state.
     ``written_step`` is the global step of the state last written (None before any).
     """
 
@@ -162,8 +163,19 @@ class LastCheckpoint(L.Callback):
         self._write(trainer)
 
     def on_exception(self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException) -> None:
-        if trainer.received_sigterm:  # stopped by SIGTERM outside a step's end (in a validation, or
-            self._write(trainer)  # just after one): a state dumped at a save point, not yet written
+        if not trainer.received_sigterm:
+            return
+        # Stopped by SIGTERM outside a step's end: in a validation, or just after this hook's
+        # on_train_batch_end and before Lightning's own check at the batch's end. A state dumped at
+        # a save point and not yet written is written; where the steps since the last written one
+        # were never dumped (the signal came in that window), the state after them is dumped now.
+        # Lightning raises its SIGTERMException only between steps, so that state is a step's.
+        if self._pending is None and (self.written_step or 0) < trainer.global_step:
+            try:
+                self._dump(trainer)
+            except FloatingPointError:  # a non-finite state: the last written one is kept
+                return
+        self._write(trainer)
 
 
 def build_trainer(cfg: Config, run_dir: Path, extra_callbacks=(), resume_step: int | None = None) -> L.Trainer:
