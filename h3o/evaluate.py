@@ -8,7 +8,8 @@ array under ``semantics`` or ``arr_0``), scored against the ground truth ``G``: 
 (``G/**/<token>/labels.npz`` with ``semantics`` and ``mask_camera``; the grid is Occ3D's unless
 ``--range-min/--range-max/--voxel-size`` say otherwise, and nuScenes' scene lists name its splits). The samples
 scored are those of ``--split`` (default ``val`` where the layout names splits, else every sample) or of
-``--tokens FILE``; each must have a prediction, and predictions of other samples are left out. The scores are
+``--tokens FILE``; each must have a prediction, and predictions of G's other samples are left out (a
+prediction of a token G does not hold is an error). The scores are
 validation's: per-class IoU and mIoU inside the camera mask, reconstruction precision / recall / F-score (the
 official Occ3D definition), RayIoU, and SemanticKITTI's SSC scores for its labels. RayIoU is cast from
 SparseOcc's keyframe origins when ``--nusc-root`` gives the nuScenes tables and from one origin otherwise
@@ -29,6 +30,7 @@ import torch.distributed as dist
 from h3o.config.cli import add_grid_args, load_run_config, user_errors
 from h3o.config.dataset_match import check_against_dataset
 from h3o.core.geometry import grid_shape
+from h3o.data.prepared import read_meta
 from h3o.eval.loading import load_module, prepare_for_inference, training_data_of
 from h3o.eval.validate import evaluate_module_on_split, write_viz
 from h3o.lit.checkpoints import read_compatible
@@ -99,6 +101,9 @@ def main(argv=None) -> dict:
         origins = None
         if args.nusc_root is not None and not args.no_rayiou:
             origins = keyframe_ray_origins(args.nusc_root, args.nusc_version, [t for t, *_ in pairs])
+        elif not args.no_rayiou and (gt.prepared_root is None or read_meta(gt.prepared_root).name == "occ3d-nuscenes"):
+            print("[h3o.evaluate] RayIoU from one origin per sample; --nusc-root R casts it from SparseOcc's "
+                  "keyframe origins, as published", file=sys.stderr)
         layers = None
         if args.baseline_gt_dir is not None:
             base_gt = read_ground_truth(args.baseline_gt_dir, args.range_min, args.range_max, args.voxel_size)
@@ -134,6 +139,9 @@ def evaluate_checkpoint_cli(parser, args, overrides) -> dict:
         parser.error(f"unrecognised arguments: {' '.join(bad)}")
     if args.split is not None or args.tokens is not None:
         parser.error("--split and --tokens choose saved predictions' samples; the model-based mode scores data.val_split")
+    if args.nusc_root is not None or args.nusc_version is not None:
+        parser.error("--nusc-root and --nusc-version give saved predictions' ray origins; the model-based mode casts "
+                     "RayIoU as validation does")
     cfg, precision = load_run_config(parser, args.conf, overrides)
     cfg.trainer.precision = precision
     with user_errors(parser, args.debug):

@@ -142,6 +142,21 @@ def test_conf_ckpt_mode_needs_both(capsys):
     assert "--conf" in capsys.readouterr().err
 
 
+def test_conf_ckpt_mode_refuses_the_saved_predictions_ray_origins(capsys):
+    """--nusc-root gives saved predictions' RayIoU origins; the checkpoint mode would ignore it silently."""
+    with pytest.raises(SystemExit) as e:
+        main(["--conf", "conf/synthetic.yaml", "--ckpt", "x.ckpt", "--nusc-root", "/nowhere"])
+    assert e.value.code == 2 and "--nusc-root" in capsys.readouterr().err
+
+
+def test_one_origin_rayiou_of_an_occ3d_folder_names_the_option_for_published_origins(dirs, capsys):
+    pred_dir, gt_dir, _ = dirs
+    main(["--pred-dir", str(pred_dir), "--gt-dir", str(gt_dir)])
+    assert "RayIoU from one origin per sample; --nusc-root R" in capsys.readouterr().err
+    main(["--pred-dir", str(pred_dir), "--gt-dir", str(gt_dir), "--no-rayiou"])
+    assert "--nusc-root" not in capsys.readouterr().err
+
+
 def test_module_entry_point(dirs, tmp_path):
     pred_dir, gt_dir, _ = dirs
     out = tmp_path / "cli.json"

@@ -269,6 +269,7 @@ def test_fresh_csv_logger_starts_a_new_file(tmp_path):
         ("model.class_weighting=inverse", "model.class_weighting must be"),
         ("model.grid.voxel_size=0.7", "model.grid."),
         ("model.aux.semantics.alpha=0", "model.aux.semantics.alpha must be in (0, 1]"),
+        ("model.aux.semantics_dense.alpha=0", "model.aux.semantics_dense.alpha must be in (0, 1]"),
         ("data.transform.flip_prob=2", "data.transform.flip_prob must be in [0, 1]"),
         ("data.synthetic.train=-1", "data.synthetic.train"),
         ("trainer.ckpt_every_n_steps=-1", "trainer.ckpt_every_n_steps"),

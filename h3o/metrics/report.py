@@ -16,7 +16,7 @@ from h3o.data.classes import OCC3D_CLASSES
 RAY_ORIGIN_TEXT = {
     "sparseocc_keyframes": "SparseOcc's origins (LiDAR positions of up to 8 keyframes of the scene, "
     "from the nuScenes ego poses)",
-    "one_origin": "one-origin variant (the current keyframe's LiDAR only; --nusc-root gives SparseOcc's origins)",
+    "one_origin": "one-origin variant (the current keyframe's LiDAR only)",
     "given": "origins given per sample",
     "mixed": "some samples from the one-origin variant, some from given origins",
 }
