@@ -127,29 +127,32 @@ def test_docs_pages_exist():
 
 NUMBER = r"(-?\d+(?:\.\d+)?)"
 QUOTES = {
-    # results file -> [(README text holding the numbers, one (group) each, the keys of the file they quote)]
-    "runs/synthetic_demo/results.json": [
-        (r"\| default: 7 epochs, 448 steps \|[^|\n]*\|[^|\n]*\| [^|\n]*\| \*\*N\*\* \| N \| N \| N \|",
-         ["miou", "per_class_iou.car", "fscore", "rayiou"]),
+    # record of a run -> [(README text holding the numbers, one (group) each, the keys of the record they quote)]
+    "docs/results/runs/synthetic_demo.json": [
+        (r"\| default: 7 epochs, N steps \|[^|\n]*\|[^|\n]*\| N s \| \*\*N\*\* \| N \| N \| N \|",
+         ["results.train_steps", "results.train_time_s", "results.miou", "results.per_class_iou.car", "results.fscore", "results.rayiou"]),
         (r"\| H3O, CPU demo [^|\n]*\| \*\*N\*\* \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \|",
-         ["miou"] + [f"per_class_iou.{c}" for c in ("driveable_surface", "other_flat", "sidewalk", "terrain", "manmade", "vegetation",
-                                                 "car", "truck", "construction_vehicle", "motorcycle", "barrier", "others",
-                                                 "pedestrian", "bicycle", "traffic_cone", "bus")]),
-        (r"\| trivial baseline: one class per height, fitted on the training labels \| N \|", ["baseline.miou"]),
-        (r"Precision N, recall N", ["precision", "recall"]),
+         ["results.miou"] + [f"results.per_class_iou.{c}" for c in (
+             "driveable_surface", "other_flat", "sidewalk", "terrain", "manmade", "vegetation", "car", "truck",
+             "construction_vehicle", "motorcycle", "barrier", "others", "pedestrian", "bicycle", "traffic_cone", "bus")]),
+        (r"peak memory N GB", ["results.peak_mem_bytes/1e9"]),
+        (r"\| trivial baseline: one class per height, fitted on the training labels \| N \|", ["results.baseline.miou"]),
+        (r"Precision N, recall N", ["results.precision", "results.recall"]),
         (r"depth AbsRel N, RMSE N m, δ<1.25 N %; 2D semantic mIoU N; normals\s+N° mean angle, N % within 30°",
-         ["reconstruction.depth_abs_rel", "reconstruction.depth_rmse", "reconstruction.depth_delta1",
-          "reconstruction.semantics_miou", "reconstruction.normals_mean_angle_deg", "reconstruction.normals_within_30deg"]),
+         [f"results.reconstruction.{k}" for k in ("depth_abs_rel", "depth_rmse", "depth_delta1", "semantics_miou",
+                                                  "normals_mean_angle_deg", "normals_within_30deg")]),
     ],
 }
-"""Where README.md quotes a results file of a run (``runs/`` is not in the repository: a quote is checked
-where that run's file exists, e.g. on the machine that made it)."""
+"""Where README.md quotes a run: its record, kept in the repository (``python -m h3o.publish RUN_DIR`` writes it
+from the run's folder), so the quotes are checked in every clone."""
 
 
 def value_at(results: dict, key: str) -> float:
+    """The number at the dotted ``key`` of ``results``; ``key/D`` divides it by D (e.g. bytes to GB)."""
+    key, _, divisor = key.partition("/")
     for part in key.split("."):
         results = results[part]
-    return float(results)
+    return float(results) / float(divisor or 1)
 
 
 def quote_mismatches(text: str, results: dict, quotes: list) -> list[str]:
@@ -171,11 +174,13 @@ def quote_mismatches(text: str, results: dict, quotes: list) -> list[str]:
 
 def test_the_quote_check_catches_a_wrong_number():
     quotes = [(r"Precision N, recall N", ["precision", "recall"]), (r"mIoU \*\*N\*\*", ["per_class_iou.car"])]
-    results = {"precision": 74.04, "recall": 95.66, "per_class_iou": {"car": 25.864}}
+    results = {"precision": 74.04, "recall": 95.66, "per_class_iou": {"car": 25.864}, "peak": 1931231232}
     assert quote_mismatches("Precision 74.0, recall 95.7; mIoU **25.86**", results, quotes) == []
     assert quote_mismatches("Precision 74.1, recall 95.7; mIoU **25.86**", results, quotes) == [
         "precision: README says 74.1, the file 74.040"]
     assert quote_mismatches("Precision 74.0, recall 95.7", results, quotes)[0].startswith("no text matches")
+    assert quote_mismatches("peak 1.93 GB", results, [(r"peak N GB", ["peak/1e9"])]) == []
+    assert quote_mismatches("peak 1.94 GB", results, [(r"peak N GB", ["peak/1e9"])]) == ["peak/1e9: README says 1.94, the file 1.9312"]
 
 
 @pytest.mark.parametrize("source", sorted(QUOTES))
@@ -184,8 +189,7 @@ def test_readme_numbers_equal_the_results_file_they_quote(source):
     unmatched = [pattern for pattern, _ in QUOTES[source] if not re.search(pattern.replace("N", NUMBER), text)]
     assert not unmatched, f"README.md no longer holds these quotes of {source} (update QUOTES with the text): {unmatched}"
     path = ROOT / source
-    if not path.is_file():
-        pytest.skip(f"{source} is not here (runs/ is not in the repository); its quotes are checked where the run exists")
+    assert path.is_file(), f"{source} is missing: python -m h3o.publish <run folder> writes it"
     bad = quote_mismatches(text, json.loads(path.read_text()), QUOTES[source])
     assert not bad, f"README.md quotes {source} wrongly:\n" + "\n".join(bad)
 
@@ -199,6 +203,15 @@ def test_readme_test_count_is_the_suites(request):
     m = re.search(r"\bran (\d+) tests in", README.read_text(encoding="utf-8"))
     assert m, "README.md no longer says how many tests the suite runs"
     assert int(m.group(1)) == len(request.session.items), f"README.md says {m.group(1)} tests, the suite has {len(request.session.items)}"
+
+
+@pytest.mark.parametrize("folder", ["conf/experiments", "conf/sweeps"])
+def test_readme_config_table_lists_every_file_of(folder):
+    """The README's table of configs names every file of conf/experiments and conf/sweeps, and no other."""
+    row = next((ln for ln in README.read_text(encoding="utf-8").splitlines() if ln.startswith(f"| `{folder}/*.yaml` |")), None)
+    assert row, f"README.md has no table row for {folder}/*.yaml"
+    listed = set(re.findall(r"`([\w.]+)`", row.split("|")[2]))
+    assert listed == {p.stem for p in (ROOT / folder).glob("*.yaml")}, f"README.md's {folder} row: {sorted(listed)}"
 
 
 @pytest.mark.parametrize("page", DOC_PAGES, ids=lambda p: rel(p))

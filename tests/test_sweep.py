@@ -299,3 +299,25 @@ def test_label_efficiency_sweep_variants(tmp_path):
         else:
             assert aux.depth.target == "voxel_entry" and aux.normals is not None, name
             assert (aux.semantics is None) == name.endswith("dense2d") and (aux.semantics_dense is not None) == name.endswith("dense2d"), name
+
+
+def test_publish_keeps_a_single_runs_record_and_names_what_a_folder_lacks(tmp_path, monkeypatch, capsys):
+    """python -m h3o.publish RUN_DIR: the record holds the run's config, results, precision and CPU, under
+    docs/results/runs/<folder>.json of the working directory; a folder without results.json is an error naming it."""
+    import json
+
+    from h3o.publish import main as publish_main
+
+    run = tmp_path / "runs" / "demo_x"
+    run.mkdir(parents=True)
+    (run / "config.yaml").write_text("seed: 3\nmodel: {num_classes: 18}\n")
+    (run / "results.json").write_text(json.dumps({"miou": 26.5, "device": {"precision": "32-true", "name": "AMD EPYC"}}))
+    monkeypatch.chdir(tmp_path)
+    assert publish_main([str(run)]) == 0
+    record = json.loads((tmp_path / "docs" / "results" / "runs" / "demo_x.json").read_text())
+    assert record["results"]["miou"] == 26.5 and record["config"]["model"]["num_classes"] == 18
+    assert (record["variant"], record["seed"], record["precision"], record["machine"]) == ("demo_x", 3, "32-true", "AMD EPYC")
+    (run / "results.json").unlink()
+    with pytest.raises(SystemExit) as e:
+        publish_main([str(run)])
+    assert e.value.code == 2 and str(run / "results.json") in capsys.readouterr().err

@@ -80,3 +80,29 @@ def find_record(path: Path, cfg: DictConfig, precision: str) -> tuple[dict | Non
     if record.get("precision") != precision:
         return None, f"record {path} trained in {record.get('precision')}, this machine trains in {precision}: trained again"
     return results, ""
+
+
+def run_record_path(repo: Path, name: str) -> Path:
+    """Where the record of the single run ``name`` (not part of a sweep) is kept: ``repo/docs/results/runs/<name>.json``."""
+    return Path(repo) / "docs" / "results" / "runs" / f"{name}.json"
+
+
+def write_run_record(run_dir: Path, repo: Path) -> Path:
+    """Write the record of the finished run in ``run_dir`` (its ``config.yaml`` and ``results.json``) to
+    ``run_record_path(repo, <folder name>)``; returns the file. Raises FileNotFoundError naming the file a
+    run folder lacks, ValueError for a results file that does not parse."""
+    run_dir = Path(run_dir)
+    cfg_file, res_file = run_dir / "config.yaml", run_dir / "results.json"
+    for f in (cfg_file, res_file):
+        if not f.is_file():
+            raise FileNotFoundError(f"{f}: no such file (is {run_dir} a finished run's folder?)")
+    try:
+        results = json.loads(res_file.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{res_file}: not JSON ({e})") from e
+    config = OmegaConf.to_container(OmegaConf.load(cfg_file), resolve=True)
+    path = run_record_path(repo, run_dir.name)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(make_record(run_dir.name, int(config.get("seed", 0)), config, results), indent=1, sort_keys=True) + "\n")
+    return path
+
