@@ -36,7 +36,7 @@ def load_module(ckpt: str | Path | dict, map_location: str = "cpu") -> H3OModule
     optim = dataclass_from_dict(OptimConfig, hp.get("optim"), f"{what}: optim")
     module = H3OModule(model, optim, free_id=hp["free_id"], class_names=hp["class_names"])
     module.load_state_dict(ck["state_dict"])
-    return module.eval()
+    return module.use_weight_average().eval()  # optim.ema_decay: the averaged weights are the model
 
 
 def with_decision(module: H3OModule, decision) -> H3OModule:
@@ -59,6 +59,7 @@ def load_weights_into(module: H3OModule, ckpt: str | Path) -> list[str]:
     ck = read_checkpoint(ckpt)
     training_only = check_compatible(ck, ckpt, module.model_cfg)
     missing, _ = module.load_state_dict(ck["state_dict"], strict=False)
+    missing = [k for k in missing if not k.startswith("weight_average.")]  # the live weights are the ones diagnosed
     if missing:
         raise CheckpointError(f"checkpoint {ckpt} has no weights for {len(missing)} parameter(s) of this config, e.g. "
                               f"{', '.join(missing[:4])} (a head or density head enabled now that was off when it was trained?)")

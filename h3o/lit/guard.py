@@ -28,7 +28,8 @@ def any_rank(device: torch.device, *flags: bool) -> tuple[bool, ...]:
 def nonfinite_terms(terms: dict[str, torch.Tensor], module: nn.Module) -> tuple[list[str], list[str]]:
     """(names of the non-finite loss terms, names of the non-finite floating-point buffers of ``module``)."""
     bad = [k for k, v in terms.items() if not torch.isfinite(v)]
-    bad_buffers = [k for k, b in module.named_buffers() if b is not None and b.is_floating_point() and not torch.isfinite(b).all()]
+    bad_buffers = [k for k, b in module.named_buffers() if b is not None and b.is_floating_point() and not k.startswith(AVERAGE_PREFIX)
+                   and not torch.isfinite(b).all()]
     return bad, bad_buffers
 
 
@@ -41,9 +42,14 @@ def skip_verdict(device: torch.device, local_bad: bool, unlabelled: bool, distri
     return any_bad, not any_labelled
 
 
+AVERAGE_PREFIX = "weight_average."
+"""Buffers of the weight average (``h3o.lit.ema``): updated after a step, from finite weights only, so the
+step guard neither copies nor checks them."""
+
+
 def save_buffers(module: nn.Module) -> dict[str, torch.Tensor]:
     """A copy of every buffer (BatchNorm running statistics change in the forward pass, before the loss is known)."""
-    return {k: b.detach().clone() for k, b in module.named_buffers() if b is not None}
+    return {k: b.detach().clone() for k, b in module.named_buffers() if b is not None and not k.startswith(AVERAGE_PREFIX)}
 
 
 def restore_buffers(module: nn.Module, saved: dict[str, torch.Tensor]) -> None:

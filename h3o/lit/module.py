@@ -14,6 +14,7 @@ import torch
 from h3o.core.geometry import full_precision
 from h3o.core.structured import check_values
 from h3o.lit.checkpoints import nonfinite_tensors
+from h3o.lit.ema import WeightAverage, averaged_tensors, decay_at, swap_tensors, update_average
 from h3o.lit.guard import nonfinite_message, nonfinite_terms, restore_buffers, save_buffers, skip_verdict, world_size, zero_loss
 from h3o.lit.objective import loss_terms, occupancy_terms
 from h3o.lit.optim import OptimConfig, adamw_with_schedule, rebase_lrs
@@ -53,6 +54,10 @@ class H3OModule(L.LightningModule):
             self.renderer.density_head.bias if self.renderer is not None and self.renderer.density_head is not None else None,
             self.net.occ_head.classifier.bias if rc.density_from == "occupancy" else None,
             rc.initial_density, model.grid.voxel_size, free_id, cw)
+        self.weight_average = WeightAverage(self._averaged()) if optim.ema_decay > 0 else None
+        """The exponential moving average of the weights (``optim.ema_decay``), or None: what validations
+        score; ``use_weight_average`` makes it the module's weights for inference."""
+        self._average_in_place = False  # a validation runs on the averaged weights (they are swapped in)
         g = model.grid
         self.val_scores = OccupancySuite(model.num_classes, free_id, g.voxel_size, g.range_min, full=False)
         """The 3D scores of a validation: mIoU, and after ``enable_full_eval`` every score of the suite."""
@@ -70,6 +75,24 @@ class H3OModule(L.LightningModule):
         """What reached each loss over the updates made, summed (this process's batches): ``occ_voxels``,
         ``num_rays``, ``rays/<head>``, ... (``h3o.lit.objective.loss_terms``' counts)."""
         self._stepped = False
+
+    def _averaged(self) -> list[tuple[str, torch.Tensor]]:
+        """The (name, tensor) pairs the weight average follows: the network's and the renderer's."""
+        return averaged_tensors({"net": self.net, "renderer": self.renderer})
+
+    def _swap_average(self) -> None:
+        swap_tensors(self.weight_average.tensors(), [t for _, t in self._averaged()])
+        self._average_in_place = not self._average_in_place
+
+    def use_weight_average(self) -> H3OModule:
+        """Make the weight average (if any) the module's weights and drop it: a loaded checkpoint's
+        inference weights. Returns the module."""
+        if self.weight_average is not None:
+            if not self._average_in_place:
+                self._swap_average()
+            self.weight_average = None
+            self._average_in_place = False
+        return self
 
     def label_specs(self) -> list:
         """The ``LabelSpec`` of each auxiliary head, in the renderer's order."""
@@ -163,6 +186,8 @@ class H3OModule(L.LightningModule):
 
         optimizer.step(closure=closure)
         self._stepped = self._window_live
+        if self._stepped and self.weight_average is not None:
+            update_average(self.weight_average.tensors(), [t for _, t in self._averaged()], decay_at(self.optim_cfg.ema_decay, self.updates))
         self.updates += int(self._stepped)
         self._window_live = False
 
@@ -219,7 +244,18 @@ class H3OModule(L.LightningModule):
         self.renderer.train(was_training)
         update_from_maps(self.val_recon, maps, batch, self.renderer.heads, keep=self.renderer.kept_pixels(batch))
 
+    def on_validation_epoch_start(self):
+        if self.weight_average is not None and not self._average_in_place:
+            self._swap_average()  # validation scores the averaged weights; training's come back at the end
+
     def on_validation_epoch_end(self):
+        try:
+            self._end_validation()
+        finally:
+            if self._average_in_place and self.weight_average is not None:
+                self._swap_average()
+
+    def _end_validation(self):
         recon = {}
         if len(self.val_recon):
             with warnings.catch_warnings():  # no labelled pixel (compute before update): NaN scores
@@ -247,6 +283,11 @@ class H3OModule(L.LightningModule):
         return getattr(self, "_train_time_before", 0.0) + (time.monotonic() - started if started is not None else 0.0)
 
     def on_save_checkpoint(self, checkpoint):
+        if self._average_in_place and "state_dict" in checkpoint:  # saved inside a validation (a SIGTERM):
+            sd = checkpoint["state_dict"]  # keep the live weights as the weights and the average as the average
+            for i, (name, _) in enumerate(self._averaged()):
+                key = f"weight_average.w{i}"
+                sd[name], sd[key] = sd[key], sd[name]
         # parameters, buffers (BatchNorm statistics) and optimizer moments alike: a checkpoint must
         # stay a state training can resume from
         bad = nonfinite_tensors(checkpoint.get("state_dict", {})) + nonfinite_tensors(checkpoint.get("optimizer_states", []), "optimizer_states")
@@ -258,6 +299,14 @@ class H3OModule(L.LightningModule):
         checkpoint["h3o_supervision"] = dict(self.supervision)
 
     def on_load_checkpoint(self, checkpoint):
+        sd = checkpoint.get("state_dict")
+        if sd is not None:  # a resume that turns optim.ema_decay on or off
+            if self.weight_average is None:
+                for k in [k for k in sd if k.startswith("weight_average.")]:
+                    del sd[k]
+            elif not any(k.startswith("weight_average.") for k in sd):
+                for i, (name, _) in enumerate(self._averaged()):
+                    sd[f"weight_average.w{i}"] = sd[name].clone()  # the average starts at the resumed weights
         self._train_time_before = float(checkpoint.get("h3o_train_time_s", 0.0))
         self.skipped_steps = int(checkpoint.get("h3o_skipped_steps", 0))
         self.updates = int(checkpoint.get("h3o_updates", checkpoint.get("global_step", 0)))

@@ -39,11 +39,17 @@ class OptimConfig:
     """Gradient-norm clip (0 = off)."""
     on_nonfinite: str = "raise"
     """What a NaN/Inf loss does: 'raise' (stop, naming the term) or 'skip' (skip the step with a warning)."""
+    ema_decay: float = 0.0
+    """0: off. Else validations, and every command that loads a checkpoint (evaluate, predict, export, view,
+    bench), use an exponential moving average of the weights with this decay per optimiser update
+    (``h3o.lit.ema``; e.g. 0.99: the last ~100 updates), while training goes on with the live weights."""
 
     def check(self) -> None:
         """Value checks run when the config is loaded (``h3o.config.load.load_config``)."""
         if self.on_nonfinite not in ("raise", "skip"):
             raise ValueError(f"on_nonfinite must be 'raise' or 'skip', got {self.on_nonfinite!r}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1) (0 = off), got {self.ema_decay}")
         if not self.lr > 0 or self.weight_decay < 0 or self.backbone_lr_mult < 0 or self.grad_clip < 0 or self.warmup_steps < 0:
             raise ValueError("lr must be > 0; weight_decay, backbone_lr_mult, grad_clip and warmup_steps >= 0")
 
