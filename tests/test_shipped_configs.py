@@ -165,14 +165,14 @@ def test_view_pages_score_what_the_evaluation_scores(trained, tmp_path):
     assert decode(scenes[0], "pred").tolist() == decode(scenes[1], "pred").tolist()
 
 
-def test_export_of_the_paper_setting(occ3d, tmp_path):
-    """The ONNX graph of the Occ3D-nuScenes checkpoint: 6 cameras, the 200x200x16 grid, 18 classes, checked
-    against PyTorch by onnxruntime. (SemanticKITTI's 256x256x32 graph takes the exporter 16 to 30 s on two loaded
-    cores; its camera count is checked in tests/test_export.py.)"""
+def test_export_of_the_shipped_config(trained, tmp_path):
+    """The ONNX graph of each shipped config's checkpoint, checked against PyTorch by onnxruntime: the
+    dataset's camera count (6 for Occ3D-nuScenes, 1 for SemanticKITTI), its grid and its classes."""
     from h3o.export import main as export
 
-    res = export([*occ3d.args, "--ckpt", occ3d.ckpt, "--out", str(tmp_path / "m.onnx")])
-    assert res["ok"] and res["cams"] == 6 and res["logits_shape"] == [1, 18, 200, 200, 16]
+    res = export([*trained.args, "--ckpt", trained.ckpt, "--out", str(tmp_path / "m.onnx")])
+    assert res["ok"] and res["cams"] == len(trained.meta.camera_names)
+    assert res["logits_shape"] == [1, trained.meta.num_classes, *trained.meta.grid_shape]
     assert res["labels_equal_fraction"] > 0.999
 
 
