@@ -142,9 +142,18 @@ QUOTES = {
          [f"results.reconstruction.{k}" for k in ("depth_abs_rel", "depth_rmse", "depth_delta1", "semantics_miou",
                                                   "normals_mean_angle_deg", "normals_within_30deg")]),
     ],
+    # the efficiency section's paper-setting bench on the AMD EPYC (``--json`` of the command the README shows)
+    "docs/results/bench/amd_epyc_fp32.json": [
+        (r"Cost: N TMACs \(conv \+\nmatmul\), N G sampling MACs, N M parameters",
+         ["macs_conv/1e12", "macs_sampling/1e9", "params/1e6"]),
+        (r"AMD EPYC, idle, fp32[^\n]*\n`python -m h3o.bench [^`\n]*`\n\n\|[^\n]*\n\|[^\n]*\n"
+         r"\| PyTorch fp32 \(channels-last, norms folded\) \| N s \| N GB \| N % / N % / N % \| N GMAC/s = N % of the peak \| N GMAC/s \|",
+         ["latency_s", "peak_mem_bytes/1e9", "stage_share.backbone/0.01", "stage_share.lifter/0.01", "stage_share.occ_head/0.01",
+          "achieved_macs_per_s/1e9", "achieved_fraction_of_matmul/0.01", "peak_matmul_macs_per_s/1e9"]),
+    ],
 }
-"""Where README.md quotes a run: its record, kept in the repository (``python -m h3o.publish RUN_DIR`` writes it
-from the run's folder), so the quotes are checked in every clone."""
+"""Where README.md quotes a run: its record, kept in the repository (``python -m h3o.publish RUN_DIR`` writes a
+run's from its folder, ``python -m h3o.bench ... --json FILE`` a bench's), so the quotes are checked in every clone."""
 
 
 def value_at(results: dict, key: str) -> float:
