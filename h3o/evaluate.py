@@ -30,7 +30,6 @@ import torch.distributed as dist
 from h3o.config.cli import add_grid_args, load_run_config, user_errors
 from h3o.config.dataset_match import check_against_dataset
 from h3o.core.geometry import grid_shape
-from h3o.data.prepared import read_meta
 from h3o.eval.loading import load_module, prepare_for_inference, training_data_of
 from h3o.eval.validate import evaluate_module_on_split, write_viz
 from h3o.lit.checkpoints import read_compatible
@@ -101,7 +100,7 @@ def main(argv=None) -> dict:
         origins = None
         if args.nusc_root is not None and not args.no_rayiou:
             origins = keyframe_ray_origins(args.nusc_root, args.nusc_version, [t for t, *_ in pairs])
-        elif not args.no_rayiou and (gt.prepared_root is None or read_meta(gt.prepared_root).name == "occ3d-nuscenes"):
+        elif not args.no_rayiou and gt.dataset == "occ3d-nuscenes":
             print("[h3o.evaluate] RayIoU from one origin per sample; --nusc-root R casts it from SparseOcc's "
                   "keyframe origins, as published", file=sys.stderr)
         layers = None

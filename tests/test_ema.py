@@ -4,11 +4,12 @@ scores, what a checkpoint keeps and what a loaded checkpoint predicts with."""
 import lightning as L
 import pytest
 import torch
+from test_fit import tiny
 
 from h3o.config.load import ConfigError, load_config
 from h3o.config.schema import to_object
 from h3o.data.datamodule import H3ODataModule
-from h3o.data.synthetic import SyntheticConfig, ensure_dataset
+from h3o.data.synthetic import ensure_dataset
 from h3o.eval.loading import load_module
 from h3o.lit.ema import decay_at, swap_tensors, update_average
 from h3o.lit.module import H3OModule
@@ -36,21 +37,19 @@ def test_ema_decay_is_checked_at_load():
 
 
 @pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ema") / "syn"
-    ensure_dataset(SyntheticConfig(train=4, val=2, image_size=[48, 88], label_size=[24, 44]), root)
-    return root
+def data(tmp_path_factory):
+    """The tiny synthetic dataset of ``tiny()`` (test_fit), generated once."""
+    tmp = tmp_path_factory.mktemp("ema")
+    cfg = to_object(load_config(["conf/synthetic.yaml"], tiny(tmp)))
+    ensure_dataset(cfg.data.synthetic, cfg.data.root)
+    return tmp
 
 
-def test_a_fit_averages_every_update_and_validation_scores_the_average(root, tmp_path):
+def test_a_fit_averages_every_update_and_validation_scores_the_average(data, tmp_path):
     """Three updates with ema_decay 0.5: the average is the warm-up recursion of the live weights after
     each update (computed here in float64 from snapshots); a validation runs on the average and gives the
     live weights back; the checkpoint keeps both; a loaded checkpoint predicts with the average."""
-    cfg = to_object(load_config(["conf/synthetic.yaml"], [
-        f"data.root={root}", "data.synthetic.train=4", "data.synthetic.val=2", "data.synthetic.image_size=[48,88]",
-        "data.synthetic.label_size=[24,44]", "data.num_workers=0", "data.batch_size=1", "model.backbone.channels=8",
-        "model.occ_head.channels=8", "model.occ_head.num_blocks=1", "model.renderer.rays_per_sample=64",
-        "optim.ema_decay=0.5", "optim.lr=0.01"]))
+    cfg = to_object(load_config(["conf/synthetic.yaml"], [*tiny(data), "data.batch_size=1", "optim.ema_decay=0.5", "optim.lr=0.01"]))
     torch.manual_seed(0)
     module = H3OModule(cfg.model, cfg.optim, free_id=17, class_names=[f"c{i}" for i in range(18)])
     names = module.weight_average.names

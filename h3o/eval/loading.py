@@ -16,6 +16,7 @@ from h3o.data.contract import collate
 from h3o.data.dataset import PreparedDataset
 from h3o.data.transforms import Transform
 from h3o.lit.checkpoints import CheckpointError, check_compatible, read_checkpoint
+from h3o.lit.ema import AVERAGE_PREFIX
 from h3o.lit.module import H3OModule
 from h3o.lit.optim import OptimConfig
 from h3o.model.fold import fold_batchnorm
@@ -59,7 +60,7 @@ def load_weights_into(module: H3OModule, ckpt: str | Path) -> list[str]:
     ck = read_checkpoint(ckpt)
     training_only = check_compatible(ck, ckpt, module.model_cfg)
     missing, _ = module.load_state_dict(ck["state_dict"], strict=False)
-    missing = [k for k in missing if not k.startswith("weight_average.")]  # the live weights are the ones diagnosed
+    missing = [k for k in missing if not k.startswith(AVERAGE_PREFIX)]  # the live weights are the ones diagnosed
     if missing:
         raise CheckpointError(f"checkpoint {ckpt} has no weights for {len(missing)} parameter(s) of this config, e.g. "
                               f"{', '.join(missing[:4])} (a head or density head enabled now that was off when it was trained?)")

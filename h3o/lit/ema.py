@@ -37,9 +37,19 @@ def averaged_tensors(modules: dict[str, nn.Module | None]) -> list[tuple[str, Te
     return out
 
 
+AVERAGE_PREFIX = "weight_average."
+"""The state_dict prefix of the average's buffers: a ``WeightAverage`` is a module's ``weight_average``."""
+
+
+def average_key(i: int) -> str:
+    """The state_dict key of the ``i``-th averaged tensor."""
+    return f"{AVERAGE_PREFIX}w{i}"
+
+
 class WeightAverage(nn.Module):
     """Averaged copies of tensors (buffers ``w0, w1, ...``, so a checkpoint's ``state_dict`` holds them and
-    no optimiser sees them); ``names`` says whose copy each is."""
+    no optimiser sees them); ``names`` says whose copy each is. Its owner keeps it as ``weight_average``
+    (``AVERAGE_PREFIX``)."""
 
     def __init__(self, sources: list[tuple[str, Tensor]]):
         super().__init__()

@@ -11,6 +11,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from h3o.lit.ema import AVERAGE_PREFIX
+
 
 def world_size() -> int:
     """The number of processes in the default process group (1 without one)."""
@@ -42,13 +44,10 @@ def skip_verdict(device: torch.device, local_bad: bool, unlabelled: bool, distri
     return any_bad, not any_labelled
 
 
-AVERAGE_PREFIX = "weight_average."
-"""Buffers of the weight average (``h3o.lit.ema``): updated after a step, from finite weights only, so the
-step guard neither copies nor checks them."""
-
-
 def save_buffers(module: nn.Module) -> dict[str, torch.Tensor]:
-    """A copy of every buffer (BatchNorm running statistics change in the forward pass, before the loss is known)."""
+    """A copy of every buffer (BatchNorm running statistics change in the forward pass, before the loss is known),
+    but the weight average's (``h3o.lit.ema``): it is updated after a step, from finite weights only, so the
+    step guard neither copies nor checks it."""
     return {k: b.detach().clone() for k, b in module.named_buffers() if b is not None and not k.startswith(AVERAGE_PREFIX)}
 
 

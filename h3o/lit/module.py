@@ -14,7 +14,7 @@ import torch
 from h3o.core.geometry import full_precision
 from h3o.core.structured import check_values
 from h3o.lit.checkpoints import nonfinite_tensors
-from h3o.lit.ema import WeightAverage, averaged_tensors, decay_at, swap_tensors, update_average
+from h3o.lit.ema import AVERAGE_PREFIX, WeightAverage, average_key, averaged_tensors, decay_at, swap_tensors, update_average
 from h3o.lit.guard import nonfinite_message, nonfinite_terms, restore_buffers, save_buffers, skip_verdict, world_size, zero_loss
 from h3o.lit.objective import loss_terms, occupancy_terms
 from h3o.lit.optim import OptimConfig, adamw_with_schedule, rebase_lrs
@@ -286,8 +286,7 @@ class H3OModule(L.LightningModule):
         if self._average_in_place and "state_dict" in checkpoint:  # saved inside a validation (a SIGTERM):
             sd = checkpoint["state_dict"]  # keep the live weights as the weights and the average as the average
             for i, (name, _) in enumerate(self._averaged()):
-                key = f"weight_average.w{i}"
-                sd[name], sd[key] = sd[key], sd[name]
+                sd[name], sd[average_key(i)] = sd[average_key(i)], sd[name]
         # parameters, buffers (BatchNorm statistics) and optimizer moments alike: a checkpoint must
         # stay a state training can resume from
         bad = nonfinite_tensors(checkpoint.get("state_dict", {})) + nonfinite_tensors(checkpoint.get("optimizer_states", []), "optimizer_states")
@@ -302,11 +301,11 @@ class H3OModule(L.LightningModule):
         sd = checkpoint.get("state_dict")
         if sd is not None:  # a resume that turns optim.ema_decay on or off
             if self.weight_average is None:
-                for k in [k for k in sd if k.startswith("weight_average.")]:
+                for k in [k for k in sd if k.startswith(AVERAGE_PREFIX)]:
                     del sd[k]
-            elif not any(k.startswith("weight_average.") for k in sd):
+            elif not any(k.startswith(AVERAGE_PREFIX) for k in sd):
                 for i, (name, _) in enumerate(self._averaged()):
-                    sd[f"weight_average.w{i}"] = sd[name].clone()  # the average starts at the resumed weights
+                    sd[average_key(i)] = sd[name].clone()  # the average starts at the resumed weights
         self._train_time_before = float(checkpoint.get("h3o_train_time_s", 0.0))
         self.skipped_steps = int(checkpoint.get("h3o_skipped_steps", 0))
         self.updates = int(checkpoint.get("h3o_updates", checkpoint.get("global_step", 0)))

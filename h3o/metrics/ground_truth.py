@@ -56,6 +56,8 @@ class GroundTruth:
     """The prepared dataset's root (labels found through ``sample.json``), or None for an Occ3D folder."""
     files: dict[str, Path] = field(default_factory=dict)
     """Occ3D folder: token -> its labels.npz."""
+    dataset: str = "occ3d-nuscenes"
+    """The dataset's name: a prepared dataset's ``meta.json`` name; an Occ3D folder is Occ3D-nuScenes."""
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -124,7 +126,7 @@ def _prepared(root: Path, range_min, range_max, voxel_size) -> GroundTruth:
                                        f"({' '.join(f'{float(v):g}' for v in theirs)}); a prepared dataset's grid is its meta.json's")
     splits = {p.stem: read_split(root, p.stem) for p in sorted((root / "splits").glob("*.txt"))}
     return GroundTruth(str(root), list(meta.class_names), int(meta.free_id), list(meta.range_min), list(meta.range_max),
-                       float(meta.voxel_size), splits or None, prepared_root=root)
+                       float(meta.voxel_size), splits or None, prepared_root=root, dataset=meta.name)
 
 
 def _scene_splits(gt_dir: Path, files: dict[str, Path]) -> dict[str, list[str]] | None:

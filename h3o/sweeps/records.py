@@ -53,14 +53,23 @@ def write_records(runs, sweep_name: str, repo: Path) -> list[Path]:
         cfg_file = Path(run.run_dir) / "config.yaml"
         if not run.results or not cfg_file.is_file():
             continue
-        config = OmegaConf.to_container(OmegaConf.load(cfg_file), resolve=True)
         path = records_dir(repo, sweep_name) / f"{Path(run.run_dir).name}.json"
-        text = json.dumps(make_record(run.variant, run.seed, config, run.results), indent=1, sort_keys=True) + "\n"
-        if not path.is_file() or path.read_text() != text:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(path, text)
+        if _write_record(path, run.variant, run.seed, OmegaConf.load(cfg_file), run.results):
             written.append(path)
     return written
+
+
+def _write_record(path: Path, variant: str, seed: int | None, config, results: dict) -> bool:
+    """Write the record of a run with ``config`` (an OmegaConf config; ``seed`` None: its ``seed``) and
+    ``results`` to ``path`` unless it already holds it; whether it wrote."""
+    config = OmegaConf.to_container(config, resolve=True)
+    seed = int(config.get("seed", 0)) if seed is None else seed
+    text = json.dumps(make_record(variant, seed, config, results), indent=1, sort_keys=True) + "\n"
+    if path.is_file() and path.read_text() == text:
+        return False
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, text)
+    return True
 
 
 def find_record(path: Path, cfg: DictConfig, precision: str) -> tuple[dict | None, str]:
@@ -100,9 +109,7 @@ def write_run_record(run_dir: Path, repo: Path) -> Path:
         results = json.loads(res_file.read_text())
     except json.JSONDecodeError as e:
         raise ValueError(f"{res_file}: not JSON ({e})") from e
-    config = OmegaConf.to_container(OmegaConf.load(cfg_file), resolve=True)
     path = run_record_path(repo, run_dir.name)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, json.dumps(make_record(run_dir.name, int(config.get("seed", 0)), config, results), indent=1, sort_keys=True) + "\n")
+    _write_record(path, run_dir.name, None, OmegaConf.load(cfg_file), results)
     return path
 
