@@ -392,3 +392,35 @@ def test_bench_onnxruntime_job_reports_the_sessions_peak():
     code = "import sys, h3o.bench.ort_session; print('torch' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "False"
     assert r["onnxruntime_max_abs_logit_diff_vs_fp32"] < 1e-4
+
+
+def test_bench_times_a_baseline_step_in_the_same_run(tmp_path, capsys):
+    """--train-baseline times a second training step on the same batch under the overrides given (here one
+    that drops a head, visible in what that step reports) and divides: speed-up = baseline / configured."""
+    from h3o.bench.__main__ import main
+
+    conf = tmp_path / "tiny.yaml"
+    conf.write_text(OmegaConf.to_yaml({"name": "tiny", "data": {"transform": {"image_size": [32, 64]}}, "model": TINY}))
+    res = main(["--conf", str(conf), "--quick", "--no-isolate", "--no-onnx", "--no-scaling",
+                "--train-baseline", "model.aux.normals=null", "--json", str(tmp_path / "b.json")])
+    base, cur = res["train_baseline"], res["train"]
+    assert base["overrides"] == ["model.aux.normals=null"]
+    assert base["heads"] == ["depth", "semantics"] and cur["heads"] == ["depth", "semantics", "normals"]
+    for m in ("3d", "aux"):
+        assert res["train_speedup"][m] == pytest.approx(base[f"train_step_s_{m}"] / cur[f"train_step_s_{m}"])
+    assert json.loads((tmp_path / "b.json").read_text())["train_speedup"] == pytest.approx(res["train_speedup"])
+    assert "Against the baseline `model.aux.normals=null`" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("bad, message", [
+    ("data.batch_size=1", "expected model.KEY=VALUE"),
+    ("model.renderer.no_such_key=1", "no_such_key"),
+])
+def test_bench_baseline_refuses_keys_that_cannot_reach_the_step(bad, message, tmp_path, capsys):
+    from h3o.bench.__main__ import main
+
+    conf = tmp_path / "tiny.yaml"
+    conf.write_text(OmegaConf.to_yaml({"name": "tiny", "model": TINY}))
+    with pytest.raises(SystemExit) as e:
+        main(["--conf", str(conf), "--train-baseline", bad])
+    assert e.value.code == 2 and message in capsys.readouterr().err

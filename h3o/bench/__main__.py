@@ -17,8 +17,26 @@ from h3o.bench.measure import STAGES
 from h3o.bench.options import check_measurement_args, measurement_parser
 from h3o.bench.run import run_bench
 from h3o.config.cli import parse_config_args
+from h3o.config.load import ConfigError, load_config
 from h3o.config.schema import to_object
 from h3o.core.io import atomic_write_json, atomic_write_text
+
+
+def baseline_model(p, args) -> tuple[list[str], object] | None:
+    """(the ``--train-baseline`` overrides, the model config of the same files and overrides plus them), or
+    None without any; a key outside ``model.`` or a bad one exits naming it."""
+    extra = list(args.train_baseline)
+    if not extra:
+        return None
+    for kv in extra:
+        if "=" not in kv or not kv.split("=", 1)[0].startswith("model."):
+            p.error(f"--train-baseline {kv!r}: expected model.KEY=VALUE (the training step's model; data and trainer keys do not reach it)")
+    if args.ckpt:
+        p.error("--train-baseline times two configs of the same random init; give it without --ckpt")
+    try:
+        return extra, to_object(load_config(args.conf, args.overrides + extra)).model
+    except ConfigError as e:
+        p.exit(2, f"error: --train-baseline: {e}\n")
 
 
 def main(argv=None) -> dict:
@@ -45,6 +63,10 @@ def main(argv=None) -> dict:
     p.add_argument("--train-synthetic", action="store_true",
                    help="time the training step on the synthetic batch of 1 even where data.root holds a prepared dataset "
                         "(default: its first data.batch_size training samples, at their real label density)")
+    p.add_argument("--train-baseline", action="append", default=[], metavar="KEY=VALUE",
+                   help="also time the training step of the model under this override (repeatable, model.* keys; e.g. "
+                        "model.renderer.sampler=grid_sample model.renderer.geometry_cache=0): both steps in the same run, "
+                        "with the speed-up of the configured one over it")
     p.add_argument("--no-fold-bn", action="store_true",
                    help="time PyTorch inference with its batch norms unfolded (default: folded into the convolutions)")
     args, dcfg = parse_config_args(p, argv)
@@ -52,13 +74,15 @@ def main(argv=None) -> dict:
         p.error("give at least one --conf FILE")
     check_measurement_args(p, args)
     cfg = to_object(dcfg)
+    baseline = baseline_model(p, args)
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     if args.compile and args.compile_stages:
         p.error("give --compile (every stage) or --compile-stages, not both")
     res = run_bench(cfg, args.device, args.repeats, args.quick, args.amp, args.compile_stages or args.compile, not args.no_isolate,
                     args.label_size, not args.no_train, not args.no_scaling, log, ckpt=args.ckpt,
                     onnx=not args.no_onnx, side_by_side=args.side_by_side, fold_bn=not args.no_fold_bn, n_cams=args.cams,
-                    train_rays=args.train_rays, train_data=not args.train_synthetic)
+                    train_rays=args.train_rays, train_data=not args.train_synthetic,
+                    train_baseline=baseline)
     res["command"] = "python -m h3o.bench " + " ".join(sys.argv[1:] if argv is None else argv)
     md = markdown(res)
     print(md)

@@ -81,6 +81,14 @@ def markdown(res: dict) -> str:
                 f"{tr['label_size'][0]}x{tr['label_size'][1]} per camera, labelled pixels: "
                 + ", ".join(f"{k.removesuffix('_fraction')} {100 * v:.1f}%" for k, v in lab.items()) + ".",
             ]
+        base = res.get("train_baseline")
+        if base:
+            speed = res.get("train_speedup", {})
+            lines += ["", f"Against the baseline `{' '.join(base['overrides'])}` (same run, same batch):", "",
+                      "| Training step | Baseline (s) | Configured (s) | Speed-up |", "|---|---|---|---|"]
+            for m, name in (("3d", "3D loss only"), ("aux", "with the rendered heads")):
+                if m in speed:
+                    lines.append(f"| {name} | {base[f'train_step_s_{m}']:.2f} | {tr[f'train_step_s_{m}']:.2f} | **{speed[m]:.2f}x** |")
         lines.append("")
     if res.get("scaling"):
         lines += ["| Grid | Input | MACs conv (G) | Latency (s) | Peak memory (GB) |", "|---|---|---|---|---|"]

@@ -119,7 +119,7 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
               compile: bool = False, isolate: bool = True, label_size=None, train: bool = True,
               scaling: bool = True, log=print, ckpt: str | None = None, onnx: bool = True,
               side_by_side: bool = False, fold_bn: bool = True, n_cams: int | None = None,
-              train_rays: int | None = None, train_data: bool = True) -> dict:
+              train_rays: int | None = None, train_data: bool = True, train_baseline=None) -> dict:
     """Measure everything for ``cfg`` (a full ``h3o.config.schema.Config``); returns the result dict.
 
     ckpt: weights of an ``h3o.fit`` checkpoint (its own model config replaces ``cfg.model``).
@@ -132,7 +132,9 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
     train_rays: rays per sample of the training step (default ``cfg.model.renderer.rays_per_sample``, what
     training renders; 0 = every labelled pixel). train_data: time the training step on the first batch
     of the prepared dataset at ``cfg.data.root`` (its real label density) where it holds ``model``'s
-    grid (``training_data``), else on the synthetic batch.
+    grid (``training_data``), else on the synthetic batch. train_baseline: (overrides, model config) of
+    a second training step timed in the same run on the same batch (``res["train_baseline"]``, and
+    ``res["train_speedup"]``: its step times over the configured model's, 3D-only and with the heads).
     """
     machine = describe_machine("cuda" if device.startswith("cuda") else "cpu")
     amp, side_by_side, bf16_note = bench_amp(amp, machine, side_by_side, log)
@@ -209,6 +211,14 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
         res["train"] = tr
         res["train_step_ratio_aux_vs_3d"] = tr["train_step_ratio_aux_vs_3d"]
         res["train_peak_mem_bytes_aux"] = tr.get("train_peak_mem_bytes_aux")
+        if train_baseline is not None:
+            overrides, base_model = train_baseline
+            log(f"[bench] training steps of the baseline: {' '.join(overrides)}")
+            bt = run_job("train", spec_for(base_model, image_size=list(image_size), label_size=list(label_size),
+                                            lidar_fraction=0.07, data=data, rays_per_sample=rays, **common), isolate)
+            res["train_baseline"] = bt | {"overrides": list(overrides)}
+            res["train_speedup"] = {m: bt[f"train_step_s_{m}"] / tr[f"train_step_s_{m}"]
+                                    for m in ("3d", "aux") if f"train_step_s_{m}" in tr and f"train_step_s_{m}" in bt}
     res["scaling"] = scaling_rows(model, image_size, n_cams, inf, common, isolate, quick, log) if scaling else []
     return res
 

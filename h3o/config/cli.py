@@ -45,8 +45,10 @@ def add_config_args(parser: argparse.ArgumentParser) -> None:
 
 
 def parse_config_args(parser: argparse.ArgumentParser, argv=None):
-    """Parse ``--conf`` files plus free ``key=value`` overrides; returns (args, DictConfig)."""
+    """Parse ``--conf`` files plus free ``key=value`` overrides; returns (args, DictConfig), the
+    overrides kept as ``args.overrides`` (a command that builds a second config from the same files)."""
     args, rest = parser.parse_known_args(argv)
+    args.overrides = list(rest)
     unknown_flags = [r for r in rest if r.startswith("-")]
     if unknown_flags:
         parser.error(f"unrecognised arguments: {' '.join(unknown_flags)}")
