@@ -83,6 +83,30 @@ def test_lovasz_softmax_float_path_matches_float64_reference():
     assert lovasz_softmax(logits, target).item() == pytest.approx(_lovasz_f64(logits.double(), target).item(), abs=1e-5)
 
 
+def test_descending_order_by_hand_and_against_a_float_sort():
+    """The radix-sortable order: rows independent, decreasing values, equal values in index order."""
+    from h3o.model.losses import descending_order
+
+    v = torch.tensor([[0.2, 0.9, 0.2, 1.0, 0.0], [0.5, 0.25, 0.75, 0.0, 1.0]])
+    assert descending_order(v).tolist() == [[3, 1, 0, 2, 4], [4, 2, 0, 1, 3]]
+    g = torch.Generator().manual_seed(5)
+    r = torch.rand(7, 1000, generator=g)
+    assert torch.equal(descending_order(r), r.sort(dim=1, descending=True, stable=True).indices)
+
+
+def test_lovasz_softmax_value_and_gradient_equal_the_float_sort_version():
+    g = torch.Generator().manual_seed(6)
+    logits = torch.randn(2, 7, 9, 8, 3, generator=g, requires_grad=True)
+    target = torch.randint(0, 7, (2, 9, 8, 3), generator=g)
+    mask = torch.rand(2, 9, 8, 3, generator=g) < 0.7
+    ref = _lovasz_f64(logits.double().movedim(1, -1)[mask].T[None, :, :, None, None], target[mask][None, :, None, None])
+    got = lovasz_softmax(logits, target, mask)
+    assert got.item() == pytest.approx(ref.item(), abs=1e-6)
+    (g_got,) = torch.autograd.grad(got, logits)
+    (g_ref,) = torch.autograd.grad(ref, logits)
+    assert torch.allclose(g_got.double(), g_ref.double(), atol=1e-7)
+
+
 def test_lifter_coordinate_channels(nusc_sample):
     meta, _ = nusc_sample
     T, K = rig(meta, 6, 9, 16)

@@ -114,6 +114,21 @@ def lovasz_softmax(logits: Tensor, target: Tensor, mask: Tensor | None = None) -
     probs = logits.float().movedim(1, -1)[valid].softmax(dim=-1)[:, present].T  # (Kp, P)
     fg = (labels[None, :] == present[:, None]).float()
     errors = (fg - probs).abs()
-    errors_sorted, perm = errors.sort(dim=1, descending=True)  # along the contiguous dim: faster on CPU
+    perm = descending_order(errors.detach())
     grad = lovasz_grad(fg.gather(1, perm).T).T
-    return (errors_sorted * grad).sum(1).mean()
+    return (errors.gather(1, perm) * grad).sum(1).mean()
+
+
+def descending_order(values: Tensor, bits: int = 30) -> Tensor:
+    """Per row, the indices that sort ``values`` (R, N), entries in [0, 1], in decreasing order, the values
+    quantised to ``bits`` bits (values closer than 2^-bits may come in either order, which moves the Lovasz
+    extension by less than that). One stable sort of int64 keys (row, quantised value) over the
+    flattened rows: on CPU PyTorch sorts those with a radix sort, about 3x faster than a float sort
+    along the rows (Lovasz-softmax of the demo: 18 x 40k voxels)."""
+    R, N = values.shape
+    scale = float(1 << bits)
+    q = (values.float().clamp(0.0, 1.0) * scale).round().to(torch.int64)
+    rows = torch.arange(R, device=values.device, dtype=torch.int64)[:, None]
+    key = (rows << (bits + 1)) + ((1 << bits) - q)
+    order = key.view(-1).sort(stable=True).indices.view(R, N)
+    return order - rows * N
