@@ -5,7 +5,8 @@ renderer and rendered losses (no network, no 3D label; ``h3o.eval.oracle``) and 
 mask_camera that the fitted volume reaches, per scene and on average. The config's ray budget
 (``model.renderer.rays_per_sample``), label sources (``model.aux``) and free-space rules apply, so
 ``model.renderer.rays_per_sample=0`` or ``--conf conf/experiments/dense_semantics.yaml`` measure the
-ceiling under those settings. ``--json`` writes the results.
+ceiling under those settings, and ``data.neighbour_views: K`` (``conf/experiments/neighbour_views.yaml``)
+adds the rays of K neighbouring poses. ``--json`` writes the results.
 """
 
 from __future__ import annotations
@@ -35,18 +36,23 @@ def main(argv=None) -> int:
     with user_errors(p):
         meta = read_meta(cfg.data.root)
         specs = data_label_specs(label_specs(cfg.model.aux), cfg.model.renderer)
-        ds = PreparedDataset(cfg.data.root, cfg.data.val_split, None, args.scenes, require_occ=True, labels=specs)
+        ds = PreparedDataset(cfg.data.root, cfg.data.val_split, None, args.scenes, require_occ=True, labels=specs,
+                             neighbours=cfg.data.neighbour_views, drop_dynamic=cfg.data.neighbour_drop_dynamic)
         results = []
         for i in range(len(ds)):
             _, r = fit_oracle(ds[i], cfg.model, meta.free_id, args.steps, args.lr, cfg.seed)
             results.append(r)
-            print(f"{r.token}: mIoU {r.miou:.2f}  (loss {r.first_loss:.4f} -> {r.last_loss:.4f}, {r.rays_per_step:.0f} rays a step)", flush=True)
+            print(f"{r.token}: mIoU {r.miou:.2f}  (loss {r.first_loss:.4f} -> {r.last_loss:.4f}, {r.rays_per_step:.0f} rays a step, "
+                  f"{r.neighbour_rays_per_step:.0f} of them from neighbouring poses)", flush=True)
     mean = sum(r.miou for r in results) / len(results)
     print(f"oracle mIoU over {len(results)} scenes: {mean:.2f} (rays_per_sample={cfg.model.renderer.rays_per_sample}, "
+          f"neighbour_views={cfg.data.neighbour_views}, "
           f"heads {[k for k in ('depth', 'semantics', 'semantics_dense', 'normals') if getattr(cfg.model.aux, k, None) is not None]})")
     if args.json:
-        atomic_write_json(args.json, {"scenes": [asdict(r) for r in results], "miou_mean": mean, "steps": args.steps,
-                                      "rays_per_sample": cfg.model.renderer.rays_per_sample})
+        atomic_write_json(args.json, {"scenes": [asdict(r) for r in results], "miou_mean": mean, "steps": args.steps, "lr": args.lr,
+                                      "rays_per_sample": cfg.model.renderer.rays_per_sample,
+                                      "neighbour_views": cfg.data.neighbour_views, "command": "python -m h3o.oracle " + " ".join(
+                                          sys.argv[1:] if argv is None else argv)})
     return 0
 
 

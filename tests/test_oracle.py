@@ -51,3 +51,37 @@ def test_oracle_command(tiny, tmp_path, capsys):
     res = json.loads(out.read_text())
     assert len(res["scenes"]) == 1 and res["steps"] == 3 and res["rays_per_sample"] == 1024
     assert "oracle mIoU over 1 scenes" in capsys.readouterr().out
+
+
+@pytest.fixture(scope="module")
+def tiny_nb(tmp_path_factory):
+    root = tmp_path_factory.mktemp("oracle_nb") / "data"
+    ensure_dataset(SyntheticConfig(train=1, val=1, image_size=[48, 88], label_size=[24, 44], neighbours=2), root)
+    return root
+
+
+def test_oracle_and_bench_render_the_neighbouring_poses_they_are_given(tiny_nb, tmp_path):
+    """data.neighbour_views reaches the oracle's and the bench's samples: their rays then include
+    neighbour rays (drawn from the same per-sample budget), and none without it."""
+    from h3o.bench.measure import spec_for, train_job
+    from h3o.bench.run import training_data
+    from h3o.config.load import load_config
+    from h3o.config.schema import to_object
+    from h3o.oracle import main
+
+    got = {}
+    for k in (0, 2):
+        out = tmp_path / f"o{k}.json"
+        assert main(["--conf", "conf/synthetic.yaml", f"data.root={tiny_nb}", "data.synthetic=null", "data.transform.flip_prob=0",
+                     f"data.neighbour_views={k}", "--scenes", "1", "--steps", "2", "--json", str(out)]) == 0
+        got[k] = json.loads(out.read_text())
+    assert got[0]["scenes"][0]["neighbour_rays_per_step"] == 0 and got[2]["neighbour_views"] == 2
+    assert 0 < got[2]["scenes"][0]["neighbour_rays_per_step"] < got[2]["scenes"][0]["rays_per_step"] == 1024
+    cfg = to_object(load_config(["conf/synthetic.yaml"], [f"data.root={tiny_nb}", "data.synthetic=null", "data.transform.flip_prob=0",
+                                                           "data.neighbour_views=2", "data.batch_size=1", "model.backbone.channels=8",
+                                                           "model.occ_head.channels=8"]))
+    data = training_data(cfg, cfg.model)
+    assert data["neighbours"] == 2
+    res = train_job(spec_for(cfg.model, image_size=[48, 88], label_size=[24, 44], n_cams=6, device="cpu", amp="none",
+                             repeats=1, data=data, rays_per_sample=64))
+    assert 0 < res["neighbour_rays"] < res["num_rays"] == 64

@@ -125,8 +125,9 @@ def dataset_train_batch(data: dict, labels, device="cpu") -> dict:
     """The first ``data["batch_size"]`` samples of a prepared dataset's ``data["split"]`` at ``data["root"]``,
     through the evaluation transform ``data["transform"]`` (a ``TransformConfig`` dict), collated and on
     ``device``: a training batch at the dataset's real label density. ``labels``: the 2D label maps to read
-    (``H3OModule.data_label_specs()``)."""
+    (``H3OModule.data_label_specs()``); ``data["neighbours"]``: the neighbouring poses' label maps to read too."""
     tf = Transform(dataclass_from_dict(TransformConfig, data.get("transform"), "data.transform"), train=False, labels=labels)
-    ds = PreparedDataset(data["root"], data["split"], tf, labels=labels)
+    ds = PreparedDataset(data["root"], data["split"], tf, labels=labels, neighbours=int(data.get("neighbours", 0)),
+                         drop_dynamic=bool(data.get("drop_dynamic", True)))
     batch = collate([ds[i] for i in range(min(int(data["batch_size"]), len(ds)))])
     return {k: v.to(device) if isinstance(v, Tensor) else v for k, v in batch.items()}

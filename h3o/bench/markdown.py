@@ -74,7 +74,8 @@ def markdown(res: dict) -> str:
         ]
         if tr.get("train_step_ratio_aux_vs_3d") is not None:
             lines += [
-                f"| + {', '.join(heads)}, {drawn} ({tr['num_rays']} rays) | "
+                f"| + {', '.join(heads)}, {drawn} ({tr['num_rays']} rays"
+                + (f", {tr['neighbour_rays']} of them from neighbouring poses" if tr.get("neighbour_rays") else "") + ") | "
                 f"{tr['train_step_s_aux']:.2f} | {_g(tr.get('train_peak_mem_bytes_aux'), fmt='{:.2f}')} |",
                 "",
                 f"Ratio aux / 3D-only: **{tr['train_step_ratio_aux_vs_3d']:.2f}x**. Labels at "

@@ -271,7 +271,7 @@ def train_job(spec: dict) -> dict:
     for render in modes.values():
         step(render, counts)  # warm-up; counts: what reached each loss
     rays = int(counts.get("num_rays", 0))
-    out = {"num_rays": rays, "rays_per_sample": module.model_cfg.renderer.rays_per_sample,
+    out = {"num_rays": rays, "neighbour_rays": int(counts.get("rays/neighbour", 0)), "rays_per_sample": module.model_cfg.renderer.rays_per_sample,
            "batch_size": int(batch["images"].shape[0]), "batch_from": batch_source(spec),
            "heads": list(module.renderer.heads) if has_aux else [],
            "labels": label_stats(batch, module.label_specs()), "label_size": list(spec["label_size"])}

@@ -45,7 +45,7 @@ def input_size(cfg) -> tuple[int, int]:
 
 def training_data(cfg, model) -> dict | None:
     """The training-step batch's source for ``h3o.bench.inputs.dataset_train_batch``: the prepared dataset at
-    ``cfg.data.root`` (its training split, evaluation transform, ``data.batch_size``) when it exists and holds
+    ``cfg.data.root`` (its training split, evaluation transform, ``data.batch_size``, ``data.neighbour_views``) when it exists and holds
     ``model``'s grid; else None (the synthetic batch)."""
     try:
         meta = read_meta(cfg.data.root)
@@ -54,7 +54,8 @@ def training_data(cfg, model) -> dict | None:
     if tuple(meta.grid_shape) != tuple(model.grid.shape):
         return None
     return {"root": str(cfg.data.root), "split": cfg.data.train_split, "transform": asdict(cfg.data.transform),
-            "batch_size": int(cfg.data.batch_size)}
+            "batch_size": int(cfg.data.batch_size), "neighbours": int(cfg.data.neighbour_views),
+            "drop_dynamic": bool(cfg.data.neighbour_drop_dynamic)}
 
 
 def camera_count(cfg, given: int | None = None) -> tuple[int, str]:

@@ -30,6 +30,8 @@ class OracleResult:
     last_loss: float
     rays_per_step: float
     """Rays rendered per step (mean): what the ray budget let through."""
+    neighbour_rays_per_step: float = 0.0
+    """Of those, rays of neighbouring poses (the sample's ``nb_*`` labels, ``data.neighbour_views``)."""
 
 
 def oracle_model_config(model: ModelConfig) -> ModelConfig:
@@ -48,7 +50,8 @@ def oracle_model_config(model: ModelConfig) -> ModelConfig:
 
 def fit_oracle(sample: dict, model: ModelConfig, free_id: int, steps: int = 300, lr: float = 0.1, seed: int = 0) -> tuple[torch.Tensor, OracleResult]:
     """Fit a (1, K, X, Y, Z) logit volume to one sample's 2D labels (``sample``: one raw sample of the
-    prepared dataset, with its 2D label maps and 3D labels); returns the volume and its scores."""
+    prepared dataset, with its 2D label maps, its neighbouring poses' where it was read with
+    ``neighbours``, and its 3D labels); returns the volume and its scores."""
     torch.manual_seed(seed)
     m = oracle_model_config(model)
     renderer = build_renderer(m, None, free_id)
@@ -64,7 +67,7 @@ def fit_oracle(sample: dict, model: ModelConfig, free_id: int, steps: int = 300,
     params = [volume] + list(renderer.parameters())
     opt = torch.optim.Adam(params, lr=lr)
     weights = renderer.loss_weights()
-    losses_seen, rays = [], []
+    losses_seen, rays, nb_rays = [], [], []
     for _ in range(steps):
         losses, info = renderer(volume, batch, logits=volume)
         total = sum(weights[k] * v for k, v in losses.items())
@@ -73,8 +76,11 @@ def fit_oracle(sample: dict, model: ModelConfig, free_id: int, steps: int = 300,
         opt.step()
         losses_seen.append(float(total.detach()))
         rays.append(info["num_rays"])
+        nb_rays.append(info.get("rays/neighbour", 0))
     with torch.no_grad():
         suite = OccupancySuite(m.num_classes, free_id, g.voxel_size, g.range_min, full=False)
         suite.update(volume.argmax(1), batch["occ"], batch["mask_camera"])
         miou = float(suite.miou.compute()["miou"]) * 100.0
-    return volume.detach(), OracleResult(str(sample.get("token", "")), miou, losses_seen[0], losses_seen[-1], sum(rays) / max(1, len(rays)))
+    n = max(1, len(rays))
+    return volume.detach(), OracleResult(str(sample.get("token", "")), miou, losses_seen[0], losses_seen[-1], sum(rays) / n,
+                                         sum(nb_rays) / n)
