@@ -151,8 +151,16 @@ QUOTES = {
          ["latency_s", "peak_mem_bytes/1e9", "stage_share.backbone/0.01", "stage_share.lifter/0.01", "stage_share.occ_head/0.01",
           "achieved_macs_per_s/1e9", "achieved_fraction_of_matmul/0.01", "peak_matmul_macs_per_s/1e9"]),
     ],
+    # the demo-scale training step, against the renderer without its geometry cache, in the same run
+    "docs/results/bench/amd_epyc_demo_step.json": [
+        (r"\| 3D loss only \| N s \| N s \| N× \|", ["train_baseline.train_step_s_3d", "train.train_step_s_3d", "train_speedup.3d"],
+         "docs/EFFICIENCY.md"),
+        (r"\| with the three heads, 1024 rays a sample \| N s \| N s \| N× \|",
+         ["train_baseline.train_step_s_aux", "train.train_step_s_aux", "train_speedup.aux"], "docs/EFFICIENCY.md"),
+        (r"the heads cost N× the 3D-only step", ["train.train_step_ratio_aux_vs_3d"], "docs/EFFICIENCY.md"),
+    ],
 }
-"""Where README.md quotes a run: its record, kept in the repository (``python -m h3o.publish RUN_DIR`` writes a
+"""Where README.md (or the page a quote names) quotes a run: its record, kept in the repository (``python -m h3o.publish RUN_DIR`` writes a
 run's from its folder, ``python -m h3o.bench ... --json FILE`` a bench's), so the quotes are checked in every clone."""
 
 
@@ -194,13 +202,19 @@ def test_the_quote_check_catches_a_wrong_number():
 
 @pytest.mark.parametrize("source", sorted(QUOTES))
 def test_readme_numbers_equal_the_results_file_they_quote(source):
-    text = README.read_text(encoding="utf-8")
-    unmatched = [pattern for pattern, _ in QUOTES[source] if not re.search(pattern.replace("N", NUMBER), text)]
-    assert not unmatched, f"README.md no longer holds these quotes of {source} (update QUOTES with the text): {unmatched}"
+    """Each quote (pattern, keys[, page]) of ``source`` holds in its page (README.md unless named)."""
     path = ROOT / source
     assert path.is_file(), f"{source} is missing: python -m h3o.publish <run folder> writes it"
-    bad = quote_mismatches(text, json.loads(path.read_text()), QUOTES[source])
-    assert not bad, f"README.md quotes {source} wrongly:\n" + "\n".join(bad)
+    results = json.loads(path.read_text())
+    pages: dict[str, list] = {}
+    for quote in QUOTES[source]:
+        pages.setdefault(quote[2] if len(quote) > 2 else "README.md", []).append(quote[:2])
+    for page, quotes in pages.items():
+        text = (ROOT / page).read_text(encoding="utf-8")
+        unmatched = [pattern for pattern, _ in quotes if not re.search(pattern.replace("N", NUMBER), text)]
+        assert not unmatched, f"{page} no longer holds these quotes of {source} (update QUOTES with the text): {unmatched}"
+        bad = quote_mismatches(text, results, quotes)
+        assert not bad, f"{page} quotes {source} wrongly:\n" + "\n".join(bad)
 
 
 def test_readme_test_count_is_the_suites(request):
