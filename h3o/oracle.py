@@ -2,7 +2,8 @@
 
 Fits a free per-voxel logit volume to each of the first validation scenes' 2D labels through the config's
 renderer and rendered losses (no network, no 3D label; ``h3o.eval.oracle``) and prints the mIoU inside
-mask_camera that the fitted volume reaches, per scene and on average. The config's ray budget
+mask_camera that the fitted volume reaches, per scene and on average. ``--json`` is written after every
+scene, and a run with the same config, steps and lr resumes from it (the fits are seeded). The config's ray budget
 (``model.renderer.rays_per_sample``), label sources (``model.aux``) and free-space rules apply, so
 ``model.renderer.rays_per_sample=0`` or ``--conf conf/experiments/dense_semantics.yaml`` measure the
 ceiling under those settings, and ``data.neighbour_views: K`` (``conf/experiments/neighbour_views.yaml``)
@@ -12,16 +13,35 @@ adds the rays of K neighbouring poses. ``--json`` writes the results.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from dataclasses import asdict
+from pathlib import Path
+
+from omegaconf import OmegaConf
 
 from h3o.config.cli import add_config_args, parse_config_args, user_errors
 from h3o.config.schema import to_object
 from h3o.core.io import atomic_write_json
 from h3o.data.dataset import PreparedDataset
 from h3o.data.prepared import read_meta
-from h3o.eval.oracle import fit_oracle
+from h3o.eval.oracle import OracleResult, fit_oracle
 from h3o.model.heads import data_label_specs, label_specs
+
+
+def finished_scenes(path: str | None, settings: dict) -> dict[str, OracleResult]:
+    """The scenes a previous run with the same ``settings`` (resolved config, steps, lr) wrote to ``path``:
+    token -> result; none where the file is absent or holds other settings."""
+    if not path or not Path(path).is_file():
+        return {}
+    try:
+        old = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: not a readable oracle result ({e}); move it away to start afresh") from e
+    if old.get("settings") != settings:
+        print(f"[oracle] {path} holds other settings: every scene is fitted again", flush=True)
+        return {}
+    return {d["token"]: OracleResult(**d) for d in old.get("scenes", [])}
 
 
 def main(argv=None) -> int:
@@ -38,21 +58,29 @@ def main(argv=None) -> int:
         specs = data_label_specs(label_specs(cfg.model.aux), cfg.model.renderer)
         ds = PreparedDataset(cfg.data.root, cfg.data.val_split, None, args.scenes, require_occ=True, labels=specs,
                              neighbours=cfg.data.neighbour_views, drop_dynamic=cfg.data.neighbour_drop_dynamic)
+        settings = json.loads(json.dumps({"config": OmegaConf.to_container(dcfg, resolve=True), "steps": args.steps, "lr": args.lr}))
+        done = finished_scenes(args.json, settings)
         results = []
         for i in range(len(ds)):
-            _, r = fit_oracle(ds[i], cfg.model, meta.free_id, args.steps, args.lr, cfg.seed)
+            token = ds.tokens[i]
+            if token in done:
+                r = done[token]
+                print(f"{r.token}: mIoU {r.miou:.2f}  (from {args.json})", flush=True)
+            else:
+                _, r = fit_oracle(ds[i], cfg.model, meta.free_id, args.steps, args.lr, cfg.seed)
+                print(f"{r.token}: mIoU {r.miou:.2f}  (loss {r.first_loss:.4f} -> {r.last_loss:.4f}, {r.rays_per_step:.0f} rays a step, "
+                      f"{r.neighbour_rays_per_step:.0f} of them from neighbouring poses)", flush=True)
             results.append(r)
-            print(f"{r.token}: mIoU {r.miou:.2f}  (loss {r.first_loss:.4f} -> {r.last_loss:.4f}, {r.rays_per_step:.0f} rays a step, "
-                  f"{r.neighbour_rays_per_step:.0f} of them from neighbouring poses)", flush=True)
+            if args.json:  # after every scene: a stopped run resumes from here
+                atomic_write_json(args.json, {
+                    "scenes": [asdict(x) for x in results], "miou_mean": sum(x.miou for x in results) / len(results),
+                    "steps": args.steps, "lr": args.lr, "rays_per_sample": cfg.model.renderer.rays_per_sample,
+                    "neighbour_views": cfg.data.neighbour_views, "scenes_asked": args.scenes,
+                    "command": "python -m h3o.oracle " + " ".join(sys.argv[1:] if argv is None else argv), "settings": settings})
     mean = sum(r.miou for r in results) / len(results)
     print(f"oracle mIoU over {len(results)} scenes: {mean:.2f} (rays_per_sample={cfg.model.renderer.rays_per_sample}, "
           f"neighbour_views={cfg.data.neighbour_views}, "
           f"heads {[k for k in ('depth', 'semantics', 'semantics_dense', 'normals') if getattr(cfg.model.aux, k, None) is not None]})")
-    if args.json:
-        atomic_write_json(args.json, {"scenes": [asdict(r) for r in results], "miou_mean": mean, "steps": args.steps, "lr": args.lr,
-                                      "rays_per_sample": cfg.model.renderer.rays_per_sample,
-                                      "neighbour_views": cfg.data.neighbour_views, "command": "python -m h3o.oracle " + " ".join(
-                                          sys.argv[1:] if argv is None else argv)})
     return 0
 
 

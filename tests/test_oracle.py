@@ -85,3 +85,25 @@ def test_oracle_and_bench_render_the_neighbouring_poses_they_are_given(tiny_nb, 
     res = train_job(spec_for(cfg.model, image_size=[48, 88], label_size=[24, 44], n_cams=6, device="cpu", amp="none",
                              repeats=1, data=data, rays_per_sample=64))
     assert 0 < res["neighbour_rays"] < res["num_rays"] == 64
+
+
+def test_oracle_resumes_from_its_json_and_refits_under_other_settings(tiny, tmp_path, capsys, monkeypatch):
+    """The JSON is written after each scene; a rerun with the same settings takes the finished scenes from it
+    without fitting, one with another lr fits again; a corrupt file is named."""
+    import h3o.oracle as oracle
+
+    out = tmp_path / "o.json"
+    args = ["--conf", "conf/synthetic.yaml", f"data.root={tiny}", "data.synthetic=null", "--scenes", "1", "--steps", "2", "--json", str(out)]
+    assert oracle.main(args) == 0
+    first = json.loads(out.read_text())
+    calls = []
+    real = oracle.fit_oracle
+    monkeypatch.setattr(oracle, "fit_oracle", lambda *a, **k: calls.append(1) or real(*a, **k))
+    assert oracle.main(args) == 0 and calls == []
+    assert json.loads(out.read_text())["scenes"] == first["scenes"] and "(from " in capsys.readouterr().out
+    assert oracle.main(args + ["--lr", "0.05"]) == 0 and calls == [1]
+    assert "holds other settings" in capsys.readouterr().out
+    out.write_text("{not json")
+    with pytest.raises(SystemExit):
+        oracle.main(args)
+    assert str(out) in capsys.readouterr().err
