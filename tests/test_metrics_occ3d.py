@@ -207,3 +207,24 @@ def test_iou_from_counts_known_answer():
     cm = torch.tensor([[1, 1, 0], [0, 3, 0], [0, 0, 0]])
     got = iou_from_confusion(cm)
     assert got[0] == 0.5 and got[1] == 0.75 and torch.isnan(got[2])
+
+
+def test_voxel_errors_by_hand_and_in_the_report():
+    """Voxels inside the mask by outcome: classes 0 car, 1 road, 2 free; one masked-out voxel is not counted."""
+    import io
+
+    from h3o.metrics.report import print_report, results_from_metrics, voxel_errors
+
+    gt = torch.tensor([[[[0], [0], [1], [2]], [[2], [1], [2], [0]]]])      # (1, 2, 4, 1)
+    pred = torch.tensor([[[[0], [1], [2], [0]], [[2], [1], [1], [2]]]])
+    mask = torch.ones_like(gt, dtype=torch.bool)
+    mask[0, 1, 3, 0] = False                                               # gt car, pred free: not counted
+    m = Occ3DMIoU(3, 2)
+    m.update(pred, gt, mask)
+    # correct: (0,0) car, (1,1) road; wrong class: (0,1) car->road; missed: (0,2) road->free;
+    # false occupied: (0,3) free->car, (1,2) free->road; both free: (1,0)
+    assert voxel_errors(m.compute()["confusion"], 2) == {"correct": 2, "wrong_class": 1, "false_occupied": 2, "missed": 1}
+    res = results_from_metrics(m, None, None, None, ["car", "road", "free"], 2, None, 1) | {"precision": 0.0, "recall": 0.0, "fscore": 0.0}
+    out = io.StringIO()
+    print_report(res, ["car", "road", "free"], file=out)
+    assert "voxels scored: 2 correct, 1 wrong class, 2 false occupied, 1 missed" in out.getvalue()

@@ -37,6 +37,7 @@ def results_from_metrics(miou, fscore, rayiou, base, class_names, free_id: int, 
         "miou": _pct(m["miou"]),
         "per_class_iou": {class_names[c]: _pct(v) for c, v in zip(keep, m["per_class_iou"])},
         "num_samples": int(num_samples),
+        "voxel_errors": voxel_errors(m["confusion"], free_id),
     }
     if fscore is not None:
         f = fscore.compute()
@@ -54,6 +55,18 @@ def results_from_metrics(miou, fscore, rayiou, base, class_names, free_id: int, 
             "layer_classes": [class_names[int(c)] for c in baseline_layers],
         }
     return results
+
+
+def voxel_errors(confusion, free_id: int) -> dict[str, int]:
+    """The scored voxels (inside ``mask_camera``) by outcome, from a (K, K) confusion matrix (rows = GT,
+    columns = prediction): ``correct`` (occupied, right class), ``wrong_class`` (occupied, another
+    occupied class), ``false_occupied`` (free predicted occupied), ``missed`` (occupied predicted free)."""
+    c = confusion.long()
+    occ = [k for k in range(c.shape[0]) if k != free_id]
+    sub = c[occ][:, occ]
+    correct = int(sub.diagonal().sum())
+    return {"correct": correct, "wrong_class": int(sub.sum()) - correct, "false_occupied": int(c[free_id, occ].sum()),
+            "missed": int(c[occ, free_id].sum())}
 
 
 def ssc_results(ssc) -> dict:
@@ -91,6 +104,10 @@ def print_report(results: dict, class_names=OCC3D_CLASSES, file=None) -> None:
         f"precision {_fmt(results['precision']).strip()}  recall {_fmt(results['recall']).strip()}  "
         f"F-score {_fmt(results['fscore']).strip()}"
     )
+    ve = results.get("voxel_errors")
+    if ve:
+        lines.append(f"voxels scored: {ve['correct']} correct, {ve['wrong_class']} wrong class, "
+                     f"{ve['false_occupied']} false occupied, {ve['missed']} missed")
     if "rayiou" in results:
         at = "  ".join(f"@{k}m {_fmt(v).strip()}" for k, v in results.get("rayiou_at", {}).items())
         lines.append(f"RayIoU {_fmt(results['rayiou']).strip()}  ({at})")
