@@ -26,6 +26,7 @@ from h3o.core.io import atomic_write_json
 from h3o.data.dataset import PreparedDataset
 from h3o.data.prepared import read_meta
 from h3o.eval.oracle import OracleResult, fit_oracle
+from h3o.eval.oracle_report import publish_oracle
 from h3o.model.heads import data_label_specs, label_specs
 
 
@@ -50,8 +51,15 @@ def main(argv=None) -> int:
     p.add_argument("--scenes", type=int, default=4, help="validation scenes to fit (the first N)")
     p.add_argument("--steps", type=int, default=300, help="Adam steps per scene")
     p.add_argument("--lr", type=float, default=0.1)
-    p.add_argument("--json", help="write the per-scene results and their mean here")
+    p.add_argument("--json", help="write the per-scene results and their mean here (after every scene; resumes from it)")
+    p.add_argument("--publish", action="store_true", help="afterwards rewrite the oracle table in README.md and docs/SWEEPS.md "
+                   "from docs/results/oracle/*.json (h3o.eval.oracle_report); alone, without --conf: only that")
     args, dcfg = parse_config_args(p, argv)
+    if args.publish and not args.conf:
+        with user_errors(p):
+            for path in publish_oracle(Path.cwd()):
+                print(f"published: {path}")
+        return 0
     cfg = to_object(dcfg)
     with user_errors(p):
         meta = read_meta(cfg.data.root)
@@ -81,6 +89,10 @@ def main(argv=None) -> int:
     print(f"oracle mIoU over {len(results)} scenes: {mean:.2f} (rays_per_sample={cfg.model.renderer.rays_per_sample}, "
           f"neighbour_views={cfg.data.neighbour_views}, "
           f"heads {[k for k in ('depth', 'semantics', 'semantics_dense', 'normals') if getattr(cfg.model.aux, k, None) is not None]})")
+    if args.publish:
+        with user_errors(p):
+            for path in publish_oracle(Path.cwd()):
+                print(f"published: {path}")
     return 0
 
 

@@ -52,3 +52,37 @@ def test_docs_blocks_equal_the_generator_output():
             source = f"docs/results/{name}.csv" if f.parent == ROOT else f"results/{name}.csv"
             for block in blocks_in(f.read_text(), name):
                 assert block == summary_block(text, source), f"{f.name}: the sweep:{name} block is not the generator's output; rerun python -m h3o.sweep ... --publish"
+
+
+def _oracle_record(stem_miou, nb=0, rays=1024, dense=False):
+    aux = {"depth": {}, "semantics_dense" if dense else "semantics": {}, "normals": {}}
+    return {"scenes": [{"token": f"t{i}", "miou": m} for i, m in enumerate(stem_miou)], "miou_mean": sum(stem_miou) / len(stem_miou),
+            "steps": 300, "lr": 1.0, "rays_per_sample": rays, "neighbour_views": nb, "scenes_asked": 4,
+            "settings": {"config": {"model": {"aux": aux}}}}
+
+
+def test_oracle_table_known_answer(tmp_path):
+    from h3o.eval.oracle_report import oracle_table, publish_oracle, NAME, KIND
+
+    lines = oracle_table([("b_dense", _oracle_record([5.0, 7.0, 6.0, 4.0], dense=True)),
+                          ("a_all", _oracle_record([9.5, 3.25], rays=0, nb=6))], "results/oracle").splitlines()
+    assert lines[4] == "| a_all | depth, LiDAR 2D semantics, normals | every labelled pixel | 6 | 300 × 1 | 2 of 4 | 6.38 | 9.50 / 3.25 |"
+    assert lines[5] == "| b_dense | depth, dense 2D semantics, normals | 1024 | 0 | 300 × 1 | 4 | 5.50 | 5.00 / 7.00 / 6.00 / 4.00 |"
+    begin, end = markers(NAME, KIND)
+    (tmp_path / "docs" / "results" / "oracle").mkdir(parents=True)
+    (tmp_path / "docs" / "results" / "oracle" / "x.json").write_text(__import__("json").dumps(_oracle_record([1.0])))
+    (tmp_path / "docs" / "SWEEPS.md").write_text(f"a\n{begin}\nold\n{end}\n")
+    assert publish_oracle(tmp_path) == [tmp_path / "docs" / "SWEEPS.md"]
+    assert "| x | depth, LiDAR 2D semantics, normals | 1024 |" in (tmp_path / "docs" / "SWEEPS.md").read_text()
+
+
+def test_docs_oracle_blocks_equal_the_generator_output():
+    from h3o.eval.oracle_report import KIND, NAME, RECORDS, oracle_table, read_records
+
+    shown = [f for f in DOCS if blocks_in(f.read_text(), NAME, KIND)]
+    assert ROOT / "docs" / "SWEEPS.md" in shown, "docs/SWEEPS.md no longer shows the oracle table"
+    records = read_records(ROOT / RECORDS)
+    for f in shown:
+        source = str(RECORDS) if f.parent == ROOT else "results/oracle"
+        for block in blocks_in(f.read_text(), NAME, KIND):
+            assert block == oracle_table(records, source), f"{f.name}: the oracle block is not the generator's output; rerun python -m h3o.oracle --publish"

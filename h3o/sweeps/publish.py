@@ -47,20 +47,20 @@ def summary_block(csv_text: str, source: str) -> str:
     return "\n".join(lines)
 
 
-def markers(name: str) -> tuple[str, str]:
-    return f"<!-- sweep:{name} begin -->", f"<!-- sweep:{name} end -->"
+def markers(name: str, kind: str = "sweep") -> tuple[str, str]:
+    return f"<!-- {kind}:{name} begin -->", f"<!-- {kind}:{name} end -->"
 
 
-def replace_block(text: str, name: str, block: str) -> str:
+def replace_block(text: str, name: str, block: str, kind: str = "sweep") -> str:
     """``text`` with every block between ``name``'s markers replaced by ``block``."""
-    begin, end = markers(name)
+    begin, end = markers(name, kind)
     pattern = re.compile(re.escape(begin) + r".*?" + re.escape(end), re.S)
     return pattern.sub(lambda _: f"{begin}\n{block}\n{end}", text)
 
 
-def blocks_in(text: str, name: str) -> list[str]:
+def blocks_in(text: str, name: str, kind: str = "sweep") -> list[str]:
     """The contents of every block between ``name``'s markers (without the marker lines)."""
-    begin, end = markers(name)
+    begin, end = markers(name, kind)
     return [m.strip("\n") for m in re.findall(re.escape(begin) + r"(.*?)" + re.escape(end), text, re.S)]
 
 
