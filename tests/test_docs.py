@@ -159,13 +159,21 @@ QUOTES = {
          ["train_baseline.train_step_s_aux", "train.train_step_s_aux", "train_speedup.aux"], "docs/EFFICIENCY.md"),
         (r"the heads cost N× the 3D-only step", ["train.train_step_ratio_aux_vs_3d"], "docs/EFFICIENCY.md"),
     ],
+    "docs/results/bench/amd_epyc_demo_step_nb6.json": [
+        (r"The step with K = 6 took N s against N s without the neighbour rays: N× \(N of its N rays",
+         ["train.train_step_s_aux", "train_baseline.train_step_s_aux", "1/train_speedup.aux", "train.neighbour_rays", "train.num_rays"],
+         "docs/EFFICIENCY.md"),
+    ],
 }
 """Where README.md (or the page a quote names) quotes a run: its record, kept in the repository (``python -m h3o.publish RUN_DIR`` writes a
 run's from its folder, ``python -m h3o.bench ... --json FILE`` a bench's), so the quotes are checked in every clone."""
 
 
 def value_at(results: dict, key: str) -> float:
-    """The number at the dotted ``key`` of ``results``; ``key/D`` divides it by D (e.g. bytes to GB)."""
+    """The number at the dotted ``key`` of ``results``; ``key/D`` divides it by D (e.g. bytes to GB), ``1/key``
+    is its reciprocal (a slow-down quoted from a speed-up)."""
+    if key.startswith("1/"):
+        return 1.0 / value_at(results, key[2:])
     key, _, divisor = key.partition("/")
     for part in key.split("."):
         results = results[part]
@@ -198,6 +206,7 @@ def test_the_quote_check_catches_a_wrong_number():
     assert quote_mismatches("Precision 74.0, recall 95.7", results, quotes)[0].startswith("no text matches")
     assert quote_mismatches("peak 1.93 GB", results, [(r"peak N GB", ["peak/1e9"])]) == []
     assert quote_mismatches("peak 1.94 GB", results, [(r"peak N GB", ["peak/1e9"])]) == ["peak/1e9: README says 1.94, the file 1.9312"]
+    assert quote_mismatches("slower by 2.00x", {"speedup": 0.5}, [(r"slower by Nx", ["1/speedup"])]) == []
 
 
 @pytest.mark.parametrize("source", sorted(QUOTES))
