@@ -159,10 +159,19 @@ QUOTES = {
          ["train_baseline.train_step_s_aux", "train.train_step_s_aux", "train_speedup.aux"], "docs/EFFICIENCY.md"),
         (r"the heads cost N× the 3D-only step", ["train.train_step_ratio_aux_vs_3d"], "docs/EFFICIENCY.md"),
     ],
+    "docs/results/oracle/lidar_r1024.json": [(r"first 4 validation scenes, scores N mIoU \(1024 rays a step\)", ["miou_mean"])],
+    # trained models on the oracle's scenes (python -m h3o.evaluate ... data.limit_val=4 --json FILE)
+    "docs/results/oracle/trained/f0_r1024-seed0.json": [(r"the trained 2D-only models score N and", ["miou"])],
+    "docs/results/oracle/trained/f0_r1024-seed1.json": [(r"models score [\d.]+ and N on the same scenes \(seeds 0 and 1\)", ["miou"])],
+    "docs/results/oracle/trained/f1_r1024-seed0.json": [(r"the full-label model N\.", ["miou"])],
+    "docs/results/oracle/lidar_rall.json": [(r"N \(every labelled pixel\)", ["miou_mean"])],
+    "docs/results/oracle/dense_r1024.json": [(r"and N\n\(dense 2D semantics\)", ["miou_mean"])],
+    "docs/results/oracle/lidar_r1024_nb6.json": [(r"raise the LiDAR-label ceiling to N\.", ["miou_mean"])],
     "docs/results/bench/amd_epyc_demo_step_nb6.json": [
         (r"The step with K = 6 took N s against N s without the neighbour rays: N× \(N of its N rays",
          ["train.train_step_s_aux", "train_baseline.train_step_s_aux", "1/train_speedup.aux", "train.neighbour_rays", "train.num_rays"],
          "docs/EFFICIENCY.md"),
+        (r"step with K = 6 at the demo scale costs N× the step without them", ["1/train_speedup.aux"]),
     ],
 }
 """Where README.md (or the page a quote names) quotes a run: its record, kept in the repository (``python -m h3o.publish RUN_DIR`` writes a
