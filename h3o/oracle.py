@@ -32,7 +32,8 @@ from h3o.model.heads import data_label_specs, label_specs
 
 def finished_scenes(path: str | None, settings: dict) -> dict[str, OracleResult]:
     """The scenes a previous run with the same ``settings`` (resolved config, steps, lr) wrote to ``path``:
-    token -> result; none where the file is absent or holds other settings."""
+    token -> result; none where the file is absent. A file of other settings is refused (naming what
+    differs), never overwritten."""
     if not path or not Path(path).is_file():
         return {}
     try:
@@ -40,8 +41,12 @@ def finished_scenes(path: str | None, settings: dict) -> dict[str, OracleResult]
     except (OSError, ValueError) as e:
         raise ValueError(f"{path}: not a readable oracle result ({e}); move it away to start afresh") from e
     if old.get("settings") != settings:
-        print(f"[oracle] {path} holds other settings: every scene is fitted again", flush=True)
-        return {}
+        theirs = old.get("settings") or {}
+        differ = [k for k in ("steps", "lr") if theirs.get(k) != settings[k]]
+        cfg_old, cfg_new = theirs.get("config") or {}, settings["config"]
+        differ += [f"config.{k}" for k in sorted(set(cfg_old) | set(cfg_new)) if cfg_old.get(k) != cfg_new.get(k)]
+        raise ValueError(f"{path} holds an oracle run of other settings ({', '.join(differ) or 'no settings recorded'}); "
+                         "give another --json, or move the file away to fit again")
     return {d["token"]: OracleResult(**d) for d in old.get("scenes", [])}
 
 
@@ -68,6 +73,10 @@ def main(argv=None) -> int:
                              neighbours=cfg.data.neighbour_views, drop_dynamic=cfg.data.neighbour_drop_dynamic)
         settings = json.loads(json.dumps({"config": OmegaConf.to_container(dcfg, resolve=True), "steps": args.steps, "lr": args.lr}))
         done = finished_scenes(args.json, settings)
+        beyond = sorted(set(done) - set(ds.tokens))
+        if beyond:
+            raise ValueError(f"{args.json} holds {len(done)} scenes, more than --scenes {args.scenes} would keep "
+                             f"({', '.join(beyond[:3])}...); ask for at least {len(done)} or give another --json")
         results = []
         for i in range(len(ds)):
             token = ds.tokens[i]

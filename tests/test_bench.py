@@ -401,20 +401,23 @@ def test_bench_times_a_baseline_step_in_the_same_run(tmp_path, capsys):
 
     conf = tmp_path / "tiny.yaml"
     conf.write_text(OmegaConf.to_yaml({"name": "tiny", "data": {"transform": {"image_size": [32, 64]}}, "model": TINY}))
-    res = main(["--conf", str(conf), "--quick", "--no-isolate", "--no-onnx", "--no-scaling",
-                "--train-baseline", "model.aux.normals=null", "--json", str(tmp_path / "b.json")])
+    res = main(["--conf", str(conf), "--quick", "--no-isolate", "--no-onnx", "--no-scaling", "--json", str(tmp_path / "b.json"),
+                "--train-baseline", "model.aux.normals=null", "model.aux.depth=null"])
     base, cur = res["train_baseline"], res["train"]
-    assert base["overrides"] == ["model.aux.normals=null"]
-    assert base["heads"] == ["depth", "semantics"] and cur["heads"] == ["depth", "semantics", "normals"]
+    assert base["overrides"] == ["model.aux.normals=null", "model.aux.depth=null"]  # both values after the one flag
+    assert base["heads"] == ["semantics"] and cur["heads"] == ["depth", "semantics", "normals"]
     for m in ("3d", "aux"):
         assert res["train_speedup"][m] == pytest.approx(base[f"train_step_s_{m}"] / cur[f"train_step_s_{m}"])
     assert json.loads((tmp_path / "b.json").read_text())["train_speedup"] == pytest.approx(res["train_speedup"])
-    assert "Against the baseline `model.aux.normals=null`" in capsys.readouterr().out
+    assert "Against the baseline `model.aux.normals=null model.aux.depth=null`" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("bad, message", [
-    ("data.batch_size=1", "expected model.KEY=VALUE"),
-    ("model.renderer.no_such_key=1", "no_such_key"),
+    (["--train-baseline", "data.batch_size=1"], "expected model.KEY=VALUE"),
+    (["--train-baseline", "model.renderer.no_such_key=1"], "no_such_key"),
+    (["--train-baseline", "model.renderer.rays_per_sample=64"], "--train-rays"),
+    (["--train-baseline", "model.grid.voxel_size=0.4"], "cannot differ"),
+    (["--no-train", "--train-baseline", "model.aux.depth=null"], "--no-train"),
 ])
 def test_bench_baseline_refuses_keys_that_cannot_reach_the_step(bad, message, tmp_path, capsys):
     from h3o.bench.__main__ import main
@@ -422,5 +425,5 @@ def test_bench_baseline_refuses_keys_that_cannot_reach_the_step(bad, message, tm
     conf = tmp_path / "tiny.yaml"
     conf.write_text(OmegaConf.to_yaml({"name": "tiny", "model": TINY}))
     with pytest.raises(SystemExit) as e:
-        main(["--conf", str(conf), "--train-baseline", bad])
+        main(["--conf", str(conf), *bad])
     assert e.value.code == 2 and message in capsys.readouterr().err

@@ -142,6 +142,12 @@ QUOTES = {
          [f"results.reconstruction.{k}" for k in ("depth_abs_rel", "depth_rmse", "depth_delta1", "semantics_miou",
                                                   "normals_mean_angle_deg", "normals_within_30deg")]),
     ],
+    "docs/results/runs/synthetic_demo_evaluate.json": [
+        (r"N correct,\n  N of another occupied class, N false occupied and N missed",
+         ["voxel_errors.correct", "voxel_errors.wrong_class", "voxel_errors.false_occupied", "voxel_errors.missed"]),
+        (r"\| H3O, CPU demo [^|\n]*\| \*\*N\*\* \| N \| N \| N \| N \| N \| N \| N \|", ["miou"] + [f"per_class_iou.{c}" for c in (
+            "driveable_surface", "other_flat", "sidewalk", "terrain", "manmade", "vegetation", "car")]),
+    ],
     # the efficiency section's paper-setting bench on the AMD EPYC (``--json`` of the command the README shows)
     "docs/results/bench/amd_epyc_fp32.json": [
         (r"Cost: N TMACs \(conv \+\nmatmul\), N G sampling MACs, N M parameters",
@@ -158,11 +164,17 @@ QUOTES = {
         (r"\| with the three heads, 1024 rays a sample \| N s \| N s \| N× \|",
          ["train_baseline.train_step_s_aux", "train.train_step_s_aux", "train_speedup.aux"], "docs/EFFICIENCY.md"),
         (r"the heads cost N× the 3D-only step", ["train.train_step_ratio_aux_vs_3d"], "docs/EFFICIENCY.md"),
+        (r"does not touch, reads N s against N s", ["train_baseline.train_step_s_3d", "train.train_step_s_3d"], "docs/EFFICIENCY.md"),
+    ],
+    "docs/results/bench/amd_epyc_demo_step_rall.json": [
+        (r"renders N\nrays for the batch and took N s against N s for the 3D-only step: N×",
+         ["train.num_rays", "train.train_step_s_aux", "train.train_step_s_3d", "train.train_step_ratio_aux_vs_3d"], "docs/EFFICIENCY.md"),
     ],
     "docs/results/oracle/lidar_r1024.json": [(r"first 4 validation scenes, scores N mIoU \(1024 rays a step\)", ["miou_mean"])],
     # trained models on the oracle's scenes (python -m h3o.evaluate ... data.limit_val=4 --json FILE)
     "docs/results/oracle/trained/f0_r1024-seed0.json": [(r"the trained 2D-only models score N and", ["miou"])],
-    "docs/results/oracle/trained/f0_r1024-seed1.json": [(r"models score [\d.]+ and N on the same scenes \(seeds 0 and 1\)", ["miou"])],
+    "docs/results/oracle/trained/f0_r1024-seed1.json": [(r"models score [\d.]+ and N on the same scenes \(seeds 0 and 1;", ["miou"])],
+    "docs/results/oracle/trained/f0_r1024-seed2.json": [(r"seed 2, which never left the fog, N\)", ["miou"])],
     "docs/results/oracle/trained/f1_r1024-seed0.json": [(r"the full-label model N\.", ["miou"])],
     "docs/results/oracle/lidar_rall.json": [(r"N \(every labelled pixel\)", ["miou_mean"])],
     "docs/results/oracle/dense_r1024.json": [(r"and N\n\(dense 2D semantics\)", ["miou_mean"])],
@@ -170,6 +182,8 @@ QUOTES = {
     "docs/results/bench/amd_epyc_demo_step_nb6.json": [
         (r"The step with K = 6 took N s against N s without the neighbour rays: N× \(N of its N rays",
          ["train.train_step_s_aux", "train_baseline.train_step_s_aux", "1/train_speedup.aux", "train.neighbour_rays", "train.num_rays"],
+         "docs/EFFICIENCY.md"),
+        (r"its two 3D-only steps, which should\nbe equal, read N and N s", ["train.train_step_s_3d", "train_baseline.train_step_s_3d"],
          "docs/EFFICIENCY.md"),
         (r"step with K = 6 at the demo scale costs N× the step without them", ["1/train_speedup.aux"]),
     ],

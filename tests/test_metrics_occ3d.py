@@ -227,4 +227,4 @@ def test_voxel_errors_by_hand_and_in_the_report():
     res = results_from_metrics(m, None, None, None, ["car", "road", "free"], 2, None, 1) | {"precision": 0.0, "recall": 0.0, "fscore": 0.0}
     out = io.StringIO()
     print_report(res, ["car", "road", "free"], file=out)
-    assert "voxels scored: 2 correct, 1 wrong class, 2 false occupied, 1 missed" in out.getvalue()
+    assert "voxels occupied in GT or prediction: 2 correct, 1 wrong class, 2 false occupied, 1 missed" in out.getvalue()

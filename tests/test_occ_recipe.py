@@ -92,6 +92,17 @@ def test_descending_order_by_hand_and_against_a_float_sort():
     g = torch.Generator().manual_seed(5)
     r = torch.rand(7, 1000, generator=g)
     assert torch.equal(descending_order(r), r.sort(dim=1, descending=True, stable=True).indices)
+    # a transposed (non-contiguous) input, out-of-range values and NaN (first, as 1) keep every index in its row
+    t = torch.tensor([[0.5, float("nan")], [1.5, 0.2], [-1.0, 0.7]]).T
+    assert descending_order(t).tolist() == [[1, 0, 2], [0, 2, 1]]
+    with pytest.raises(ValueError, match="expected"):
+        descending_order(torch.rand(5))
+
+
+def test_lovasz_softmax_of_a_nan_logit_is_nan_not_an_index_error():
+    logits = torch.randn(1, 3, 4, 2, 2)
+    logits[0, 1, 2, 1, 0] = float("nan")
+    assert torch.isnan(lovasz_softmax(logits, torch.randint(0, 3, (1, 4, 2, 2))))
 
 
 def test_lovasz_softmax_value_and_gradient_equal_the_float_sort_version():

@@ -14,7 +14,7 @@ from h3o.model.net import ModelConfig
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("oracle") / "data"
-    ensure_dataset(SyntheticConfig(train=1, val=1, image_size=[48, 88], label_size=[24, 44]), root)
+    ensure_dataset(SyntheticConfig(train=1, val=2, image_size=[48, 88], label_size=[24, 44]), root)
     return root
 
 
@@ -87,23 +87,36 @@ def test_oracle_and_bench_render_the_neighbouring_poses_they_are_given(tiny_nb, 
     assert 0 < res["neighbour_rays"] < res["num_rays"] == 64
 
 
-def test_oracle_resumes_from_its_json_and_refits_under_other_settings(tiny, tmp_path, capsys, monkeypatch):
-    """The JSON is written after each scene; a rerun with the same settings takes the finished scenes from it
-    without fitting, one with another lr fits again; a corrupt file is named."""
+def test_oracle_resumes_from_its_json_and_refuses_other_settings(tiny, tmp_path, capsys, monkeypatch):
+    """The JSON is written after each scene: a run stopped in its second scene resumes with that scene only;
+    a file of other settings, or holding more scenes than asked, is refused and left as it was; a
+    corrupt one is named."""
     import h3o.oracle as oracle
 
     out = tmp_path / "o.json"
-    args = ["--conf", "conf/synthetic.yaml", f"data.root={tiny}", "data.synthetic=null", "--scenes", "1", "--steps", "2", "--json", str(out)]
-    assert oracle.main(args) == 0
-    first = json.loads(out.read_text())
-    calls = []
-    real = oracle.fit_oracle
+    args = ["--conf", "conf/synthetic.yaml", f"data.root={tiny}", "data.synthetic=null", "--steps", "2", "--json", str(out)]
+    real, calls = oracle.fit_oracle, []
+
+    def stop_at_second(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # stopped in the middle of the second scene
+        return real(*a, **k)
+
+    monkeypatch.setattr(oracle, "fit_oracle", stop_at_second)
+    with pytest.raises(KeyboardInterrupt):
+        oracle.main(args + ["--scenes", "2"])
+    assert [s["token"] for s in json.loads(out.read_text())["scenes"]] == ["syn_val_000000"]
     monkeypatch.setattr(oracle, "fit_oracle", lambda *a, **k: calls.append(1) or real(*a, **k))
-    assert oracle.main(args) == 0 and calls == []
-    assert json.loads(out.read_text())["scenes"] == first["scenes"] and "(from " in capsys.readouterr().out
-    assert oracle.main(args + ["--lr", "0.05"]) == 0 and calls == [1]
-    assert "holds other settings" in capsys.readouterr().out
+    calls.clear()
+    assert oracle.main(args + ["--scenes", "2"]) == 0 and len(calls) == 1  # the first scene from the file
+    both = out.read_text()
+    assert [s["token"] for s in json.loads(both)["scenes"]] == ["syn_val_000000", "syn_val_000001"] and "(from " in capsys.readouterr().out
+    for extra, message in ((["--scenes", "2", "--lr", "0.05"], "other settings (lr)"), (["--scenes", "1"], "holds 2 scenes")):
+        with pytest.raises(SystemExit):
+            oracle.main(args + extra)
+        assert message in capsys.readouterr().err and out.read_text() == both
     out.write_text("{not json")
     with pytest.raises(SystemExit):
-        oracle.main(args)
+        oracle.main(args + ["--scenes", "2"])
     assert str(out) in capsys.readouterr().err

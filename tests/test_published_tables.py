@@ -62,7 +62,7 @@ def _oracle_record(stem_miou, nb=0, rays=1024, dense=False):
 
 
 def test_oracle_table_known_answer(tmp_path):
-    from h3o.eval.oracle_report import oracle_table, publish_oracle, NAME, KIND
+    from h3o.eval.oracle_report import KIND, NAME, oracle_table, publish_oracle
 
     lines = oracle_table([("b_dense", _oracle_record([5.0, 7.0, 6.0, 4.0], dense=True)),
                           ("a_all", _oracle_record([9.5, 3.25], rays=0, nb=6))], "results/oracle").splitlines()

@@ -29,8 +29,13 @@ def baseline_model(p, args) -> tuple[list[str], object] | None:
     if not extra:
         return None
     for kv in extra:
-        if "=" not in kv or not kv.split("=", 1)[0].startswith("model."):
+        key = kv.split("=", 1)[0]
+        if "=" not in kv or not key.startswith("model."):
             p.error(f"--train-baseline {kv!r}: expected model.KEY=VALUE (the training step's model; data and trainer keys do not reach it)")
+        if key == "model.renderer.rays_per_sample" or key.startswith("model.grid"):
+            p.error(f"--train-baseline {kv!r}: both steps share the batch and the ray count (--train-rays); {key} cannot differ")
+    if args.no_train:
+        p.error("--train-baseline times a training step; it cannot go with --no-train")
     if args.ckpt:
         p.error("--train-baseline times two configs of the same random init; give it without --ckpt")
     try:
@@ -63,10 +68,11 @@ def main(argv=None) -> dict:
     p.add_argument("--train-synthetic", action="store_true",
                    help="time the training step on the synthetic batch of 1 even where data.root holds a prepared dataset "
                         "(default: its first data.batch_size training samples, at their real label density)")
-    p.add_argument("--train-baseline", action="append", default=[], metavar="KEY=VALUE",
-                   help="also time the training step of the model under this override (repeatable, model.* keys; e.g. "
-                        "model.renderer.sampler=grid_sample model.renderer.geometry_cache=0): both steps in the same run, "
-                        "with the speed-up of the configured one over it")
+    p.add_argument("--train-baseline", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="also time the training step of the model under these overrides (model.* keys, every KEY=VALUE up "
+                        "to the next option, e.g. --train-baseline model.renderer.sampler=grid_sample "
+                        "model.renderer.geometry_cache=0; give the run's own overrides before it): both steps on the same "
+                        "batch and ray count in the same run, with the speed-up of the configured one over it")
     p.add_argument("--no-fold-bn", action="store_true",
                    help="time PyTorch inference with its batch norms unfolded (default: folded into the convolutions)")
     args, dcfg = parse_config_args(p, argv)

@@ -58,9 +58,10 @@ def results_from_metrics(miou, fscore, rayiou, base, class_names, free_id: int, 
 
 
 def voxel_errors(confusion, free_id: int) -> dict[str, int]:
-    """The scored voxels (inside ``mask_camera``) by outcome, from a (K, K) confusion matrix (rows = GT,
-    columns = prediction): ``correct`` (occupied, right class), ``wrong_class`` (occupied, another
-    occupied class), ``false_occupied`` (free predicted occupied), ``missed`` (occupied predicted free)."""
+    """The scored voxels (inside ``mask_camera``) that are occupied in the ground truth or the prediction, by
+    outcome, from a (K, K) confusion matrix (rows = GT, columns = prediction): ``correct`` (occupied, right
+    class), ``wrong_class`` (occupied, another occupied class), ``false_occupied`` (free predicted occupied),
+    ``missed`` (occupied predicted free). Voxels free in both are not counted."""
     c = confusion.long()
     occ = [k for k in range(c.shape[0]) if k != free_id]
     sub = c[occ][:, occ]
@@ -106,7 +107,7 @@ def print_report(results: dict, class_names=OCC3D_CLASSES, file=None) -> None:
     )
     ve = results.get("voxel_errors")
     if ve:
-        lines.append(f"voxels scored: {ve['correct']} correct, {ve['wrong_class']} wrong class, "
+        lines.append(f"voxels occupied in GT or prediction: {ve['correct']} correct, {ve['wrong_class']} wrong class, "
                      f"{ve['false_occupied']} false occupied, {ve['missed']} missed")
     if "rayiou" in results:
         at = "  ".join(f"@{k}m {_fmt(v).strip()}" for k, v in results.get("rayiou_at", {}).items())

@@ -119,16 +119,22 @@ def lovasz_softmax(logits: Tensor, target: Tensor, mask: Tensor | None = None) -
     return (errors.gather(1, perm) * grad).sum(1).mean()
 
 
-def descending_order(values: Tensor, bits: int = 30) -> Tensor:
-    """Per row, the indices that sort ``values`` (R, N), entries in [0, 1], in decreasing order, the values
-    quantised to ``bits`` bits (values closer than 2^-bits may come in either order, which moves the Lovasz
-    extension by less than that). One stable sort of int64 keys (row, quantised value) over the
-    flattened rows: on CPU PyTorch sorts those with a radix sort, about 3x faster than a float sort
-    along the rows (Lovasz-softmax of the demo: 18 x 40k voxels)."""
+def descending_order(values: Tensor, bits: int = 24) -> Tensor:
+    """Per row, the indices that sort ``values`` (R, N) in decreasing order, for values in [0, 1] (others are
+    clamped to it, NaN counts as 1): the values are quantised to ``bits`` bits, so values closer than
+    2^-bits may come in either order, which moves the Lovasz extension by less than that (24 bits: float32's
+    resolution near 1). One stable sort of int64 keys (row, quantised value) over the flattened rows: on
+    CPU PyTorch sorts those with a radix sort, about 3x faster than a float sort along the rows
+    (Lovasz-softmax of the demo: 18 x 40k voxels)."""
+    if values.dim() != 2:
+        raise ValueError(f"descending_order: expected (R, N) values, got shape {tuple(values.shape)}")
     R, N = values.shape
+    if not 1 <= bits or bits + 2 + max(R, 1).bit_length() > 63:
+        raise ValueError(f"descending_order: {bits} bits and {R} rows do not fit an int64 key")
     scale = float(1 << bits)
-    q = (values.float().clamp(0.0, 1.0) * scale).round().to(torch.int64)
+    v = torch.nan_to_num(values.float(), nan=1.0).clamp(0.0, 1.0)
+    q = (v * scale).round().to(torch.int64)
     rows = torch.arange(R, device=values.device, dtype=torch.int64)[:, None]
     key = (rows << (bits + 1)) + ((1 << bits) - q)
-    order = key.view(-1).sort(stable=True).indices.view(R, N)
+    order = key.reshape(-1).sort(stable=True).indices.view(R, N)
     return order - rows * N
