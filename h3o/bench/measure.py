@@ -36,9 +36,7 @@ from h3o.core.structured import dataclass_from_dict
 from h3o.eval.onnx import export_onnx
 from h3o.lit.optim import OptimConfig
 from h3o.model.fold import fold_batchnorm
-from h3o.model.net import H3ONet, ModelConfig
-
-STAGES = ("backbone", "lifter", "occ_head")
+from h3o.model.net import STAGES, H3ONet, ModelConfig
 
 
 # ---------------------------------------------------------------- the machine

@@ -10,7 +10,7 @@ from omegaconf import DictConfig, OmegaConf
 from h3o.core.hardware import PRECISIONS, resolve_and_report
 from h3o.data.datamodule import DataConfig
 from h3o.lit.optim import OptimConfig
-from h3o.model.net import ModelConfig
+from h3o.model.net import STAGES, ModelConfig
 
 
 @dataclass
@@ -53,6 +53,13 @@ class TrainerConfig:
     """torch deterministic algorithms (slower)."""
     progress_bar: bool = True
     """Show the TQDM progress bar."""
+    compile: list[str] = field(default_factory=list)
+    """Model stages compiled with ``torch.compile`` before training (any of 'backbone', 'lifter', 'occ_head';
+    in place, so checkpoints keep their keys; ``h3o.train.compile``). The first two steps' times are
+    printed, the first with the compiling. A stage the compiler cannot take runs eager with a warning.
+    Off by default: on a 2-core AVX2 CPU inductor made the demo's step no faster (docs/EFFICIENCY.md)."""
+    compile_backend: str = "inductor"
+    """``torch.compile`` backend of ``compile`` ('inductor'; 'eager' or 'aot_eager' to debug)."""
 
     def check(self) -> None:
         if self.precision not in PRECISIONS:
@@ -63,6 +70,9 @@ class TrainerConfig:
             bad = sorted(set(sets) - _TRAINER_FIELDS)
             if bad:
                 raise ValueError(f"by_precision.{key}: {bad} are not trainer settings")
+        unknown = sorted(set(self.compile) - set(STAGES))
+        if unknown:
+            raise ValueError(f"compile: unknown stage(s) {unknown}; the stages are {list(STAGES)}")
         if self.ckpt_every_n_steps < 0:
             raise ValueError(f"ckpt_every_n_steps must be >= 0, got {self.ckpt_every_n_steps}")
         if self.log_every_n_steps < 1 or self.accumulate_grad_batches < 1 or self.check_val_every_n_epoch < 1:

@@ -19,7 +19,7 @@ from h3o.core.io import atomic_write_text
 from h3o.core.structured import MISSING, config_differences
 
 NOT_TRAINING_KEYS = ("name", "out_dir", "data.num_workers", "data.cache_mib", "model.renderer.geometry_cache",
-                     "trainer.progress_bar", "trainer.by_precision")
+                     "trainer.progress_bar", "trainer.by_precision", "trainer.compile", "trainer.compile_backend")
 """Where a run's files go and how its data is fed, not what it trains: never compared (with every key under
 them). ``trainer.by_precision`` is merged into the trainer keys when a config is loaded, so those keys
 carry its effect."""

@@ -27,6 +27,7 @@ from h3o.eval.label_stats import apply_class_weights
 from h3o.eval.validate import evaluate_module_on_split
 from h3o.lit.checkpoints import read_compatible
 from h3o.lit.module import H3OModule
+from h3o.train.compile import FirstStepsTimer, compile_stages
 from h3o.train.folder import code_version, drop_untracked_best, run_dir_of
 from h3o.train.trainer import LastCheckpoint, build_trainer
 
@@ -96,11 +97,15 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
     # the seed rebuilds it, and Lightning's loop restore assumes a checkpoint written after a step
     # (it would number the steps from 1), so such a resume starts afresh.
     from_ckpt = str(ckpt_path) if resume and resume_step else None
-    trainer = build_trainer(cfg, run_dir, resume_step=resume_step)
+    module = build_module(cfg)
+    timers = ()
+    if cfg.trainer.compile:
+        compiled = compile_stages(module.net, cfg.trainer.compile, cfg.trainer.compile_backend)
+        timers = (FirstStepsTimer(f"torch.compile ({cfg.trainer.compile_backend}) of {', '.join(compiled) or 'no stage'}"),)
+    trainer = build_trainer(cfg, run_dir, extra_callbacks=timers, resume_step=resume_step)
     if trainer.is_global_zero:
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(dcfg))
-    module = build_module(cfg)
     # the 2D labels of the module's heads; a 3D-only model draws its batches from the 3D-labelled samples
     dm = H3ODataModule(cfg.data, labels=module.data_label_specs(), only_3d_labelled=module.renderer is None)
     with warnings.catch_warnings():
