@@ -16,7 +16,7 @@ from tqdm import tqdm
 
 from h3o.config.cli import add_config_args, load_run_config, user_errors
 from h3o.config.dataset_match import check_against_dataset
-from h3o.core.io import save_npz_atomic
+from h3o.core.io import make_dir, save_npz_atomic
 from h3o.eval.loading import dataset_for, load_module, predict_split, prepare_for_inference, with_decision
 from h3o.lit.checkpoints import read_compatible
 
@@ -38,7 +38,7 @@ def main(argv=None) -> int:
         check_against_dataset(cfg)
         module = with_decision(prepare_for_inference(load_module(read_compatible(args.ckpt, cfg.model))), cfg.model.decision)
         ds = dataset_for(cfg.data, args.split)
-        args.out.mkdir(parents=True, exist_ok=True)
+        make_dir(args.out)
         todo = [i for i, t in enumerate(ds.tokens) if not (args.out / f"{t}.npz").is_file()]
         print(f"[h3o.predict] {len(ds.tokens) - len(todo)} of {len(ds.tokens)} predictions already in {args.out}")
         sub = torch.utils.data.Subset(ds, todo)

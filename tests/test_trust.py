@@ -470,3 +470,22 @@ def test_resume_drops_best_checkpoints_written_after_it(tmp_path):
     ck = {"callbacks": {"ModelCheckpoint{'monitor': 'val/miou', 'mode': 'max'}": {"best_k_models": {known: 1.0}, "best_model_path": known}}}
     drop_untracked_best(ck, tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["best-epoch=000-step=000004.ckpt", "last.ckpt"]
+
+
+def test_folder_under_a_dangling_link_names_the_link(tmp_path):
+    from h3o.core.io import atomic_write_text, make_dir
+    from h3o.data.synthetic import SyntheticConfig, generate
+
+    link = tmp_path / "data"
+    link.symlink_to(tmp_path / "gone")
+    with pytest.raises(FileNotFoundError, match=r"data is a link to .*gone, which does not exist"):
+        make_dir(link / "synthetic_cpu")
+    with pytest.raises(FileNotFoundError, match="gone"):
+        atomic_write_text(link / "x" / "meta.json", "{}")
+    with pytest.raises(FileNotFoundError, match="gone"):
+        generate(SyntheticConfig(), link / "synthetic_cpu")
+    (tmp_path / "file").write_text("")
+    with pytest.raises(NotADirectoryError, match="file is a file"):
+        make_dir(tmp_path / "file" / "sub")
+    (tmp_path / "gone").mkdir()
+    assert make_dir(link / "synthetic_cpu").is_dir()

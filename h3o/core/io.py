@@ -14,10 +14,28 @@ import numpy as np
 _FIXED_DATE = (1980, 1, 1, 0, 0, 0)
 
 
+def make_dir(path: str | os.PathLike) -> Path:
+    """Create the folder ``path`` and its parents if missing; returns it as a Path. Where a component is a
+    link to something that does not exist (``mkdir`` then fails with a bare 'File exists'), raises
+    FileNotFoundError naming the link and its target; where one is a file, NotADirectoryError naming it."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError) as e:
+        for p in (path, *path.parents):
+            if p.is_symlink() and not p.exists():
+                raise FileNotFoundError(f"{path}: cannot create this folder, {p} is a link to {os.readlink(p)}, "
+                                        "which does not exist (create the target or remove the link)") from e
+            if p.exists() and not p.is_dir():
+                raise NotADirectoryError(f"{path}: cannot create this folder, {p} is a file") from e
+        raise
+    return path
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file in the same folder and an atomic rename."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_dir(path.parent)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:

@@ -14,7 +14,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from h3o.config.schema import Config
 from h3o.core.hardware import describe_machine, resolve_precision
-from h3o.core.io import atomic_write_text
+from h3o.core.io import atomic_write_text, make_dir
 from h3o.sweeps.plan import Run, Sweep, plan_runs
 from h3o.sweeps.records import config_stale, find_record
 from h3o.sweeps.tables import write_tables
@@ -125,7 +125,7 @@ def execute_run(run: Run, isolate: bool = True, records: Path | None = None) -> 
             raise
         except BaseException as e:
             error = _describe_error(e)
-            run.run_dir.mkdir(parents=True, exist_ok=True)
+            make_dir(run.run_dir)
             atomic_write_text(error_file, error + "\n\n" + traceback.format_exc())
     run.results = read_results(run.run_dir)
     if run.results is None:
@@ -142,7 +142,7 @@ def run_sweep(sweep: Sweep, out_dir: str | Path | None = None, isolate: bool = T
     here reuses its record when that is one of the same run."""
     out = Path(out_dir or sweep.out_dir)
     runs = plan_runs(sweep, out)
-    out.mkdir(parents=True, exist_ok=True)
+    make_dir(out)
     for i, run in enumerate(runs):
         log(f"[sweep {sweep.name}] run {i + 1}/{len(runs)}: {run.variant} seed {run.seed} -> {run.run_dir}")
         execute_run(run, isolate=isolate, records=records)

@@ -20,7 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 from h3o.config.dataset_match import check_against_dataset
 from h3o.config.schema import Config, to_object
 from h3o.core.hardware import resolve_and_report
-from h3o.core.io import atomic_write_json, atomic_write_text
+from h3o.core.io import atomic_write_json, atomic_write_text, make_dir
 from h3o.data.datamodule import H3ODataModule, prepare_data_root
 from h3o.data.prepared import read_meta
 from h3o.eval.label_stats import apply_class_weights
@@ -104,7 +104,7 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
         timers = (FirstStepsTimer(f"torch.compile ({cfg.trainer.compile_backend}) of {', '.join(compiled) or 'no stage'}"),)
     trainer = build_trainer(cfg, run_dir, extra_callbacks=timers, resume_step=resume_step)
     if trainer.is_global_zero:
-        run_dir.mkdir(parents=True, exist_ok=True)
+        make_dir(run_dir)
         atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(dcfg))
     # the 2D labels of the module's heads; a 3D-only model draws its batches from the 3D-labelled samples
     dm = H3ODataModule(cfg.data, labels=module.data_label_specs(), only_3d_labelled=module.renderer is None)

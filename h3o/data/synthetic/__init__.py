@@ -17,6 +17,7 @@ import torch
 from tqdm import tqdm
 
 from h3o.core.geometry import GridConfig
+from h3o.core.io import make_dir
 from h3o.data.classes import OCC3D_CLASSES, OCC3D_FREE
 from h3o.data.prepared import DatasetMeta, is_sample_complete, write_meta, write_split
 from h3o.data.rig import nuscenes_rig
@@ -172,7 +173,7 @@ def generate(cfg: SyntheticConfig, out: str | Path, progress: bool = True, worke
     if diff:
         raise ValueError(f"out: {root} holds a synthetic dataset made with different {', '.join(diff)}; "
                          f"choose another folder or the same settings")
-    root.mkdir(parents=True, exist_ok=True)
+    make_dir(root)
     grid = grid_preset(cfg.grid)
     split_tokens = tokens(cfg)
     if diff is None:
