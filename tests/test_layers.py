@@ -40,6 +40,7 @@ DEFERRED = {
     ("h3o.eval.validate", "h3o.viz.model_figures"): "matplotlib, only for evaluate --viz",
     ("h3o.viz.curves", "matplotlib"): "only to draw",
     ("h3o.viz.curves", "matplotlib.pyplot"): "only to draw (after matplotlib.use('Agg'))",
+    ("h3o.train.compile", "torch._dynamo"): "the compiler stack, only when trainer.compile names a stage",
 }
 """(module, imported module) -> why the import waits until a function runs."""
 

@@ -6,7 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from h3o.sweeps.publish import blocks_in, markers, publish, replace_block, summary_block
+from h3o.core.doc_blocks import blocks_in, markers, replace_block
+from h3o.sweeps.publish import publish, summary_block
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]

@@ -8,8 +8,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from h3o.core.doc_blocks import markers, replace_block
 from h3o.core.io import atomic_write_text
-from h3o.sweeps.publish import markers, replace_block
 
 RECORDS = Path("docs/results/oracle")
 NAME, KIND = "table", "oracle"

@@ -9,9 +9,9 @@ from __future__ import annotations
 import csv
 import io
 import math
-import re
 from pathlib import Path
 
+from h3o.core.doc_blocks import replace_block
 from h3o.core.io import atomic_write_text
 
 MAIN_COLUMNS = [("miou", "mIoU"), ("fscore", "F-score"), ("rayiou", "RayIoU"), ("iou_car", "car"), ("train_steps", "updates")]
@@ -45,23 +45,6 @@ def summary_block(csv_text: str, source: str) -> str:
     for r in rows:
         lines.append(f"| {r['variant']} | {r['seeds_ok']}/{r['seeds_total']} | " + " | ".join(_cell(r, k, d) for k, _, d in cols) + " |")
     return "\n".join(lines)
-
-
-def markers(name: str, kind: str = "sweep") -> tuple[str, str]:
-    return f"<!-- {kind}:{name} begin -->", f"<!-- {kind}:{name} end -->"
-
-
-def replace_block(text: str, name: str, block: str, kind: str = "sweep") -> str:
-    """``text`` with every block between ``name``'s markers replaced by ``block``."""
-    begin, end = markers(name, kind)
-    pattern = re.compile(re.escape(begin) + r".*?" + re.escape(end), re.S)
-    return pattern.sub(lambda _: f"{begin}\n{block}\n{end}", text)
-
-
-def blocks_in(text: str, name: str, kind: str = "sweep") -> list[str]:
-    """The contents of every block between ``name``'s markers (without the marker lines)."""
-    begin, end = markers(name, kind)
-    return [m.strip("\n") for m in re.findall(re.escape(begin) + r"(.*?)" + re.escape(end), text, re.S)]
 
 
 def publish(results_csv: Path, name: str, repo: Path, targets=("README.md", "docs/SWEEPS.md")) -> list[Path]:

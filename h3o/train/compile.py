@@ -18,6 +18,7 @@ def compile_stages(net: H3ONet, stages: list[str], backend: str = "inductor") ->
     unknown = sorted(set(stages) - set(STAGES))
     if unknown:
         raise ValueError(f"trainer.compile: unknown stage(s) {unknown}; the stages are {list(STAGES)}")
+    # deferred: the compiler stack loads only when trainer.compile names a stage
     import torch._dynamo
 
     torch._dynamo.config.suppress_errors = True  # a graph the compiler cannot take falls back to eager
