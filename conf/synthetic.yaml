@@ -32,7 +32,10 @@ model:
   class_weighting: log_inverse
   lovasz_weight: 1.0
   lifter: {append_coords: true}
-  renderer: {step_ratio: 0.5, rays_per_sample: 1024, ray_chunk: 1024, checkpoint: false, density_from: occupancy}
+  # initial_density 0.3 /m: the start that left the fog in every seed without 3D labels and
+  # matched PyTorch's start with them (conf/sweeps/initial_density.yaml, docs/SWEEPS.md)
+  renderer: {step_ratio: 0.5, rays_per_sample: 1024, ray_chunk: 1024, checkpoint: false, density_from: occupancy,
+             initial_density: 0.3}
   aux:
     depth: {weight: 0.05}
     semantics: {weight: 0.05, from_occupancy: true}

@@ -14,6 +14,7 @@ overrides:
   - trainer.check_val_every_n_epoch=4
   - trainer.log_every_n_steps=8
   - trainer.progress_bar=false
+  - model.renderer.initial_density=0.0  # the start these runs trained from (PyTorch's initialisation)
 seeds: [0, 1, 2]
 out_dir: runs/sweeps/ray_budget
 variants:

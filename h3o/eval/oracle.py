@@ -48,10 +48,13 @@ def oracle_model_config(model: ModelConfig) -> ModelConfig:
     return m
 
 
-def fit_oracle(sample: dict, model: ModelConfig, free_id: int, steps: int = 300, lr: float = 0.1, seed: int = 0) -> tuple[torch.Tensor, OracleResult]:
+def fit_oracle(sample: dict, model: ModelConfig, free_id: int, steps: int = 300, lr: float = 0.1, seed: int = 0,
+               initial_density: float = 0.01) -> tuple[torch.Tensor, OracleResult]:
     """Fit a (1, K, X, Y, Z) logit volume to one sample's 2D labels (``sample``: one raw sample of the
     prepared dataset, with its 2D label maps, its neighbouring poses' where it was read with
-    ``neighbours``, and its 3D labels); returns the volume and its scores."""
+    ``neighbours``, and its 3D labels); returns the volume and its scores. The volume starts at
+    ``initial_density`` per metre: the oracle's own start (the one docs/results/oracle was fitted from),
+    not ``model.renderer.initial_density``, which starts a network."""
     torch.manual_seed(seed)
     m = oracle_model_config(model)
     renderer = build_renderer(m, None, free_id)
@@ -61,7 +64,7 @@ def fit_oracle(sample: dict, model: ModelConfig, free_id: int, steps: int = 300,
     g = m.grid
     shape = [round((hi - lo) / g.voxel_size) for lo, hi in zip(g.range_min, g.range_max)]
     bias = torch.zeros(m.num_classes)
-    start_nearly_empty(None, bias, m.renderer.initial_density or 0.01, g.voxel_size, free_id)
+    start_nearly_empty(None, bias, initial_density, g.voxel_size, free_id)
     volume = (bias.view(1, -1, 1, 1, 1) + 0.01 * torch.randn(1, m.num_classes, *shape)).requires_grad_(True)
     batch = collate([sample])
     params = [volume] + list(renderer.parameters())

@@ -105,10 +105,13 @@ class RendererConfig:
     probability is exp(-initial_density x voxel_size) (applied with or without rendered heads, so every
     arm of an ablation starts alike). 0 = PyTorch's default initialisation: a 'features' volume starts
     at 0.69/m, an 'occupancy' one at p_free of about 1/K, i.e. fog (an untrained demo model renders
-    depth ~1 m against ~10 m of LiDAR). A nearly empty start (0.01/m: a ray keeps 78 % of its light over
-    25 m) trained worse where only the 2D labels act: without 3D labels the demo recipe (4 epochs, seed 0,
-    ``conf/sweeps/initial_density.yaml``) predicted almost every voxel free, since at p_free near 1 the
-    density's gradient with respect to the logits vanishes (d tau / d logit ~ 1 - p_free)."""
+    depth ~1 m against ~10 m of LiDAR). The synthetic recipe (conf/synthetic.yaml, 'occupancy') starts
+    at 0.3/m: in ``conf/sweeps/initial_density.yaml`` (4 epochs, 3 seeds) its runs without 3D labels
+    rendered 5.0-8.6 m of depth at every logged step of every seed, where one seed of three at 0 rendered
+    0.3-0.4 m for all 256 updates, and with 3D labels (fractions 1 and 0.05) it scored as 0 did. A nearly empty start (0.01/m: a ray
+    keeps 78 % of its light over 25 m) made the 2D-only runs predict almost every voxel free: at p_free
+    near 1 the density's gradient with respect to the logits vanishes (d tau / d logit ~ 1 - p_free).
+    The 'features' mode's start is not measured."""
     neighbour_weight: float = 0.3
     """Loss weight of a ray from a neighbouring pose (``data.neighbour_views``: the batch's ``nb_*`` label
     maps and poses, cast through the current volume like the current cameras' rays and drawn from the
