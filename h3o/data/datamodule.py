@@ -215,7 +215,6 @@ class H3ODataModule(L.LightningDataModule):
         trainer = getattr(self, "trainer", None)
         if trainer is not None and trainer.is_global_zero and trainer.default_root_dir:
             path = Path(trainer.default_root_dir) / "occ_label_tokens.txt"
-            path.parent.mkdir(parents=True, exist_ok=True)
             atomic_write_text(path, "".join(t + "\n" for t in sorted(kept)))
 
     def _loader(self, ds, batch_size: int, shuffle: bool, sampler=None):

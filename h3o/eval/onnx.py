@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from h3o.core.io import make_dir
 from h3o.model.decision import DecisionConfig, decide
 
 
@@ -59,7 +60,7 @@ def export_onnx(net: nn.Module, inputs: tuple, out: str | Path, opset: int = 20,
         raise ValueError(f"opset {opset} < 20: ONNX 5D GridSample (and so the lifter) needs opset 20 or newer")
     graph = (graph if graph is not None else OccupancyGraph(net)).eval()
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    make_dir(out.parent)
     tmp = out.with_name(f".{out.name}.tmp")
     errors = []
     for kind in (["dynamo", "legacy"] if exporter == "auto" else [exporter]):

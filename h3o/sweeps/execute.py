@@ -56,7 +56,6 @@ def _child(cfg_yaml: str, resume: bool, error_file: str) -> None:
     try:
         fit(OmegaConf.merge(OmegaConf.structured(Config), OmegaConf.create(cfg_yaml)), resume=resume, evaluate=True)
     except BaseException as e:  # SystemExit from fit's checks included
-        Path(error_file).parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(Path(error_file), _describe_error(e) + "\n\n" + traceback.format_exc())
         sys.exit(1)
 

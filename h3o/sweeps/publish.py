@@ -52,7 +52,6 @@ def publish(results_csv: Path, name: str, repo: Path, targets=("README.md", "doc
     (files under ``repo``); returns the files rewritten."""
     text = Path(results_csv).read_text()
     dest = repo / "docs" / "results" / f"{name}.csv"
-    dest.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(dest, text)
     written = [dest]
     for t in targets:

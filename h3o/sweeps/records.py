@@ -67,7 +67,6 @@ def _write_record(path: Path, variant: str, seed: int | None, config, results: d
     text = json.dumps(make_record(variant, seed, config, results), indent=1, sort_keys=True) + "\n"
     if path.is_file() and path.read_text() == text:
         return False
-    path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, text)
     return True
 

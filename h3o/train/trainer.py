@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import csv
 import io
-import os
 from pathlib import Path
 
 import lightning as L
@@ -24,6 +23,7 @@ from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.loggers.csv_logs import ExperimentWriter
 
 from h3o.config.schema import Config, trainer_device_args
+from h3o.core.io import atomic_write_bytes, atomic_write_text
 
 TRAIN_PREFIX = "train/"
 
@@ -59,12 +59,11 @@ class _ResumingWriter(ExperimentWriter):
                 kept.append(r)
                 if not train and step >= G - 1:
                     self._kept_at_resume.add((step, keys))
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=fields)
-            w.writeheader()
-            w.writerows(kept)
-        os.replace(tmp, path)
+        buf = io.StringIO(newline="")
+        w = csv.DictWriter(buf, fieldnames=fields)
+        w.writeheader()
+        w.writerows(kept)
+        atomic_write_text(path, buf.getvalue())
         self.metrics_keys = sorted(fields)
 
     def log_metrics(self, metrics_dict: dict, step: int | None = None) -> None:
@@ -128,13 +127,7 @@ class LastCheckpoint(L.Callback):
     def _write(self, trainer: L.Trainer) -> None:
         if self._pending is None or not trainer.is_global_zero:
             return
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with open(tmp, "wb") as f:
-            f.write(self._pending)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path)
+        atomic_write_bytes(self.path, self._pending)
         self._pending = None
         self.written_step = self._pending_step
 

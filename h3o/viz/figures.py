@@ -18,6 +18,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
 from h3o.core.geometry import project_points, voxel_centres
+from h3o.core.io import make_dir
 from h3o.data.aux_labels import DEFAULT_LABELS
 from h3o.data.classes import IGNORE_INDEX, OCC3D_CLASSES
 from h3o.data.colours import IGNORE_RGB, OCC3D_PALETTE, colorize, normals_rgb, palette  # noqa: F401 (re-exported)
@@ -137,7 +138,7 @@ def new_figure(w: float, h: float) -> Figure:
 def save_png(fig: Figure, path) -> Path:
     """Write ``fig`` as PNG (parent folders created) and return the path."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_dir(path.parent)
     fig.savefig(path, format="png")
     return path
 
