@@ -50,6 +50,13 @@ def finished_scenes(path: str | None, settings: dict) -> dict[str, OracleResult]
     return {d["token"]: OracleResult(**d) for d in old.get("scenes", [])}
 
 
+def _publish(p: argparse.ArgumentParser) -> None:
+    """Rewrite the oracle table of the docs under the working folder from its records (``--publish``)."""
+    with user_errors(p):
+        for path in publish_oracle(Path.cwd()):
+            print(f"published: {path}")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m h3o.oracle", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_config_args(p)
@@ -61,9 +68,7 @@ def main(argv=None) -> int:
                    "from docs/results/oracle/*.json (h3o.eval.oracle_report); alone, without --conf: only that")
     args, dcfg = parse_config_args(p, argv)
     if args.publish and not args.conf:
-        with user_errors(p):
-            for path in publish_oracle(Path.cwd()):
-                print(f"published: {path}")
+        _publish(p)
         return 0
     cfg = to_object(dcfg)
     with user_errors(p):
@@ -99,9 +104,7 @@ def main(argv=None) -> int:
           f"neighbour_views={cfg.data.neighbour_views}, "
           f"heads {[k for k in ('depth', 'semantics', 'semantics_dense', 'normals') if getattr(cfg.model.aux, k, None) is not None]})")
     if args.publish:
-        with user_errors(p):
-            for path in publish_oracle(Path.cwd()):
-                print(f"published: {path}")
+        _publish(p)
     return 0
 
 

@@ -8,8 +8,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from h3o.core.doc_blocks import markers, replace_block
-from h3o.core.io import atomic_write_text
+from h3o.core.doc_blocks import markers, rewrite_blocks
 
 RECORDS = Path("docs/results/oracle")
 NAME, KIND = "table", "oracle"
@@ -54,19 +53,7 @@ def publish_oracle(repo: Path, targets=("README.md", "docs/SWEEPS.md")) -> list[
     records = read_records(repo / RECORDS)
     if not records:
         raise ValueError(f"{(repo / RECORDS).resolve()}: no oracle records (*.json) to publish; run from the repository root")
-    written, shown = [], 0
-    begin = markers(NAME, KIND)[0]
-    for t in targets:
-        path = repo / t
-        if not path.is_file() or begin not in path.read_text():
-            continue
-        shown += 1
-        source = str(RECORDS if path.parent == repo else Path("results/oracle"))
-        old = path.read_text()
-        new = replace_block(old, NAME, oracle_table(records, source), KIND)
-        if new != old:
-            atomic_write_text(path, new)
-            written.append(path)
-    if not shown:
-        raise ValueError(f"none of {', '.join(str(repo / t) for t in targets)} holds the {begin} marker block")
+    written, holding = rewrite_blocks(repo, targets, NAME, KIND, RECORDS, lambda link: oracle_table(records, link))
+    if not holding:
+        raise ValueError(f"none of {', '.join(str(repo / t) for t in targets)} holds the {markers(NAME, KIND)[0]} marker block")
     return written

@@ -11,7 +11,7 @@ import io
 import math
 from pathlib import Path
 
-from h3o.core.doc_blocks import replace_block
+from h3o.core.doc_blocks import rewrite_blocks
 from h3o.core.io import atomic_write_text
 
 MAIN_COLUMNS = [("miou", "mIoU"), ("fscore", "F-score"), ("rayiou", "RayIoU"), ("iou_car", "car"), ("train_steps", "updates")]
@@ -53,16 +53,5 @@ def publish(results_csv: Path, name: str, repo: Path, targets=("README.md", "doc
     text = Path(results_csv).read_text()
     dest = repo / "docs" / "results" / f"{name}.csv"
     atomic_write_text(dest, text)
-    written = [dest]
-    for t in targets:
-        path = repo / t
-        if not path.is_file():
-            continue
-        rel = Path("docs/results") / f"{name}.csv"
-        source = str(rel if path.parent == repo else Path("results") / f"{name}.csv")
-        old = path.read_text()
-        new = replace_block(old, name, summary_block(text, source))
-        if new != old:
-            atomic_write_text(path, new)
-            written.append(path)
-    return written
+    rewritten, _ = rewrite_blocks(repo, targets, name, "sweep", dest.relative_to(repo), lambda link: summary_block(text, link))
+    return [dest, *rewritten]
