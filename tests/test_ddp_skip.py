@@ -61,6 +61,16 @@ def _worker(rank, world, init_file, out_file):
             m = make_module(heads)
             m._window_live = False
             res[case] = step(m, case_batch(rank, case))
+        # what reached each loss: rank 0's batch has no 3D label, rank 1's has; both heads-models step
+        m = make_module(heads=True)
+        b = case_batch(rank, "one_rank_unlabelled")
+        local: dict = {}
+        torch.manual_seed(rank)
+        m.compute_losses(b, counts=local)  # this rank's own counts, no collective
+        torch.manual_seed(rank)
+        step(m, b)
+        res["local_counts"] = {k: v for k, v in local.items() if isinstance(v, int)}
+        res["supervision"] = dict(m.supervision)
         torch.save(res, f"{out_file}.{rank}")
     finally:
         dist.destroy_process_group()
@@ -85,6 +95,11 @@ def test_two_ranks_decide_together(tmp_path):
         assert not c["live"] and c["loss"] == 0.0 and c["all_grads"] and c["grad_abs"] == 0.0 and c["skipped"] == 1
     assert "another rank" in r0["one_rank_nonfinite"]["warned"][0]
     assert "non-finite loss term(s)" in r1["one_rank_nonfinite"]["warned"][0]
+    # the supervision counts are the global batch's on every rank: rank 0 saw no 3D voxel, rank 1 did
+    l0, l1 = r0["local_counts"], r1["local_counts"]
+    assert l0.get("occ_voxels", 0) == 0 and l1["occ_voxels"] > 0 and l0["num_rays"] > 0
+    total = {k: l0.get(k, 0) + l1.get(k, 0) for k in l0.keys() | l1.keys()}
+    assert r0["supervision"] == r1["supervision"] == total
 
 
 def test_a_skipped_window_moves_no_weight_nor_moment():

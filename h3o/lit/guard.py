@@ -2,7 +2,7 @@
 
 A step is skipped on a non-finite loss or BatchNorm statistic (``optim.on_nonfinite: skip``; ``raise``
 stops with the way out), and on a 3D-only model when no batch has a 3D label. Under DDP the decision
-is collective (one all-reduce), and a skipping rank still backpropagates a zero loss over every
+is collective (one all-reduce), what reached each loss is counted over every rank, and a skipping rank still backpropagates a zero loss over every
 parameter, so that every rank's gradient all-reduce stays matched.
 """
 
@@ -25,6 +25,23 @@ def any_rank(device: torch.device, *flags: bool) -> tuple[bool, ...]:
     t = torch.tensor([float(f) for f in flags], device=device)
     torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.MAX)
     return tuple(bool(v) for v in t.tolist())
+
+
+def summed_over_ranks(counts: dict) -> dict[str, int]:
+    """The integer entries of ``counts`` summed over every rank of the process group (one all-gather of
+    small dicts, so a key one rank lacks counts 0 there); this rank's own without a process group.
+    Every rank must call it at the same step."""
+    mine = {k: v for k, v in counts.items() if isinstance(v, int)}
+    n = world_size()
+    if n == 1:
+        return mine
+    gathered: list = [None] * n
+    torch.distributed.all_gather_object(gathered, mine)
+    total: dict[str, int] = {}
+    for c in gathered:
+        for k, v in c.items():
+            total[k] = total.get(k, 0) + v
+    return total
 
 
 def nonfinite_terms(terms: dict[str, torch.Tensor], module: nn.Module) -> tuple[list[str], list[str]]:

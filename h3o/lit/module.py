@@ -15,7 +15,16 @@ from h3o.core.geometry import full_precision
 from h3o.core.structured import check_values
 from h3o.lit.checkpoints import nonfinite_tensors
 from h3o.lit.ema import AVERAGE_PREFIX, WeightAverage, average_key, averaged_tensors, decay_at, swap_tensors, update_average
-from h3o.lit.guard import nonfinite_message, nonfinite_terms, restore_buffers, save_buffers, skip_verdict, world_size, zero_loss
+from h3o.lit.guard import (
+    nonfinite_message,
+    nonfinite_terms,
+    restore_buffers,
+    save_buffers,
+    skip_verdict,
+    summed_over_ranks,
+    world_size,
+    zero_loss,
+)
 from h3o.lit.objective import loss_terms, occupancy_terms
 from h3o.lit.optim import OptimConfig, adamw_with_schedule, rebase_lrs
 from h3o.metrics import lidar_origin
@@ -72,8 +81,9 @@ class H3OModule(L.LightningModule):
         """Optimiser updates made (steps that changed the weights), over every resume: the learning-rate
         schedule advances on these only."""
         self.supervision: dict[str, int] = {}
-        """What reached each loss over the updates made, summed (this process's batches): ``occ_voxels``,
-        ``num_rays``, ``rays/<head>``, ... (``h3o.lit.objective.loss_terms``' counts)."""
+        """What reached each loss over the updates made, summed: ``occ_voxels``,
+        ``num_rays``, ``rays/<head>``, ... (``h3o.lit.objective.loss_terms``' counts); under DDP every rank's
+        batches, so each rank (and each checkpoint) holds the global batch's totals."""
         self._stepped = False
 
     def _averaged(self) -> list[tuple[str, torch.Tensor]]:
@@ -152,7 +162,8 @@ class H3OModule(L.LightningModule):
                 self.log(f"train/{k}", v.detach(), batch_size=bs, prog_bar=k in ("total", "occ"))
             for k, v in counts.items():  # what reached each loss: rays per head, 3D voxels, the rendered depth
                 self.log(f"train/{k}", float(v), batch_size=bs)
-            self._accumulate_counts(counts)
+            # collective under DDP: every rank reaches this branch together (the verdict is shared)
+            self._accumulate_counts(summed_over_ranks(counts))
             if self.global_step == 0 and "depth/rendered_m" in counts and not getattr(self, "_reported_start", False):
                 self._reported_start = True
                 print(f"[h3o] untrained volume: rendered depth {counts['depth/rendered_m']:.2f} m against LiDAR {counts['depth/lidar_m']:.2f} m "
@@ -197,10 +208,9 @@ class H3OModule(L.LightningModule):
         if self._stepped:
             scheduler.step() if metric is None else scheduler.step(metric)
 
-    def _accumulate_counts(self, counts: dict) -> None:
+    def _accumulate_counts(self, counts: dict[str, int]) -> None:
         for k, v in counts.items():
-            if isinstance(v, int):
-                self.supervision[k] = self.supervision.get(k, 0) + v
+            self.supervision[k] = self.supervision.get(k, 0) + v
 
     def validation_step(self, batch, batch_idx):
         if "has_occ" in batch and not bool(batch["has_occ"].all()):
