@@ -41,7 +41,9 @@ class DepthHeadConfig:
     leaves the grid at the grid's far side, ``D = sum_i w_i t_i + T_end t_far`` (NeRF's background
     term), and such a ray's target is ``t_far``: its loss ``sum_i w_i (t_far - t_i)`` is zero only for
     an empty ray. In 2D-only training these rays are the only evidence that a voxel is free. False:
-    the paper's ``D = sum_i w_i t_i`` on LiDAR points inside the grid only."""
+    the paper's ``D = sum_i w_i t_i`` on LiDAR points inside the grid only. Validation scores the
+    depth this head renders, so with ``free_rays`` a ray's unabsorbed light counts at ``t_far`` there
+    too: depth scores of runs with and without it compare two estimators of the same LiDAR depth."""
 
     def check(self) -> None:
         """Value checks run when the config is loaded (``h3o.config.load.load_config``)."""
