@@ -36,7 +36,7 @@ from h3o.core.structured import dataclass_from_dict
 from h3o.eval.onnx import export_onnx
 from h3o.lit.optim import OptimConfig
 from h3o.model.fold import fold_batchnorm
-from h3o.model.net import STAGES, H3ONet, ModelConfig
+from h3o.model.net import STAGES, H3ONet, ModelConfig, check_stages
 
 
 # ---------------------------------------------------------------- the machine
@@ -134,9 +134,8 @@ def build_net(model_cfg, device: str = "cpu", compile: bool | list[str] = False,
     if fold_bn:
         fold_batchnorm(net)
     if compile:
-        unknown = set(compile) - set(STAGES) if not isinstance(compile, bool) else set()
-        if unknown:
-            raise ValueError(f"compile: unknown stage(s) {sorted(unknown)}; the stages are {list(STAGES)}")
+        if not isinstance(compile, bool):
+            check_stages(compile, "compile")
         for name in STAGES if compile is True else [s for s in STAGES if s in compile]:
             setattr(net, name, torch.compile(getattr(net, name), backend=compile_backend))
     return net

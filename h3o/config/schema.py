@@ -10,7 +10,7 @@ from omegaconf import DictConfig, OmegaConf
 from h3o.core.hardware import PRECISIONS, resolve_and_report
 from h3o.data.datamodule import DataConfig
 from h3o.lit.optim import OptimConfig
-from h3o.model.net import STAGES, ModelConfig
+from h3o.model.net import ModelConfig, check_stages
 
 
 @dataclass
@@ -70,9 +70,7 @@ class TrainerConfig:
             bad = sorted(set(sets) - _TRAINER_FIELDS)
             if bad:
                 raise ValueError(f"by_precision.{key}: {bad} are not trainer settings")
-        unknown = sorted(set(self.compile) - set(STAGES))
-        if unknown:
-            raise ValueError(f"compile: unknown stage(s) {unknown}; the stages are {list(STAGES)}")
+        check_stages(self.compile, "compile")
         if self.ckpt_every_n_steps < 0:
             raise ValueError(f"ckpt_every_n_steps must be >= 0, got {self.ckpt_every_n_steps}")
         if self.log_every_n_steps < 1 or self.accumulate_grad_batches < 1 or self.check_val_every_n_epoch < 1:

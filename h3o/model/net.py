@@ -74,6 +74,13 @@ STAGES = ("backbone", "lifter", "occ_head")
 ``trainer.compile`` compiles one by one."""
 
 
+def check_stages(stages, key: str) -> None:
+    """A ValueError naming ``key`` when ``stages`` names a stage that is not one of ``STAGES``."""
+    unknown = sorted(set(stages) - set(STAGES))
+    if unknown:
+        raise ValueError(f"{key}: unknown stage(s) {unknown}; the stages are {list(STAGES)}")
+
+
 class H3ONet(nn.Module):
     """Backbone + FPN -> lifter (projection + view average) -> 3D conv occupancy head."""
 

@@ -8,16 +8,14 @@ import warnings
 
 import lightning as L
 
-from h3o.model.net import STAGES, H3ONet
+from h3o.model.net import STAGES, H3ONet, check_stages
 
 
 def compile_stages(net: H3ONet, stages: list[str], backend: str = "inductor") -> list[str]:
     """Compile ``net``'s named stages in place (their state-dict keys stay as they are, so checkpoints
     load either way); a stage the compiler cannot take runs eager with a warning, at wrap time or at its
     first call (``torch._dynamo.config.suppress_errors``). Returns the stages wrapped."""
-    unknown = sorted(set(stages) - set(STAGES))
-    if unknown:
-        raise ValueError(f"trainer.compile: unknown stage(s) {unknown}; the stages are {list(STAGES)}")
+    check_stages(stages, "trainer.compile")
     # deferred: the compiler stack loads only when trainer.compile names a stage
     import torch._dynamo
 
