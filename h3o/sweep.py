@@ -1,8 +1,8 @@
 """``python -m h3o.sweep conf/sweeps/NAME.yaml [--dry-run] [--out DIR] [--seeds S ...] [--set k=v]``: ablation sweeps.
 
 A sweep file (docs/SWEEPS.md) names base config files, named variants (extra config files and/or
-``key=value`` overrides) and seeds. ``--publish`` then writes the sweep's summary into the docs
-(``h3o.sweeps.publish``). Every (variant, seed) run goes through ``h3o.train.run.fit`` with
+``key=value`` overrides) and seeds. ``--publish`` then writes the sweep's summary and its findings
+(paired comparisons the file names) into the docs (``h3o.sweeps.publish``, ``h3o.sweeps.findings``). Every (variant, seed) run goes through ``h3o.train.run.fit`` with
 ``out_dir=<out>/runs`` and ``name=<variant>-seed<k>``; a run whose folder already holds
 ``results.json`` is skipped, one with ``checkpoints/last.ckpt`` but no results is resumed. Every
 variant's config is validated before the first run starts. A run that crashes is recorded as failed
@@ -21,6 +21,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from h3o.sweeps.execute import other_code, published_result, read_results, run_sweep
+from h3o.sweeps.findings import publish_findings
 from h3o.sweeps.plan import SweepError, load_sweep, plan_runs
 from h3o.sweeps.publish import publish
 from h3o.sweeps.records import records_dir, write_records
@@ -28,8 +29,10 @@ from h3o.sweeps.stats import aggregate
 from h3o.sweeps.tables import markdown_table, write_tables
 
 
-def _publish(out: Path, name: str, runs) -> None:
-    for path in publish(out / "results.csv", name, Path.cwd()) + write_records(runs, name, Path.cwd()):
+def _publish(out: Path, sweep, runs) -> None:
+    repo = Path.cwd()
+    written = publish(out / "results.csv", sweep.name, repo) + write_records(runs, sweep.name, repo)
+    for path in written + publish_findings(sweep, repo):  # the findings read the records just written
         print(f"published: {path}")
 
 
@@ -42,8 +45,9 @@ def main(argv=None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra override of every run, after the file's common ones (repeatable)")
     p.add_argument("--in-process", action="store_true", help="train in this process (peak memory then accumulates over runs)")
     p.add_argument("--publish", action="store_true", help="afterwards copy results.csv to docs/results/<name>.csv, rewrite the "
-                   "sweep's marker blocks in README.md and docs/SWEEPS.md (h3o.sweeps.publish) and write each finished run's "
-                   "record to docs/results/<name>/<run>.json (h3o.sweeps.records); with --dry-run: from the results so far")
+                   "sweep's marker blocks in README.md and docs/SWEEPS.md (h3o.sweeps.publish), write each finished run's "
+                   "record to docs/results/<name>/<run>.json (h3o.sweeps.records) and the file's findings from those records "
+                   "(h3o.sweeps.findings); with --dry-run: from the results so far")
     p.add_argument("--no-records", action="store_true", help="train every run that has no folder here, even where "
                    "docs/results/<name>/ holds a record of the same run")
     args = p.parse_args(argv)
@@ -67,7 +71,7 @@ def main(argv=None) -> int:
             if args.publish:
                 out = Path(args.out or sweep.out_dir)
                 write_tables(sweep, runs, out)
-                _publish(out, sweep.name, runs)
+                _publish(out, sweep, runs)
             return 0
         runs = run_sweep(sweep, args.out, isolate=not args.in_process, records=records)
     except SweepError as e:
@@ -77,7 +81,7 @@ def main(argv=None) -> int:
     print(markdown_table(sweep, aggregate(runs)))
     print(f"tables: {out / 'results.md'}, {out / 'results.csv'}, {out / 'runs.csv'}")
     if args.publish:
-        _publish(out, sweep.name, runs)
+        _publish(out, sweep, runs)
     return 1 if any(r.status == "failed" for r in runs) else 0
 
 

@@ -87,3 +87,68 @@ def test_docs_oracle_blocks_equal_the_generator_output():
         source = str(RECORDS) if f.parent == ROOT else "results/oracle"
         for block in blocks_in(f.read_text(), NAME, KIND):
             assert block == oracle_table(records, source), f"{f.name}: the oracle block is not the generator's output; rerun python -m h3o.oracle --publish"
+
+
+def _findings_sweep(seeds=(0, 1, 2)):
+    from h3o.sweeps.plan import parse_sweep
+
+    return parse_sweep({"name": "x", "seeds": list(seeds), "variants": {"a": [], "b": [], "c": []}, "findings": [
+        {"gain": "a", "over": "b", "target": 2, "label": "a over b"},
+        {"share": "c", "of": "b", "target": 40, "label": "c of b", "metric": "rayiou"},
+        {"gain": "c", "over": "a", "label": "c over a"}]})
+
+
+def _run_record(variant, seed, **results):
+    return {"variant": variant, "seed": seed, "results": results}
+
+
+def test_findings_block_known_answer(tmp_path):
+    from h3o.sweeps.findings import findings_block, publish_findings, read_scores
+
+    folder = tmp_path / "docs" / "results" / "x"
+    folder.mkdir(parents=True)
+    # seed 0: a 20 / b 17 (gain +3), c's RayIoU 10 of b's 40 (25 %); seed 1: a 22 / b 21 (+1), c 14 of 40 (35 %);
+    # seed 2: only b finished, so it pairs with nothing
+    for name, rec in {"a-seed0": _run_record("a", 0, miou=20.0), "b-seed0": _run_record("b", 0, miou=17.0, rayiou=40.0),
+                      "c-seed0": _run_record("c", 0, rayiou=10.0), "a-seed1": _run_record("a", 1, miou=22.0),
+                      "b-seed1": _run_record("b", 1, miou=21.0, rayiou=40.0), "c-seed1": _run_record("c", 1, rayiou=14.0),
+                      "b-seed2": _run_record("b", 2, miou=30.0, rayiou=10.0)}.items():
+        (folder / f"{name}.json").write_text(__import__("json").dumps(rec))
+    lines = findings_block(_findings_sweep(), read_scores(folder), "results/x").splitlines()
+    assert lines[2] == ("- **a over b** (`a` − `b`, mIoU): +2.00 ± 1.41 points, 2 of 3 seeds "
+                        "(seed 0 +3.00, seed 1 +1.00); target ≥ +2.00: met.")
+    assert lines[3] == "- **c of b** (`c` / `b`, RayIoU): 30 ± 7 %, 2 of 3 seeds (seed 0 25 %, seed 1 35 %); target ≥ 40 %: missed."
+    assert lines[4] == "- **c over a** (`c` − `a`, mIoU): no seed has both runs yet (0 of 3)."
+    begin, end = markers("x", "findings")
+    (tmp_path / "README.md").write_text(f"a\n{begin}\nold\n{end}\n")
+    assert publish_findings(_findings_sweep(), tmp_path) == [tmp_path / "README.md"]
+    assert blocks_in((tmp_path / "README.md").read_text(), "x", "findings")[0].splitlines()[2] == lines[2]
+
+
+def test_findings_name_variants_of_the_sweep():
+    from h3o.sweeps.plan import SweepError, parse_sweep
+
+    base = {"variants": {"a": [], "b": []}}
+    with pytest.raises(SweepError, match=r"findings\[0\].over: 'z' is not a variant"):
+        parse_sweep({**base, "findings": [{"gain": "a", "over": "z", "label": "l"}]})
+    with pytest.raises(SweepError, match=r"findings\[0\]: name exactly one of"):
+        parse_sweep({**base, "findings": [{"gain": "a", "share": "b", "over": "b", "label": "l"}]})
+    with pytest.raises(SweepError, match=r"findings\[0\]: a 'share' needs 'of'"):
+        parse_sweep({**base, "findings": [{"share": "a", "label": "l"}]})
+    with pytest.raises(SweepError, match=r"findings\[0\].target: expected a number"):
+        parse_sweep({**base, "findings": [{"gain": "a", "over": "b", "label": "l", "target": "2"}]})
+
+
+def test_docs_findings_blocks_equal_the_generator_output():
+    from h3o.sweeps.findings import KIND, findings_block, read_scores
+    from h3o.sweeps.plan import load_sweep
+
+    names = {m for f in DOCS for m in re.findall(rf"<!-- {KIND}:([\w.-]+) begin -->", f.read_text())}
+    for name in names:
+        sweep = load_sweep(ROOT / "conf" / "sweeps" / f"{name}.yaml")
+        scores = read_scores(ROOT / "docs" / "results" / name)
+        for f in DOCS:
+            source = f"docs/results/{name}" if f.parent == ROOT else f"results/{name}"
+            for block in blocks_in(f.read_text(), name, KIND):
+                assert block == findings_block(sweep, scores, source), (
+                    f"{f.name}: the findings:{name} block is not the generator's output; rerun python -m h3o.sweep conf/sweeps/{name}.yaml --dry-run --publish")

@@ -50,3 +50,23 @@ variants:
     conf: [conf/experiments/label_noise.yaml]
   noisy_dense2d:
     conf: [conf/experiments/dense_semantics.yaml, conf/experiments/label_noise.yaml]
+# Paired by seed and written into the docs by --publish (h3o.sweeps.findings); the targets are the
+# rendered supervision's: heads >= +2 mIoU over 3D only at 0.05 and 0.2, >= +1.5 under noisy labels,
+# no loss with complete clean labels, dense 2D semantics at least as good as LiDAR ones without 3D
+# labels, 2D labels alone >= 40 % of the full-label mIoU.
+findings:
+  - {gain: f0.05_lidar2d, over: f0.05_3d_only, target: 2, label: "fraction 0.05: all heads with LiDAR 2D semantics over 3D only"}
+  - {gain: f0.05_dense2d, over: f0.05_3d_only, target: 2, label: "fraction 0.05: all heads with dense 2D semantics over 3D only"}
+  - {gain: f0.05_lidar2d, over: f0.05_3d_only, metric: rayiou, label: "fraction 0.05: the same in RayIoU (LiDAR 2D semantics)"}
+  - {gain: f0.2_lidar2d, over: f0.2_3d_only, target: 2, label: "fraction 0.2: all heads with LiDAR 2D semantics over 3D only"}
+  - {gain: f0.2_dense2d, over: f0.2_3d_only, target: 2, label: "fraction 0.2: all heads with dense 2D semantics over 3D only"}
+  - {gain: f0.2_lidar2d, over: f0.2_3d_only, metric: rayiou, label: "fraction 0.2: the same in RayIoU (LiDAR 2D semantics)"}
+  - {gain: noisy_lidar2d, over: noisy_3d_only, target: 1.5, label: "noisy 3D labels: all heads with LiDAR 2D semantics over 3D only"}
+  - {gain: noisy_dense2d, over: noisy_3d_only, target: 1.5, label: "noisy 3D labels: all heads with dense 2D semantics over 3D only"}
+  - {gain: f1_lidar2d, over: f1_3d_only, target: 0, label: "complete clean 3D labels: all heads with LiDAR 2D semantics over 3D only"}
+  - {gain: f1_dense2d, over: f1_3d_only, target: 0, label: "complete clean 3D labels: all heads with dense 2D semantics over 3D only"}
+  - {gain: f0_dense2d, over: f0_lidar2d, target: 0, label: "no 3D label: dense 2D semantics over LiDAR ones"}
+  - {share: f0_lidar2d, of: f1_lidar2d, target: 40, label: "no 3D label, LiDAR 2D semantics: share of the same supervision with every 3D label"}
+  - {share: f0_dense2d, of: f1_dense2d, target: 40, label: "no 3D label, dense 2D semantics: share of the same supervision with every 3D label"}
+  - {share: f0.2_lidar2d, of: f1_lidar2d, label: "20 % of the 3D labels with every 2D label (LiDAR): share of the full-label mIoU"}
+  - {share: f0.2_3d_only, of: f1_3d_only, label: "20 % of the 3D labels alone: share of the full-label mIoU"}

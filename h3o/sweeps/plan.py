@@ -11,7 +11,7 @@ from omegaconf import DictConfig, OmegaConf
 from h3o.config.load import load_config
 from h3o.core.structured import ConfigError
 
-SWEEP_KEYS = {"name", "description", "base", "overrides", "seeds", "out_dir", "variants"}
+SWEEP_KEYS = {"name", "description", "base", "overrides", "seeds", "out_dir", "variants", "findings"}
 
 
 VARIANT_KEYS = {"conf", "overrides"}
@@ -51,6 +51,30 @@ class Sweep:
     """The variants, in file order."""
     description: str = ""
     """Free text, copied into results.md."""
+    findings: list["Finding"] = field(default_factory=list)
+    """Paired comparisons of its variants that ``--publish`` writes into the docs (``h3o.sweeps.findings``)."""
+
+
+FINDING_KINDS = ("gain", "share")
+
+
+@dataclass
+class Finding:
+    """One paired comparison of two variants, seed by seed (the same seed: the same kept scenes and
+    initial weights). ``gain``: ``a - b`` in points of ``metric``; ``share``: ``100 a / b`` percent."""
+
+    kind: str
+    """'gain' or 'share'."""
+    a: str
+    """The variant compared."""
+    b: str
+    """The variant it is compared against."""
+    label: str
+    """What the line says it measures."""
+    metric: str = "miou"
+    """The results.json key compared (percent scores: 'miou', 'rayiou', 'fscore', 'iou_<class>', ...)."""
+    target: float | None = None
+    """Met when the mean over seeds is at least this (points for 'gain', percent for 'share')."""
 
 
 @dataclass
@@ -115,6 +139,7 @@ def parse_sweep(data: dict, default_name: str = "sweep", base_dir: Path | None =
         variants.append(Variant(vname, _str_list(v.get("conf"), f"variant '{vname}': conf"),
                                 _str_list(v.get("overrides"), f"variant '{vname}': overrides")))
     name = str(data.get("name") or default_name)
+    findings = _findings(data.get("findings"), {v.name for v in variants})
     return Sweep(
         name=name,
         base=_str_list(data.get("base"), "base"),
@@ -123,7 +148,42 @@ def parse_sweep(data: dict, default_name: str = "sweep", base_dir: Path | None =
         out_dir=str(data.get("out_dir") or f"runs/sweeps/{name}"),
         variants=variants,
         description=str(data.get("description") or ""),
+        findings=findings,
     )
+
+
+def _findings(raw, variant_names: set[str]) -> list[Finding]:
+    """The ``findings:`` list of a sweep file: items ``{gain: A, over: B, label: ..., [metric], [target]}``
+    or ``{share: A, of: B, ...}``; every variant named must be one of the file's."""
+    if raw is None:
+        return []
+    if not isinstance(raw, list):
+        raise SweepError(f"findings: expected a list of comparisons, got {type(raw).__name__}")
+    out = []
+    for i, item in enumerate(raw):
+        where = f"findings[{i}]"
+        if not isinstance(item, dict):
+            raise SweepError(f"{where}: expected a mapping such as {{gain: A, over: B, label: ...}}")
+        kinds = [k for k in FINDING_KINDS if k in item]
+        if len(kinds) != 1:
+            raise SweepError(f"{where}: name exactly one of {list(FINDING_KINDS)}, got keys {sorted(item)}")
+        kind = kinds[0]
+        other = "over" if kind == "gain" else "of"
+        allowed = {kind, other, "label", "metric", "target"}
+        bad = set(item) - allowed
+        if bad:
+            raise SweepError(f"{where}: unknown key(s) {sorted(bad)}; expected {sorted(allowed)}")
+        if other not in item or "label" not in item:
+            raise SweepError(f"{where}: a '{kind}' needs '{other}' (the variant it is compared against) and 'label'")
+        for key in (kind, other):
+            if str(item[key]) not in variant_names:
+                raise SweepError(f"{where}.{key}: '{item[key]}' is not a variant of this sweep")
+        target = item.get("target")
+        if target is not None and (isinstance(target, bool) or not isinstance(target, (int, float))):
+            raise SweepError(f"{where}.target: expected a number, got {target!r}")
+        out.append(Finding(kind, str(item[kind]), str(item[other]), str(item["label"]), str(item.get("metric", "miou")),
+                           None if target is None else float(target)))
+    return out
 
 
 def load_sweep(path: str | Path) -> Sweep:
