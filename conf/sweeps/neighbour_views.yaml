@@ -29,3 +29,14 @@ variants:
   f0.2_nb6_bal: [data.occ_label_fraction=0.2, data.neighbour_views=6, model.renderer.ray_draw=balanced]
   f1_nb0: [data.occ_label_fraction=1.0, data.neighbour_views=0]
   f1_nb6_bal: [data.occ_label_fraction=1.0, data.neighbour_views=6, model.renderer.ray_draw=balanced]
+# Paired by seed and written into the docs by --publish (h3o.sweeps.findings); the targets: neighbour
+# rays >= +2 mIoU without 3D labels and >= +1 at fraction 0.2, 2D labels alone >= 60 % of the
+# full-label mIoU.
+findings:
+  - {gain: f0_sem_depth, over: f0_sem, label: "no 3D label: + rendered depth"}
+  - {gain: f0_sem_depth_nb2, over: f0_sem_depth, label: "no 3D label: + 2 neighbouring views"}
+  - {gain: f0_sem_depth_nb6, over: f0_sem_depth, target: 2, label: "no 3D label: + 6 neighbouring views"}
+  - {gain: f0_sem_depth_nb6_bal, over: f0_sem_depth_nb6, label: "no 3D label: + the class-balanced draw"}
+  - {gain: f0.2_nb6_bal, over: f0.2_nb0, target: 1, label: "fraction 0.2: 6 neighbouring views and the balanced draw"}
+  - {gain: f1_nb6_bal, over: f1_nb0, label: "every 3D label: 6 neighbouring views and the balanced draw"}
+  - {share: f0_sem_depth_nb6_bal, of: f1_nb6_bal, target: 60, label: "no 3D label, 6 views and the balanced draw: share of the full-label mIoU (every 3D label, all heads, 6 views, balanced)"}
