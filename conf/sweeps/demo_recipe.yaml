@@ -1,0 +1,32 @@
+# The CPU demo's recipe, one change at a time against conf/synthetic.yaml as it ships (its length follows
+# the CPU, trainer.by_precision: 7 epochs = 448 updates in fp32, 16 epochs = 1024 in bf16-mixed), 3 seeds:
+# a weight average for evaluation (optim.ema_decay 0.99: about the last 100 updates), a shorter warm-up
+# (10 updates against 40), a higher peak rate (4e-3 against 2e-3), batch 4 (the same samples in half the
+# updates), and no class weighting (the demo over-predicts occupied space: precision about 78 % against
+# recall 96 %).
+#   python -m h3o.sweep conf/sweeps/demo_recipe.yaml [--dry-run] [--seeds 0] [--publish]
+# About 7 minutes a run on 2 idle AMD EPYC cores in fp32 (the demo's training and its evaluation).
+name: demo_recipe
+description: >
+  The CPU demo (conf/synthetic.yaml) against one change each: weight average, shorter warm-up, higher
+  peak rate, batch 4, no class weighting; the demo's own length on each CPU.
+base: [conf/synthetic.yaml]
+overrides:
+  - trainer.progress_bar=false
+seeds: [0, 1, 2]
+out_dir: runs/sweeps/demo_recipe
+variants:
+  base: []
+  ema0.99: [optim.ema_decay=0.99]
+  warmup10: [optim.warmup_steps=10]
+  lr4e-3: [optim.lr=4.0e-3]
+  batch4: [data.batch_size=4]
+  no_class_weights: [model.class_weighting=none]
+findings:
+  - {gain: ema0.99, over: base, label: "a weight average (decay 0.99) for evaluation"}
+  - {gain: warmup10, over: base, label: "a warm-up of 10 updates instead of 40"}
+  - {gain: lr4e-3, over: base, label: "peak learning rate 4e-3 instead of 2e-3"}
+  - {gain: batch4, over: base, label: "batch 4 instead of 2 (half the updates)"}
+  - {gain: no_class_weights, over: base, label: "no class weighting"}
+  - {gain: no_class_weights, over: base, metric: precision, label: "no class weighting: occupancy precision"}
+  - {gain: no_class_weights, over: base, metric: iou_car, label: "no class weighting: car IoU"}
