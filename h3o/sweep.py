@@ -61,7 +61,7 @@ def main(argv=None) -> int:
             runs = plan_runs(sweep, args.out)
             for r in runs:
                 done = read_results(r.run_dir)
-                published, why = published_result(r, records) if done is None else (None, "")
+                published, r.record, why = published_result(r, records) if done is None else (None, None, "")
                 state = ("finished" if done else "published" if published else
                          "resume" if (r.run_dir / "checkpoints" / "last.ckpt").is_file() else "new")
                 note = other_code(done) if done else why

@@ -1,6 +1,7 @@
 """h3o.sweep: validation before any run, failures recorded, finished runs skipped, resume, statistics."""
 
 import csv
+import json
 import math
 from pathlib import Path
 
@@ -9,7 +10,7 @@ import pytest
 from h3o.sweep import main
 from h3o.sweeps.execute import run_sweep, stale_keys
 from h3o.sweeps.plan import Run, Sweep, SweepError, load_sweep, parse_sweep, plan_runs
-from h3o.sweeps.records import find_record, records_dir, write_records
+from h3o.sweeps.records import find_any_record, find_record, make_record, records_dir, write_records
 from h3o.sweeps.stats import aggregate, mean_std
 from h3o.sweeps.tables import markdown_table
 from h3o.train.folder import code_version
@@ -34,12 +35,15 @@ def tiny_sweep(root, variants: dict, seeds=(0,)) -> Sweep:
 
 
 def test_every_shipped_sweep_file_validates(tmp_path):
+    """Every variant's config loads (at the file's first seed: the seeds differ in ``seed`` only)."""
+    from dataclasses import replace
+
     files = sorted((REPO / "conf/sweeps").glob("*.yaml"))
     assert {f.stem for f in files} >= {"aux_ablation", "step_ablation", "heterogeneous", "label_efficiency"}
     for f in files:
-        runs = plan_runs(load_sweep(f), tmp_path / f.stem)
-        assert len(runs) >= 2
-        assert len({r.run_dir for r in runs}) == len(runs)
+        sweep = load_sweep(f)
+        runs = plan_runs(replace(sweep, seeds=sweep.seeds[:1]), tmp_path / f.stem)
+        assert len(runs) == len(sweep.variants) >= 2 and len({r.run_dir for r in runs}) == len(runs)
 
 
 def test_runs_are_planned_seed_major(tmp_path):
@@ -207,6 +211,37 @@ def test_sweep_records_failure_goes_on_skips_finished_and_resumes(tmp_path, tiny
     runs = run_sweep(sweep, out, isolate=False, log=lambda *_: None)
     assert {r.variant: r.status for r in runs}["ok"] == "done"
     assert (ok_dir / "results.json").is_file()
+
+
+def test_a_run_reuses_another_sweeps_record_of_the_same_config(tmp_path):
+    """Configs decide what a run is: without a record of its own, a run takes another sweep's record of the
+    same config, seed and precision, and publishing keeps a copy under its own name that names the source."""
+    from omegaconf import OmegaConf
+
+    repo, precision = tmp_path / "repo", "32-true"
+    run = plan_runs(tiny_sweep(tmp_path / "data", {"mine": []}), tmp_path / "out")[0]
+    planned = OmegaConf.to_container(run.cfg, resolve=True)
+    results = {"miou": 12.5, "device": {"precision": precision, "name": "cpu"}, "code_version": "x"}
+    other = records_dir(repo, "other")
+    other.mkdir(parents=True)
+    # the same run under another sweep's name and folder; the same config at another seed; not a run record
+    (other / "theirs-seed0.json").write_text(json.dumps(make_record(
+        "theirs", 0, {**planned, "name": "theirs-seed0", "out_dir": "runs/sweeps/other/runs"}, results)))
+    (other / "theirs-seed1.json").write_text(json.dumps(make_record("theirs", 1, {**planned, "seed": 1}, {**results, "miou": 99.0})))
+    (repo / "docs" / "results" / "bench").mkdir()
+    (repo / "docs" / "results" / "bench" / "x.json").write_text("{}")
+    own = records_dir(repo, "t")
+    assert find_any_record(own, "mine-seed0", run.cfg, precision) == (results, other / "theirs-seed0.json", "")
+    assert find_any_record(own, "mine-seed0", run.cfg, "bf16-mixed")[0] is None
+    changed = plan_runs(tiny_sweep(tmp_path / "data", {"mine": ["trainer.max_steps=3"]}), tmp_path / "out")[0]
+    assert find_any_record(own, "mine-seed0", changed.cfg, precision) == (None, None, "")
+    run.results, run.record = results, other / "theirs-seed0.json"
+    assert write_records([run], "t", repo) == [own / "mine-seed0.json"]
+    copy = json.loads((own / "mine-seed0.json").read_text())
+    assert (copy["variant"], copy["seed"], copy["results"]) == ("mine", 0, results)
+    assert copy["copied_from"] == "docs/results/other/theirs-seed0.json" and copy["config"]["name"] == "theirs-seed0"
+    assert find_any_record(own, "mine-seed0", run.cfg, precision)[1] == own / "mine-seed0.json"  # its own, first
+    assert write_records([run], "t", repo) == []
 
 
 def test_child_process_failure_is_recorded_with_its_error(tmp_path, tiny_root):

@@ -16,7 +16,7 @@ from h3o.config.schema import Config
 from h3o.core.hardware import describe_machine, resolve_precision
 from h3o.core.io import atomic_write_text, make_dir
 from h3o.sweeps.plan import Run, Sweep, plan_runs
-from h3o.sweeps.records import config_stale, find_record
+from h3o.sweeps.records import config_stale, find_any_record
 from h3o.sweeps.tables import write_tables
 from h3o.train.folder import code_version
 from h3o.train.run import fit
@@ -65,26 +65,26 @@ def _describe_error(e: BaseException) -> str:
     return f"{type(e).__name__}: {msg[-1] if msg else ''}"[:300]
 
 
-def published_result(run: Run, records: Path | None) -> tuple[dict | None, str]:
-    """(results, note) of ``run``'s published record in ``records`` when the run has no folder here and the
-    record is one of the same run in this machine's precision (``h3o.sweeps.records.find_record``); else
-    (None, why the record was not used, '' when there is none)."""
+def published_result(run: Run, records: Path | None) -> tuple[dict | None, Path | None, str]:
+    """(results, record path, note) of ``run``'s published record when the run has no folder here: its own
+    record in ``records`` or one of another sweep with the same config, seed and precision as this
+    machine's (``h3o.sweeps.records.find_any_record``); else (None, None, why a record was not used, ''
+    when there is none)."""
     if records is None or run.run_dir.exists():
-        return None, ""
+        return None, None, ""
     precision, _ = resolve_precision(str(run.cfg.trainer.precision), describe_machine(str(run.cfg.trainer.accelerator)))
-    path = records / f"{run.run_dir.name}.json"
-    published, why = find_record(path, run.cfg, precision)
+    published, path, why = find_any_record(records, run.run_dir.name, run.cfg, precision)
     if published is None:
-        return None, why
+        return None, None, why
     note = other_code(published)
-    return published, f"from {path}" + (f"; {note}" if note else "")
+    return published, path, f"from {path}" + (f"; {note}" if note else "")
 
 
 def execute_run(run: Run, isolate: bool = True, records: Path | None = None) -> Run:
     """Run (or resume, or skip) one run; sets ``status``, ``error`` and ``results``. Never raises
     for a failing run (KeyboardInterrupt still stops the sweep). ``records``: the sweep's folder of
     published run records (``h3o.sweeps.records``), used for a run that has no folder here."""
-    published, why = published_result(run, records)
+    published, run.record, why = published_result(run, records)
     if published is not None:
         run.status, run.results, run.error = "skipped", published, why
         return run

@@ -90,6 +90,8 @@ class Run:
     error: str = ""
     """Why it failed; for a skipped run trained on other code, that note (``other_code``)."""
     results: dict | None = None
+    record: Path | None = None
+    """The published record its results came from, when it did not train here (``h3o.sweeps.records``)."""
 
 
 

@@ -6,6 +6,9 @@ the run's training config, its results (``results.json``) and the precision and 
 A later sweep that finds no folder for a run reuses its record when the config is the same and this
 machine trains in the same precision, and reports where the result came from; any other record is
 ignored and the run trains again (its new record replaces the old one at the next ``--publish``).
+Configs decide what a run is: without a record of its own, a run also reuses the record of another
+sweep (``docs/results/*/``) with the same config, seed and precision, and ``--publish`` then keeps a
+copy under this sweep's name that names the record it came from (``copied_from``).
 """
 
 from __future__ import annotations
@@ -38,33 +41,45 @@ def config_stale(stored: dict, cfg: DictConfig) -> list[str]:
             if now is not MISSING and not any(key == k or key.startswith(k + ".") for k in NOT_TRAINING_KEYS)]
 
 
-def make_record(variant: str, seed: int, config: dict, results: dict) -> dict:
-    """A record of one finished run (``results`` as ``results.json`` holds them)."""
+def make_record(variant: str, seed: int, config: dict, results: dict, copied_from: str | None = None) -> dict:
+    """A record of one finished run (``results`` as ``results.json`` holds them); ``copied_from``: the record
+    of another sweep it repeats (a path relative to the repository)."""
     device = results.get("device") or {}
-    return {"variant": variant, "seed": int(seed), "precision": device.get("precision"), "machine": device.get("name"),
-            "code_version": results.get("code_version"), "config": config, "results": results}
+    rec = {"variant": variant, "seed": int(seed), "precision": device.get("precision"), "machine": device.get("name"),
+           "code_version": results.get("code_version"), "config": config, "results": results}
+    if copied_from:
+        rec["copied_from"] = copied_from
+    return rec
 
 
 def write_records(runs, sweep_name: str, repo: Path) -> list[Path]:
     """Write the record of every finished run of ``runs`` (``h3o.sweeps.plan.Run`` with results) whose folder holds
-    its ``config.yaml`` (a run reused from a record keeps that record). Returns the files written."""
+    its ``config.yaml``, and a copy of every record of another sweep a run reused (``Run.record``) under this
+    sweep's name; a run reused from this sweep's own record keeps it. Returns the files written."""
     written = []
+    own = records_dir(repo, sweep_name)
     for run in runs:
+        path = own / f"{Path(run.run_dir).name}.json"
         cfg_file = Path(run.run_dir) / "config.yaml"
-        if not run.results or not cfg_file.is_file():
+        if run.results and cfg_file.is_file():
+            done = _write_record(path, run.variant, run.seed, OmegaConf.load(cfg_file), run.results)
+        elif run.results and run.record is not None and Path(run.record).resolve().parent != own.resolve():
+            source = json.loads(Path(run.record).read_text())
+            copied_from = Path(run.record).resolve().relative_to(Path(repo).resolve()).as_posix()
+            done = _write_record(path, run.variant, run.seed, OmegaConf.create(source["config"]), source["results"], copied_from)
+        else:
             continue
-        path = records_dir(repo, sweep_name) / f"{Path(run.run_dir).name}.json"
-        if _write_record(path, run.variant, run.seed, OmegaConf.load(cfg_file), run.results):
+        if done:
             written.append(path)
     return written
 
 
-def _write_record(path: Path, variant: str, seed: int | None, config, results: dict) -> bool:
+def _write_record(path: Path, variant: str, seed: int | None, config, results: dict, copied_from: str | None = None) -> bool:
     """Write the record of a run with ``config`` (an OmegaConf config; ``seed`` None: its ``seed``) and
     ``results`` to ``path`` unless it already holds it; whether it wrote."""
     config = OmegaConf.to_container(config, resolve=True)
     seed = int(config.get("seed", 0)) if seed is None else seed
-    text = json.dumps(make_record(variant, seed, config, results), indent=1, sort_keys=True) + "\n"
+    text = json.dumps(make_record(variant, seed, config, results, copied_from), indent=1, sort_keys=True) + "\n"
     if path.is_file() and path.read_text() == text:
         return False
     atomic_write_text(path, text)
@@ -88,6 +103,31 @@ def find_record(path: Path, cfg: DictConfig, precision: str) -> tuple[dict | Non
     if record.get("precision") != precision:
         return None, f"record {path} trained in {record.get('precision')}, this machine trains in {precision}: trained again"
     return results, ""
+
+
+def find_any_record(records: Path, run_name: str, cfg: DictConfig, precision: str) -> tuple[dict | None, Path | None, str]:
+    """(results, the record's path, a note) of the run ``cfg`` describes: its own record
+    ``records/<run_name>.json`` (``find_record``) or, without one that fits, the first record of another
+    sweep under ``records.parent`` (sorted paths) with the same config, seed and precision. (None, None,
+    why the own record was not used) when neither is there; files that are not run records are passed over."""
+    own = Path(records) / f"{run_name}.json"
+    results, why = find_record(own, cfg, precision)
+    if results is not None:
+        return results, own, ""
+    planned = OmegaConf.to_container(cfg, resolve=True)
+    for path in sorted(Path(records).parent.glob("*/*.json")):
+        if path.parent.resolve() == Path(records).resolve():
+            continue
+        try:
+            record = json.loads(path.read_text())
+            if record.get("seed") != planned.get("seed") or record.get("precision") != precision:
+                continue
+            stored, found = record["config"], record["results"]
+        except (json.JSONDecodeError, OSError, KeyError, TypeError, AttributeError):
+            continue
+        if isinstance(stored, dict) and isinstance(found, dict) and not config_stale(stored, cfg):
+            return found, path, why
+    return None, None, why
 
 
 def run_record_path(repo: Path, name: str) -> Path:
