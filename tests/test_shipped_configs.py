@@ -28,6 +28,9 @@ def shrunk(tmp, name: str) -> list[str]:
         "model.occ_head.num_blocks=1",
         "model.renderer.rays_per_sample=256",
         "model.renderer.ray_chunk=4096",
+        # one projection chunk: the 8-channel features fit, and the exported graph stays small (ONNX export
+        # optimises a graph of 16 chunks on the SemanticKITTI grid for about a minute; test_export covers chunks)
+        "model.lifter.chunk=0",
         "data.num_workers=0",
         "data.batch_size=1",
         "optim.warmup_steps=0",
