@@ -1,6 +1,7 @@
 """The height-only baseline against brute force over all layer assignments."""
 
 import itertools
+import math
 
 import numpy as np
 import pytest
@@ -74,3 +75,20 @@ def test_bad_input():
         height_baseline([])
     with pytest.raises(ValueError, match="layer classes"):
         expand_baseline(torch.zeros(3, dtype=torch.long), (2, 2, 4))
+
+
+def test_baseline_miou_equals_the_confusion_built_layer_by_layer():
+    """The one-product confusion against the definition: each layer's histogram added to its class's column."""
+    from h3o.metrics.occ3d import iou_from_confusion
+
+    g = torch.Generator().manual_seed(3)
+    Z, C, free = 6, 5, 4
+    hist = torch.randint(0, 50, (Z, C), generator=g)
+    for classes in ([0, 1, 2, 3, 4, 0], [4, 4, 4, 4, 4, 4], torch.tensor([2, 2, 1, 0, 3, 3])):
+        conf = torch.zeros(C, C, dtype=torch.float64)
+        for z, c in enumerate(classes):
+            conf[:, int(c)] += hist[z].double()
+        iou = iou_from_confusion(conf)
+        expect = float(iou[[c for c in range(C) if c != free]].nanmean())
+        got = baseline_miou(hist, classes, free)
+        assert got == expect or (math.isnan(got) and math.isnan(expect))

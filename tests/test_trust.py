@@ -176,6 +176,21 @@ def test_nonfinite_checkpoint_is_refused_naming_the_tensor(setup, tmp_path, caps
     assert code == 1 and name in err and "non-finite" in err
 
 
+def test_all_finite_answers_as_the_elementwise_check():
+    """The sum's shortcut: NaN, +Inf, -Inf and both infinities are caught; finite values whose sum overflows
+    (3e38 + 3e38 in float32, 6e4 + 6e4 in float16) are finite; a NaN among the overflowing ones is not."""
+    from h3o.lit.checkpoints import all_finite, nonfinite_tensors
+
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        assert not all_finite(torch.tensor([1.0, bad, 2.0]))
+    assert not all_finite(torch.tensor([float("inf"), -float("inf")]))
+    assert all_finite(torch.tensor([3e38, 3e38], dtype=torch.float32))
+    assert all_finite(torch.tensor([6e4, 6e4], dtype=torch.float16))
+    assert not all_finite(torch.tensor([3e38, 3e38, float("nan")]))
+    assert all_finite(torch.zeros(0)) and all_finite(torch.randn(7, 5).double())
+    assert nonfinite_tensors({"a": torch.ones(3), "b": [torch.tensor([3e38, 3e38]), torch.tensor([float("nan")])]}) == ["b.1"]
+
+
 def _bn_module(cfg):
     from h3o.train.run import build_module
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from h3o.lit.checkpoints import all_finite
 from h3o.lit.ema import AVERAGE_PREFIX
 
 
@@ -48,7 +49,7 @@ def nonfinite_terms(terms: dict[str, torch.Tensor], module: nn.Module) -> tuple[
     """(names of the non-finite loss terms, names of the non-finite floating-point buffers of ``module``)."""
     bad = [k for k, v in terms.items() if not torch.isfinite(v)]
     bad_buffers = [k for k, b in module.named_buffers() if b is not None and b.is_floating_point() and not k.startswith(AVERAGE_PREFIX)
-                   and not torch.isfinite(b).all()]
+                   and not all_finite(b)]
     return bad, bad_buffers
 
 

@@ -50,9 +50,10 @@ def layer_histograms(samples: Iterable, num_classes: int = 18) -> Tensor:
 def baseline_miou(hist: Tensor, layer_classes, free_id: int = 17) -> float:
     """Occ3D mIoU (fraction, NaN if no class occurs) of predicting ``layer_classes[z]`` on every layer z."""
     C = hist.shape[1]
-    conf = torch.zeros(C, C, dtype=torch.float64)
-    for z, c in enumerate(layer_classes):
-        conf[:, int(c)] += hist[z].double()
+    # conf[g, c] sums hist[z, g] over the layers z predicted as c: one product with the one-hot of the
+    # layer classes (integer counts, exact in float64)
+    pred = torch.nn.functional.one_hot(torch.as_tensor(layer_classes, dtype=torch.long), C).double()
+    conf = hist.double().T @ pred
     iou = iou_from_confusion(conf)
     keep = [c for c in range(C) if c != free_id]
     return float(iou[keep].nanmean())
