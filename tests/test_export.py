@@ -16,7 +16,7 @@ TINY = {
         "grid": {"range_min": [-12.8, -12.8, -1.0], "range_max": [12.8, 12.8, 5.4], "voxel_size": 1.6},
         "backbone": {"name": "resnet18", "channels": 8, "out_indices": [2, 3], "stride": 8},
         "occ_head": {"channels": 8, "num_blocks": 1},
-        "lifter": {"chunk": 300},  # 1024 voxels in four projection chunks, the last one short: the chunked graph
+        "lifter": {"chunk": 700},  # 1024 voxels in two projection chunks, the second one short: the chunked graph
     },
 }
 
