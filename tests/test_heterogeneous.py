@@ -211,6 +211,44 @@ def test_3d_only_datamodule_draws_from_the_kept_samples(tmp_path, capsys):
     assert "each epoch draws its" in capsys.readouterr().out
 
 
+def test_epoch_sampler_mixes_a_share_of_the_pool_into_every_batch():
+    """share 0.5 at batch 2: one pool index and one other in every pair; each side's members as often
+    as each other (within one); share 0.3: 3 of every 10 positions from the pool."""
+    from collections import Counter
+
+    from h3o.data.datamodule import EpochSampler
+
+    s = EpochSampler(12, shuffle=True, seed=5, pool=[2, 9], share=0.5)
+    order = [i for _, i in s]
+    assert len(order) == 12 and all(sum(i in (2, 9) for i in order[k:k + 2]) == 1 for k in range(0, 12, 2))
+    pool_counts, rest_counts = Counter(i for i in order if i in (2, 9)), Counter(i for i in order if i not in (2, 9))
+    assert sorted(pool_counts.values()) == [3, 3] and set(rest_counts.values()) == {1} and len(rest_counts) == 6
+    order = [i for _, i in EpochSampler(20, shuffle=False, seed=0, pool=[0, 1], share=0.3)]
+    assert [i in (0, 1) for i in order[:10]] == [False, False, False, True, False, False, True, False, False, True]
+    with pytest.raises(ValueError, match="share"):
+        EpochSampler(4, True, 0, pool=[1], share=0.0)
+    with pytest.raises(ValueError, match="no position"):
+        EpochSampler(2, True, 0, pool=[0, 1], share=0.5)
+
+
+def test_heads_datamodule_mixes_the_labelled_share(tmp_path, capsys):
+    """``data.occ_labelled_share: 0.5`` for a model with rendered heads under a budget: every batch of 2
+    holds one 3D-labelled sample, the epoch keeps its length; 0 leaves the draw as it was."""
+    make_dataset(tmp_path / "data", no_occ=())
+    cfg = DataConfig(root=str(tmp_path / "data"), occ_label_fraction=0.4, batch_size=2, occ_labelled_share=0.5)
+    mixed = H3ODataModule(cfg)
+    mixed.setup("fit")
+    plain = H3ODataModule(DataConfig(root=str(tmp_path / "data"), occ_label_fraction=0.4, batch_size=2))
+    plain.setup("fit")
+    assert plain.train_pool is None and {mixed.train_set.tokens[i] for i in mixed.train_pool} == occ_label_tokens(cfg)
+    batches = list(mixed.train_dataloader())
+    assert len(batches) == len(list(plain.train_dataloader()))
+    assert all(int(b["has_occ"].sum()) == 1 for b in batches if len(b["has_occ"]) == 2)
+    assert "occ_labelled_share=0.5" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="occ_labelled_share"):
+        DataConfig(occ_labelled_share=1.5).check()
+
+
 def test_skipped_steps_do_not_advance_the_schedule_nor_count_as_updates(monkeypatch):
     """The learning-rate schedule steps on optimiser updates only, and ``updates`` counts them."""
     from test_lit_reconstruction import tiny_cfg

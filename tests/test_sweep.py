@@ -317,12 +317,15 @@ def test_label_efficiency_plot_reads_the_sweep_table(tmp_path):
 
 
 def test_label_efficiency_sweep_variants(tmp_path):
-    """11 variants on clean labels and 3 at fraction 1 on noisy ones: 3D only has no rendered head (not
-    re-enabled by the base's depth setting), the others render depth to the first LiDAR voxel, and the
-    dense ones swap the LiDAR semantics out; the noisy ones read the noisy dataset."""
+    """11 variants on clean labels, 3 at fraction 1 on noisy ones and 2 with half of every batch 3D-labelled:
+    3D only has no rendered head (not re-enabled by the base's depth setting), the others render depth to
+    the first LiDAR voxel, and the dense ones swap the LiDAR semantics out; the noisy ones read the noisy
+    dataset; only the mixed ones set a labelled share."""
     runs = plan_runs(load_sweep(REPO / "conf/sweeps/label_efficiency.yaml"), tmp_path)
     by = {r.variant: r.cfg for r in runs if r.seed == 0}
-    assert len(by) == 14 and len(runs) == 42
+    assert len(by) == 16 and len(runs) == 48
+    assert {n for n, c in by.items() if c.data.occ_labelled_share} == {"f0.05_lidar2d_mix", "f0.2_lidar2d_mix"}
+    assert all(c.data.occ_labelled_share == 0.5 for n, c in by.items() if n.endswith("_mix"))
     for name, cfg in by.items():
         aux = cfg.model.aux
         noisy = name.startswith("noisy")

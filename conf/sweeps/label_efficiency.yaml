@@ -1,7 +1,8 @@
 # Label efficiency: how much of the full-label mIoU do the rendered 2D labels keep as the 3D labels
 # get scarce? 3D-label fraction {0, 0.05, 0.2, 1} x {3D only (not at 0), all three heads with the
 # LiDAR-projected 2D semantics, all three heads with dense segmenter-like 2D semantics}, and the same
-# three at fraction 1 on noisy training 3D labels (conf/experiments/label_noise.yaml); 14 variants x 3
+# three at fraction 1 on noisy training 3D labels (conf/experiments/label_noise.yaml), and the LiDAR heads
+# arms at 0.05 and 0.2 with half of every batch 3D-labelled (data.occ_labelled_share: 0.5); 16 variants x 3
 # seeds. A 3D-only run draws its batches from its 3D-labelled scenes, so every arm makes 256 updates. The kept scenes of a fraction are the same for every seed and variant (occ_label_seed 0);
 # validation labels are complete and exact.
 #   python -m h3o.sweep conf/sweeps/label_efficiency.yaml [--dry-run] [--out DIR] [--seeds 0] [--set key=value]
@@ -50,6 +51,12 @@ variants:
     conf: [conf/experiments/label_noise.yaml]
   noisy_dense2d:
     conf: [conf/experiments/dense_semantics.yaml, conf/experiments/label_noise.yaml]
+  # the heads arms with half of every batch from the 3D-labelled scenes (data.occ_labelled_share): the
+  # 3D-only arm's batches all carry 3D labels, the plain heads arms' about as often as the fraction says
+  f0.05_lidar2d_mix:
+    overrides: [data.occ_label_fraction=0.05, data.occ_labelled_share=0.5]
+  f0.2_lidar2d_mix:
+    overrides: [data.occ_label_fraction=0.2, data.occ_labelled_share=0.5]
 # Paired by seed and written into the docs by --publish (h3o.sweeps.findings); the targets are the
 # rendered supervision's: heads >= +2 mIoU over 3D only at 0.05 and 0.2, >= +1.5 under noisy labels,
 # no loss with complete clean labels, dense 2D semantics at least as good as LiDAR ones without 3D
@@ -58,9 +65,11 @@ findings:
   - {gain: f0.05_lidar2d, over: f0.05_3d_only, target: 2, label: "fraction 0.05: all heads with LiDAR 2D semantics over 3D only"}
   - {gain: f0.05_dense2d, over: f0.05_3d_only, target: 2, label: "fraction 0.05: all heads with dense 2D semantics over 3D only"}
   - {gain: f0.05_lidar2d, over: f0.05_3d_only, metric: rayiou, label: "fraction 0.05: the same in RayIoU (LiDAR 2D semantics)"}
+  - {gain: f0.05_lidar2d_mix, over: f0.05_3d_only, target: 2, label: "fraction 0.05: all heads (LiDAR), half of every batch 3D-labelled, over 3D only"}
   - {gain: f0.2_lidar2d, over: f0.2_3d_only, target: 2, label: "fraction 0.2: all heads with LiDAR 2D semantics over 3D only"}
   - {gain: f0.2_dense2d, over: f0.2_3d_only, target: 2, label: "fraction 0.2: all heads with dense 2D semantics over 3D only"}
   - {gain: f0.2_lidar2d, over: f0.2_3d_only, metric: rayiou, label: "fraction 0.2: the same in RayIoU (LiDAR 2D semantics)"}
+  - {gain: f0.2_lidar2d_mix, over: f0.2_3d_only, target: 2, label: "fraction 0.2: all heads (LiDAR), half of every batch 3D-labelled, over 3D only"}
   - {gain: noisy_lidar2d, over: noisy_3d_only, target: 1.5, label: "noisy 3D labels: all heads with LiDAR 2D semantics over 3D only"}
   - {gain: noisy_dense2d, over: noisy_3d_only, target: 1.5, label: "noisy 3D labels: all heads with dense 2D semantics over 3D only"}
   - {gain: f1_lidar2d, over: f1_3d_only, target: 0, label: "complete clean 3D labels: all heads with LiDAR 2D semantics over 3D only"}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
@@ -54,6 +55,12 @@ class DataConfig:
     unaffected. 1.0 = all."""
     occ_label_seed: int = 0
     """Seed of the choice of ``occ_label_fraction``'s kept training samples."""
+    occ_labelled_share: float = 0.0
+    """Under a 3D-label budget, a model with rendered heads: the share of each epoch's samples drawn from
+    the 3D-labelled ones, spread evenly over the epoch (0.5 at batch 2: one of each in every batch),
+    the rest from the others; the epoch keeps its length. 0 = every sample once an epoch, as they come
+    (a batch then holds a 3D label about as often as the fraction says). A 3D-only model draws from the
+    3D-labelled samples only, whatever this says."""
     neighbour_views: int = 0
     """Training only: also read the 2D labels of this many neighbouring poses per sample (the nearest in
     time; docs/FORMAT.md, ``neighbours.npz``), which the renderer casts through the current volume
@@ -67,6 +74,8 @@ class DataConfig:
         if self.cache_mib < 0 or self.num_workers < 0 or self.neighbour_views < 0:
             raise ValueError(f"cache_mib, num_workers and neighbour_views must be >= 0, got {self.cache_mib}, {self.num_workers}, "
                              f"{self.neighbour_views}")
+        if not 0.0 <= self.occ_labelled_share <= 1.0:
+            raise ValueError(f"occ_labelled_share must be in [0, 1], got {self.occ_labelled_share}")
         if self.neighbour_views and self.transform.flip_prob > 0:
             raise ValueError("neighbour_views: the horizontal flip (transform.flip_prob > 0) does not mirror neighbour views; "
                              "set one of them to 0")
@@ -106,15 +115,26 @@ class EpochSampler(torch.utils.data.Sampler):
     a multiple of ``world``, as DistributedSampler), so the Trainer must not wrap it
     (``use_distributed_sampler=False``: Lightning's wrapper would not forward ``set_epoch``)."""
 
-    def __init__(self, n: int, shuffle: bool, seed: int, pool: list[int] | None = None):
+    def __init__(self, n: int, shuffle: bool, seed: int, pool: list[int] | None = None, share: float = 1.0):
         """``pool``: draw the epoch's ``n`` indices from these only (a shuffled pass over the pool, then
         another, until ``n``), e.g. the 3D-labelled samples of a 3D-only model under a 3D-label
         budget: its epoch then has as many batches, so as many optimiser updates, as a model that
-        learns from every sample."""
+        learns from every sample. ``share`` < 1: only that share of the positions (spread evenly:
+        position i when ``floor((i + 1) share) > floor(i share)``) comes from the pool, the others
+        from the indices outside it, drawn the same way."""
         if pool is not None and not pool:
             raise ValueError("EpochSampler: the pool to draw from is empty")
+        if not 0.0 < share <= 1.0:
+            raise ValueError(f"EpochSampler: share must be in (0, 1], got {share}")
         self.n, self.shuffle, self.seed, self.epoch = n, shuffle, seed, 0
         self.pool = None if pool is None else list(pool)
+        self.share = share
+        self.rest = None
+        if self.pool is not None and share < 1.0:
+            inside = set(self.pool)
+            self.rest = [i for i in range(n) if i not in inside]
+            if not self.rest:
+                raise ValueError("EpochSampler: every index is in the pool, so no position can come from outside it")
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -131,12 +151,13 @@ class EpochSampler(torch.utils.data.Sampler):
 
     def __iter__(self):
         g = torch.Generator().manual_seed(self.seed * 100003 + self.epoch)
-        if self.pool is not None:
-            order = []
-            while len(order) < self.n:
-                perm = torch.randperm(len(self.pool), generator=g).tolist() if self.shuffle else range(len(self.pool))
-                order += [self.pool[i] for i in perm]
-            order = order[: self.n]
+        if self.pool is not None and self.rest is not None:
+            from_pool = [math.floor((i + 1) * self.share) > math.floor(i * self.share) for i in range(self.n)]
+            drawn = iter(self._passes(self.pool, sum(from_pool), g))
+            other = iter(self._passes(self.rest, self.n - sum(from_pool), g))
+            order = [next(drawn) if p else next(other) for p in from_pool]
+        elif self.pool is not None:
+            order = self._passes(self.pool, self.n, g)
         elif self.shuffle:
             order = torch.randperm(self.n, generator=g).tolist()
         else:
@@ -145,6 +166,14 @@ class EpochSampler(torch.utils.data.Sampler):
         order += order[: len(self) * world - self.n]
         epoch = self.epoch
         return iter([(epoch, i) for i in order[rank::world]])
+
+    def _passes(self, pool: list[int], k: int, g: torch.Generator) -> list[int]:
+        """``k`` indices of ``pool``: shuffled passes over it (in order without ``shuffle``), one after another."""
+        order: list[int] = []
+        while len(order) < k:
+            perm = torch.randperm(len(pool), generator=g).tolist() if self.shuffle else range(len(pool))
+            order += [pool[i] for i in perm]
+        return order[:k]
 
 
 class EpochDataset(torch.utils.data.Dataset):
@@ -197,14 +226,21 @@ class H3ODataModule(L.LightningDataModule):
                                              drop_dynamic=c.neighbour_drop_dynamic)
             if kept is not None:
                 self._record_budget(kept)
-            self.train_pool = None
-            if self.only_3d_labelled and kept is not None:
-                self.train_pool = [i for i, t in enumerate(self.train_set.tokens) if t in kept and has_occ_labels(c.root, t)]
-                if not self.train_pool:
+            self.train_pool, self.pool_share = None, 1.0
+            wants_pool = self.only_3d_labelled or c.occ_labelled_share > 0
+            labelled = ([i for i, t in enumerate(self.train_set.tokens) if t in kept and has_occ_labels(c.root, t)]
+                        if kept is not None and wants_pool else None)
+            if self.only_3d_labelled and labelled is not None:
+                if not labelled:
                     raise ValueError(f"data.occ_label_fraction={c.occ_label_fraction}: no training sample keeps 3D labels, "
                                      "and the model learns from 3D labels only")
+                self.train_pool = labelled
                 print(f"[h3o] 3D labels only: each epoch draws its {len(self.train_set)} training samples from the "
                       f"{len(self.train_pool)} with 3D labels (as many updates as a model learning from every sample)", flush=True)
+            elif labelled and len(labelled) < len(self.train_set):
+                self.train_pool, self.pool_share = labelled, float(c.occ_labelled_share)
+                print(f"[h3o] data.occ_labelled_share={c.occ_labelled_share:g}: that share of each epoch's {len(self.train_set)} "
+                      f"training samples comes from the {len(labelled)} with 3D labels, the rest from the others", flush=True)
         self.val_set = PreparedDataset(c.root, c.val_split, Transform(c.transform, train=False, labels=self.labels), c.limit_val,
                                        require_occ=True, labels=self.labels, cache_mib=c.cache_mib)
 
@@ -230,7 +266,8 @@ class H3ODataModule(L.LightningDataModule):
         )
 
     def train_dataloader(self):
-        sampler = EpochSampler(len(self.train_set), shuffle=True, seed=torch.initial_seed() % (2**31), pool=self.train_pool)
+        sampler = EpochSampler(len(self.train_set), shuffle=True, seed=torch.initial_seed() % (2**31), pool=self.train_pool,
+                               share=self.pool_share)
         return self._loader(EpochDataset(self.train_set), self.cfg.batch_size, False, sampler)
 
     def val_dataloader(self):
