@@ -33,6 +33,10 @@ variants:
   f0.05_dense2d:
     conf: [conf/experiments/dense_semantics.yaml]
     overrides: [data.occ_label_fraction=0.05]
+  # the heads arm with half of every batch from the 3D-labelled scenes (data.occ_labelled_share): the
+  # 3D-only arm's batches all carry 3D labels, the plain heads arms' about as often as the fraction says
+  f0.05_lidar2d_mix:
+    overrides: [data.occ_label_fraction=0.05, data.occ_labelled_share=0.5]
   f0.2_3d_only:
     conf: [conf/experiments/3d_only.yaml]
     overrides: [data.occ_label_fraction=0.2]
@@ -40,6 +44,8 @@ variants:
   f0.2_dense2d:
     conf: [conf/experiments/dense_semantics.yaml]
     overrides: [data.occ_label_fraction=0.2]
+  f0.2_lidar2d_mix:
+    overrides: [data.occ_label_fraction=0.2, data.occ_labelled_share=0.5]
   f1_3d_only:
     conf: [conf/experiments/3d_only.yaml]
   f1_lidar2d: []
@@ -51,12 +57,6 @@ variants:
     conf: [conf/experiments/label_noise.yaml]
   noisy_dense2d:
     conf: [conf/experiments/dense_semantics.yaml, conf/experiments/label_noise.yaml]
-  # the heads arms with half of every batch from the 3D-labelled scenes (data.occ_labelled_share): the
-  # 3D-only arm's batches all carry 3D labels, the plain heads arms' about as often as the fraction says
-  f0.05_lidar2d_mix:
-    overrides: [data.occ_label_fraction=0.05, data.occ_labelled_share=0.5]
-  f0.2_lidar2d_mix:
-    overrides: [data.occ_label_fraction=0.2, data.occ_labelled_share=0.5]
 # Paired by seed and written into the docs by --publish (h3o.sweeps.findings); the targets are the
 # rendered supervision's: heads >= +2 mIoU over 3D only at 0.05 and 0.2, >= +1.5 under noisy labels,
 # no loss with complete clean labels, dense 2D semantics at least as good as LiDAR ones without 3D
