@@ -244,6 +244,23 @@ def test_a_run_reuses_another_sweeps_record_of_the_same_config(tmp_path):
     assert write_records([run], "t", repo) == []
 
 
+def test_a_key_added_to_the_schema_since_a_record_counts_where_the_run_sets_it(tmp_path):
+    """A stored config without ``data.occ_labelled_share`` (written before the key existed) ran with its
+    default: it equals a planned run at the default and differs from one that sets another value."""
+    from omegaconf import OmegaConf
+
+    from h3o.sweeps.records import config_stale
+
+    plain, mixed = (plan_runs(tiny_sweep(tmp_path / "data", {"v": extra}), tmp_path / "out")[0].cfg
+                    for extra in ([], ["data.occ_labelled_share=0.5"]))
+    stored = OmegaConf.to_container(plain, resolve=True)
+    del stored["data"]["occ_labelled_share"]
+    assert config_stale(stored, plain) == []
+    assert config_stale(stored, mixed) == ["data.occ_labelled_share"]
+    del stored["data"]  # a whole section the record lacks: its keys at their defaults
+    assert "data.occ_labelled_share" in config_stale(stored, mixed) and "data.occ_labelled_share" not in config_stale(stored, plain)
+
+
 def test_child_process_failure_is_recorded_with_its_error(tmp_path, tiny_root):
     # The default isolated mode: the run's error crosses the process boundary into the table.
     sweep = tiny_sweep(tiny_root, {"mismatch": ["model.num_classes=5"]})

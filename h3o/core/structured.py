@@ -51,6 +51,31 @@ def config_differences(stored: Any, now: Any, prefix: str = "") -> list[tuple[st
     return [] if stored == now else [(prefix, stored, now)]
 
 
+def added_keys(stored: Any, now: Any, defaults: Any, prefix: str = "") -> list[tuple[str, Any, Any]]:
+    """``(dotted key, current value, schema default)`` of every leaf of ``now`` under a key that ``stored``
+    lacks (added to the schema since ``stored`` was written, so ``stored`` ran with its default), where
+    the current value is not that default (``MISSING`` when ``defaults`` lacks the key too)."""
+    if not (isinstance(stored, Mapping) and isinstance(now, Mapping)):
+        return []
+    out = []
+    for k, v in now.items():
+        key = f"{prefix}.{k}" if prefix else str(k)
+        d = defaults.get(k, MISSING) if isinstance(defaults, Mapping) else MISSING
+        if k in stored:
+            out += added_keys(stored[k], v, d, key)
+        else:
+            out += _leaves_off_default(v, d, key)
+    return out
+
+
+def _leaves_off_default(now: Any, default: Any, prefix: str) -> list[tuple[str, Any, Any]]:
+    if isinstance(now, Mapping) and isinstance(default, Mapping):
+        return [x for k, v in now.items() for x in _leaves_off_default(v, default.get(k, MISSING), f"{prefix}.{k}")]
+    if isinstance(now, (list, tuple)) and isinstance(default, (list, tuple)):
+        now, default = list(now), list(default)
+    return [] if now == default else [(prefix, now, default)]
+
+
 def dataclass_from_dict(cls: type[T], data: Any, what: str) -> T:
     """An instance of the dataclass ``cls`` from ``data`` (a dict, DictConfig or None = all defaults).
 

@@ -13,13 +13,15 @@ copy under this sweep's name that names the record it came from (``copied_from``
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
+from h3o.config.schema import Config
 from h3o.core.io import atomic_write_text
-from h3o.core.structured import MISSING, config_differences
+from h3o.core.structured import MISSING, added_keys, config_differences
 
 NOT_TRAINING_KEYS = ("name", "out_dir", "data.num_workers", "data.cache_mib", "model.renderer.geometry_cache",
                      "trainer.progress_bar", "trainer.by_precision", "trainer.compile", "trainer.compile_backend")
@@ -34,11 +36,19 @@ def records_dir(repo: Path, sweep_name: str) -> Path:
 
 
 def config_stale(stored: dict, cfg: DictConfig) -> list[str]:
-    """Dotted keys whose value in the ``stored`` config differs from ``cfg`` (keys the stored config lacks,
-    added to the schema since, and ``NOT_TRAINING_KEYS`` are not counted)."""
+    """Dotted keys whose value in the ``stored`` config differs from ``cfg``. A key the stored config lacks
+    was added to the schema since, so the stored run had its default: it counts only where ``cfg`` sets
+    another value. ``NOT_TRAINING_KEYS`` are not counted."""
     planned = OmegaConf.to_container(cfg, resolve=True)
-    return [key for key, _, now in config_differences(stored, planned)
-            if now is not MISSING and not any(key == k or key.startswith(k + ".") for k in NOT_TRAINING_KEYS)]
+    keys = [key for key, _, now in config_differences(stored, planned) if now is not MISSING]
+    keys += [key for key, _, _ in added_keys(stored, planned, _schema_defaults())]
+    return [key for key in keys if not any(key == k or key.startswith(k + ".") for k in NOT_TRAINING_KEYS)]
+
+
+@functools.cache
+def _schema_defaults() -> dict:
+    """The config schema's defaults as a plain dict (``h3o.config.schema.Config``)."""
+    return OmegaConf.to_container(OmegaConf.structured(Config), resolve=True)
 
 
 def make_record(variant: str, seed: int, config: dict, results: dict, copied_from: str | None = None) -> dict:
