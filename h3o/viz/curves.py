@@ -17,7 +17,7 @@ VARIANT = re.compile(r"^f(?P<fraction>[0-9.]+)_(?P<kind>.+)$")
 
 
 LABELS = {"3d_only": "3D labels only", "lidar2d": "+ rendered heads, LiDAR 2D semantics",
-          "dense2d": "+ rendered heads, dense 2D semantics"}
+          "dense2d": "+ rendered heads, dense 2D semantics", "lidar2d_mix": "+ rendered heads (LiDAR), half of every batch 3D-labelled"}
 """Legend text of the sweep's supervision names (others are shown as named)."""
 
 
