@@ -2,10 +2,11 @@
 
 A sweep file (docs/SWEEPS.md) names base config files, named variants (extra config files and/or
 ``key=value`` overrides) and seeds. ``--publish`` then writes the sweep's summary and its findings
-(paired comparisons the file names) into the docs (``h3o.sweeps.publish``, ``h3o.sweeps.findings``). Every (variant, seed) run goes through ``h3o.train.run.fit`` with
-``out_dir=<out>/runs`` and ``name=<variant>-seed<k>``; a run whose folder already holds
-``results.json`` is skipped, one with ``checkpoints/last.ckpt`` but no results is resumed. Every
-variant's config is validated before the first run starts. A run that crashes is recorded as failed
+(paired comparisons the file names) into the docs (``h3o.sweeps.publish``, ``h3o.sweeps.findings``).
+Every (variant, seed) run goes through ``h3o.train.run.fit`` with ``out_dir=<out>/runs`` and
+``name=<variant>-seed<k>``; a run whose folder already holds ``results.json`` is skipped, one with
+``checkpoints/last.ckpt`` but no results is resumed. Every variant's config is validated before the
+first run starts. A run that crashes is recorded as failed
 (with its error) and the sweep goes on. ``<out>/results.md`` and ``<out>/results.csv`` hold mean ± std
 over seeds per variant; ``<out>/runs.csv`` one row per run.
 

@@ -2,8 +2,9 @@
 
 A step is skipped on a non-finite loss or BatchNorm statistic (``optim.on_nonfinite: skip``; ``raise``
 stops with the way out), and on a 3D-only model when no batch has a 3D label. Under DDP the decision
-is collective (one all-reduce), what reached each loss is counted over every rank, and a skipping rank still backpropagates a zero loss over every
-parameter, so that every rank's gradient all-reduce stays matched.
+is collective (one all-reduce), what reached each loss is counted over every rank, and a skipping
+rank still backpropagates a zero loss over every parameter, so that every rank's gradient all-reduce
+stays matched.
 """
 
 from __future__ import annotations

@@ -35,11 +35,11 @@ def records_dir(repo: Path, sweep_name: str) -> Path:
     return Path(repo) / "docs" / "results" / sweep_name
 
 
-def config_stale(stored: dict, cfg: DictConfig) -> list[str]:
-    """Dotted keys whose value in the ``stored`` config differs from ``cfg``. A key the stored config lacks
-    was added to the schema since, so the stored run had its default: it counts only where ``cfg`` sets
-    another value. ``NOT_TRAINING_KEYS`` are not counted."""
-    planned = OmegaConf.to_container(cfg, resolve=True)
+def config_stale(stored: dict, cfg: DictConfig | dict) -> list[str]:
+    """Dotted keys whose value in the ``stored`` config differs from ``cfg`` (a config, or its plain resolved
+    dict). A key the stored config lacks was added to the schema since, so the stored run had its default:
+    it counts only where ``cfg`` sets another value. ``NOT_TRAINING_KEYS`` are not counted."""
+    planned = cfg if isinstance(cfg, dict) else OmegaConf.to_container(cfg, resolve=True)
     keys = [key for key, _, now in config_differences(stored, planned) if now is not MISSING]
     keys += [key for key, _, _ in added_keys(stored, planned, _schema_defaults())]
     return [key for key in keys if not any(key == k or key.startswith(k + ".") for k in NOT_TRAINING_KEYS)]
@@ -135,7 +135,7 @@ def find_any_record(records: Path, run_name: str, cfg: DictConfig, precision: st
             stored, found = record["config"], record["results"]
         except (json.JSONDecodeError, OSError, KeyError, TypeError, AttributeError):
             continue
-        if isinstance(stored, dict) and isinstance(found, dict) and not config_stale(stored, cfg):
+        if isinstance(stored, dict) and isinstance(found, dict) and not config_stale(stored, planned):  # planned: converted once
             return found, path, why
     return None, None, why
 
