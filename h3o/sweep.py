@@ -21,7 +21,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from h3o.sweeps.execute import other_code, published_result, read_results, run_sweep
+from h3o.sweeps.execute import check_variants, load_run, run_sweep
 from h3o.sweeps.findings import publish_findings
 from h3o.sweeps.plan import SweepError, load_sweep, plan_runs
 from h3o.sweeps.publish import publish
@@ -44,6 +44,8 @@ def main(argv=None) -> int:
     p.add_argument("--dry-run", action="store_true", help="validate every run's config and list the runs; train nothing")
     p.add_argument("--seeds", type=int, nargs="+", help="replace the file's seeds (e.g. a quick one-seed pass)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra override of every run, after the file's common ones (repeatable)")
+    p.add_argument("--only", nargs="+", metavar="VARIANT", help="train only these variants' runs; the tables "
+                   "still show the others from their folders or records")
     p.add_argument("--in-process", action="store_true", help="train in this process (peak memory then accumulates over runs)")
     p.add_argument("--publish", action="store_true", help="afterwards copy results.csv to docs/results/<name>.csv, rewrite the "
                    "sweep's marker blocks in README.md and docs/SWEEPS.md (h3o.sweeps.publish), write each finished run's "
@@ -57,24 +59,22 @@ def main(argv=None) -> int:
         if args.seeds:
             sweep = replace(sweep, seeds=list(dict.fromkeys(args.seeds)))
         sweep = replace(sweep, overrides=sweep.overrides + args.set)
+        check_variants(sweep, args.only)
         records = None if args.no_records else records_dir(Path.cwd(), sweep.name)
         if args.dry_run:
             runs = plan_runs(sweep, args.out)
             for r in runs:
-                done = read_results(r.run_dir)
-                published, r.record, why = published_result(r, records) if done is None else (None, None, "")
-                state = ("finished" if done else "published" if published else
+                load_run(r, records)
+                state = ("published" if r.record else "finished" if r.results else
                          "resume" if (r.run_dir / "checkpoints" / "last.ckpt").is_file() else "new")
-                note = other_code(done) if done else why
-                print(f"{r.variant:<20} seed {r.seed:<4} {state:<9} {r.run_dir}" + (f"  ({note})" if note else ""))
-                r.results, r.status, r.error = done or published, "skipped" if done or published else "pending", note
+                print(f"{r.variant:<20} seed {r.seed:<4} {state:<9} {r.run_dir}" + (f"  ({r.error})" if r.error else ""))
             print(f"{len(runs)} runs, all configs valid")
             if args.publish:
                 out = Path(args.out or sweep.out_dir)
                 write_tables(sweep, runs, out)
                 _publish(out, sweep, runs)
             return 0
-        runs = run_sweep(sweep, args.out, isolate=not args.in_process, records=records)
+        runs = run_sweep(sweep, args.out, isolate=not args.in_process, records=records, only=args.only)
     except SweepError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -212,6 +212,18 @@ def test_sweep_records_failure_goes_on_skips_finished_and_resumes(tmp_path, tiny
     assert {r.variant: r.status for r in runs}["ok"] == "done"
     assert (ok_dir / "results.json").is_file()
 
+    # --only: the other variants are not trained; a finished one is still read into the tables, a
+    # missing one stays pending without a folder; a name that is no variant fails before any run.
+    stamps = {p: p.stat().st_mtime_ns for p in (ckpt, ok_dir / "results.json")}
+    runs = run_sweep(sweep, out, isolate=False, log=lambda *_: None, only=["crash"])
+    assert {r.variant: r.status for r in runs} == {"crash": "failed", "ok": "skipped"}
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps and "| ok | 1/1 |" in (out / "results.md").read_text()
+    runs = run_sweep(sweep, tmp_path / "only", isolate=False, log=lambda *_: None, only=["crash"])
+    assert {r.variant: r.status for r in runs} == {"crash": "failed", "ok": "pending"}
+    assert not (tmp_path / "only" / "runs" / "ok-seed0").exists()
+    with pytest.raises(SweepError, match="--only: no variant 'okk'.*its variants: crash, ok"):
+        run_sweep(sweep, tmp_path / "only", isolate=False, log=lambda *_: None, only=["okk"])
+
 
 def test_a_run_reuses_another_sweeps_record_of_the_same_config(tmp_path):
     """Configs decide what a run is: without a record of its own, a run takes another sweep's record of the

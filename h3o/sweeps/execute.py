@@ -15,7 +15,7 @@ from omegaconf import DictConfig, OmegaConf
 from h3o.config.schema import Config
 from h3o.core.hardware import describe_machine, resolve_precision
 from h3o.core.io import atomic_write_text, make_dir
-from h3o.sweeps.plan import Run, Sweep, plan_runs
+from h3o.sweeps.plan import Run, Sweep, SweepError, plan_runs
 from h3o.sweeps.records import config_stale, find_any_record
 from h3o.sweeps.tables import write_tables
 from h3o.train.folder import code_version
@@ -134,15 +134,41 @@ def execute_run(run: Run, isolate: bool = True, records: Path | None = None) -> 
     return run
 
 
+def load_run(run: Run, records: Path | None = None) -> Run:
+    """Fill ``run`` from what exists without training it: its finished folder or a published record
+    (status ``skipped``), else status ``pending``."""
+    done = read_results(run.run_dir)
+    published, run.record, why = published_result(run, records) if done is None else (None, None, "")
+    run.results, run.status = done or published, "skipped" if done or published else "pending"
+    run.error = other_code(done) if done else why
+    return run
+
+
+def check_variants(sweep: Sweep, names: list[str] | None) -> None:
+    """Raise ``SweepError`` naming every one of ``names`` that is not a variant of ``sweep``."""
+    known = [v.name for v in sweep.variants]
+    unknown = [n for n in names or [] if n not in known]
+    if unknown:
+        raise SweepError(f"--only: no variant {', '.join(map(repr, unknown))} in sweep {sweep.name!r} "
+                         f"(its variants: {', '.join(known)})")
+
+
 def run_sweep(sweep: Sweep, out_dir: str | Path | None = None, isolate: bool = True, log=print,
-              records: Path | None = None) -> list[Run]:
+              records: Path | None = None, only: list[str] | None = None) -> list[Run]:
     """Validate every run, then execute them in order, rewriting the tables after each run. With ``records``
     (the sweep's folder of published records, ``h3o.sweeps.records.records_dir``), a run without a folder
-    here reuses its record when that is one of the same run."""
+    here reuses its record when that is one of the same run. With ``only`` (variant names), the other
+    variants' runs are not trained; the tables still show them from their folders or records."""
     out = Path(out_dir or sweep.out_dir)
     runs = plan_runs(sweep, out)
+    check_variants(sweep, only)
     make_dir(out)
+    for run in runs:
+        if only and run.variant not in only:
+            load_run(run, records)
     for i, run in enumerate(runs):
+        if only and run.variant not in only:
+            continue
         log(f"[sweep {sweep.name}] run {i + 1}/{len(runs)}: {run.variant} seed {run.seed} -> {run.run_dir}")
         execute_run(run, isolate=isolate, records=records)
         log(f"[sweep {sweep.name}] {run.variant} seed {run.seed}: {run.status}" + (f" ({run.error})" if run.error else ""))
