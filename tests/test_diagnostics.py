@@ -1,5 +1,6 @@
 """The gradient-share diagnostic: per-term gradients on the occupancy features add up and scale."""
 
+import copy
 import math
 
 import pytest
@@ -76,6 +77,25 @@ def test_a_checkpoint_is_diagnosed_under_the_commands_loss_weights(tmp_path):
     assert any(d.startswith("model.aux.normals") for d in load_weights_into(fewer, ckpt))
     with pytest.raises(CheckpointError, match="no weights for"):
         load_weights_into(make(), _saved(make(enabled=("depth",)), tmp_path / "depth_only.ckpt"))
+    # a model key the checkpoint lacks (added to the schema since) counts where the command sets it off
+    # its default: the checkpoint was trained with the default
+    from dataclasses import asdict
+
+    from h3o.lit.checkpoints import check_compatible
+
+    old = torch.load(ckpt, weights_only=True)
+    del old["hyper_parameters"]["model"]["lifter"]["chunk"], old["hyper_parameters"]["model"]["occ_head"]["channels"]
+    defaults = asdict(type(trained.model_cfg)())
+    cfg = copy.deepcopy(trained.model_cfg)
+    cfg.lifter.chunk, cfg.occ_head.channels = defaults["lifter"]["chunk"], defaults["occ_head"]["channels"]
+    assert check_compatible(old, "old.ckpt", cfg) == []  # both at their defaults
+    cfg.lifter.chunk += 1
+    assert check_compatible(old, "old.ckpt", cfg) == [
+        f"model.lifter.chunk: absent in checkpoint (default {cfg.lifter.chunk - 1}), {cfg.lifter.chunk} now"]
+    cfg.occ_head.channels += 4
+    with pytest.raises(CheckpointError, match=r"old.ckpt .*model.occ_head.channels: absent in checkpoint \(default "
+                       + str(cfg.occ_head.channels - 4) + r"\), " + str(cfg.occ_head.channels) + " now"):
+        check_compatible(old, "old.ckpt", cfg)
 
 
 def test_the_command_diagnoses_the_objective_fit_trains(tmp_path, monkeypatch, capsys):

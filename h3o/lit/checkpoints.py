@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from h3o.core.structured import MISSING, config_differences
+from h3o.core.structured import MISSING, added_keys, config_differences
 
 SAFE_GLOBALS: list = []
 """Classes allowed in checkpoints beyond torch's weights-only defaults (none needed with Lightning 2.6)."""
@@ -91,16 +91,23 @@ def nonfinite_tensors(tree, prefix: str = "") -> list[str]:
 
 def check_compatible(ck: dict, path: str | Path, model_cfg) -> list[str]:
     """Refuse a checkpoint whose network config differs from ``model_cfg`` (a ModelConfig); names the keys.
-    Returns the differences in ``TRAINING_ONLY_KEYS``, which are allowed (``config_diff``'s format)."""
-    diffs = config_diff(asdict(model_cfg), ck["hyper_parameters"]["model"], "model")
+    A key the checkpoint lacks (added to the schema since it was written) counts where ``model_cfg`` sets it
+    off its default, which is what the checkpoint was trained with. Returns the differences in
+    ``TRAINING_ONLY_KEYS``, which are allowed (``config_diff``'s format)."""
+    diffs = config_diff(asdict(model_cfg), ck["hyper_parameters"]["model"], "model", asdict(type(model_cfg)()))
     structural = [d for d in diffs if not d.startswith(TRAINING_ONLY_KEYS)]
     if structural:
         raise CheckpointError(f"checkpoint {path} was trained with another model config: " + "; ".join(structural[:8]))
     return [d for d in diffs if d.startswith(TRAINING_ONLY_KEYS)]
 
 
-def config_diff(a, b, prefix: str) -> list[str]:
+def config_diff(a, b, prefix: str, defaults=None) -> list[str]:
     """Differences between config dicts ``a`` (now) and ``b`` (checkpoint), sorted by key, as
-    ``"<key>: <value> in checkpoint, <value> now"`` (``h3o.core.structured.config_differences``)."""
-    diffs = [(key, old, None if new is MISSING else new) for key, old, new in config_differences(b, a, prefix)]
-    return [f"{key}: {old!r} in checkpoint, {new!r} now" for key, old, new in sorted(diffs, key=lambda d: d[0]) if old != new]
+    ``"<key>: <value> in checkpoint, <value> now"`` (``h3o.core.structured.config_differences``). With
+    ``defaults`` (the schema's defaults of ``a``'s keys), a key of ``a`` that ``b`` lacks counts where ``a``'s
+    value is not the default: ``"<key>: absent in checkpoint (default <value>), <value> now"``."""
+    diffs = [(key, f"{old!r} in checkpoint", None if new is MISSING else new)
+             for key, old, new in config_differences(b, a, prefix) if old != (None if new is MISSING else new)]
+    if defaults is not None:
+        diffs += [(key, f"absent in checkpoint (default {d!r})", now) for key, now, d in added_keys(b, a, defaults, prefix)]
+    return [f"{key}: {old}, {new!r} now" for key, old, new in sorted(diffs, key=lambda d: d[0])]
