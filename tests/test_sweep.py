@@ -346,20 +346,23 @@ def test_label_efficiency_plot_reads_the_sweep_table(tmp_path):
 
 
 def test_label_efficiency_sweep_variants(tmp_path):
-    """11 variants on clean labels, 3 at fraction 1 on noisy ones and 2 with half of every batch 3D-labelled:
+    """11 variants on clean labels, 3 at fraction 1 on noisy ones and 4 with half of every batch 3D-labelled:
     3D only has no rendered head (not re-enabled by the base's depth setting), the others render depth to
     the first LiDAR voxel, and the dense ones swap the LiDAR semantics out; the noisy ones read the noisy
-    dataset; only the mixed ones set a labelled share."""
+    dataset; only the mixed ones set a labelled share, and the batch-4 ones make as many updates (256)."""
     runs = plan_runs(load_sweep(REPO / "conf/sweeps/label_efficiency.yaml"), tmp_path)
     by = {r.variant: r.cfg for r in runs if r.seed == 0}
-    assert len(by) == 16 and len(runs) == 48
-    assert {n for n, c in by.items() if c.data.occ_labelled_share} == {"f0.05_lidar2d_mix", "f0.2_lidar2d_mix"}
-    assert all(c.data.occ_labelled_share == 0.5 for n, c in by.items() if n.endswith("_mix"))
+    assert len(by) == 18 and len(runs) == 54
+    mixed = {"f0.05_lidar2d_mix", "f0.2_lidar2d_mix", "f0.05_lidar2d_b4", "f0.2_lidar2d_b4"}
+    assert {n for n, c in by.items() if c.data.occ_labelled_share} == mixed
+    assert all(by[n].data.occ_labelled_share == 0.5 for n in mixed)
     for name, cfg in by.items():
         aux = cfg.model.aux
         noisy = name.startswith("noisy")
         frac = 1.0 if noisy else float(name.split("_")[0][1:])
-        assert cfg.data.occ_label_fraction == frac and cfg.trainer.max_epochs == 4, name
+        batch = 4 if name.endswith("_b4") else 2
+        assert cfg.data.batch_size == batch and cfg.trainer.max_epochs * 128 // batch == 256, name
+        assert cfg.data.occ_label_fraction == frac and cfg.trainer.check_val_every_n_epoch == cfg.trainer.max_epochs, name
         assert (cfg.data.synthetic.label_noise > 0) == noisy and (cfg.data.root != "data/synthetic_cpu") == noisy, name
         if name.endswith("3d_only"):
             assert aux.depth is None and aux.semantics is None and aux.normals is None, name
