@@ -17,7 +17,8 @@ VARIANT = re.compile(r"^f(?P<fraction>[0-9.]+)_(?P<kind>.+)$")
 
 
 LABELS = {"3d_only": "3D labels only", "lidar2d": "+ rendered heads, LiDAR 2D semantics",
-          "dense2d": "+ rendered heads, dense 2D semantics", "lidar2d_mix": "+ rendered heads (LiDAR), half of every batch 3D-labelled"}
+          "dense2d": "+ rendered heads, dense 2D semantics", "lidar2d_mix": "+ rendered heads (LiDAR), half of every batch 3D-labelled",
+          "lidar2d_b4": "+ rendered heads (LiDAR), batch 4: two 3D-labelled + two more"}
 """Legend text of the sweep's supervision names (others are shown as named)."""
 
 
