@@ -77,14 +77,17 @@ findings:
   - {gain: f0.05_lidar2d, over: f0.05_3d_only, metric: rayiou, label: "fraction 0.05: the same in RayIoU (LiDAR 2D semantics)"}
   - {gain: f0.05_lidar2d_mix, over: f0.05_3d_only, target: 2, label: "fraction 0.05: all heads (LiDAR), half of every batch 3D-labelled, over 3D only"}
   - {gain: f0.05_lidar2d_b4, over: f0.05_3d_only, target: 2, label: "fraction 0.05: all heads (LiDAR), batches of 4 with the 3D-only arm's two 3D-labelled samples, over 3D only"}
+  - {gain: f0.05_lidar2d_b4, over: f0.05_3d_only, metric: rayiou, label: "fraction 0.05: the same in RayIoU (batches of 4)"}
   - {gain: f0.2_lidar2d, over: f0.2_3d_only, target: 2, label: "fraction 0.2: all heads with LiDAR 2D semantics over 3D only"}
   - {gain: f0.2_dense2d, over: f0.2_3d_only, target: 2, label: "fraction 0.2: all heads with dense 2D semantics over 3D only"}
   - {gain: f0.2_lidar2d, over: f0.2_3d_only, metric: rayiou, label: "fraction 0.2: the same in RayIoU (LiDAR 2D semantics)"}
   - {gain: f0.2_lidar2d_mix, over: f0.2_3d_only, target: 2, label: "fraction 0.2: all heads (LiDAR), half of every batch 3D-labelled, over 3D only"}
   - {gain: f0.2_lidar2d_b4, over: f0.2_3d_only, target: 2, label: "fraction 0.2: all heads (LiDAR), batches of 4 with the 3D-only arm's two 3D-labelled samples, over 3D only"}
+  - {gain: f0.2_lidar2d_b4, over: f0.2_3d_only, metric: rayiou, label: "fraction 0.2: the same in RayIoU (batches of 4)"}
   - {gain: noisy_lidar2d, over: noisy_3d_only, target: 1.5, label: "noisy 3D labels: all heads with LiDAR 2D semantics over 3D only"}
   - {gain: noisy_dense2d, over: noisy_3d_only, target: 1.5, label: "noisy 3D labels: all heads with dense 2D semantics over 3D only"}
   - {gain: f1_lidar2d, over: f1_3d_only, target: 0, label: "complete clean 3D labels: all heads with LiDAR 2D semantics over 3D only"}
+  - {gain: f1_lidar2d, over: f1_3d_only, metric: rayiou, label: "complete clean 3D labels: the same in RayIoU (LiDAR 2D semantics)"}
   - {gain: f1_dense2d, over: f1_3d_only, target: 0, label: "complete clean 3D labels: all heads with dense 2D semantics over 3D only"}
   - {gain: f0_dense2d, over: f0_lidar2d, target: 0, label: "no 3D label: dense 2D semantics over LiDAR ones"}
   - {share: f0_lidar2d, of: f1_lidar2d, target: 40, label: "no 3D label, LiDAR 2D semantics: share of the same supervision with every 3D label"}
