@@ -85,6 +85,7 @@ findings:
   - {gain: f0.2_lidar2d_b4, over: f0.2_3d_only, target: 2, label: "fraction 0.2: all heads (LiDAR), batches of 4 with the 3D-only arm's two 3D-labelled samples, over 3D only"}
   - {gain: f0.2_lidar2d_b4, over: f0.2_3d_only, metric: rayiou, label: "fraction 0.2: the same in RayIoU (batches of 4)"}
   - {gain: noisy_lidar2d, over: noisy_3d_only, target: 1.5, label: "noisy 3D labels: all heads with LiDAR 2D semantics over 3D only"}
+  - {gain: noisy_lidar2d, over: noisy_3d_only, metric: rayiou, label: "noisy 3D labels: the same in RayIoU (LiDAR 2D semantics)"}
   - {gain: noisy_dense2d, over: noisy_3d_only, target: 1.5, label: "noisy 3D labels: all heads with dense 2D semantics over 3D only"}
   - {gain: f1_lidar2d, over: f1_3d_only, target: 0, label: "complete clean 3D labels: all heads with LiDAR 2D semantics over 3D only"}
   - {gain: f1_lidar2d, over: f1_3d_only, metric: rayiou, label: "complete clean 3D labels: the same in RayIoU (LiDAR 2D semantics)"}
