@@ -65,7 +65,7 @@ def main(argv=None) -> int:
             runs = plan_runs(sweep, args.out)
             for r in runs:
                 load_run(r, records)
-                state = ("published" if r.record else "finished" if r.results else
+                state = ("stale" if r.status == "failed" else "published" if r.record else "finished" if r.results else
                          "resume" if (r.run_dir / "checkpoints" / "last.ckpt").is_file() else "new")
                 print(f"{r.variant:<20} seed {r.seed:<4} {state:<9} {r.run_dir}" + (f"  ({r.error})" if r.error else ""))
             print(f"{len(runs)} runs, all configs valid")

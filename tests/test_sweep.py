@@ -183,6 +183,9 @@ def test_sweep_records_failure_goes_on_skips_finished_and_resumes(tmp_path, tiny
     changed = tiny_sweep(tiny_root, {"ok": ["trainer.max_steps=3"]})
     runs = run_sweep(changed, out, isolate=False, log=lambda *_: None)
     assert runs[0].status == "failed" and "trainer.max_steps" in runs[0].error
+    runs = run_sweep(tiny_sweep(tiny_root, {"ok": ["trainer.max_steps=3"], "crash": ["model.num_classes=5"]}), out,
+                     isolate=False, log=lambda *_: None, only=["crash"])  # read, not trained: the same verdict
+    assert runs[0].status == "failed" and "trainer.max_steps" in runs[0].error and runs[0].results is None
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
 
     # Its published record stands in for it on a machine without the run folder (runs/ is not in git):

@@ -92,9 +92,7 @@ def execute_run(run: Run, isolate: bool = True, records: Path | None = None) -> 
     if done is not None:
         stale = stale_keys(run.run_dir, run.cfg)
         if stale:  # never reuse a result trained with other settings under this run's name
-            run.status = "failed"
-            run.error = (f"{run.run_dir} finished with another config ({', '.join(stale[:5])}); "
-                         f"delete that folder or choose another --out")
+            run.status, run.error = "failed", _stale_error(run.run_dir, stale)
             return run
         run.status, run.results = "skipped", done
         # reused all the same (configs decide what a run is): a fix that changes results needs the
@@ -136,12 +134,21 @@ def execute_run(run: Run, isolate: bool = True, records: Path | None = None) -> 
 
 def load_run(run: Run, records: Path | None = None) -> Run:
     """Fill ``run`` from what exists without training it: its finished folder or a published record
-    (status ``skipped``), else status ``pending``."""
+    (status ``skipped``), a finished folder of another config (``failed``, as ``execute_run`` would
+    record it), else status ``pending``."""
     done = read_results(run.run_dir)
     published, run.record, why = published_result(run, records) if done is None else (None, None, "")
     run.results, run.status = done or published, "skipped" if done or published else "pending"
     run.error = other_code(done) if done else why
+    stale = stale_keys(run.run_dir, run.cfg) if done else []
+    if stale:
+        run.results, run.status = None, "failed"
+        run.error = _stale_error(run.run_dir, stale)
     return run
+
+
+def _stale_error(run_dir: Path, stale: list[str]) -> str:
+    return f"{run_dir} finished with another config ({', '.join(stale[:5])}); delete that folder or choose another --out"
 
 
 def check_variants(sweep: Sweep, names: list[str] | None) -> None:
