@@ -94,4 +94,5 @@ findings:
   - {share: f0_lidar2d, of: f1_lidar2d, target: 40, label: "no 3D label, LiDAR 2D semantics: share of the same supervision with every 3D label"}
   - {share: f0_dense2d, of: f1_dense2d, target: 40, label: "no 3D label, dense 2D semantics: share of the same supervision with every 3D label"}
   - {share: f0.2_lidar2d, of: f1_lidar2d, label: "20 % of the 3D labels with every 2D label (LiDAR): share of the full-label mIoU"}
+  - {share: f0.05_3d_only, of: f1_3d_only, label: "5 % of the 3D labels alone: share of the full-label mIoU"}
   - {share: f0.2_3d_only, of: f1_3d_only, label: "20 % of the 3D labels alone: share of the full-label mIoU"}
