@@ -59,9 +59,9 @@ def main(argv=None) -> int:
         if args.seeds:
             sweep = replace(sweep, seeds=list(dict.fromkeys(args.seeds)))
         sweep = replace(sweep, overrides=sweep.overrides + args.set)
-        check_variants(sweep, args.only)
         records = None if args.no_records else records_dir(Path.cwd(), sweep.name)
         if args.dry_run:
+            check_variants(sweep, args.only)  # run_sweep checks them otherwise
             runs = plan_runs(sweep, args.out)
             for r in runs:
                 load_run(r, records)

@@ -84,21 +84,10 @@ def execute_run(run: Run, isolate: bool = True, records: Path | None = None) -> 
     """Run (or resume, or skip) one run; sets ``status``, ``error`` and ``results``. Never raises
     for a failing run (KeyboardInterrupt still stops the sweep). ``records``: the sweep's folder of
     published run records (``h3o.sweeps.records``), used for a run that has no folder here."""
-    published, run.record, why = published_result(run, records)
-    if published is not None:
-        run.status, run.results, run.error = "skipped", published, why
+    load_run(run, records)
+    if run.status != "pending":
         return run
-    done = read_results(run.run_dir)
-    if done is not None:
-        stale = stale_keys(run.run_dir, run.cfg)
-        if stale:  # never reuse a result trained with other settings under this run's name
-            run.status, run.error = "failed", _stale_error(run.run_dir, stale)
-            return run
-        run.status, run.results = "skipped", done
-        # reused all the same (configs decide what a run is): a fix that changes results needs the
-        # folder moved aside, which this note prompts
-        run.error = other_code(done)
-        return run
+    why = run.error  # why a record of this run, if any, was not reused
     resume = (run.run_dir / "checkpoints" / "last.ckpt").is_file()
     error_file = run.run_dir / "sweep_error.txt"
     error_file.unlink(missing_ok=True)
@@ -128,22 +117,27 @@ def execute_run(run: Run, isolate: bool = True, records: Path | None = None) -> 
     if run.results is None:
         run.status, run.error = "failed", error or "no results.json was written"
     else:
-        run.status, run.error = "done", why  # why a record of this run, if any, was not reused
+        run.status, run.error = "done", why
     return run
 
 
 def load_run(run: Run, records: Path | None = None) -> Run:
     """Fill ``run`` from what exists without training it: its finished folder or a published record
-    (status ``skipped``), a finished folder of another config (``failed``, as ``execute_run`` would
-    record it), else status ``pending``."""
+    (status ``skipped``), a finished folder of another config (``failed``), else status ``pending``
+    (``error``: why a record of the run, if any, was not reused)."""
     done = read_results(run.run_dir)
-    published, run.record, why = published_result(run, records) if done is None else (None, None, "")
-    run.results, run.status = done or published, "skipped" if done or published else "pending"
-    run.error = other_code(done) if done else why
-    stale = stale_keys(run.run_dir, run.cfg) if done else []
-    if stale:
-        run.results, run.status = None, "failed"
-        run.error = _stale_error(run.run_dir, stale)
+    if done is not None:
+        run.record = None
+        stale = stale_keys(run.run_dir, run.cfg)
+        if stale:  # never reuse a result trained with other settings under this run's name
+            run.status, run.results, run.error = "failed", None, _stale_error(run.run_dir, stale)
+        else:
+            # reused all the same (configs decide what a run is): a fix that changes results needs the
+            # folder moved aside, which this note prompts
+            run.status, run.results, run.error = "skipped", done, other_code(done)
+        return run
+    published, run.record, why = published_result(run, records)  # none where the run has a folder
+    run.status, run.results, run.error = "skipped" if published is not None else "pending", published, why
     return run
 
 
