@@ -60,14 +60,17 @@ def first_hit(occupied: Tensor, origins: Tensor, directions: Tensor):
         v_next = v.scatter_add(1, axis, step.gather(1, axis))
         inside = ((v_next >= 0) & (v_next < size)).all(1)
         done = is_occ | ~inside
-        if done.any():
-            r = ray[done]
-            t_entry[r] = entered[done]
-            t_exit[r] = leave[done]
-            index[r] = v[done]
-            hit[r] = is_occ[done]
-        keep = ~done
-        ray, v, step, entered = ray[keep], v_next[keep], step[keep], leave[keep]
-        tmax = tmax.scatter_add(1, axis, tdelta.gather(1, axis))[keep]
-        tdelta = tdelta[keep]
+        tmax = tmax.scatter_add(1, axis, tdelta.gather(1, axis))
+        if bool(done.any()):
+            # one nonzero each for the finished and the walking rays, then index_select: cheaper
+            # than boolean-mask indexing of every state tensor (a nonzero each)
+            sel = done.nonzero()[:, 0]
+            r = ray[sel]
+            t_entry[r] = entered[sel]
+            t_exit[r] = leave[sel]
+            index[r] = v[sel]
+            hit[r] = is_occ[sel]
+            sel = (~done).nonzero()[:, 0]
+            ray, v_next, step, leave, tmax, tdelta = (x.index_select(0, sel) for x in (ray, v_next, step, leave, tmax, tdelta))
+        v, entered = v_next, leave
     return t_entry, t_exit, index, hit
