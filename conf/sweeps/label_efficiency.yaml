@@ -87,6 +87,7 @@ findings:
   - {gain: noisy_lidar2d, over: noisy_3d_only, target: 1.5, label: "noisy 3D labels: all heads with LiDAR 2D semantics over 3D only"}
   - {gain: noisy_lidar2d, over: noisy_3d_only, metric: rayiou, label: "noisy 3D labels: the same in RayIoU (LiDAR 2D semantics)"}
   - {gain: noisy_dense2d, over: noisy_3d_only, target: 1.5, label: "noisy 3D labels: all heads with dense 2D semantics over 3D only"}
+  - {gain: noisy_3d_only, over: f1_3d_only, label: "what the label noise costs 3D only (noisy against clean 3D labels, no rendered head)"}
   - {gain: f1_lidar2d, over: f1_3d_only, target: 0, label: "complete clean 3D labels: all heads with LiDAR 2D semantics over 3D only"}
   - {gain: f1_lidar2d, over: f1_3d_only, metric: rayiou, label: "complete clean 3D labels: the same in RayIoU (LiDAR 2D semantics)"}
   - {gain: f1_dense2d, over: f1_3d_only, target: 0, label: "complete clean 3D labels: all heads with dense 2D semantics over 3D only"}
