@@ -1,14 +1,16 @@
 # Neighbouring views in RenderOcc's ablation form (its Table III), 2D labels only: dense 2D semantics
-# alone -> + rendered depth -> + rays from K = 2 and 6 neighbouring poses -> + the class-balanced draw;
-# then the K = 6 setting with the balanced draw at 3D-label fractions 0.2 and 1 against the same
-# without neighbours. All on the synthetic benchmark with 6 neighbour views per sample
-# (conf/experiments/neighbour_views.yaml's folder; K = 0 arms ignore them), 3 seeds.
+# alone -> + rendered depth -> + rays from K = 2 and 6 neighbouring poses -> + the class-balanced draw
+# (against the uniform and the most-labelled-first draws at K = 6); then the K = 6 setting with the
+# balanced draw at 3D-label fractions 0.2 and 1 against the same without neighbours. All on the
+# synthetic benchmark with 6 neighbour views per sample (conf/experiments/neighbour_views.yaml's
+# folder; K = 0 arms ignore them), 3 seeds.
 #   python -m h3o.sweep conf/sweeps/neighbour_views.yaml [--dry-run] [--seeds 0] [--publish]
 # The demo config at 4 epochs (256 updates), rays drawn from one budget of 1024 per sample over all views.
 name: neighbour_views
 description: >
-  2D-only: semantics / + depth / + neighbours K=2, 6 / + balanced draw; K=6 + balanced at 3D-label
-  fractions 0.2 and 1 against K=0; synthetic benchmark with neighbour labels, demo config at 4 epochs.
+  2D-only: semantics / + depth / + neighbours K=2, 6 / + balanced draw (against uniform, most_labelled);
+  K=6 + balanced at 3D-label fractions 0.2 and 1 against K=0; synthetic benchmark with neighbour
+  labels, demo config at 4 epochs.
 base: [conf/synthetic.yaml, conf/experiments/depth_voxel_entry.yaml, conf/experiments/dense_semantics.yaml,
        conf/experiments/neighbour_views.yaml]
 overrides:
@@ -25,6 +27,10 @@ variants:
   f0_sem_depth_nb6: [data.occ_label_fraction=0.0, data.neighbour_views=6, model.aux.normals=null]
   f0_sem_depth_nb6_bal: [data.occ_label_fraction=0.0, data.neighbour_views=6, model.aux.normals=null,
                          model.renderer.ray_draw=balanced]
+  f0_sem_depth_nb6_uniform: [data.occ_label_fraction=0.0, data.neighbour_views=6, model.aux.normals=null,
+                             model.renderer.ray_draw=uniform]
+  f0_sem_depth_nb6_most: [data.occ_label_fraction=0.0, data.neighbour_views=6, model.aux.normals=null,
+                          model.renderer.ray_draw=most_labelled]
   f0.2_nb0: [data.occ_label_fraction=0.2, data.neighbour_views=0]
   f0.2_nb6_bal: [data.occ_label_fraction=0.2, data.neighbour_views=6, model.renderer.ray_draw=balanced]
   f1_nb0: [data.occ_label_fraction=1.0, data.neighbour_views=0]
@@ -37,6 +43,8 @@ findings:
   - {gain: f0_sem_depth_nb2, over: f0_sem_depth, label: "no 3D label: + 2 neighbouring views"}
   - {gain: f0_sem_depth_nb6, over: f0_sem_depth, target: 2, label: "no 3D label: + 6 neighbouring views"}
   - {gain: f0_sem_depth_nb6_bal, over: f0_sem_depth_nb6, label: "no 3D label: + the class-balanced draw"}
+  - {gain: f0_sem_depth_nb6_bal, over: f0_sem_depth_nb6_uniform, label: "no 3D label, 6 views: the class-balanced draw over the uniform one"}
+  - {gain: f0_sem_depth_nb6_bal, over: f0_sem_depth_nb6_most, label: "no 3D label, 6 views: the class-balanced draw over the most-labelled-first one"}
   - {gain: f0.2_nb6_bal, over: f0.2_nb0, target: 1, label: "fraction 0.2: 6 neighbouring views and the balanced draw"}
   - {gain: f1_nb6_bal, over: f1_nb0, label: "every 3D label: 6 neighbouring views and the balanced draw"}
   - {share: f0_sem_depth_nb6_bal, of: f1_nb6_bal, target: 60, label: "no 3D label, 6 views and the balanced draw: share of the full-label mIoU (every 3D label, all heads, 6 views, balanced)"}
