@@ -16,7 +16,7 @@ from h3o.model.raymarch import (
     render_weights,
 )
 from h3o.model.renderer import RendererConfig, VolumeRenderer
-from h3o.model.sampling import sample_grid
+from h3o.model.sampling import sample_grid, sample_stencil, snap_to_voxel_centres
 
 RMIN, RMAX, VOX = [-8.0, -8.0, -2.0], [8.0, 8.0, 2.0], 0.4  # 40 x 40 x 10 voxels
 
@@ -109,9 +109,10 @@ def test_ray_box_intersect():
     assert valid.sum() == 16 and torch.allclose(t[0, :2], torch.tensor([0.25, 0.75]))
 
 
-def make_renderer(heads_cfg: AuxConfig, C=4, K=5, step_ratio=0.5):
+def make_renderer(heads_cfg: AuxConfig, C=4, K=5, step_ratio=0.5, interpolation="trilinear"):
     heads = build_heads(heads_cfg, C, K)
-    r = VolumeRenderer(RendererConfig(step_ratio=step_ratio, jitter=False, checkpoint=False, near=0.0), heads, C, RMIN, RMAX, VOX)
+    cfg = RendererConfig(step_ratio=step_ratio, jitter=False, checkpoint=False, near=0.0, interpolation=interpolation)
+    r = VolumeRenderer(cfg, heads, C, RMIN, RMAX, VOX)
     return r.eval()
 
 
@@ -148,6 +149,71 @@ def test_renderer_wall_depth_known_answer():
     # dense one's (4.2 m); the samples sit at step centres (0.1, 0.3, ... m, step 0.2): the one at
     # 3.7 m sees density 0, the one at 3.9 m 2500 /m, so tau * step = 500 absorbs the whole ray there
     assert depth == pytest.approx(3.9, abs=1e-5)
+
+
+def test_renderer_wall_depth_nearest_known_answer():
+    """The same wall read voxel by voxel (interpolation: nearest): the samples at 3.7 and 3.9 m lie in
+    the empty voxel 29 (3.6-4.0 m), the one at 4.1 m in the dense voxel 30, which absorbs the ray
+    there: depth 4.1 m, the first sample inside the wall, where trilinear reads stop it at 3.9 m."""
+    r = make_renderer(AuxConfig(semantics=None, normals=None), interpolation="nearest")
+    dens = torch.zeros(40, 40, 10)
+    dens[30:] = 1e4
+    feats = torch.zeros(1, 4, 40, 40, 10)
+    feats[0, 0] = set_density(r, dens)
+    T, K = forward_camera()
+    depth = r.render_maps(feats, T, K, (5, 5))["depth"][0, 0, 2, 2, 0].item()
+    assert depth == pytest.approx(4.1, abs=1e-5)
+
+
+@pytest.mark.parametrize("size", [(40, 40, 10), (7, 5, 3)])
+def test_snapped_reads_return_the_voxel_each_point_lies_in(size):
+    """After snap_to_voxel_centres both samplers return the value of the voxel holding each ego point
+    (index floor((p - range_min) / voxel), clamped to the grid for points outside it), in value and in
+    the gradient, which reaches that voxel only."""
+    torch.manual_seed(0)
+    X, Y, Z = size
+    lo = torch.tensor([-2.0, -1.0, -0.5], dtype=torch.float64)
+    vox = 0.25
+    hi = lo + vox * torch.tensor([X, Y, Z], dtype=torch.float64)
+    vol = torch.randn(1, 3, X, Y, Z, dtype=torch.float64, requires_grad=True)
+    pts = lo + (torch.rand(200, 3, dtype=torch.float64) * 1.2 - 0.1) * (hi - lo)  # some outside the grid
+    idx = torch.floor((pts - lo) / vox).long()
+    idx = torch.minimum(idx.clamp_min(0), torch.tensor([X - 1, Y - 1, Z - 1]))
+    want = vol[0][:, idx[:, 0], idx[:, 1], idx[:, 2]].t()
+    g = snap_to_voxel_centres(points_to_grid_coords(pts, lo.tolist(), hi.tolist()), size)
+    for read in (sample_grid, sample_stencil):
+        got = read(vol, g[None])[0]
+        assert torch.allclose(got, want, atol=1e-9)
+        (grad,) = torch.autograd.grad(got.sum(), vol)
+        count = torch.zeros(X, Y, Z, dtype=torch.float64).index_put_((idx[:, 0], idx[:, 1], idx[:, 2]), torch.ones(200, dtype=torch.float64), accumulate=True)
+        assert torch.allclose(grad[0], count.expand(3, X, Y, Z), atol=1e-9)
+
+
+def test_nearest_rendering_gradcheck():
+    """float64 gradcheck of the rendered depth and distortion losses with respect to the density
+    volume under nearest-voxel reads (the volume's values enter linearly through each read)."""
+    r = make_renderer(AuxConfig(semantics=None, normals=None), interpolation="nearest").double().train()
+    r.cfg.rays_per_sample = 0
+    T, K = forward_camera()
+    depth = torch.zeros(1, 1, 5, 5, dtype=torch.float64)
+    depth[0, 0, 2, 2] = 3.0
+    batch = {"cam2ego": T.double(), "label_intrinsics": K.double(), "depth": depth}
+    small = torch.randn(1, 4, 40, 40, 10, dtype=torch.float64) * 0.1
+    idx = (slice(None), slice(0, 1), slice(18, 30), slice(19, 21), slice(4, 6))
+    crop = small[idx].clone().requires_grad_(True)
+
+    def f(c):
+        full = small.clone()
+        full[idx] = c
+        lo, _ = r(full, batch)
+        return lo["depth"], lo["distortion"]
+
+    assert torch.autograd.gradcheck(f, (crop,), eps=1e-6, atol=1e-4, nondet_tol=1e-7)
+
+
+def test_interpolation_is_checked():
+    with pytest.raises(ValueError, match="interpolation"):
+        make_renderer(AuxConfig(semantics=None, normals=None), interpolation="cubic")
 
 
 @pytest.mark.parametrize("free_rays", [False, True])

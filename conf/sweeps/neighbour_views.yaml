@@ -5,7 +5,9 @@
 # synthetic benchmark with 6 neighbour views per sample (conf/experiments/neighbour_views.yaml's
 # folder; K = 0 arms ignore them), 3 seeds.
 #   python -m h3o.sweep conf/sweeps/neighbour_views.yaml [--dry-run] [--seeds 0] [--publish]
-# The demo config at 4 epochs (256 updates), rays drawn from one budget of 1024 per sample over all views.
+# The demo config at 4 epochs (256 updates), rays drawn from one budget of 1024 per sample over all views,
+# the volume read voxel by voxel (model.renderer.interpolation=nearest); the *_trilinear arms read it
+# trilinearly (the dataclass default) for the comparison.
 name: neighbour_views
 description: >
   2D-only: semantics / + depth / + neighbours K=2, 6 / + balanced draw (against uniform, most_labelled);
@@ -18,6 +20,7 @@ overrides:
   - trainer.check_val_every_n_epoch=4
   - trainer.log_every_n_steps=8
   - trainer.progress_bar=false
+  - model.renderer.interpolation=nearest
 seeds: [0, 1, 2]
 out_dir: runs/sweeps/neighbour_views
 variants:
@@ -35,10 +38,20 @@ variants:
   f0.2_nb6_bal: [data.occ_label_fraction=0.2, data.neighbour_views=6, model.renderer.ray_draw=balanced]
   f1_nb0: [data.occ_label_fraction=1.0, data.neighbour_views=0]
   f1_nb6_bal: [data.occ_label_fraction=1.0, data.neighbour_views=6, model.renderer.ray_draw=balanced]
+  f0_sem_depth_trilinear: [data.occ_label_fraction=0.0, data.neighbour_views=0, model.aux.normals=null,
+                           model.renderer.interpolation=trilinear]
+  f1_nb0_trilinear: [data.occ_label_fraction=1.0, data.neighbour_views=0, model.renderer.interpolation=trilinear]
 # Paired by seed and written into the docs by --publish (h3o.sweeps.findings); the targets: neighbour
 # rays >= +2 mIoU without 3D labels and >= +1 at fraction 0.2, 2D labels alone >= 60 % of the
 # full-label mIoU.
 findings:
+  - {gain: f0_sem_depth, over: f0_sem_depth_trilinear, label: "no 3D label (semantics and depth): nearest-voxel reads over trilinear ones"}
+  - {gain: f0_sem_depth, over: f0_sem_depth_trilinear, metric: fscore, label: "the same in F-score"}
+  - {gain: f0_sem_depth, over: f0_sem_depth_trilinear, metric: rayiou, label: "the same in RayIoU"}
+  - {gain: f1_nb0, over: f1_nb0_trilinear, label: "every 3D label (all heads): nearest-voxel reads over trilinear ones"}
+  - {gain: f1_nb0, over: f1_nb0_trilinear, metric: rayiou, label: "the same in RayIoU"}
+  - {share: f0_sem_depth, of: f1_nb0, label: "no 3D label, no neighbour (semantics and depth): share of the full-label mIoU (every 3D label, all heads)"}
+  - {share: f0_sem_depth_trilinear, of: f1_nb0_trilinear, label: "the same, both read trilinearly"}
   - {gain: f0_sem_depth, over: f0_sem, label: "no 3D label: + rendered depth"}
   - {gain: f0_sem_depth_nb2, over: f0_sem_depth, label: "no 3D label: + 2 neighbouring views"}
   - {gain: f0_sem_depth_nb6, over: f0_sem_depth, target: 2, label: "no 3D label: + 6 neighbouring views"}

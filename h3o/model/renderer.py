@@ -23,7 +23,7 @@ from h3o.model.raymarch import (
     render_weights,
 )
 from h3o.model.rays import DRAW_MODES, GeometryCache, camera_rays, draw_rays, kept_pixel_mask, label_geometry_key, lidar_surface
-from h3o.model.sampling import batch_entries, sample_grid, sample_stencil, stencil_gather, trilinear_stencil
+from h3o.model.sampling import batch_entries, sample_grid, sample_stencil, snap_to_voxel_centres, stencil_gather, trilinear_stencil
 
 
 @dataclass
@@ -35,7 +35,7 @@ class RendererConfig:
     - ``density_from``, ``density_shift``: the density integrated (``h3o.model.density``);
     - ``step_ratio``, ``near``, ``jitter``: the samples along a ray, ``distortion_weight``: its loss
       (``h3o.model.raymarch``: ``fixed_step_samples``, ``distortion_loss``);
-    - ``sampler``: how the volumes are read at the samples (``h3o.model.sampling``);
+    - ``interpolation``, ``sampler``: how the volumes are read at the samples (``h3o.model.sampling``);
     - ``min_weight``: the samples a per-voxel head composites (``h3o.model.heads.base.RayFields``);
     - ``ray_chunk``, ``checkpoint``: rays rendered together and recomputed in the backward pass
       (``VolumeRenderer._render_rays``).
@@ -133,6 +133,17 @@ class RendererConfig:
     loop), 'grid_sample' (``F.grid_sample``, the old path; fast on CUDA), or 'auto' (grid_sample on
     CUDA, stencil elsewhere)."""
 
+    interpolation: str = "trilinear"
+    """How the volumes are read between voxel centres: 'trilinear' (the density and every head's volume
+    interpolated from the 8 nearest voxel centres) or 'nearest' (each sample reads the voxel it lies in,
+    ``h3o.model.sampling.snap_to_voxel_centres``: the volume is piecewise constant, one value per voxel,
+    as the voxel labels, the metrics and the ``voxel_entry`` depth target take it). Under 'trilinear' a
+    voxel's density fades out over the half voxel beside it, so a ray that grazes a surface layer (the
+    road, seen from a camera 1.5 m above it) is stopped inside the layer instead of where it enters
+    it, and the 2D losses train the layer's voxels towards free; under 'nearest' a ray is stopped where
+    it enters an occupied voxel. Both keep the gradient with respect to every voxel read; 'nearest'
+    has none with respect to the sample positions."""
+
     def check(self) -> None:
         """Value checks run when the config is loaded (``h3o.config.load.load_config``)."""
         if not self.step_ratio > 0:
@@ -155,6 +166,8 @@ class RendererConfig:
             raise ValueError(f"ray_draw must be one of {DRAW_MODES}, got {self.ray_draw!r}")
         if self.sampler not in ("auto", "stencil", "grid_sample"):
             raise ValueError(f"sampler must be 'auto', 'stencil' or 'grid_sample', got {self.sampler!r}")
+        if self.interpolation not in ("trilinear", "nearest"):
+            raise ValueError(f"interpolation must be 'trilinear' or 'nearest', got {self.interpolation!r}")
 
 
 class VolumeRenderer(nn.Module):
@@ -197,6 +210,8 @@ class VolumeRenderer(nn.Module):
         M = max(1, int(math.ceil(float(span.max()))))
         t, delta_t, valid = fixed_step_samples(t_near, t_far, step_t, M, jitter)
         points = ray_points(*rays_to_grid_coords(origins, dirs, self.range_min, self.range_max), t)
+        if self.cfg.interpolation == "nearest":
+            points = snap_to_voxel_centres(points, density.shape[2:])
         if self._uses_stencil(density.device):
             # one stencil of every sample: the density reads all of them, the heads' volumes (same
             # grid) read subsets of them through it (RayFields.sample_at)

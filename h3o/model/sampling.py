@@ -1,7 +1,8 @@
 """Trilinear sampling of voxel volumes at ray samples: ``sample_grid`` (``F.grid_sample``, split over the CPU
 cores), and the stencil sampler, which finds each point's 8 corner voxels and weights once
 (``trilinear_stencil``) and gathers every volume of a ray chunk from them, with a custom CPU backward
-(a sparse transposed product) that replaces grid_sample's serial scatter.
+(a sparse transposed product) that replaces grid_sample's serial scatter. ``snap_to_voxel_centres`` turns
+either into nearest-voxel sampling (the renderer's ``interpolation: nearest``).
 
 Coordinates are grid_sample's normalised (z, y, x) (``h3o.model.raymarch.points_to_grid_coords``).
 """
@@ -37,6 +38,20 @@ def sample_grid(volume: Tensor, grid: Tensor) -> Tensor:
         return out.view(n, C, -1).permute(0, 2, 1).reshape(1, -1, C)[:, :P]
     out = F.grid_sample(volume, grid.view(B, P, 1, 1, 3), mode="bilinear", padding_mode="border", align_corners=False)
     return out.view(B, C, P).transpose(1, 2)
+
+
+def snap_to_voxel_centres(grid: Tensor, size) -> Tensor:
+    """Normalised (z, y, x) coordinates (..., 3) moved to the centre of the voxel each lies in, for a
+    volume of spatial size ``size`` (X, Y, Z): a trilinear read there returns that voxel's value (up to
+    float rounding), so the volume is read as piecewise constant, one value per voxel. Voxel ``i`` of an
+    axis of ``n`` holds the unnormalised coordinate ``u = ((g + 1) n - 1) / 2`` in ``[i - 0.5, i + 0.5)``;
+    a point outside the grid goes to the nearest border voxel, which is what border padding reads there.
+    The result carries no gradient to ``grid`` (a piecewise-constant field has none)."""
+    X, Y, Z = (int(v) for v in size)
+    n = grid.new_tensor([Z, Y, X])
+    u = ((grid.detach() + 1.0) * n - 1.0) * 0.5
+    k = torch.minimum(torch.floor(u + 0.5).clamp_min(0.0), n - 1.0)
+    return (2.0 * k + 1.0) / n - 1.0
 
 
 def trilinear_stencil(grid: Tensor, size) -> tuple[Tensor, Tensor]:
