@@ -8,6 +8,11 @@ scene, and a run with the same config, steps and lr resumes from it (the fits ar
 ``model.renderer.rays_per_sample=0`` or ``--conf conf/experiments/dense_semantics.yaml`` measure the
 ceiling under those settings, and ``data.neighbour_views: K`` (``conf/experiments/neighbour_views.yaml``)
 adds the rays of K neighbouring poses. ``--json`` writes the results.
+
+``--placement`` fits nothing: it places the LiDAR 2D labels straight into the voxels their points lie in
+(``h3o.eval.oracle.place_labels``: a voxel takes the most frequent class of its points, every other voxel
+is free; the config's heads and ray budget do not apply, ``data.neighbour_views`` does) and scores that
+volume the same way: what the labelled points themselves say about the scene's voxels.
 """
 
 from __future__ import annotations
@@ -23,9 +28,10 @@ from omegaconf import OmegaConf
 from h3o.config.cli import add_config_args, parse_config_args, user_errors
 from h3o.config.schema import to_object
 from h3o.core.io import atomic_write_json
+from h3o.data.aux_labels import DEPTH_LABELS, SEMANTIC_LABELS
 from h3o.data.dataset import PreparedDataset
 from h3o.data.prepared import read_meta
-from h3o.eval.oracle import OracleResult, fit_oracle
+from h3o.eval.oracle import OracleResult, fit_oracle, placement_ceiling
 from h3o.eval.oracle_report import publish_oracle
 from h3o.model.heads import data_label_specs, label_specs
 
@@ -42,7 +48,7 @@ def finished_scenes(path: str | None, settings: dict) -> dict[str, OracleResult]
         raise ValueError(f"{path}: not a readable oracle result ({e}); move it away to start afresh") from e
     if old.get("settings") != settings:
         theirs = old.get("settings") or {}
-        differ = [k for k in ("steps", "lr") if theirs.get(k) != settings[k]]
+        differ = [k for k in ("steps", "lr", "method") if theirs.get(k) != settings.get(k)]
         cfg_old, cfg_new = theirs.get("config") or {}, settings["config"]
         differ += [f"config.{k}" for k in sorted(set(cfg_old) | set(cfg_new)) if cfg_old.get(k) != cfg_new.get(k)]
         raise ValueError(f"{path} holds an oracle run of other settings ({', '.join(differ) or 'no settings recorded'}); "
@@ -63,6 +69,8 @@ def main(argv=None) -> int:
     p.add_argument("--scenes", type=int, default=4, help="validation scenes to fit (the first N)")
     p.add_argument("--steps", type=int, default=300, help="Adam steps per scene")
     p.add_argument("--lr", type=float, default=0.1)
+    p.add_argument("--placement", action="store_true", help="place the LiDAR 2D labels in the voxels their points lie in "
+                   "instead of fitting a volume (no renderer; --steps and --lr do not apply)")
     p.add_argument("--json", help="write the per-scene results and their mean here (after every scene; resumes from it)")
     p.add_argument("--publish", action="store_true", help="afterwards rewrite the oracle table in README.md and docs/SWEEPS.md "
                    "from docs/results/oracle/*.json (h3o.eval.oracle_report); alone, without --conf: only that")
@@ -73,10 +81,12 @@ def main(argv=None) -> int:
     cfg = to_object(dcfg)
     with user_errors(p):
         meta = read_meta(cfg.data.root)
-        specs = data_label_specs(label_specs(cfg.model.aux), cfg.model.renderer)
+        specs = (DEPTH_LABELS, SEMANTIC_LABELS) if args.placement else data_label_specs(label_specs(cfg.model.aux), cfg.model.renderer)
+        steps, lr = (0, 0.0) if args.placement else (args.steps, args.lr)
         ds = PreparedDataset(cfg.data.root, cfg.data.val_split, None, args.scenes, require_occ=True, labels=specs,
                              neighbours=cfg.data.neighbour_views, drop_dynamic=cfg.data.neighbour_drop_dynamic)
-        settings = json.loads(json.dumps({"config": OmegaConf.to_container(dcfg, resolve=True), "steps": args.steps, "lr": args.lr}))
+        settings = json.loads(json.dumps({"config": OmegaConf.to_container(dcfg, resolve=True), "steps": steps, "lr": lr,
+                                          **({"method": "placement"} if args.placement else {})}))
         done = finished_scenes(args.json, settings)
         beyond = sorted(set(done) - set(ds.tokens))
         if beyond:
@@ -88,6 +98,10 @@ def main(argv=None) -> int:
             if token in done:
                 r = done[token]
                 print(f"{r.token}: mIoU {r.miou:.2f}  (from {args.json})", flush=True)
+            elif args.placement:
+                r = placement_ceiling(ds[i], cfg.model, meta.free_id)
+                print(f"{r.token}: mIoU {r.miou:.2f}  (labels placed from {r.rays_per_step:.0f} LiDAR label pixels, "
+                      f"{r.neighbour_rays_per_step:.0f} of them from neighbouring poses)", flush=True)
             else:
                 _, r = fit_oracle(ds[i], cfg.model, meta.free_id, args.steps, args.lr, cfg.seed)
                 print(f"{r.token}: mIoU {r.miou:.2f}  (loss {r.first_loss:.4f} -> {r.last_loss:.4f}, {r.rays_per_step:.0f} rays a step, "
@@ -96,13 +110,17 @@ def main(argv=None) -> int:
             if args.json:  # after every scene: a stopped run resumes from here
                 atomic_write_json(args.json, {
                     "scenes": [asdict(x) for x in results], "miou_mean": sum(x.miou for x in results) / len(results),
-                    "steps": args.steps, "lr": args.lr, "rays_per_sample": cfg.model.renderer.rays_per_sample,
+                    "steps": steps, "lr": lr, **({"method": "placement"} if args.placement else {}),
+                    "rays_per_sample": 0 if args.placement else cfg.model.renderer.rays_per_sample,
                     "neighbour_views": cfg.data.neighbour_views, "scenes_asked": args.scenes,
                     "command": "python -m h3o.oracle " + " ".join(sys.argv[1:] if argv is None else argv), "settings": settings})
     mean = sum(r.miou for r in results) / len(results)
-    print(f"oracle mIoU over {len(results)} scenes: {mean:.2f} (rays_per_sample={cfg.model.renderer.rays_per_sample}, "
-          f"neighbour_views={cfg.data.neighbour_views}, "
-          f"heads {[k for k in ('depth', 'semantics', 'semantics_dense', 'normals') if getattr(cfg.model.aux, k, None) is not None]})")
+    if args.placement:
+        print(f"placed-label mIoU over {len(results)} scenes: {mean:.2f} (neighbour_views={cfg.data.neighbour_views})")
+    else:
+        print(f"oracle mIoU over {len(results)} scenes: {mean:.2f} (rays_per_sample={cfg.model.renderer.rays_per_sample}, "
+              f"neighbour_views={cfg.data.neighbour_views}, "
+              f"heads {[k for k in ('depth', 'semantics', 'semantics_dense', 'normals') if getattr(cfg.model.aux, k, None) is not None]})")
     if args.publish:
         _publish(p)
     return 0

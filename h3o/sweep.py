@@ -28,11 +28,14 @@ from h3o.sweeps.publish import publish
 from h3o.sweeps.records import records_dir, write_records
 from h3o.sweeps.stats import aggregate
 from h3o.sweeps.tables import markdown_table, write_tables
+from h3o.viz.curves import bars
 
 
 def _publish(out: Path, sweep, runs) -> None:
     repo = Path.cwd()
     written = publish(out / "results.csv", sweep.name, repo) + write_records(runs, sweep.name, repo)
+    if sweep.plot:
+        written.append(bars(out / "results.csv", repo / "docs" / "img" / f"{sweep.name}.png", sweep.name))
     for path in written + publish_findings(sweep, repo):  # the findings read the records just written
         print(f"published: {path}")
 

@@ -3,11 +3,12 @@
 import json
 
 import pytest
+import torch
 
 from h3o.data.aux_labels import DEPTH_LABELS, NORMAL_LABELS, SEMANTIC_LABELS
 from h3o.data.dataset import PreparedDataset
 from h3o.data.synthetic import SyntheticConfig, ensure_dataset
-from h3o.eval.oracle import fit_oracle, oracle_model_config
+from h3o.eval.oracle import fit_oracle, oracle_model_config, place_labels
 from h3o.model.net import ModelConfig
 
 
@@ -40,6 +41,50 @@ def test_fitted_volume_learns_the_scene_from_its_2d_labels(tiny):
     assert vol.shape == (1, 18, 64, 64, 8) and r.token == "syn_val_000000"
     assert r.last_loss < 0.95 * r.first_loss and r.rays_per_step == 1024
     assert r.miou == 0.0 and bool((vol.argmax(1) == 17).float().mean() > 0.99)  # still nearly empty after 6 steps: all free
+
+
+def test_placed_labels_known_answer():
+    """A camera at the origin looking along ego +x, 3x3 label pixels (focal 1, centre pixel on the axis):
+    depth 1.22 puts the axis pixel's point at x = 1.22 m (voxel x 8 of 0.2 m from -0.5, y 2, z 2) and the
+    pixel left of it at (1.22, 1.22, 0) (voxel 8, 8, 2); two points of class 2 and one of class 5 share the
+    axis voxel (the third through a second camera), which takes 2; a pixel without depth, one labelled
+    255 and one labelled free place nothing; every other voxel is free (17)."""
+    T = torch.eye(4)
+    T[:3, :3] = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    K = torch.tensor([[1.0, 0.0, 1.0], [0.0, 1.0, 1.0], [0.0, 0.0, 1.0]])
+    depth = torch.zeros(2, 3, 3)
+    sem = torch.full((2, 3, 3), 255, dtype=torch.long)
+    depth[0, 1, 1], sem[0, 1, 1] = 1.22, 2
+    depth[1, 1, 1], sem[1, 1, 1] = 1.26, 2
+    depth[0, 1, 0], sem[0, 1, 0] = 1.22, 5  # u = 0: one unit left of the axis at z = 1, so y = +1.22
+    depth[0, 0, 0], sem[0, 0, 0] = 1.22, 255  # no class
+    depth[0, 2, 2], sem[0, 2, 2] = 1.22, 17  # free
+    sem[0, 0, 1] = 4  # no depth
+    cams = torch.stack([T, T])
+    lab = place_labels(cams, torch.stack([K, K]), depth, sem, [-0.5, -0.5, -0.5], [3.5, 3.5, 0.5], 0.2, 18, 17)
+    assert lab.shape == (20, 20, 5)
+    want = torch.full((20, 20, 5), 17, dtype=torch.long)
+    want[8, 2, 2] = 2  # x = 1.22 and 1.26 m
+    want[8, 8, 2] = 5  # y = 1.22 m
+    assert torch.equal(lab, want)
+    sem[1, 1, 1] = 5  # now one point each of 2 and 5 share the axis voxel: the lower id wins
+    depth[1, 1, 0], sem[1, 1, 0] = 1.26, 2  # and a class-2 point beside the class-5 one
+    lab = place_labels(cams, torch.stack([K, K]), depth, sem, [-0.5, -0.5, -0.5], [3.5, 3.5, 0.5], 0.2, 18, 17)
+    assert lab[8, 2, 2] == 2 and lab[8, 8, 2] == 2
+
+
+def test_placement_command_scores_the_placed_labels(tiny, tmp_path, capsys):
+    """--placement fits nothing: the record says so (method, no steps) and its score is that of the placed
+    volume inside mask_camera, far above the empty volume's 0."""
+    from h3o.oracle import main
+
+    out = tmp_path / "p.json"
+    assert main(["--conf", "conf/synthetic.yaml", f"data.root={tiny}", "data.synthetic=null", "--scenes", "1", "--placement",
+                 "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["method"] == "placement" and res["steps"] == 0 and res["rays_per_sample"] == 0
+    assert res["scenes"][0]["miou"] > 10 and res["scenes"][0]["rays_per_step"] > 100
+    assert "placed-label mIoU over 1 scenes" in capsys.readouterr().out
 
 
 def test_oracle_command(tiny, tmp_path, capsys):

@@ -55,20 +55,25 @@ def test_docs_blocks_equal_the_generator_output():
                 assert block == summary_block(text, source), f"{f.name}: the sweep:{name} block is not the generator's output; rerun python -m h3o.sweep ... --publish"
 
 
-def _oracle_record(stem_miou, nb=0, rays=1024, dense=False):
+def _oracle_record(stem_miou, nb=0, rays=1024, dense=False, reads=None, placed=False):
     aux = {"depth": {}, "semantics_dense" if dense else "semantics": {}, "normals": {}}
+    model = {"aux": aux, **({"renderer": {"interpolation": reads}} if reads else {})}
     return {"scenes": [{"token": f"t{i}", "miou": m} for i, m in enumerate(stem_miou)], "miou_mean": sum(stem_miou) / len(stem_miou),
-            "steps": 300, "lr": 1.0, "rays_per_sample": rays, "neighbour_views": nb, "scenes_asked": 4,
-            "settings": {"config": {"model": {"aux": aux}}}}
+            "steps": 0 if placed else 300, "lr": 0.0 if placed else 1.0, "rays_per_sample": 0 if placed else rays,
+            "neighbour_views": nb, "scenes_asked": 4, **({"method": "placement"} if placed else {}),
+            "settings": {"config": {"model": model}}}
 
 
 def test_oracle_table_known_answer(tmp_path):
     from h3o.eval.oracle_report import KIND, NAME, oracle_table, publish_oracle
 
-    lines = oracle_table([("b_dense", _oracle_record([5.0, 7.0, 6.0, 4.0], dense=True)),
-                          ("a_all", _oracle_record([9.5, 3.25], rays=0, nb=6))], "results/oracle").splitlines()
-    assert lines[4] == "| a_all | depth, LiDAR 2D semantics, normals | every labelled pixel | 6 | 300 × 1 | 2 of 4 | 6.38 | 9.50 / 3.25 |"
-    assert lines[5] == "| b_dense | depth, dense 2D semantics, normals | 1024 | 0 | 300 × 1 | 4 | 5.50 | 5.00 / 7.00 / 6.00 / 4.00 |"
+    lines = oracle_table([("b_dense", _oracle_record([5.0, 7.0, 6.0, 4.0], dense=True, reads="nearest")),
+                          ("a_all", _oracle_record([9.5, 3.25], rays=0, nb=6)),
+                          ("c_placed", _oracle_record([40.0, 30.0, 20.0, 10.0], nb=6, placed=True))], "results/oracle").splitlines()
+    assert lines[4] == "| a_all | depth, LiDAR 2D semantics, normals | every labelled pixel | trilinear | 6 | 300 × 1 | 2 of 4 | 6.38 | 9.50 / 3.25 |"
+    assert lines[5] == "| b_dense | depth, dense 2D semantics, normals | 1024 | nearest | 0 | 300 × 1 | 4 | 5.50 | 5.00 / 7.00 / 6.00 / 4.00 |"
+    assert lines[6] == ("| c_placed | none: LiDAR 2D labels placed in their voxels | every LiDAR label pixel | - | 6 | placed | 4 | 25.00 | "
+                        "40.00 / 30.00 / 20.00 / 10.00 |")
     begin, end = markers(NAME, KIND)
     (tmp_path / "docs" / "results" / "oracle").mkdir(parents=True)
     (tmp_path / "docs" / "results" / "oracle" / "x.json").write_text(__import__("json").dumps(_oracle_record([1.0])))

@@ -348,6 +348,26 @@ def test_label_efficiency_plot_reads_the_sweep_table(tmp_path):
     assert (tmp_path / "le.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_sweep_bars_plot_every_variant_with_a_finished_seed(tmp_path):
+    """``plot: true`` is parsed (a non-bool refused, naming the key); the bars keep the file's order and
+    leave out a variant without a finished seed, an unfinished std counting as 0."""
+    from h3o.viz.curves import bars, variant_scores
+
+    assert parse_sweep({"variants": {"a": []}, "plot": True}).plot is True
+    assert parse_sweep({"variants": {"a": []}}).plot is False
+    with pytest.raises(SweepError, match="plot: expected true or false"):
+        parse_sweep({"variants": {"a": []}, "plot": "yes"})
+    csv_path = tmp_path / "results.csv"
+    csv_path.write_text("variant,seeds_ok,seeds_total,miou_mean,miou_std,rayiou_mean,rayiou_std\n"
+                        "b_first,3,3,10.5,1.0,8,0.5\nnone_yet,0,3,,,,\na_second,1,3,4,,3,\n")
+    assert variant_scores(csv_path, "miou") == [("b_first", 10.5, 1.0, 3), ("a_second", 4.0, 0.0, 1)]
+    assert bars(csv_path, tmp_path / "s.png", "s") == tmp_path / "s.png"
+    assert (tmp_path / "s.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    (tmp_path / "empty.csv").write_text("variant,seeds_ok,seeds_total,miou_mean,miou_std\nx,0,3,,\n")
+    with pytest.raises(ValueError, match="no variant has a finished seed"):
+        bars(tmp_path / "empty.csv", tmp_path / "e.png")
+
+
 def test_label_efficiency_sweep_variants(tmp_path):
     """11 variants on clean labels, 3 at fraction 1 on noisy ones and 4 with half of every batch 3D-labelled:
     3D only has no rendered head (not re-enabled by the base's depth setting), the others render depth to

@@ -23,6 +23,7 @@ overrides:
   - model.renderer.interpolation=nearest
 seeds: [0, 1, 2]
 out_dir: runs/sweeps/neighbour_views
+plot: true  # --publish also draws docs/img/neighbour_views.png
 variants:
   f0_sem: [data.occ_label_fraction=0.0, data.neighbour_views=0, model.aux.depth=null, model.aux.normals=null]
   f0_sem_depth: [data.occ_label_fraction=0.0, data.neighbour_views=0, model.aux.normals=null]

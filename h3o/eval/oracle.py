@@ -6,6 +6,11 @@ the occupancy logits, the normal MLP reading the logits), so every rendered head
 What it reaches is what the labels (and the renderer's rules: which pixels, free space, the ray count) can
 tell about the scene; the gap between it and a trained 2D-only model is the learner's, and the gap between
 it and 100 is the labels'. Used by ``python -m h3o.oracle``.
+
+``place_labels`` builds the volume straight from the labels instead (``python -m h3o.oracle --placement``):
+each voxel that holds back-projected LiDAR label points takes their most frequent class, every other voxel
+is free. No renderer and no fit: what it scores is what the labelled points themselves say about the
+scene's voxels, the bound a volume that matches them voxel for voxel reaches.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from dataclasses import dataclass
 
 import torch
 
+from h3o.core.geometry import grid_shape, pixel_rays
 from h3o.data.contract import collate
 from h3o.metrics.suite import OccupancySuite
 from h3o.model.density import start_nearly_empty
@@ -87,3 +93,56 @@ def fit_oracle(sample: dict, model: ModelConfig, free_id: int, steps: int = 300,
     n = max(1, len(rays))
     return volume.detach(), OracleResult(str(sample.get("token", "")), miou, losses_seen[0], losses_seen[-1], sum(rays) / n,
                                          sum(nb_rays) / n)
+
+
+def place_labels(cam2ego: torch.Tensor, intrinsics: torch.Tensor, depth: torch.Tensor, semantics: torch.Tensor, range_min,
+                 range_max, voxel_size: float, num_classes: int, free_id: int, ignore_id: int = 255) -> torch.Tensor:
+    """(X, Y, Z) int64 labels placed where the LiDAR 2D labels of one sample lie.
+
+    Every pixel with a depth (> 0) and a class (not ``ignore_id``) is back-projected from its pixel centre
+    (``pixel_rays``); a voxel holding such points takes their most frequent class (the lowest id on a tie),
+    every other voxel ``free_id``. Points outside the grid are dropped.
+
+    Args:
+        cam2ego: (N, 4, 4); intrinsics: (N, 3, 3) of the label maps; depth: (N, h, w) camera-z metres (0 =
+            none); semantics: (N, h, w) class ids. Neighbour views are more cameras (their poses in
+            the current ego frame).
+    """
+    N, h, w = depth.shape
+    shape = grid_shape(range_min, range_max, voxel_size)
+    origins, dirs = pixel_rays(cam2ego.double(), intrinsics.double(), (h, w))
+    d = depth.reshape(-1).double()
+    c = semantics.reshape(-1).long()
+    on = (d > 0) & (c != ignore_id) & (c >= 0) & (c < num_classes) & (c != free_id)
+    pts = origins.reshape(-1, 3)[on] + d[on, None] * dirs.reshape(-1, 3)[on]
+    idx = torch.floor((pts - pts.new_tensor(range_min)) / voxel_size).long()
+    inside = ((idx >= 0) & (idx < torch.tensor(shape))).all(-1)
+    idx, cls = idx[inside], c[on][inside]
+    flat = (idx[:, 0] * shape[1] + idx[:, 1]) * shape[2] + idx[:, 2]
+    V = shape[0] * shape[1] * shape[2]
+    counts = torch.bincount(flat * num_classes + cls, minlength=V * num_classes).view(V, num_classes)
+    labels = counts.argmax(1)  # first maximum: the lowest id on a tie
+    labels[counts.sum(1) == 0] = free_id
+    return labels.view(*shape)
+
+
+def placement_ceiling(sample: dict, model: ModelConfig, free_id: int) -> OracleResult:
+    """``place_labels`` of one raw sample (its current cameras, and its neighbouring poses' where it was
+    read with ``neighbours``), scored like ``fit_oracle``'s volume inside mask_camera; the loss fields
+    are 0 (nothing is fitted), the ray counts the placed pixels."""
+    g = model.grid
+    batch = collate([sample])
+    cams, K = batch["cam2ego"][0], batch["label_intrinsics"][0]
+    depth, sem = batch["depth"][0], batch["semantics"][0]
+    n_cur = int(cams.shape[0])
+    if "nb_cam2ego" in batch:
+        cams = torch.cat([cams, batch["nb_cam2ego"][0].flatten(0, 1)])
+        K = torch.cat([K, batch["nb_label_intrinsics"][0].flatten(0, 1)])
+        depth = torch.cat([depth, batch["nb_depth"][0].flatten(0, 1)])
+        sem = torch.cat([sem, batch["nb_semantics"][0].flatten(0, 1)])
+    labels = place_labels(cams, K, depth, sem, g.range_min, g.range_max, g.voxel_size, model.num_classes, free_id)
+    suite = OccupancySuite(model.num_classes, free_id, g.voxel_size, g.range_min, full=False)
+    suite.update(labels[None], batch["occ"], batch["mask_camera"])
+    placed = ((depth > 0) & (sem != 255)).flatten(1).sum(1).double()
+    return OracleResult(str(sample.get("token", "")), float(suite.miou.compute()["miou"]) * 100.0, 0.0, 0.0,
+                        float(placed.sum()), float(placed[n_cur:].sum()))

@@ -11,7 +11,7 @@ from omegaconf import DictConfig, OmegaConf
 from h3o.config.load import load_config
 from h3o.core.structured import ConfigError
 
-SWEEP_KEYS = {"name", "description", "base", "overrides", "seeds", "out_dir", "variants", "findings"}
+SWEEP_KEYS = {"name", "description", "base", "overrides", "seeds", "out_dir", "variants", "findings", "plot"}
 
 
 VARIANT_KEYS = {"conf", "overrides"}
@@ -53,6 +53,9 @@ class Sweep:
     """Free text, copied into results.md."""
     findings: list["Finding"] = field(default_factory=list)
     """Paired comparisons of its variants that ``--publish`` writes into the docs (``h3o.sweeps.findings``)."""
+    plot: bool = False
+    """Whether ``--publish`` also draws ``docs/img/<name>.png``: mIoU and RayIoU of every variant, mean ± std
+    over its finished seeds (``h3o.viz.curves.bars``)."""
 
 
 FINDING_KINDS = ("gain", "share")
@@ -142,6 +145,9 @@ def parse_sweep(data: dict, default_name: str = "sweep", base_dir: Path | None =
                                 _str_list(v.get("overrides"), f"variant '{vname}': overrides")))
     name = str(data.get("name") or default_name)
     findings = _findings(data.get("findings"), {v.name for v in variants})
+    plot = data.get("plot", False)
+    if not isinstance(plot, bool):
+        raise SweepError(f"plot: expected true or false, got {plot!r}")
     return Sweep(
         name=name,
         base=_str_list(data.get("base"), "base"),
@@ -151,6 +157,7 @@ def parse_sweep(data: dict, default_name: str = "sweep", base_dir: Path | None =
         variants=variants,
         description=str(data.get("description") or ""),
         findings=findings,
+        plot=plot,
     )
 
 
