@@ -27,16 +27,21 @@ def series(csv_path: str | Path, metric: str) -> dict[str, list[tuple[float, flo
     """{supervision: [(fraction, mean, std, seeds), ...] sorted by fraction} of ``metric`` (a
     results.csv column stem such as ``miou`` or ``rayiou``)."""
     out: dict[str, list[tuple[float, float, float, int]]] = {}
-    with open(csv_path, newline="") as f:
-        for row in csv.DictReader(f):
-            m = VARIANT.match(row["variant"])
-            mean = row.get(f"{metric}_mean", "")
-            if m is None or not mean or int(row.get("seeds_ok") or 0) == 0:
-                continue
-            std = float(row.get(f"{metric}_std") or "nan")
-            out.setdefault(m["kind"], []).append((float(m["fraction"]), float(mean), 0.0 if math.isnan(std) else std,
-                                                  int(row["seeds_ok"])))
+    for variant, mean, std, seeds in variant_scores(csv_path, metric):
+        m = VARIANT.match(variant)
+        if m is not None:
+            out.setdefault(m["kind"], []).append((float(m["fraction"]), mean, std, seeds))
     return {k: sorted(v) for k, v in out.items()}
+
+
+def _save_png(fig, out: str | Path) -> None:
+    """Write ``fig`` to ``out`` as a PNG, atomically, and close it."""
+    import matplotlib.pyplot as plt  # deferred: the callers have selected the Agg backend
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(Path(out), buf.getvalue())
 
 
 def plot(csv_path: str | Path, out: str | Path, metrics=(("miou", "mIoU (%)"), ("rayiou", "RayIoU (%)"))) -> dict:
@@ -59,10 +64,7 @@ def plot(csv_path: str | Path, out: str | Path, metrics=(("miou", "mIoU (%)"), (
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(Path(out), buf.getvalue())
+    _save_png(fig, out)
     return data
 
 
@@ -103,8 +105,5 @@ def bars(csv_path: str | Path, out: str | Path, title: str = "",
     if title:
         fig.suptitle(f"{title}: mean ± std over the finished seeds (their count in brackets)", fontsize=9)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(Path(out), buf.getvalue())
+    _save_png(fig, out)
     return Path(out)
