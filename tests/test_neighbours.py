@@ -154,6 +154,27 @@ def test_neighbour_rays_join_the_draw_with_their_weight():
     assert idr["num_rays"] == 30 and 0 < idr["rays/neighbour"] < 30  # one budget over both views
 
 
+def test_neighbour_views_are_appended_pose_by_pose_after_the_current_cameras():
+    """B = 1, N = 2 cameras, K = 2 poses: the merged batch holds the N current cameras, then pose 0's N, then
+    pose 1's, for the camera keys and each named label; a label without its ``nb_`` twin is refused."""
+    from h3o.model.renderer import append_neighbour_views
+
+    N, K = 2, 2
+    cam = torch.arange(N, dtype=torch.float32).view(1, N, 1, 1).expand(1, N, 4, 4)
+    nb_cam = (10 + torch.arange(K * N, dtype=torch.float32)).view(1, K, N, 1, 1).expand(1, K, N, 4, 4)
+    depth = torch.zeros(1, N, 3, 5)
+    nb_depth = torch.ones(1, K, N, 3, 5) * torch.arange(1, K + 1).view(1, K, 1, 1, 1)
+    batch = {"cam2ego": cam, "nb_cam2ego": nb_cam, "label_intrinsics": cam[..., :3, :3], "nb_label_intrinsics": nb_cam[..., :3, :3],
+             "depth": depth, "nb_depth": nb_depth, "semantics": torch.zeros(1, N, 3, 5, dtype=torch.long)}
+    merged = append_neighbour_views(batch, ["depth"])
+    assert merged["cam2ego"][0, :, 0, 0].tolist() == [0, 1, 10, 11, 12, 13]
+    assert merged["label_intrinsics"].shape == (1, 6, 3, 3)
+    assert merged["depth"][0, :, 0, 0].tolist() == [0, 0, 1, 1, 2, 2]
+    assert merged["semantics"].shape == (1, N, 3, 5)  # not named: left as it is
+    with pytest.raises(ValueError, match="nb_semantics"):
+        append_neighbour_views(batch, ["depth", "semantics"])
+
+
 def test_weighted_losses_equal_the_plain_ones_at_unit_weight_and_count_each_ray_as_weighted():
     from h3o.model.losses import depth_l1, normal_loss, semantic_ce
 

@@ -8,7 +8,7 @@ import torch
 from h3o.data.aux_labels import DEPTH_LABELS, NORMAL_LABELS, SEMANTIC_LABELS
 from h3o.data.dataset import PreparedDataset
 from h3o.data.synthetic import SyntheticConfig, ensure_dataset
-from h3o.eval.oracle import fit_oracle, oracle_model_config, place_labels
+from h3o.eval.oracle import fit_oracle, oracle_model_config, place_labels, placeable_pixels
 from h3o.model.net import ModelConfig
 
 
@@ -67,6 +67,7 @@ def test_placed_labels_known_answer():
     want[8, 2, 2] = 2  # x = 1.22 and 1.26 m
     want[8, 8, 2] = 5  # y = 1.22 m
     assert torch.equal(lab, want)
+    assert placeable_pixels(depth, sem, 18, 17).sum() == 3  # the three points placed, not the free one
     sem[1, 1, 1] = 5  # now one point each of 2 and 5 share the axis voxel: the lower id wins
     depth[1, 1, 0], sem[1, 1, 0] = 1.26, 2  # and a class-2 point beside the class-5 one
     lab = place_labels(cams, torch.stack([K, K]), depth, sem, [-0.5, -0.5, -0.5], [3.5, 3.5, 0.5], 0.2, 18, 17)

@@ -189,6 +189,21 @@ def test_snapped_reads_return_the_voxel_each_point_lies_in(size):
         assert torch.allclose(grad[0], count.expand(3, X, Y, Z), atol=1e-9)
 
 
+def crop_gradcheck(renderer, batch, idx, names) -> bool:
+    """float64 gradcheck of the renderer's losses ``names`` with respect to the crop ``idx`` of a random
+    (1, 4, 40, 40, 10) feature volume (the rest held fixed), so the check stays small."""
+    small = torch.randn(1, 4, 40, 40, 10, dtype=torch.float64) * 0.1
+    crop = small[idx].clone().requires_grad_(True)
+
+    def f(c):
+        full = small.clone()
+        full[idx] = c
+        lo, _ = renderer(full, batch)
+        return tuple(lo[n] for n in names)
+
+    return torch.autograd.gradcheck(f, (crop,), eps=1e-6, atol=1e-4, nondet_tol=1e-7)
+
+
 def test_nearest_rendering_gradcheck():
     """float64 gradcheck of the rendered depth and distortion losses with respect to the density
     volume under nearest-voxel reads (the volume's values enter linearly through each read)."""
@@ -198,17 +213,8 @@ def test_nearest_rendering_gradcheck():
     depth = torch.zeros(1, 1, 5, 5, dtype=torch.float64)
     depth[0, 0, 2, 2] = 3.0
     batch = {"cam2ego": T.double(), "label_intrinsics": K.double(), "depth": depth}
-    small = torch.randn(1, 4, 40, 40, 10, dtype=torch.float64) * 0.1
     idx = (slice(None), slice(0, 1), slice(18, 30), slice(19, 21), slice(4, 6))
-    crop = small[idx].clone().requires_grad_(True)
-
-    def f(c):
-        full = small.clone()
-        full[idx] = c
-        lo, _ = r(full, batch)
-        return lo["depth"], lo["distortion"]
-
-    assert torch.autograd.gradcheck(f, (crop,), eps=1e-6, atol=1e-4, nondet_tol=1e-7)
+    assert crop_gradcheck(r, batch, idx, ("depth", "distortion"))
 
 
 def test_interpolation_is_checked():
@@ -279,17 +285,8 @@ def test_renderer_losses_and_gradcheck(ratio):
         sl = (0, 0, slice(None), 2, 2) if k == "normals" else (0, 0, 2, 2)
         m[sl] = batch[k][sl]
         batch_small[k] = m
-    small = (torch.randn(1, 4, 40, 40, 10, dtype=torch.float64) * 0.1)
     idx = (slice(None), slice(0, 2), slice(18, 28), slice(18, 22), slice(3, 7))
-    crop = small[idx].clone().requires_grad_(True)
-
-    def f(c):
-        full = small.clone()
-        full[idx] = c
-        lo, _ = r(full, batch_small)
-        return lo["depth"], lo["semantics"], lo["normals"], lo["distortion"]
-
-    assert torch.autograd.gradcheck(f, (crop,), eps=1e-6, atol=1e-4, nondet_tol=1e-7)
+    assert crop_gradcheck(r, batch_small, idx, ("depth", "semantics", "normals", "distortion"))
 
 
 def test_label_shape_mismatch_is_reported():

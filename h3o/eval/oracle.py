@@ -25,6 +25,8 @@ from h3o.data.contract import collate
 from h3o.metrics.suite import OccupancySuite
 from h3o.model.density import start_nearly_empty
 from h3o.model.net import ModelConfig, build_renderer
+from h3o.model.raymarch import voxel_index
+from h3o.model.renderer import append_neighbour_views
 
 
 @dataclass
@@ -95,11 +97,19 @@ def fit_oracle(sample: dict, model: ModelConfig, free_id: int, steps: int = 300,
                                          sum(nb_rays) / n)
 
 
+def placeable_pixels(depth: torch.Tensor, semantics: torch.Tensor, num_classes: int, free_id: int,
+                     ignore_id: int = 255) -> torch.Tensor:
+    """(N, h, w) bool: the label pixels ``place_labels`` back-projects, those with a depth (> 0) and a
+    class of the grid other than free (``ignore_id`` and out-of-range ids are not)."""
+    c = semantics.long()
+    return (depth > 0) & (c != ignore_id) & (c >= 0) & (c < num_classes) & (c != free_id)
+
+
 def place_labels(cam2ego: torch.Tensor, intrinsics: torch.Tensor, depth: torch.Tensor, semantics: torch.Tensor, range_min,
                  range_max, voxel_size: float, num_classes: int, free_id: int, ignore_id: int = 255) -> torch.Tensor:
     """(X, Y, Z) int64 labels placed where the LiDAR 2D labels of one sample lie.
 
-    Every pixel with a depth (> 0) and a class (not ``ignore_id``) is back-projected from its pixel centre
+    Every ``placeable_pixels`` pixel (a depth and a class other than free) is back-projected from its pixel centre
     (``pixel_rays``); a voxel holding such points takes their most frequent class (the lowest id on a tie),
     every other voxel ``free_id``. Points outside the grid are dropped.
 
@@ -113,12 +123,10 @@ def place_labels(cam2ego: torch.Tensor, intrinsics: torch.Tensor, depth: torch.T
     origins, dirs = pixel_rays(cam2ego.double(), intrinsics.double(), (h, w))
     d = depth.reshape(-1).double()
     c = semantics.reshape(-1).long()
-    on = (d > 0) & (c != ignore_id) & (c >= 0) & (c < num_classes) & (c != free_id)
+    on = placeable_pixels(depth, semantics, num_classes, free_id, ignore_id).reshape(-1)
     pts = origins.reshape(-1, 3)[on] + d[on, None] * dirs.reshape(-1, 3)[on]
-    idx = torch.floor((pts - pts.new_tensor(range_min)) / voxel_size).long()
-    inside = ((idx >= 0) & (idx < torch.tensor(shape))).all(-1)
-    idx, cls = idx[inside], c[on][inside]
-    flat = (idx[:, 0] * shape[1] + idx[:, 1]) * shape[2] + idx[:, 2]
+    flat, inside = voxel_index(pts, range_min, voxel_size, shape)
+    cls = c[on][inside]
     V = shape[0] * shape[1] * shape[2]
     counts = torch.bincount(flat * num_classes + cls, minlength=V * num_classes).view(V, num_classes)
     labels = counts.argmax(1)  # first maximum: the lowest id on a tie
@@ -129,20 +137,16 @@ def place_labels(cam2ego: torch.Tensor, intrinsics: torch.Tensor, depth: torch.T
 def placement_ceiling(sample: dict, model: ModelConfig, free_id: int) -> OracleResult:
     """``place_labels`` of one raw sample (its current cameras, and its neighbouring poses' where it was
     read with ``neighbours``), scored like ``fit_oracle``'s volume inside mask_camera; the loss fields
-    are 0 (nothing is fitted), the ray counts the placed pixels."""
+    are 0 (nothing is fitted), the ray counts the pixels placed (``placeable_pixels``: of the current
+    cameras, and of the neighbouring poses)."""
     g = model.grid
     batch = collate([sample])
-    cams, K = batch["cam2ego"][0], batch["label_intrinsics"][0]
-    depth, sem = batch["depth"][0], batch["semantics"][0]
-    n_cur = int(cams.shape[0])
-    if "nb_cam2ego" in batch:
-        cams = torch.cat([cams, batch["nb_cam2ego"][0].flatten(0, 1)])
-        K = torch.cat([K, batch["nb_label_intrinsics"][0].flatten(0, 1)])
-        depth = torch.cat([depth, batch["nb_depth"][0].flatten(0, 1)])
-        sem = torch.cat([sem, batch["nb_semantics"][0].flatten(0, 1)])
+    n_cur = int(batch["cam2ego"].shape[1])
+    views = append_neighbour_views(batch, ["depth", "semantics"]) if "nb_cam2ego" in batch else batch
+    cams, K, depth, sem = (views[k][0] for k in ("cam2ego", "label_intrinsics", "depth", "semantics"))
     labels = place_labels(cams, K, depth, sem, g.range_min, g.range_max, g.voxel_size, model.num_classes, free_id)
     suite = OccupancySuite(model.num_classes, free_id, g.voxel_size, g.range_min, full=False)
     suite.update(labels[None], batch["occ"], batch["mask_camera"])
-    placed = ((depth > 0) & (sem != 255)).flatten(1).sum(1).double()
+    placed = placeable_pixels(depth, sem, model.num_classes, free_id).flatten(1).sum(1).double()
     return OracleResult(str(sample.get("token", "")), float(suite.miou.compute()["miou"]) * 100.0, 0.0, 0.0,
                         float(placed.sum()), float(placed[n_cur:].sum()))

@@ -36,15 +36,20 @@ def ray_box_intersect(origins: Tensor, dirs: Tensor, box_min, box_max, near: flo
     return t_near, t_far
 
 
+def voxel_index(points: Tensor, range_min, voxel_size: float, shape) -> tuple[Tensor, Tensor]:
+    """The voxel each of ``points`` (P, 3) lies in: (P_in,) int64 flat (row-major X, Y, Z) indices of the
+    points inside the grid of ``shape``, and (P,) bool which points those are."""
+    idx = torch.floor((points - points.new_tensor(range_min)) / voxel_size).long()
+    inside = ((idx >= 0) & (idx < torch.tensor(shape, device=points.device))).all(-1)
+    idx = idx[inside]
+    return (idx[:, 0] * shape[1] + idx[:, 1]) * shape[2] + idx[:, 2], inside
+
+
 def point_voxel_grid(points: Tensor, range_min, voxel_size: float, shape) -> Tensor:
     """(X, Y, Z) bool: the voxels holding at least one of ``points`` (P, 3) (those outside are dropped)."""
-    lo = points.new_tensor(range_min)
-    idx = torch.floor((points - lo) / voxel_size).long()
-    dims = torch.tensor(shape, device=points.device)
-    inside = ((idx >= 0) & (idx < dims)).all(-1)
-    idx = idx[inside]
-    grid = torch.zeros(int(dims.prod()), dtype=torch.bool, device=points.device)
-    grid[(idx[:, 0] * shape[1] + idx[:, 1]) * shape[2] + idx[:, 2]] = True
+    flat, _ = voxel_index(points, range_min, voxel_size, shape)
+    grid = torch.zeros(shape[0] * shape[1] * shape[2], dtype=torch.bool, device=points.device)
+    grid[flat] = True
     return grid.view(*shape)
 
 

@@ -170,6 +170,19 @@ class RendererConfig:
             raise ValueError(f"interpolation must be 'trilinear' or 'nearest', got {self.interpolation!r}")
 
 
+def append_neighbour_views(batch: dict, label_keys) -> dict:
+    """The batch with its K neighbour views (``nb_cam2ego`` (B, K, N, 4, 4), ``nb_label_intrinsics``,
+    ``nb_<key>`` (B, K, N, ..., h, w)) appended as K x N more cameras after the N current ones, for the
+    camera keys and each of ``label_keys`` the batch holds; a label without its ``nb_`` twin is an error."""
+    merged = dict(batch)
+    for key in ["cam2ego", "label_intrinsics", *label_keys]:
+        if key in batch and f"nb_{key}" in batch:
+            merged[key] = torch.cat([batch[key], batch[f"nb_{key}"].flatten(1, 2)], dim=1)
+        elif key in batch:
+            raise ValueError(f"the batch has neighbour views but no 'nb_{key}' for its '{key}' labels")
+    return merged
+
+
 class VolumeRenderer(nn.Module):
     """Owns the density head and the enabled auxiliary heads; renders and scores them."""
 
@@ -385,12 +398,7 @@ class VolumeRenderer(nn.Module):
             return batch, None
         B, N = batch["cam2ego"].shape[:2]
         K = batch["nb_cam2ego"].shape[1]
-        merged = dict(batch)
-        for key in ["cam2ego", "label_intrinsics"] + sorted({hd.label_key for hd in self.heads.values()} | {"depth"}):
-            if key in batch and f"nb_{key}" in batch:
-                merged[key] = torch.cat([batch[key], batch[f"nb_{key}"].flatten(1, 2)], dim=1)
-            elif key in batch:
-                raise ValueError(f"renderer: the batch has neighbour views but no 'nb_{key}' for its '{key}' labels")
+        merged = append_neighbour_views(batch, sorted({hd.label_key for hd in self.heads.values()} | {"depth"}))
         weight = torch.full((B, N * (1 + K)), float(self.cfg.neighbour_weight), device=batch["cam2ego"].device)
         weight[:, :N] = 1.0
         return merged, weight
