@@ -410,8 +410,64 @@ def test_first_occupied_depth_meets_the_ground_layer_before_the_point():
     assert t[2].item() == 0.0  # no label
 
 
+def test_entry_voxel_classes_known_answer():
+    """The road and wall of the test above: the descending ray enters the ground layer at t = 14 in voxel
+    (49, 32, 1), the level ray the wall voxel (44, 32, 3); each is taught that voxel's class; a ray without a
+    label, and one entering a voxel without a class (-1), get -1."""
+    from h3o.model.raymarch import entry_voxel_classes, point_voxel_grid
+
+    rmin, rmax, vs = [-25.6, -25.6, -1.0], [25.6, 25.6, 5.4], 0.8
+    xy = torch.stack(torch.meshgrid(torch.linspace(-25.2, 25.2, 64), torch.linspace(-25.2, 25.2, 64), indexing="ij"), -1).reshape(-1, 2)
+    occ = point_voxel_grid(torch.cat([xy, torch.zeros(len(xy), 1)], 1), rmin, vs, (64, 64, 8))
+    occ = occ | point_voxel_grid(torch.tensor([[10.1, 0.4, 2.0]]), rmin, vs, (64, 64, 8))
+    cls = torch.full((64, 64, 8), -1, dtype=torch.long)
+    cls[49, 32, 1], cls[44, 32, 3] = 7, 3
+    o = torch.tensor([[0.0, 0.4, 2.0]] * 4)
+    d = torch.tensor([[1.0, 0.0, -0.1], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, -0.1]])
+    depth = torch.tensor([20.0, 10.1, 0.0, 20.0])
+    got = entry_voxel_classes(o, d, depth, occ, cls.reshape(-1), rmin, rmax, vs)
+    assert got.tolist() == [7, 3, -1, -1]
+
+
+def test_semantic_target_voxel_entry_teaches_each_voxel_its_points_majority_class():
+    """A camera at (0, 0.2, 0.2) looking along +x with focal 50: the 25 LiDAR points at depth 3 lie in one
+    0.4 m voxel (x 2.8-3.2, y and z 0.05-0.29 m). 24 pixels say class 2 and the centre one 4: with
+    ``target: voxel_entry`` every ray is taught 2, so the loss equals the pixel target's with all 25 labelled
+    2, and the counts say 25 rays took their voxel's class, one of them changed."""
+    from h3o.model.heads.semantics import SemanticHeadConfig
+
+    T, K = forward_camera()
+    T[..., 1, 3], T[..., 2, 3] = 0.2, 0.2
+    K[..., 0, 0], K[..., 1, 1] = 50.0, 50.0
+    depth = torch.full((1, 1, 5, 5), 3.0)
+    sem = torch.full((1, 1, 5, 5), 2, dtype=torch.long)
+    feats = torch.randn(1, 4, 40, 40, 10, generator=torch.Generator().manual_seed(0)) * 0.5
+
+    def run(target, labels):
+        r = make_renderer(AuxConfig(depth=None, normals=None, semantics=SemanticHeadConfig(target=target)))
+        torch.manual_seed(0)
+        r.load_state_dict(base.state_dict())
+        with torch.no_grad():
+            return r(feats, {"cam2ego": T, "label_intrinsics": K, "depth": depth, "semantics": labels, "token": ["a"]})
+
+    base = make_renderer(AuxConfig(depth=None, normals=None, semantics=SemanticHeadConfig()))
+    odd = sem.clone()
+    odd[0, 0, 2, 2] = 4
+    entry, info = run("voxel_entry", odd)
+    plain, plain_info = run("pixel", sem)
+    changed, _ = run("pixel", odd)
+    assert info["rays/semantics"] == 25 and info["rays/semantics_entry_class"] == 25 and info["rays/semantics_relabelled"] == 1
+    assert "rays/semantics_entry_class" not in plain_info
+    assert torch.allclose(entry["semantics"], plain["semantics"], atol=1e-6)
+    assert not torch.allclose(changed["semantics"], plain["semantics"], atol=1e-4)
+
+
 def test_depth_target_is_checked():
     with pytest.raises(ValueError, match="target"):
         from h3o.model.heads.depth import DepthHeadConfig
 
         DepthHeadConfig(target="surface").check()
+    from h3o.model.heads.semantics import SemanticHeadConfig
+
+    with pytest.raises(ValueError, match="target"):
+        SemanticHeadConfig(target="surface").check()

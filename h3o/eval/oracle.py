@@ -25,7 +25,7 @@ from h3o.data.contract import collate
 from h3o.metrics.suite import OccupancySuite
 from h3o.model.density import start_nearly_empty
 from h3o.model.net import ModelConfig, build_renderer
-from h3o.model.raymarch import voxel_index
+from h3o.model.raymarch import majority_classes
 from h3o.model.renderer import append_neighbour_views
 
 
@@ -125,13 +125,8 @@ def place_labels(cam2ego: torch.Tensor, intrinsics: torch.Tensor, depth: torch.T
     c = semantics.reshape(-1).long()
     on = placeable_pixels(depth, semantics, num_classes, free_id, ignore_id).reshape(-1)
     pts = origins.reshape(-1, 3)[on] + d[on, None] * dirs.reshape(-1, 3)[on]
-    flat, inside = voxel_index(pts, range_min, voxel_size, shape)
-    cls = c[on][inside]
-    V = shape[0] * shape[1] * shape[2]
-    counts = torch.bincount(flat * num_classes + cls, minlength=V * num_classes).view(V, num_classes)
-    labels = counts.argmax(1)  # first maximum: the lowest id on a tie
-    labels[counts.sum(1) == 0] = free_id
-    return labels.view(*shape)
+    labels = majority_classes(pts, c[on], num_classes, range_min, voxel_size, shape)
+    return labels.masked_fill(labels < 0, free_id).view(*shape)
 
 
 def placement_ceiling(sample: dict, model: ModelConfig, free_id: int) -> OracleResult:

@@ -45,6 +45,18 @@ def voxel_index(points: Tensor, range_min, voxel_size: float, shape) -> tuple[Te
     return (idx[:, 0] * shape[1] + idx[:, 1]) * shape[2] + idx[:, 2], inside
 
 
+def majority_classes(points: Tensor, classes: Tensor, num_classes: int, range_min, voxel_size: float, shape) -> Tensor:
+    """(X * Y * Z,) int64: the most frequent of ``classes`` (P,) int64 in [0, num_classes) among the ``points``
+    (P, 3) each voxel holds (the lowest id on a tie; the Occ3D labels' majority vote), -1 for a voxel
+    holding none; points outside the grid are dropped."""
+    flat, inside = voxel_index(points, range_min, voxel_size, shape)
+    V = shape[0] * shape[1] * shape[2]
+    counts = torch.bincount(flat * num_classes + classes[inside], minlength=V * num_classes).view(V, num_classes)
+    out = counts.argmax(1)  # the first maximum: the lowest id on a tie
+    out[counts.sum(1) == 0] = -1
+    return out
+
+
 def point_voxel_grid(points: Tensor, range_min, voxel_size: float, shape) -> Tensor:
     """(X, Y, Z) bool: the voxels holding at least one of ``points`` (P, 3) (those outside are dropped)."""
     flat, _ = voxel_index(points, range_min, voxel_size, shape)
@@ -73,9 +85,23 @@ def first_occupied_depth(origins: Tensor, dirs: Tensor, depth: Tensor, occupied:
     return torch.where(depth > 0, out, torch.zeros_like(depth))
 
 
-def first_entry(origins: Tensor, dirs: Tensor, occupied: Tensor, range_min, range_max, voxel_size: float):
+def entry_voxel_classes(origins: Tensor, dirs: Tensor, depth: Tensor, occupied: Tensor, voxel_class: Tensor, range_min,
+                        range_max, voxel_size: float) -> Tensor:
+    """(R,) int64: for each ray with a LiDAR depth label (``depth`` > 0), ``voxel_class`` (X * Y * Z,) int64 of the
+    first voxel of ``occupied`` (X, Y, Z) bool it enters before its labelled point (``first_occupied_depth``'s
+    voxel); -1 where the ray has no label, enters none before the point, or that voxel has no class (-1)."""
+    t_hit, hit, voxel = first_entry(origins, dirs, occupied, range_min, range_max, voxel_size, with_voxel=True)
+    before = hit & (depth > 0) & (t_hit <= depth + 1e-4)  # the point's own voxel is entered by t = depth
+    out = torch.full_like(voxel, -1)
+    out[before] = voxel_class[voxel[before]]
+    return out
+
+
+def first_entry(origins: Tensor, dirs: Tensor, occupied: Tensor, range_min, range_max, voxel_size: float,
+                with_voxel: bool = False):
     """(R,) t at which each ray ``o + t d`` (R, 3) first enters a voxel of ``occupied`` (X, Y, Z) inside
-    the grid's box, and (R,) bool whether it does before leaving the box (t is inf where not)."""
+    the grid's box, and (R,) bool whether it does before leaving the box (t is inf where not); with
+    ``with_voxel`` also (R,) int64 the flat (row-major) index of that voxel, -1 where there is none."""
     lab_dtype = dirs.dtype
     t_near, t_far = ray_box_intersect(origins, dirs, range_min, range_max)
     o, d = origins.double(), dirs.double()
@@ -83,16 +109,22 @@ def first_entry(origins: Tensor, dirs: Tensor, occupied: Tensor, range_min, rang
     crosses = t_far > t_near
     t_hit = torch.full_like(t_near, float("inf"))
     hit = torch.zeros_like(crosses)
+    voxel = torch.full(t_near.shape, -1, dtype=torch.long, device=t_near.device)
     if crosses.any():
         lo = o.new_tensor(range_min)
         size = o.new_tensor(occupied.shape)
         n = d[crosses].norm(dim=-1, keepdim=True)
         start = (o[crosses] + t_near[crosses, None] * d[crosses] - lo) / voxel_size  # voxel units
         start = torch.minimum(start.clamp(min=0.0), size - 1e-9)
-        t_in, _, _, h = first_hit(occupied, start, d[crosses] / n)
+        t_in, _, idx, h = first_hit(occupied, start, d[crosses] / n)
         t = t_near[crosses] + t_in * voxel_size / n[:, 0]
         hit[crosses] = h & (t < t_far[crosses])
         t_hit[crosses] = torch.where(hit[crosses], t, torch.full_like(t, float("inf")))
+        X, Y, Z = occupied.shape
+        flat = (idx[:, 0] * Y + idx[:, 1]) * Z + idx[:, 2]
+        voxel[crosses] = torch.where(hit[crosses], flat, torch.full_like(flat, -1))
+    if with_voxel:
+        return t_hit.to(lab_dtype), hit, voxel
     return t_hit.to(lab_dtype), hit
 
 

@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from h3o.core.geometry import grid_shape, pixel_rays
-from h3o.model.raymarch import first_entry, point_voxel_grid, ray_box_intersect
+from h3o.model.raymarch import first_entry, majority_classes, point_voxel_grid, ray_box_intersect
 
 DRAW_MODES = ("per_head", "most_labelled", "uniform", "balanced")
 
@@ -197,6 +197,25 @@ def close_layers(occupied: Tensor, radius: int) -> Tensor:
     dil = torch.nn.functional.max_pool2d(x, k, 1, p)
     closed = -torch.nn.functional.max_pool2d(-dil, k, 1, p)
     return (closed > 0.5).view(B, Z, X, Y).permute(0, 2, 3, 1) | occupied
+
+
+def lidar_classes(batch: dict, labels: Tensor, num_classes: int, free_id: int | None, range_min, range_max,
+                  voxel_size: float) -> Tensor:
+    """(B, X * Y * Z) int64: each voxel's majority class (``majority_classes``) among the LiDAR points of a
+    sample (every pixel of ``depth`` (B, N, h, w) with a depth, back-projected as ``lidar_voxels`` does)
+    that carry a class of ``labels`` (B, N, h, w) other than free (``free_id``); -1 for a voxel holding none."""
+    depth = batch["depth"]
+    B, N, h, w = depth.shape
+    shape = grid_shape(range_min, range_max, voxel_size)
+    out = []
+    for b in range(B):
+        origins, dirs = pixel_rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w))
+        d = depth[b].reshape(-1).to(dirs.dtype)
+        c = labels[b].reshape(-1).long()
+        on = (d > 0) & (c >= 0) & (c < num_classes) & (c != (-1 if free_id is None else free_id))
+        pts = origins.reshape(-1, 3)[on] + d[on, None] * dirs.reshape(-1, 3)[on]
+        out.append(majority_classes(pts, c[on], num_classes, range_min, voxel_size, shape))
+    return torch.stack(out)
 
 
 def lidar_surface(batch: dict, range_min, range_max, voxel_size: float, closing: int) -> Tensor:

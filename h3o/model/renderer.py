@@ -15,6 +15,7 @@ from h3o.model.heads.base import LossContext, RayFields, pixels_last
 from h3o.model.raymarch import (
     RaySamples,
     distortion_loss,
+    entry_voxel_classes,
     first_occupied_depth,
     fixed_step_samples,
     ray_box_intersect,
@@ -22,7 +23,16 @@ from h3o.model.raymarch import (
     rays_to_grid_coords,
     render_weights,
 )
-from h3o.model.rays import DRAW_MODES, GeometryCache, camera_rays, draw_rays, kept_pixel_mask, label_geometry_key, lidar_surface
+from h3o.model.rays import (
+    DRAW_MODES,
+    GeometryCache,
+    camera_rays,
+    draw_rays,
+    kept_pixel_mask,
+    label_geometry_key,
+    lidar_classes,
+    lidar_surface,
+)
 from h3o.model.sampling import batch_entries, sample_grid, sample_stencil, snap_to_voxel_centres, stencil_gather, trilinear_stencil
 
 
@@ -170,6 +180,16 @@ class RendererConfig:
             raise ValueError(f"interpolation must be 'trilinear' or 'nearest', got {self.interpolation!r}")
 
 
+def with_entry_classes(target: Tensor, entry_class: Tensor, keep: Tensor) -> tuple[Tensor, int, int]:
+    """A semantic head's (R,) class targets with each ray's entry-voxel class (``entry_voxel_classes``: >= 0
+    where the ray has one) in place of its pixel's class, and two counts over the supervised rays ``keep``
+    (R,) bool: how many took their entry voxel's class, and how many of those differ from the pixel's."""
+    took = entry_class >= 0
+    out = torch.where(took, entry_class.to(target.dtype), target)
+    took = took & keep
+    return out, int(took.sum()), int((took & (out != target)).sum())
+
+
 def append_neighbour_views(batch: dict, label_keys) -> dict:
     """The batch with its K neighbour views (``nb_cam2ego`` (B, K, N, 4, 4), ``nb_label_intrinsics``,
     ``nb_<key>`` (B, K, N, ..., h, w)) appended as K x N more cameras after the N current ones, for the
@@ -315,7 +335,7 @@ class VolumeRenderer(nn.Module):
         for name, lab in labels.items():
             if lab.shape[:2] != (B, N) or lab.shape[-2:] != (h, w):
                 raise ValueError(f"renderer: label '{self.heads[name].label_key}' has shape {tuple(lab.shape)}, expected (B={B}, N={N}, ..., {h}, {w})")
-        surface, kept = self.label_geometry(batch)
+        surface, kept, voxel_classes = self.label_geometry(batch)
         usable = torch.stack([head.supervised(labels[name], kept) for name, head in self.heads.items()])  # (H, B, N, h, w)
         k = self.cfg.rays_per_sample if rays_per_sample is None else rays_per_sample
         outs = {name: [] for name in self.heads}
@@ -324,6 +344,7 @@ class VolumeRenderer(nn.Module):
         entry = []
         wants_entry = self._wants_entry_depth()
         lidar_depth = batch.get("depth")  # (B, N, h, w) camera-z metres, 0 = no label
+        entry_class = {name: [] for name in voxel_classes}
         dist = []
         ray_weight = []
         use_ckpt = self.cfg.checkpoint and torch.is_grad_enabled()
@@ -334,9 +355,13 @@ class VolumeRenderer(nn.Module):
                 continue
             idx, origins, dirs, cam_rot, jitter = self._rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w), idx,
                                                         jitter=self.cfg.jitter and self.training)
-            if wants_entry:
+            if wants_entry or voxel_classes:
                 d = lidar_depth[b].reshape(-1)[idx].to(dirs.dtype)
+            if wants_entry:
                 entry.append(first_occupied_depth(origins, dirs, d, surface[b], self.range_min, self.range_max, self.voxel_size))
+            for name, classes in voxel_classes.items():
+                entry_class[name].append(entry_voxel_classes(origins, dirs, d, surface[b], classes[b], self.range_min, self.range_max,
+                                                             self.voxel_size))
             if view_weight is not None:
                 view = idx // (h * w)  # the camera of each drawn pixel
                 ray_weight.append(view_weight[b, view])
@@ -362,6 +387,9 @@ class VolumeRenderer(nn.Module):
         for name, head in self.heads.items():
             ctx = LossContext(keep=torch.cat(used[name]), class_weights=class_weights, entry_depth=entry_depth, weight=weight)
             rendered, target = at_least_fp32(torch.cat(outs[name])), torch.cat(targets[name])  # losses in fp32: under autocast a head's MLP output is bf16
+            if name in entry_class:
+                target, info[f"rays/{name}_entry_class"], info[f"rays/{name}_relabelled"] = with_entry_classes(
+                    target, torch.cat(entry_class[name]), ctx.keep)
             losses[name] = head.loss(rendered, target, ctx)
             info[f"rays/{name}"] = int(ctx.keep.sum())
             info |= head.ray_stats(name, rendered.detach(), target, ctx)
@@ -374,9 +402,13 @@ class VolumeRenderer(nn.Module):
         """A head's loss needs the rays' voxel-entry depths (``LossContext.entry_depth``)."""
         return any(getattr(hd, "wants_entry_depth", False) for hd in self.heads.values())
 
+    def _entry_class_heads(self) -> list[str]:
+        """The heads whose semantic target is their entry voxel's class (``target: voxel_entry``)."""
+        return [name for name, hd in self.heads.items() if getattr(hd, "wants_entry_class", False)]
+
     def _needs_surface(self) -> bool:
         """The LiDAR surface is walked to by the voxel-entry depth and by the beyond-grid rule of dense labels."""
-        return self._wants_entry_depth() or self.cfg.beyond_grid == "ignore"
+        return self._wants_entry_depth() or bool(self._entry_class_heads()) or self.cfg.beyond_grid == "ignore"
 
     def _pixel_classes(self, batch: dict, b: int) -> Tensor | None:
         """(N h w,) int64 class of each label pixel of sample ``b`` for the class-balanced draw: the dense 2D
@@ -403,29 +435,34 @@ class VolumeRenderer(nn.Module):
         weight[:, :N] = 1.0
         return merged, weight
 
-    def label_geometry(self, batch: dict) -> tuple[Tensor | None, Tensor | None]:
-        """(surface, kept) of a batch: the LiDAR surface (B, X, Y, Z) bool where a rule walks to it
-        (``lidar_surface``; None otherwise) and the kept label pixels (B, N, h, w) bool (``kept_pixels``;
-        None = all), each sample's taken from ``self.geometry`` when seen before."""
-        if batch.get("depth") is None:
-            return None, None
-        if not self._needs_surface():  # both rules walk to the LiDAR surface
-            return None, None
+    def label_geometry(self, batch: dict) -> tuple[Tensor | None, Tensor | None, dict[str, Tensor]]:
+        """(surface, kept, voxel_classes) of a batch: the LiDAR surface (B, X, Y, Z) bool where a rule walks to
+        it (``lidar_surface``; None otherwise), the kept label pixels (B, N, h, w) bool (``kept_pixels``; None =
+        all) and, for each head whose target is its entry voxel's class, {name: (B, X * Y * Z) int64} the majority
+        class of that head's labels among the LiDAR points of each voxel (``lidar_classes``; -1: none); each
+        sample's taken from ``self.geometry`` when seen before."""
+        if batch.get("depth") is None or not self._needs_surface():  # every rule walks to the LiDAR surface
+            return None, None, {}
         needs_kept = self.cfg.beyond_grid == "ignore"
-        wants_entry = self._wants_entry_depth()
+        class_heads = self._entry_class_heads()
+        wants_surface = self._wants_entry_depth() or bool(class_heads)
         per_sample = []
         for b in range(batch["depth"].shape[0]):
             one = {k: batch[k][b:b + 1] for k in ("depth", "cam2ego", "label_intrinsics")}
+            labels = {name: batch[self.heads[name].label_key][b:b + 1] for name in class_heads}
 
-            def compute(one=one):
+            def compute(one=one, labels=labels):
                 surface = lidar_surface(one, self.range_min, self.range_max, self.voxel_size, self.cfg.surface_closing)
                 kept = kept_pixel_mask(one, self.range_min, self.range_max, self.cfg.near, surface)[0] if needs_kept else None
-                return (surface[0] if wants_entry else None), kept
+                classes = {name: lidar_classes(one, lab, self.heads[name].num_classes, self.free_id, self.range_min, self.range_max,
+                                               self.voxel_size)[0] for name, lab in labels.items()}
+                return (surface[0] if wants_surface else None), kept, classes
 
             per_sample.append(self.geometry.get(label_geometry_key(batch, b), compute))
-        surface = torch.stack([s for s, _ in per_sample]) if wants_entry else None
-        kept = torch.stack([k for _, k in per_sample]) if needs_kept else None
-        return surface, kept
+        surface = torch.stack([s for s, _, _ in per_sample]) if wants_surface else None
+        kept = torch.stack([k for _, k, _ in per_sample]) if needs_kept else None
+        classes = {name: torch.stack([c[name] for _, _, c in per_sample]) for name in class_heads}
+        return surface, kept, classes
 
     def kept_pixels(self, batch: dict) -> Tensor | None:
         """(B, N, h, w) bool: the label pixels whose surface lies inside the grid, which the heads

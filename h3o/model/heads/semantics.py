@@ -15,6 +15,8 @@ from h3o.metrics.reconstruction import SemanticScores2D, semantics_results
 from h3o.model.heads.base import AuxHead, LossContext, RayFields
 from h3o.model.losses import semantic_ce
 
+SEMANTIC_TARGETS = ("pixel", "voxel_entry")
+
 
 @dataclass
 class SemanticHeadConfig:
@@ -33,6 +35,15 @@ class SemanticHeadConfig:
     is: objects are a few percent of the labels each. Without 3D labels in training there are no
     class weights (``h3o.eval.label_stats.log_inverse_class_weights``) and the 2D loss is unweighted
     either way. False: unweighted."""
+    target: str = "pixel"
+    """What class a ray is taught. 'pixel': its own pixel's label. 'voxel_entry': for a ray with a LiDAR
+    depth label that enters a voxel holding the sample's LiDAR points before its own point (the voxel
+    ``model.aux.depth.target: voxel_entry`` pulls the depth to), the most frequent class of this head's
+    labels among that voxel's points (the majority vote by which Occ3D's voxels take their class), so
+    every ray entering one voxel is taught one class; other rays (no LiDAR depth, or a voxel the
+    surface's closing added) keep their pixel's label. The renderer logs the rays that took their
+    voxel's class (``rays/<head>_entry_class``) and those whose class that changed
+    (``rays/<head>_relabelled``)."""
     from_occupancy: bool = False
     """Render the occupancy head's own logits instead of a separate per-voxel semantic head's (the
     paper's): the 2D semantic labels then train the 3D classifier directly, also on samples without
@@ -44,6 +55,8 @@ class SemanticHeadConfig:
             raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
         if self.weight < 0:
             raise ValueError(f"weight must be >= 0, got {self.weight}")
+        if self.target not in SEMANTIC_TARGETS:
+            raise ValueError(f"target must be one of {SEMANTIC_TARGETS}, got {self.target!r}")
 
     def build(self, feat_channels: int, num_classes: int) -> "SemanticHead":
         return SemanticHead(self, feat_channels, num_classes)
@@ -85,6 +98,8 @@ class SemanticHead(AuxHead):
         key = "model.aux.semantics_dense" if isinstance(cfg, DenseSemanticHeadConfig) else "model.aux.semantics"
         check_values(cfg, key)  # the checks load_config runs, for direct use too
         self.cfg = cfg
+        self.num_classes = num_classes
+        self.wants_entry_class = cfg.target == "voxel_entry"  # the renderer puts each ray's entry-voxel class in its target
         self.head = None if cfg.from_occupancy else nn.Conv3d(feat_channels, num_classes, 1)
         self.input = "occupancy_logits" if cfg.from_occupancy else "features"
 
