@@ -276,6 +276,27 @@ def test_a_key_added_to_the_schema_since_a_record_counts_where_the_run_sets_it(t
     assert "data.occ_labelled_share" in config_stale(stored, mixed) and "data.occ_labelled_share" not in config_stale(stored, plain)
 
 
+def test_a_key_added_inside_a_section_that_is_off_by_default(tmp_path):
+    """``model.aux.semantics_dense`` is None in the schema: a record that ran it before its ``target`` key
+    existed ran with that key's default, so it equals a planned run at the default and differs from one that
+    sets another value; a record without the section at all ran without the head, which a planned run that
+    turns it on differs from."""
+    from omegaconf import OmegaConf
+
+    from h3o.sweeps.records import config_stale
+
+    dense = ["model.aux.semantics_dense.weight=0.05"]
+    plain, vox, off = (plan_runs(tiny_sweep(tmp_path / "data", {"v": extra}), tmp_path / "out")[0].cfg
+                       for extra in (dense, dense + ["model.aux.semantics_dense.target=voxel_entry"], []))
+    stored = OmegaConf.to_container(plain, resolve=True)
+    del stored["model"]["aux"]["semantics_dense"]["target"]
+    assert config_stale(stored, plain) == []
+    assert config_stale(stored, vox) == ["model.aux.semantics_dense.target"]
+    del stored["model"]["aux"]["semantics_dense"]
+    assert config_stale(stored, off) == []
+    assert config_stale(stored, plain) == ["model.aux.semantics_dense"]
+
+
 def test_child_process_failure_is_recorded_with_its_error(tmp_path, tiny_root):
     # The default isolated mode: the run's error crosses the process boundary into the table.
     sweep = tiny_sweep(tiny_root, {"mismatch": ["model.num_classes=5"]})

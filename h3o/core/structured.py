@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import fields, is_dataclass
-from typing import Any, TypeVar
+from typing import Any, TypeVar, get_args, get_type_hints
 
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -51,6 +51,40 @@ def config_differences(stored: Any, now: Any, prefix: str = "") -> list[tuple[st
     return [] if stored == now else [(prefix, stored, now)]
 
 
+class OptionalSection(dict):
+    """The defaults of a config section whose own default is None (an ``Optional[<dataclass>]`` field,
+    off unless given): the defaults its keys take once it is given (``schema_defaults``)."""
+
+
+def schema_defaults(cls: type) -> dict:
+    """The defaults of the config dataclass ``cls`` as a plain dict (as ``OmegaConf.structured`` resolves
+    them), where every ``Optional[<dataclass>]`` field defaulting to None holds an ``OptionalSection`` of
+    that dataclass's defaults instead, so the default of a key inside a section that is off by default is
+    known too (``added_keys``)."""
+    return _fill_sections(OmegaConf.to_container(OmegaConf.structured(cls), resolve=True), cls)
+
+
+def _fill_sections(values: dict, cls: type) -> dict:
+    hints = get_type_hints(cls)
+    for f in fields(cls):
+        inner = _dataclass_of(hints.get(f.name))
+        if inner is None:
+            continue
+        if values.get(f.name) is None:
+            values[f.name] = OptionalSection(schema_defaults(inner))
+        elif isinstance(values[f.name], Mapping):
+            _fill_sections(values[f.name], inner)
+    return values
+
+
+def _dataclass_of(tp) -> type | None:
+    """The dataclass a field's type ``tp`` names (``X`` or ``Optional[X]``), else None."""
+    if isinstance(tp, type) and is_dataclass(tp):
+        return tp
+    args = [a for a in get_args(tp) if a is not type(None)]
+    return args[0] if len(args) == 1 and isinstance(args[0], type) and is_dataclass(args[0]) else None
+
+
 def added_keys(stored: Any, now: Any, defaults: Any, prefix: str = "") -> list[tuple[str, Any, Any]]:
     """``(dotted key, current value, schema default)`` of every leaf of ``now`` under a key that ``stored``
     lacks (added to the schema since ``stored`` was written, so ``stored`` ran with its default), where
@@ -69,6 +103,8 @@ def added_keys(stored: Any, now: Any, defaults: Any, prefix: str = "") -> list[t
 
 
 def _leaves_off_default(now: Any, default: Any, prefix: str) -> list[tuple[str, Any, Any]]:
+    if isinstance(default, OptionalSection):  # a section off by default: given at all is off its default
+        return [] if now is None else [(prefix, now, None)]
     if isinstance(now, Mapping) and isinstance(default, Mapping):
         return [x for k, v in now.items() for x in _leaves_off_default(v, default.get(k, MISSING), f"{prefix}.{k}")]
     if isinstance(now, (list, tuple)) and isinstance(default, (list, tuple)):

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from h3o.core.structured import MISSING, added_keys, config_differences
+from h3o.core.structured import MISSING, added_keys, config_differences, schema_defaults
 
 SAFE_GLOBALS: list = []
 """Classes allowed in checkpoints beyond torch's weights-only defaults (none needed with Lightning 2.6)."""
@@ -94,7 +94,7 @@ def check_compatible(ck: dict, path: str | Path, model_cfg) -> list[str]:
     A key the checkpoint lacks (added to the schema since it was written) counts where ``model_cfg`` sets it
     off its default, which is what the checkpoint was trained with. Returns the differences in
     ``TRAINING_ONLY_KEYS``, which are allowed (``config_diff``'s format)."""
-    diffs = config_diff(asdict(model_cfg), ck["hyper_parameters"]["model"], "model", asdict(type(model_cfg)()))
+    diffs = config_diff(asdict(model_cfg), ck["hyper_parameters"]["model"], "model", schema_defaults(type(model_cfg)))
     structural = [d for d in diffs if not d.startswith(TRAINING_ONLY_KEYS)]
     if structural:
         raise CheckpointError(f"checkpoint {path} was trained with another model config: " + "; ".join(structural[:8]))

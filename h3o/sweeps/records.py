@@ -21,7 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from h3o.config.schema import Config
 from h3o.core.io import atomic_write_text
-from h3o.core.structured import MISSING, added_keys, config_differences
+from h3o.core.structured import MISSING, added_keys, config_differences, schema_defaults
 
 NOT_TRAINING_KEYS = ("name", "out_dir", "data.num_workers", "data.cache_mib", "model.renderer.geometry_cache",
                      "trainer.progress_bar", "trainer.by_precision", "trainer.compile", "trainer.compile_backend")
@@ -48,7 +48,7 @@ def config_stale(stored: dict, cfg: DictConfig | dict) -> list[str]:
 @functools.cache
 def _schema_defaults() -> dict:
     """The config schema's defaults as a plain dict (``h3o.config.schema.Config``)."""
-    return OmegaConf.to_container(OmegaConf.structured(Config), resolve=True)
+    return schema_defaults(Config)
 
 
 def make_record(variant: str, seed: int, config: dict, results: dict, copied_from: str | None = None) -> dict:
