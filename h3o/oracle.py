@@ -33,7 +33,7 @@ from h3o.data.dataset import PreparedDataset
 from h3o.data.prepared import read_meta
 from h3o.eval.oracle import OracleResult, fit_oracle, placement_ceiling
 from h3o.eval.oracle_report import publish_oracle
-from h3o.model.heads import data_label_specs, label_specs
+from h3o.model.heads import data_label_specs, label_specs, wants_entry_classes
 
 
 def finished_scenes(path: str | None, settings: dict) -> dict[str, OracleResult]:
@@ -81,7 +81,8 @@ def main(argv=None) -> int:
     cfg = to_object(dcfg)
     with user_errors(p):
         meta = read_meta(cfg.data.root)
-        specs = (DEPTH_LABELS, SEMANTIC_LABELS) if args.placement else data_label_specs(label_specs(cfg.model.aux), cfg.model.renderer)
+        specs = (DEPTH_LABELS, SEMANTIC_LABELS) if args.placement else data_label_specs(label_specs(cfg.model.aux), cfg.model.renderer,
+                                                                                                         wants_entry_classes(cfg.model.aux))
         steps, lr = (0, 0.0) if args.placement else (args.steps, args.lr)
         ds = PreparedDataset(cfg.data.root, cfg.data.val_split, None, args.scenes, require_occ=True, labels=specs,
                              neighbours=cfg.data.neighbour_views, drop_dynamic=cfg.data.neighbour_drop_dynamic)

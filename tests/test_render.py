@@ -460,6 +460,24 @@ def test_semantic_target_voxel_entry_teaches_each_voxel_its_points_majority_clas
     assert "rays/semantics_entry_class" not in plain_info
     assert torch.allclose(entry["semantics"], plain["semantics"], atol=1e-6)
     assert not torch.allclose(changed["semantics"], plain["semantics"], atol=1e-4)
+    # a second step on the sample takes its surface and its classes from the geometry cache, to the same loss
+    r = make_renderer(AuxConfig(depth=None, normals=None, semantics=SemanticHeadConfig(target="voxel_entry")))
+    r.load_state_dict(base.state_dict())
+    batch = {"cam2ego": T, "label_intrinsics": K, "depth": depth, "semantics": odd, "token": ["a"]}
+    with torch.no_grad():
+        first, again = r(feats, batch)[0], r(feats, batch)[0]
+    assert (r.geometry.misses, r.geometry.hits) == (2, 2) and torch.equal(first["semantics"], again["semantics"])
+    assert r.kept_pixels(batch) is not None and r.geometry.misses == 2  # the validation's mask: no classes computed
+    # without the LiDAR depth there is no entry voxel: refused, and the datamodule is asked for the depth
+    from h3o.model.heads import data_label_specs, label_specs, wants_entry_classes
+
+    with pytest.raises(ValueError, match="voxel_entry needs the LiDAR 'depth'"):
+        r(feats, {k: v for k, v in batch.items() if k != "depth"})
+    aux = AuxConfig(depth=None, normals=None, semantics=SemanticHeadConfig(target="voxel_entry"))
+    supervise = RendererConfig(beyond_grid="supervise")
+    assert wants_entry_classes(aux) and not wants_entry_classes(AuxConfig(depth=None, normals=None))
+    assert [sp.key for sp in data_label_specs(label_specs(aux), supervise, wants_entry_classes(aux))] == ["semantics", "depth"]
+    assert [sp.key for sp in data_label_specs(label_specs(aux), supervise)] == ["semantics"]
 
 
 def test_depth_target_is_checked():

@@ -87,13 +87,13 @@ def first_occupied_depth(origins: Tensor, dirs: Tensor, depth: Tensor, occupied:
 
 def entry_voxel_classes(origins: Tensor, dirs: Tensor, depth: Tensor, occupied: Tensor, voxel_class: Tensor, range_min,
                         range_max, voxel_size: float) -> Tensor:
-    """(R,) int64: for each ray with a LiDAR depth label (``depth`` > 0), ``voxel_class`` (X * Y * Z,) int64 of the
+    """(R,) int64: for each ray with a LiDAR depth label (``depth`` > 0), ``voxel_class`` (X * Y * Z,) integer of the
     first voxel of ``occupied`` (X, Y, Z) bool it enters before its labelled point (``first_occupied_depth``'s
     voxel); -1 where the ray has no label, enters none before the point, or that voxel has no class (-1)."""
     t_hit, hit, voxel = first_entry(origins, dirs, occupied, range_min, range_max, voxel_size, with_voxel=True)
     before = hit & (depth > 0) & (t_hit <= depth + 1e-4)  # the point's own voxel is entered by t = depth
     out = torch.full_like(voxel, -1)
-    out[before] = voxel_class[voxel[before]]
+    out[before] = voxel_class[voxel[before]].long()
     return out
 
 

@@ -225,7 +225,8 @@ def lidar_surface(batch: dict, range_min, range_max, voxel_size: float, closing:
 
 
 def label_geometry_key(batch: dict, b: int) -> tuple | None:
-    """What sample ``b``'s label geometry (``lidar_surface``, ``kept_pixel_mask``) depends on, as a hashable
+    """What sample ``b``'s label geometry (``lidar_surface``, ``kept_pixel_mask``; ``lidar_classes`` also on the
+    sample's semantic labels, which no transform changes without changing its cameras) depends on, as a hashable
     key: its token, camera poses and label intrinsics (which an augmentation's crop or flip changes) and a
     fingerprint of its LiDAR depth map; None when the batch has no tokens."""
     tokens = batch.get("token")

@@ -131,7 +131,9 @@ class RendererConfig:
     """Samples whose label geometry (LiDAR surface, beyond-grid mask) is kept between steps
     (``h3o.model.rays.GeometryCache``; 0 = recompute every step). It depends on a sample's labels and
     cameras only, so a dataset that fits is walked once instead of every epoch. Memory per sample: one
-    bool per label pixel and camera, plus one per voxel where ``model.aux.depth.target: voxel_entry``.
+    bool per label pixel and camera, plus one per voxel where a ``voxel_entry`` target walks to the LiDAR
+    surface, plus an int16 per voxel (its class) for each semantic head with ``target: voxel_entry`` (each its
+    own entry, counted against the size).
     A training split larger than the cache gains nothing (each epoch evicts a sample before it comes
     back): set 0 there, as the shipped nuScenes and SemanticKITTI configs do."""
     sampler: str = "auto"
@@ -336,6 +338,9 @@ class VolumeRenderer(nn.Module):
             if lab.shape[:2] != (B, N) or lab.shape[-2:] != (h, w):
                 raise ValueError(f"renderer: label '{self.heads[name].label_key}' has shape {tuple(lab.shape)}, expected (B={B}, N={N}, ..., {h}, {w})")
         surface, kept, voxel_classes = self.label_geometry(batch)
+        if self.entry_class_heads() and batch.get("depth") is None:
+            raise ValueError(f"renderer: model.aux.{self.entry_class_heads()[0]}.target=voxel_entry needs the LiDAR 'depth' labels "
+                             "in the batch (H3OModule.data_label_specs() asks the dataset for them)")
         usable = torch.stack([head.supervised(labels[name], kept) for name, head in self.heads.items()])  # (H, B, N, h, w)
         k = self.cfg.rays_per_sample if rays_per_sample is None else rays_per_sample
         outs = {name: [] for name in self.heads}
@@ -402,13 +407,13 @@ class VolumeRenderer(nn.Module):
         """A head's loss needs the rays' voxel-entry depths (``LossContext.entry_depth``)."""
         return any(getattr(hd, "wants_entry_depth", False) for hd in self.heads.values())
 
-    def _entry_class_heads(self) -> list[str]:
+    def entry_class_heads(self) -> list[str]:
         """The heads whose semantic target is their entry voxel's class (``target: voxel_entry``)."""
         return [name for name, hd in self.heads.items() if getattr(hd, "wants_entry_class", False)]
 
     def _needs_surface(self) -> bool:
         """The LiDAR surface is walked to by the voxel-entry depth and by the beyond-grid rule of dense labels."""
-        return self._wants_entry_depth() or bool(self._entry_class_heads()) or self.cfg.beyond_grid == "ignore"
+        return self._wants_entry_depth() or bool(self.entry_class_heads()) or self.cfg.beyond_grid == "ignore"
 
     def _pixel_classes(self, batch: dict, b: int) -> Tensor | None:
         """(N h w,) int64 class of each label pixel of sample ``b`` for the class-balanced draw: the dense 2D
@@ -435,41 +440,47 @@ class VolumeRenderer(nn.Module):
         weight[:, :N] = 1.0
         return merged, weight
 
-    def label_geometry(self, batch: dict) -> tuple[Tensor | None, Tensor | None, dict[str, Tensor]]:
+    def label_geometry(self, batch: dict, with_classes: bool = True) -> tuple[Tensor | None, Tensor | None, dict[str, Tensor]]:
         """(surface, kept, voxel_classes) of a batch: the LiDAR surface (B, X, Y, Z) bool where a rule walks to
         it (``lidar_surface``; None otherwise), the kept label pixels (B, N, h, w) bool (``kept_pixels``; None =
-        all) and, for each head whose target is its entry voxel's class, {name: (B, X * Y * Z) int64} the majority
-        class of that head's labels among the LiDAR points of each voxel (``lidar_classes``; -1: none); each
-        sample's taken from ``self.geometry`` when seen before."""
+        all) and, with ``with_classes``, for each head whose target is its entry voxel's class, {name: (B, X * Y * Z)
+        int16} the majority class of that head's labels among the LiDAR points of each voxel (``lidar_classes``;
+        -1: none); each sample's taken from ``self.geometry`` when seen before (the classes under a key of
+        their own, so the validation's ``kept_pixels`` does not compute them)."""
         if batch.get("depth") is None or not self._needs_surface():  # every rule walks to the LiDAR surface
             return None, None, {}
         needs_kept = self.cfg.beyond_grid == "ignore"
-        class_heads = self._entry_class_heads()
-        wants_surface = self._wants_entry_depth() or bool(class_heads)
-        per_sample = []
+        class_heads = self.entry_class_heads() if with_classes else []
+        wants_surface = self._wants_entry_depth() or bool(self.entry_class_heads())
+        per_sample, classes = [], {name: [] for name in class_heads}
         for b in range(batch["depth"].shape[0]):
             one = {k: batch[k][b:b + 1] for k in ("depth", "cam2ego", "label_intrinsics")}
-            labels = {name: batch[self.heads[name].label_key][b:b + 1] for name in class_heads}
+            key = label_geometry_key(batch, b)
 
-            def compute(one=one, labels=labels):
+            def compute(one=one):
                 surface = lidar_surface(one, self.range_min, self.range_max, self.voxel_size, self.cfg.surface_closing)
                 kept = kept_pixel_mask(one, self.range_min, self.range_max, self.cfg.near, surface)[0] if needs_kept else None
-                classes = {name: lidar_classes(one, lab, self.heads[name].num_classes, self.free_id, self.range_min, self.range_max,
-                                               self.voxel_size)[0] for name, lab in labels.items()}
-                return (surface[0] if wants_surface else None), kept, classes
+                return (surface[0] if wants_surface else None), kept
 
-            per_sample.append(self.geometry.get(label_geometry_key(batch, b), compute))
-        surface = torch.stack([s for s, _, _ in per_sample]) if wants_surface else None
-        kept = torch.stack([k for _, k, _ in per_sample]) if needs_kept else None
-        classes = {name: torch.stack([c[name] for _, _, c in per_sample]) for name in class_heads}
-        return surface, kept, classes
+            per_sample.append(self.geometry.get(key, compute))
+            for name in class_heads:
+                lab = batch[self.heads[name].label_key][b:b + 1]
+
+                def vote(one=one, lab=lab, name=name):
+                    return lidar_classes(one, lab, self.heads[name].num_classes, self.free_id, self.range_min, self.range_max,
+                                         self.voxel_size)[0].to(torch.int16)
+
+                classes[name].append(self.geometry.get(None if key is None else (key, "classes", name), vote))
+        surface = torch.stack([s for s, _ in per_sample]) if wants_surface else None
+        kept = torch.stack([k for _, k in per_sample]) if needs_kept else None
+        return surface, kept, {name: torch.stack(c) for name, c in classes.items()}
 
     def kept_pixels(self, batch: dict) -> Tensor | None:
         """(B, N, h, w) bool: the label pixels whose surface lies inside the grid, which the heads
         supervise and are scored on (``h3o.model.rays.kept_pixel_mask``), or None (all) without
         ``beyond_grid: ignore`` or a LiDAR ``depth`` map (B, N, h, w) in the batch. Training (``forward``)
         and the validation scores use this one rule."""
-        return self.label_geometry(batch)[1]
+        return self.label_geometry(batch, with_classes=False)[1]
 
     def loss_weights(self) -> dict[str, float]:
         w = {name: float(head.weight) for name, head in self.heads.items()}

@@ -61,15 +61,22 @@ def label_specs(aux) -> list[LabelSpec]:
     return [cfg.label_spec() for cfg in enabled_heads(aux).values()]
 
 
-def data_label_specs(specs: list[LabelSpec], renderer_cfg) -> list[LabelSpec]:
+def data_label_specs(specs: list[LabelSpec], renderer_cfg, entry_classes: bool = False) -> list[LabelSpec]:
     """The 2D label maps a dataset must give a renderer with heads of ``specs``: those, plus the LiDAR depth
     map when no head reads it but ``renderer.beyond_grid: ignore`` needs it to drop the labels of pixels
-    whose surface lies beyond the grid. Every combination of heads then filters the same pixels (a
+    whose surface lies beyond the grid, or a semantic head's ``target: voxel_entry`` (``entry_classes``) to
+    find each ray's entry voxel. Every combination of heads then filters the same pixels (a
     semantics-only run would otherwise supervise the ones the all-heads run ignores). No head: none."""
     specs = list(specs)
-    if specs and renderer_cfg.beyond_grid == "ignore" and DEPTH_LABELS.key not in {s.key for s in specs}:
+    needs_depth = renderer_cfg.beyond_grid == "ignore" or entry_classes
+    if specs and needs_depth and DEPTH_LABELS.key not in {s.key for s in specs}:
         specs.append(DEPTH_LABELS)
     return specs
 
 
-__all__ = ["AuxConfig", "AuxHead", "LabelSpec", "build_heads", "enabled_heads", "label_specs", "data_label_specs", "DepthHead", "SemanticHead", "NormalHead"]
+def wants_entry_classes(aux) -> bool:
+    """Whether an enabled semantic head of ``aux`` is taught its rays' entry-voxel classes (``target: voxel_entry``)."""
+    return any(getattr(cfg, "target", "pixel") == "voxel_entry" for cfg in enabled_heads(aux).values())
+
+
+__all__ = ["AuxConfig", "AuxHead", "LabelSpec", "build_heads", "enabled_heads", "label_specs", "data_label_specs", "wants_entry_classes", "DepthHead", "SemanticHead", "NormalHead"]

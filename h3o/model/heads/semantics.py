@@ -40,8 +40,9 @@ class SemanticHeadConfig:
     depth label that enters a voxel holding the sample's LiDAR points before its own point (the voxel
     ``model.aux.depth.target: voxel_entry`` pulls the depth to), the most frequent class of this head's
     labels among that voxel's points (the majority vote by which Occ3D's voxels take their class), so
-    every ray entering one voxel is taught one class; other rays (no LiDAR depth, or a voxel the
-    surface's closing added) keep their pixel's label. The renderer logs the rays that took their
+    every ray entering one voxel is taught one class; other rays (no LiDAR depth, or a voxel none of whose
+    points carries a class of this head's labels, e.g. one the surface's closing added) keep their pixel's
+    label. The renderer logs the rays that took their
     voxel's class (``rays/<head>_entry_class``) and those whose class that changed
     (``rays/<head>_relabelled``)."""
     from_occupancy: bool = False
