@@ -8,7 +8,7 @@
 # The demo config at 4 epochs (256 updates), rays drawn from one budget of 1024 per sample over all views,
 # the volume read voxel by voxel (model.renderer.interpolation=nearest); the *_trilinear arms read it
 # trilinearly (the dataclass default) for the comparison; the *_vox arms teach each ray its entry voxel's
-# majority class (model.aux.semantics_dense.target=voxel_entry, docs/MODEL.md).
+# majority class (model.aux.semantics_dense.target=voxel_entry, docs/MODEL.md), without 3D labels.
 name: neighbour_views
 description: >
   2D-only: semantics / + depth / + neighbours K=2, 6 / + balanced draw (against uniform, most_labelled);
@@ -46,7 +46,6 @@ variants:
                      model.aux.semantics_dense.target=voxel_entry]
   f0_sem_depth_nb6_vox: [data.occ_label_fraction=0.0, data.neighbour_views=6, model.aux.normals=null,
                          model.aux.semantics_dense.target=voxel_entry]
-  f1_nb0_vox: [data.occ_label_fraction=1.0, data.neighbour_views=0, model.aux.semantics_dense.target=voxel_entry]
   f1_nb0_trilinear: [data.occ_label_fraction=1.0, data.neighbour_views=0, model.renderer.interpolation=trilinear]
 # Paired by seed and written into the docs by --publish (h3o.sweeps.findings); the targets: neighbour
 # rays >= +2 mIoU without 3D labels and >= +1 at fraction 0.2, 2D labels alone >= 60 % of the
@@ -69,7 +68,9 @@ findings:
   - {gain: f1_nb6_bal, over: f1_nb0, label: "every 3D label: 6 neighbouring views and the balanced draw"}
   - {share: f0_sem_depth_nb6_bal, of: f1_nb6_bal, target: 60, label: "no 3D label, 6 views and the balanced draw: share of the full-label mIoU (every 3D label, all heads, 6 views, balanced)"}
   - {gain: f0_sem_depth_vox, over: f0_sem_depth, label: "no 3D label: each ray taught its entry voxel's majority class (semantics_dense.target voxel_entry)"}
+  - {gain: f0_sem_depth_vox, over: f0_sem_depth, metric: rayiou, label: "the same in RayIoU"}
   - {gain: f0_sem_depth_nb6_vox, over: f0_sem_depth_nb6, label: "no 3D label, 6 views: the same"}
-  - {gain: f1_nb0_vox, over: f1_nb0, label: "every 3D label: the same"}
+  - {gain: f0_sem_depth_nb6_vox, over: f0_sem_depth_nb6, metric: rayiou, label: "the same in RayIoU"}
+  - {gain: f0_sem_depth_nb6_vox, over: f0_sem_depth, label: "no 3D label: 6 neighbouring views and entry-voxel classes together"}
   - {share: f0_sem_depth_vox, of: f1_nb0, target: 60, label: "no 3D label, entry-voxel classes: share of the full-label mIoU (every 3D label, all heads)"}
   - {share: f0_sem_depth_nb6_vox, of: f1_nb0, target: 60, label: "no 3D label, 6 views, entry-voxel classes: share of the full-label mIoU (every 3D label, all heads)"}
