@@ -81,6 +81,12 @@ def first_occupied_depth(origins: Tensor, dirs: Tensor, depth: Tensor, occupied:
         layer well before the point.
     """
     t_hit, hit = first_entry(origins, dirs, occupied, range_min, range_max, voxel_size)
+    return depth_at_entry(t_hit, hit, depth)
+
+
+def depth_at_entry(t_hit: Tensor, hit: Tensor, depth: Tensor) -> Tensor:
+    """``first_occupied_depth`` from the walk's (R,) ``t_hit`` and ``hit`` (``first_entry``) and the rays' (R,)
+    label ``depth``."""
     out = torch.where(hit, torch.minimum(t_hit, depth), depth)
     return torch.where(depth > 0, out, torch.zeros_like(depth))
 
@@ -91,6 +97,12 @@ def entry_voxel_classes(origins: Tensor, dirs: Tensor, depth: Tensor, occupied: 
     first voxel of ``occupied`` (X, Y, Z) bool it enters before its labelled point (``first_occupied_depth``'s
     voxel); -1 where the ray has no label, enters none before the point, or that voxel has no class (-1)."""
     t_hit, hit, voxel = first_entry(origins, dirs, occupied, range_min, range_max, voxel_size, with_voxel=True)
+    return classes_at_entry(t_hit, hit, voxel, depth, voxel_class)
+
+
+def classes_at_entry(t_hit: Tensor, hit: Tensor, voxel: Tensor, depth: Tensor, voxel_class: Tensor) -> Tensor:
+    """``entry_voxel_classes`` from the walk's (R,) ``t_hit``, ``hit`` and ``voxel`` (``first_entry`` with
+    ``with_voxel``), the rays' (R,) label ``depth`` and the (X * Y * Z,) ``voxel_class``."""
     before = hit & (depth > 0) & (t_hit <= depth + 1e-4)  # the point's own voxel is entered by t = depth
     out = torch.full_like(voxel, -1)
     out[before] = voxel_class[voxel[before]].long()

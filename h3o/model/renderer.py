@@ -14,9 +14,10 @@ from h3o.model.density import at_least_fp32, occupancy_density, softplus_density
 from h3o.model.heads.base import LossContext, RayFields, pixels_last
 from h3o.model.raymarch import (
     RaySamples,
+    classes_at_entry,
+    depth_at_entry,
     distortion_loss,
-    entry_voxel_classes,
-    first_occupied_depth,
+    first_entry,
     fixed_step_samples,
     ray_box_intersect,
     ray_points,
@@ -360,13 +361,14 @@ class VolumeRenderer(nn.Module):
                 continue
             idx, origins, dirs, cam_rot, jitter = self._rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w), idx,
                                                         jitter=self.cfg.jitter and self.training)
-            if wants_entry or voxel_classes:
+            if wants_entry or voxel_classes:  # one voxel walk to the LiDAR surface serves the depth and every class target
                 d = lidar_depth[b].reshape(-1)[idx].to(dirs.dtype)
+                t_hit, hit, voxel = first_entry(origins, dirs, surface[b], self.range_min, self.range_max, self.voxel_size,
+                                                with_voxel=True)
             if wants_entry:
-                entry.append(first_occupied_depth(origins, dirs, d, surface[b], self.range_min, self.range_max, self.voxel_size))
+                entry.append(depth_at_entry(t_hit, hit, d))
             for name, classes in voxel_classes.items():
-                entry_class[name].append(entry_voxel_classes(origins, dirs, d, surface[b], classes[b], self.range_min, self.range_max,
-                                                             self.voxel_size))
+                entry_class[name].append(classes_at_entry(t_hit, hit, voxel, d, classes[b]))
             if view_weight is not None:
                 view = idx // (h * w)  # the camera of each drawn pixel
                 ray_weight.append(view_weight[b, view])
