@@ -20,12 +20,13 @@ from dataclasses import dataclass
 
 import torch
 
-from h3o.core.geometry import grid_shape, pixel_rays
+from h3o.core.geometry import grid_shape
 from h3o.data.contract import collate
 from h3o.metrics.suite import OccupancySuite
 from h3o.model.density import start_nearly_empty
 from h3o.model.net import ModelConfig, build_renderer
 from h3o.model.raymarch import majority_classes
+from h3o.model.rays import label_points
 from h3o.model.renderer import append_neighbour_views
 
 
@@ -118,14 +119,10 @@ def place_labels(cam2ego: torch.Tensor, intrinsics: torch.Tensor, depth: torch.T
             none); semantics: (N, h, w) class ids. Neighbour views are more cameras (their poses in
             the current ego frame).
     """
-    N, h, w = depth.shape
     shape = grid_shape(range_min, range_max, voxel_size)
-    origins, dirs = pixel_rays(cam2ego.double(), intrinsics.double(), (h, w))
-    d = depth.reshape(-1).double()
-    c = semantics.reshape(-1).long()
     on = placeable_pixels(depth, semantics, num_classes, free_id, ignore_id).reshape(-1)
-    pts = origins.reshape(-1, 3)[on] + d[on, None] * dirs.reshape(-1, 3)[on]
-    labels = majority_classes(pts, c[on], num_classes, range_min, voxel_size, shape)
+    pts = label_points(cam2ego.double(), intrinsics.double(), depth, on)
+    labels = majority_classes(pts, semantics.reshape(-1).long()[on], num_classes, range_min, voxel_size, shape)
     return labels.masked_fill(labels < 0, free_id).view(*shape)
 
 

@@ -169,20 +169,22 @@ def voxel_size_of(range_min, range_max, shape) -> float:
     return (float(range_max[0]) - float(range_min[0])) / int(shape[0])
 
 
+def label_points(cam2ego: Tensor, intrinsics: Tensor, depth: Tensor, keep: Tensor | None = None) -> Tensor:
+    """(P, 3) ego-frame points of the label pixels of N cameras that have a depth (``depth`` (N, h, w) camera-z
+    metres, > 0) and are in ``keep`` ((N * h * w,) bool, all if None), each back-projected from its pixel centre
+    (``pixel_rays`` of ``cam2ego`` (N, 4, 4) and the label ``intrinsics`` (N, 3, 3), in their dtype)."""
+    origins, dirs = pixel_rays(cam2ego, intrinsics, tuple(depth.shape[-2:]))
+    d = depth.reshape(-1).to(dirs.dtype)
+    on = d > 0 if keep is None else (d > 0) & keep
+    return origins.reshape(-1, 3)[on] + d[on, None] * dirs.reshape(-1, 3)[on]
+
+
 def lidar_voxels(batch: dict, range_min, range_max, voxel_size: float) -> Tensor:
     """(B, X, Y, Z) bool: the voxels holding a point of a sample's LiDAR depth labels (every labelled
     pixel of every camera of ``depth`` (B, N, h, w), back-projected)."""
-    depth = batch["depth"]
-    B, N, h, w = depth.shape
     shape = grid_shape(range_min, range_max, voxel_size)
-    out = []
-    for b in range(B):
-        origins, dirs = pixel_rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w))
-        d = depth[b].reshape(-1).to(dirs.dtype)
-        on = d > 0
-        pts = origins.reshape(-1, 3)[on] + d[on, None] * dirs.reshape(-1, 3)[on]
-        out.append(point_voxel_grid(pts, range_min, voxel_size, shape))
-    return torch.stack(out)
+    return torch.stack([point_voxel_grid(label_points(batch["cam2ego"][b], batch["label_intrinsics"][b], batch["depth"][b]),
+                                         range_min, voxel_size, shape) for b in range(batch["depth"].shape[0])])
 
 
 def close_layers(occupied: Tensor, radius: int) -> Tensor:
@@ -204,16 +206,12 @@ def lidar_classes(batch: dict, labels: Tensor, num_classes: int, free_id: int | 
     """(B, X * Y * Z) int64: each voxel's majority class (``majority_classes``) among the LiDAR points of a
     sample (every pixel of ``depth`` (B, N, h, w) with a depth, back-projected as ``lidar_voxels`` does)
     that carry a class of ``labels`` (B, N, h, w) other than free (``free_id``); -1 for a voxel holding none."""
-    depth = batch["depth"]
-    B, N, h, w = depth.shape
     shape = grid_shape(range_min, range_max, voxel_size)
     out = []
-    for b in range(B):
-        origins, dirs = pixel_rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w))
-        d = depth[b].reshape(-1).to(dirs.dtype)
+    for b in range(batch["depth"].shape[0]):
         c = labels[b].reshape(-1).long()
-        on = (d > 0) & (c >= 0) & (c < num_classes) & (c != (-1 if free_id is None else free_id))
-        pts = origins.reshape(-1, 3)[on] + d[on, None] * dirs.reshape(-1, 3)[on]
+        on = (c >= 0) & (c < num_classes) & (c != (-1 if free_id is None else free_id)) & (batch["depth"][b].reshape(-1) > 0)
+        pts = label_points(batch["cam2ego"][b], batch["label_intrinsics"][b], batch["depth"][b], on)
         out.append(majority_classes(pts, c[on], num_classes, range_min, voxel_size, shape))
     return torch.stack(out)
 
