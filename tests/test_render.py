@@ -429,6 +429,32 @@ def test_entry_voxel_classes_known_answer():
     assert got.tolist() == [7, 3, -1, -1]
 
 
+
+def test_majority_classes_known_answer_and_reference():
+    """Grid 2 x 1 x 1 of 1 m voxels from the origin: voxel 0 holds classes 3, 3, 1 (majority 3), voxel 1
+    holds 2 and 0 (a tie: the lower id, 0); a point outside is dropped; an empty grid gives -1. Then random
+    points against the vote written from its definition, voxel by voxel."""
+    from h3o.model.raymarch import majority_classes, voxel_index
+
+    pts = torch.tensor([[0.1, 0.5, 0.5], [0.9, 0.5, 0.5], [0.5, 0.2, 0.2], [1.5, 0.5, 0.5], [1.2, 0.1, 0.9],
+                        [5.0, 0.5, 0.5]])
+    cls = torch.tensor([3, 3, 1, 2, 0, 4])
+    assert majority_classes(pts, cls, 5, [0.0, 0.0, 0.0], 1.0, (2, 1, 1)).tolist() == [3, 0]
+    assert majority_classes(pts[5:], cls[5:], 5, [0.0, 0.0, 0.0], 1.0, (2, 1, 1)).tolist() == [-1, -1]
+
+    g = torch.Generator().manual_seed(0)
+    shape, K = (6, 5, 3), 7
+    pts = torch.rand(400, 3, generator=g) * torch.tensor([7.0, 6.0, 4.0]) - 0.5  # some outside the grid
+    cls = torch.randint(0, K, (400,), generator=g)
+    got = majority_classes(pts, cls, K, [0.0, 0.0, 0.0], 1.0, shape)
+    flat, inside = voxel_index(pts, [0.0, 0.0, 0.0], 1.0, shape)
+    want = []
+    for v in range(6 * 5 * 3):
+        held = cls[inside][flat == v].tolist()
+        counts = [held.count(c) for c in range(K)]
+        want.append(counts.index(max(counts)) if held else -1)
+    assert got.tolist() == want
+
 def test_semantic_target_voxel_entry_teaches_each_voxel_its_points_majority_class():
     """A camera at (0, 0.2, 0.2) looking along +x with focal 50: the 25 LiDAR points at depth 3 lie in one
     0.4 m voxel (x 2.8-3.2, y and z 0.05-0.29 m). 24 pixels say class 2 and the centre one 4: with

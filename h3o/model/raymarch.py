@@ -51,10 +51,14 @@ def majority_classes(points: Tensor, classes: Tensor, num_classes: int, range_mi
     holding none; points outside the grid are dropped."""
     flat, inside = voxel_index(points, range_min, voxel_size, shape)
     V = shape[0] * shape[1] * shape[2]
-    counts = torch.bincount(flat * num_classes + classes[inside], minlength=V * num_classes).view(V, num_classes)
-    out = counts.argmax(1)  # the first maximum: the lowest id on a tie
-    out[counts.sum(1) == 0] = -1
-    return out
+    K = num_classes
+    # counts of the (voxel, class) pairs present only: memory follows the points, not V * K
+    pairs, counts = torch.unique(flat * K + classes[inside], return_counts=True)
+    voxel, cls = pairs // K, pairs % K
+    score = counts * K + (K - 1 - cls)  # the larger count first, then the lower id
+    best = torch.full((V,), -1, dtype=torch.int64, device=points.device)
+    best.scatter_reduce_(0, voxel, score, reduce="amax", include_self=True)
+    return torch.where(best >= 0, K - 1 - best % K, best)
 
 
 def point_voxel_grid(points: Tensor, range_min, voxel_size: float, shape) -> Tensor:
