@@ -295,6 +295,9 @@ def test_a_key_added_inside_a_section_that_is_off_by_default(tmp_path):
     del stored["model"]["aux"]["semantics_dense"]
     assert config_stale(stored, off) == []
     assert config_stale(stored, plain) == ["model.aux.semantics_dense"]
+    disabled = plan_runs(tiny_sweep(tmp_path / "data", {"v": dense + ["model.aux.semantics_dense.enabled=false"]}),
+                         tmp_path / "out2")[0].cfg
+    assert config_stale(stored, disabled) == []  # given but switched off: the same run as without the head
 
 
 def test_child_process_failure_is_recorded_with_its_error(tmp_path, tiny_root):

@@ -103,8 +103,9 @@ def added_keys(stored: Any, now: Any, defaults: Any, prefix: str = "") -> list[t
 
 
 def _leaves_off_default(now: Any, default: Any, prefix: str) -> list[tuple[str, Any, Any]]:
-    if isinstance(default, OptionalSection):  # a section off by default: given at all is off its default
-        return [] if now is None else [(prefix, now, None)]
+    if isinstance(default, OptionalSection):  # a section off by default: given and on is off its default
+        off = now is None or (isinstance(now, Mapping) and now.get("enabled") is False)
+        return [] if off else [(prefix, now, None)]
     if isinstance(now, Mapping) and isinstance(default, Mapping):
         return [x for k, v in now.items() for x in _leaves_off_default(v, default.get(k, MISSING), f"{prefix}.{k}")]
     if isinstance(now, (list, tuple)) and isinstance(default, (list, tuple)):
