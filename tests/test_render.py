@@ -413,7 +413,7 @@ def test_first_occupied_depth_meets_the_ground_layer_before_the_point():
 def test_entry_voxel_classes_known_answer():
     """The road and wall of the test above: the descending ray enters the ground layer at t = 14 in voxel
     (49, 32, 1), the level ray the wall voxel (44, 32, 3); each is taught that voxel's class; a ray without a
-    label, and one entering a voxel without a class (-1), get -1."""
+    label, one entering a voxel without a class (-1) and one whose point lies before any occupied voxel get -1."""
     from h3o.model.raymarch import entry_voxel_classes, point_voxel_grid
 
     rmin, rmax, vs = [-25.6, -25.6, -1.0], [25.6, 25.6, 5.4], 0.8
@@ -422,11 +422,11 @@ def test_entry_voxel_classes_known_answer():
     occ = occ | point_voxel_grid(torch.tensor([[10.1, 0.4, 2.0]]), rmin, vs, (64, 64, 8))
     cls = torch.full((64, 64, 8), -1, dtype=torch.long)
     cls[49, 32, 1], cls[44, 32, 3] = 7, 3
-    o = torch.tensor([[0.0, 0.4, 2.0]] * 4)
-    d = torch.tensor([[1.0, 0.0, -0.1], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, -0.1]])
-    depth = torch.tensor([20.0, 10.1, 0.0, 20.0])
+    o = torch.tensor([[0.0, 0.4, 2.0]] * 5)
+    d = torch.tensor([[1.0, 0.0, -0.1], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, -0.1], [1.0, 0.0, 0.0]])
+    depth = torch.tensor([20.0, 10.1, 0.0, 20.0, 5.0])
     got = entry_voxel_classes(o, d, depth, occ, cls.reshape(-1), rmin, rmax, vs)
-    assert got.tolist() == [7, 3, -1, -1]
+    assert got.tolist() == [7, 3, -1, -1, -1]  # the last ray's point (t = 5) lies before the wall it would enter
 
 
 
