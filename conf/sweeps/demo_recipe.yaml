@@ -2,14 +2,14 @@
 # the CPU, trainer.by_precision: 7 epochs = 448 updates in fp32, 16 epochs = 1024 in bf16-mixed), 3 seeds:
 # a weight average for evaluation (optim.ema_decay 0.99: about the last 100 updates), a shorter warm-up
 # (10 updates against 40), a higher peak rate (4e-3 against 2e-3), batch 4 (the same samples in half the
-# updates), and no class weighting (the demo over-predicts occupied space: precision about 78 % against
-# recall 96 %).
+# updates), no class weighting (the demo over-predicts occupied space: precision about 78 % against
+# recall 96 %), and image features at stride 4 (24x44 cells of the 96x176 images) instead of 8.
 #   python -m h3o.sweep conf/sweeps/demo_recipe.yaml [--dry-run] [--seeds 0] [--publish]
 # About 7 minutes a run on 2 idle AMD EPYC cores in fp32 (the demo's training and its evaluation).
 name: demo_recipe
 description: >
   The CPU demo (conf/synthetic.yaml) against one change each: weight average, shorter warm-up, higher
-  peak rate, batch 4, no class weighting; the demo's own length on each CPU.
+  peak rate, batch 4, no class weighting, stride-4 features; the demo's own length on each CPU.
 base: [conf/synthetic.yaml]
 overrides:
   - trainer.progress_bar=false
@@ -22,6 +22,7 @@ variants:
   lr4e-3: [optim.lr=4.0e-3]
   batch4: [data.batch_size=4]
   no_class_weights: [model.class_weighting=none]
+  stride4: [model.backbone.stride=4]
 findings:
   - {gain: ema0.99, over: base, label: "a weight average (decay 0.99) for evaluation"}
   - {gain: warmup10, over: base, label: "a warm-up of 10 updates instead of 40"}
@@ -30,3 +31,4 @@ findings:
   - {gain: no_class_weights, over: base, label: "no class weighting"}
   - {gain: no_class_weights, over: base, metric: precision, label: "no class weighting: occupancy precision"}
   - {gain: no_class_weights, over: base, metric: iou_car, label: "no class weighting: car IoU"}
+  - {gain: stride4, over: base, label: "image features at stride 4 instead of 8"}
