@@ -142,6 +142,22 @@ def test_findings_name_variants_of_the_sweep():
         parse_sweep({**base, "findings": [{"share": "a", "label": "l"}]})
     with pytest.raises(SweepError, match=r"findings\[0\].target: expected a number"):
         parse_sweep({**base, "findings": [{"gain": "a", "over": "b", "label": "l", "target": "2"}]})
+    with pytest.raises(SweepError, match=r"findings\[0\].metric: 'car' is not one of"):
+        parse_sweep({**base, "findings": [{"gain": "a", "over": "b", "label": "l", "metric": "car"}]})
+    assert parse_sweep({**base, "findings": [{"gain": "a", "over": "b", "label": "l", "metric": "iou_car"}]}).findings[0].metric == "iou_car"
+
+
+def test_a_finding_on_one_class_reads_its_iou():
+    """``iou_<class>`` pairs the runs' per-class IoUs: car 30 against 25 on seed 0, 34 against 27 on seed 1;
+    a class no run names is an error, not an empty line."""
+    from h3o.sweeps.findings import paired_values
+    from h3o.sweeps.plan import Finding
+
+    scores = {("a", 0): {"miou": 1.0, "per_class_iou": {"car": 30.0}}, ("b", 0): {"per_class_iou": {"car": 25.0}},
+              ("a", 1): {"per_class_iou": {"car": 34.0}}, ("b", 1): {"per_class_iou": {"car": 27.0}}}
+    assert paired_values(Finding("gain", "a", "b", "l", "iou_car"), scores, [0, 1, 2]) == [(0, 5.0), (1, 7.0)]
+    with pytest.raises(ValueError, match="no class 'cat'"):
+        paired_values(Finding("gain", "a", "b", "l", "iou_cat"), scores, [0])
 
 
 def test_docs_findings_blocks_equal_the_generator_output():

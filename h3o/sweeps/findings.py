@@ -33,12 +33,28 @@ def read_scores(folder: Path) -> dict[tuple[str, int], dict]:
     return out
 
 
+def metric_value(results: dict, metric: str):
+    """The number ``metric`` names in one run's results: a top-level key (``miou``, ``rayiou``, ...), or
+    ``iou_<class>``: that class's IoU (``per_class_iou``). None where the run has none.
+
+    Raises ValueError for ``iou_<class>`` of a run whose per-class IoUs do not name that class (a typo would
+    otherwise leave the comparison empty)."""
+    if metric.startswith("iou_") and metric not in results:
+        per_class = results.get("per_class_iou")
+        if not isinstance(per_class, dict):
+            return None
+        if metric[4:] not in per_class:
+            raise ValueError(f"metric {metric!r}: no class {metric[4:]!r} in the run's per_class_iou {sorted(per_class)}")
+        return per_class[metric[4:]]
+    return results.get(metric)
+
+
 def paired_values(f: Finding, scores: dict[tuple[str, int], dict], seeds: list[int]) -> list[tuple[int, float]]:
-    """(seed, value) for each of ``seeds`` where both of ``f``'s variants have a finite ``f.metric``:
-    ``a - b`` (gain) or ``100 a / b`` (share; a seed where ``b`` is 0 is left out)."""
+    """(seed, value) for each of ``seeds`` where both of ``f``'s variants have a finite ``f.metric``
+    (``metric_value``): ``a - b`` (gain) or ``100 a / b`` (share; a seed where ``b`` is 0 is left out)."""
     out = []
     for seed in seeds:
-        a, b = (scores.get((v, seed), {}).get(f.metric) for v in (f.a, f.b))
+        a, b = (metric_value(scores.get((v, seed), {}), f.metric) for v in (f.a, f.b))
         if not all(isinstance(x, (int, float)) and math.isfinite(x) for x in (a, b)):
             continue
         if f.kind == "gain":

@@ -59,6 +59,8 @@ class Sweep:
 
 
 FINDING_KINDS = ("gain", "share")
+FINDING_METRICS = ("miou", "fscore", "precision", "recall", "rayiou")
+"""The results.json scores a finding may compare, besides ``iou_<class>`` (a class's IoU)."""
 
 
 @dataclass
@@ -75,7 +77,7 @@ class Finding:
     label: str
     """What the line says it measures."""
     metric: str = "miou"
-    """The results.json key compared (percent scores: 'miou', 'rayiou', 'fscore', 'iou_<class>', ...)."""
+    """The score compared (percent): one of ``FINDING_METRICS``, or 'iou_<class>' (that class's IoU)."""
     target: float | None = None
     """Met when the mean over seeds is at least this (points for 'gain', percent for 'share')."""
 
@@ -187,10 +189,13 @@ def _findings(raw, variant_names: set[str]) -> list[Finding]:
         for key in (kind, other):
             if str(item[key]) not in variant_names:
                 raise SweepError(f"{where}.{key}: '{item[key]}' is not a variant of this sweep")
+        metric = str(item.get("metric", "miou"))
+        if metric not in FINDING_METRICS and not (metric.startswith("iou_") and len(metric) > 4):
+            raise SweepError(f"{where}.metric: '{metric}' is not one of {list(FINDING_METRICS)} or iou_<class>")
         target = item.get("target")
         if target is not None and (isinstance(target, bool) or not isinstance(target, (int, float))):
             raise SweepError(f"{where}.target: expected a number, got {target!r}")
-        out.append(Finding(kind, str(item[kind]), str(item[other]), str(item["label"]), str(item.get("metric", "miou")),
+        out.append(Finding(kind, str(item[kind]), str(item[other]), str(item["label"]), metric,
                            None if target is None else float(target)))
     return out
 
