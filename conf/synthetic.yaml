@@ -27,7 +27,9 @@ data:
 model:
   num_classes: 18
   grid: {range_min: [-25.6, -25.6, -1.0], range_max: [25.6, 25.6, 5.4], voxel_size: 0.8}
-  backbone: {name: resnet18, out_indices: [1, 2, 3], channels: 32, stride: 8}
+  # image features at stride 4 (24x44 cells of each 96x176 image) at no measurable step cost over stride 8
+  # (conf/sweeps/demo_recipe.yaml, docs/SWEEPS.md)
+  backbone: {name: resnet18, out_indices: [1, 2, 3], channels: 32, stride: 4}
   occ_head: {channels: 32, num_blocks: 1, coarse_blocks: 2}
   class_weighting: log_inverse
   lovasz_weight: 1.0

@@ -7,6 +7,7 @@ description: >
   conf/synthetic.yaml, 128 train / 16 val scenes at 96x176, ResNet18 with 32 channels, 8 epochs).
 base: [conf/synthetic.yaml]
 overrides:
+  - model.backbone.stride=8  # every run of this sweep read stride-8 image features
   - trainer.max_epochs=8
   - trainer.check_val_every_n_epoch=8
   - trainer.log_every_n_steps=8

@@ -13,6 +13,7 @@ description: >
   the heterogeneous sweep (the CPU demo, conf/synthetic.yaml, at 8 epochs).
 base: [conf/synthetic.yaml]
 overrides:
+  - model.backbone.stride=8  # every run of this sweep read stride-8 image features
   - trainer.max_epochs=8
   - trainer.check_val_every_n_epoch=8
   - trainer.log_every_n_steps=8

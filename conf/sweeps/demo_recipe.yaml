@@ -1,17 +1,20 @@
-# The CPU demo's recipe, one change at a time against conf/synthetic.yaml as it ships (its length follows
-# the CPU, trainer.by_precision: 7 epochs = 448 updates in fp32, 16 epochs = 1024 in bf16-mixed), 3 seeds:
-# a weight average for evaluation (optim.ema_decay 0.99: about the last 100 updates), a shorter warm-up
-# (10 updates against 40), a higher peak rate (4e-3 against 2e-3), batch 4 (the same samples in half the
-# updates), no class weighting (the demo over-predicts occupied space: precision about 78 % against
-# recall 96 %), and image features at stride 4 (24x44 cells of the 96x176 images) instead of 8.
+# The CPU demo's recipe, one change at a time: the base is conf/synthetic.yaml with stride-8 image features,
+# the stride4 arm the demo as it ships; its length follows the CPU (trainer.by_precision: 7 epochs = 448
+# updates in fp32, 16 epochs = 1024 in bf16-mixed), 3 seeds: a weight average for evaluation
+# (optim.ema_decay 0.99: about the last 100 updates), a shorter warm-up (10 updates against 40), a higher peak
+# rate (4e-3 against 2e-3), batch 4 (the same samples in half the updates), no class weighting (the demo
+# over-predicts occupied space: precision about 78 % against recall 96 %), and image features at stride 4
+# (24x44 cells of the 96x176 images) instead of 8.
 #   python -m h3o.sweep conf/sweeps/demo_recipe.yaml [--dry-run] [--seeds 0] [--publish]
 # About 7 minutes a run on 2 idle AMD EPYC cores in fp32 (the demo's training and its evaluation).
 name: demo_recipe
 description: >
-  The CPU demo (conf/synthetic.yaml) against one change each: weight average, shorter warm-up, higher
-  peak rate, batch 4, no class weighting, stride-4 features; the demo's own length on each CPU.
+  The CPU demo's recipe at stride-8 features against one change each: weight average, shorter warm-up,
+  higher peak rate, batch 4, no class weighting, stride-4 features (the demo as it ships); the demo's own
+  length on each CPU.
 base: [conf/synthetic.yaml]
 overrides:
+  - model.backbone.stride=8  # the base recipe reads stride-8 features; the stride4 arm is the demo as it ships
   - trainer.progress_bar=false
 seeds: [0, 1, 2]
 out_dir: runs/sweeps/demo_recipe

@@ -12,6 +12,7 @@ description: >
   with LiDAR 2D semantics, 1024 rays a sample, on the synthetic benchmark (the CPU demo at 4 epochs).
 base: [conf/synthetic.yaml, conf/experiments/depth_voxel_entry.yaml]
 overrides:
+  - model.backbone.stride=8  # every run of this sweep read stride-8 image features
   - trainer.max_epochs=4
   - trainer.check_val_every_n_epoch=4
   - trainer.log_every_n_steps=8

@@ -17,6 +17,7 @@ description: >
 base: [conf/synthetic.yaml, conf/experiments/depth_voxel_entry.yaml, conf/experiments/dense_semantics.yaml,
        conf/experiments/neighbour_views.yaml]
 overrides:
+  - model.backbone.stride=8  # every run of this sweep read stride-8 image features
   - trainer.max_epochs=4
   - trainer.check_val_every_n_epoch=4
   - trainer.log_every_n_steps=8
