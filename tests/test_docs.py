@@ -166,6 +166,14 @@ QUOTES = {
         (r"the heads cost N× the 3D-only step", ["train.train_step_ratio_aux_vs_3d"], "docs/EFFICIENCY.md"),
         (r"does not touch, reads N s against N s", ["train_baseline.train_step_s_3d", "train.train_step_s_3d"], "docs/EFFICIENCY.md"),
     ],
+    "docs/results/demo_recipe_base-seed0_occupancy_rule.json": [
+        (r"reaches precision N at recall N and mIoU N: it overshoots", ["precision", "recall", "miou"], "docs/SWEEPS.md"),
+    ],
+    "docs/results/bench/amd_epyc_demo_step_stride4.json": [
+        (r"\| 3D loss only \| N s \| N s \|\n", ["train_baseline.train_step_s_3d", "train.train_step_s_3d"], "docs/EFFICIENCY.md"),
+        (r"\| with the three heads, 1024 rays a sample \| N s \| N s \|\n",
+         ["train_baseline.train_step_s_aux", "train.train_step_s_aux"], "docs/EFFICIENCY.md"),
+    ],
     "docs/results/bench/amd_epyc_demo_step_rall.json": [
         (r"renders N\nrays for the batch and took N s against N s for the 3D-only step: N×",
          ["train.num_rays", "train.train_step_s_aux", "train.train_step_s_3d", "train.train_step_ratio_aux_vs_3d"], "docs/EFFICIENCY.md"),

@@ -35,3 +35,5 @@ findings:
   - {gain: no_class_weights, over: base, metric: precision, label: "no class weighting: occupancy precision"}
   - {gain: no_class_weights, over: base, metric: iou_car, label: "no class weighting: car IoU"}
   - {gain: stride4, over: base, label: "image features at stride 4 instead of 8"}
+  - {gain: stride4, over: base, metric: iou_car, label: "stride 4: car IoU"}
+  - {gain: stride4, over: base, metric: rayiou, label: "stride 4: RayIoU"}
