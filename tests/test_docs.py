@@ -193,7 +193,7 @@ QUOTES = {
          "docs/EFFICIENCY.md"),
         (r"its two 3D-only steps, which should\nbe equal, read N and N s", ["train.train_step_s_3d", "train_baseline.train_step_s_3d"],
          "docs/EFFICIENCY.md"),
-        (r"step with K = 6 at the demo scale costs N× the step without them", ["1/train_speedup.aux"]),
+        (r"step with K = 6 at the demo scale \(stride-8 features\) costs N× the step without them", ["1/train_speedup.aux"]),
     ],
 }
 """Where README.md (or the page a quote names) quotes a run: its record, kept in the repository (``python -m h3o.publish RUN_DIR`` writes a
