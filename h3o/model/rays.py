@@ -170,12 +170,14 @@ def voxel_size_of(range_min, range_max, shape) -> float:
 
 
 def label_points(cam2ego: Tensor, intrinsics: Tensor, depth: Tensor, keep: Tensor | None = None) -> Tensor:
-    """(P, 3) ego-frame points of the label pixels of N cameras that have a depth (``depth`` (N, h, w) camera-z
-    metres, > 0) and are in ``keep`` ((N * h * w,) bool, all if None), each back-projected from its pixel centre
-    (``pixel_rays`` of ``cam2ego`` (N, 4, 4) and the label ``intrinsics`` (N, 3, 3), in their dtype)."""
+    """(P, 3) ego-frame points of the label pixels ``keep`` ((N * h * w,) bool; None: every pixel with a depth)
+    of N cameras, in ``keep``'s order, each back-projected from its pixel centre to its ``depth`` (N, h, w)
+    camera-z metres (``pixel_rays`` of ``cam2ego`` (N, 4, 4) and the label ``intrinsics`` (N, 3, 3), in their
+    dtype). ``keep`` selects pixels with a depth (> 0) only, so that per-pixel values indexed by it (a class)
+    pair with the points."""
     origins, dirs = pixel_rays(cam2ego, intrinsics, tuple(depth.shape[-2:]))
     d = depth.reshape(-1).to(dirs.dtype)
-    on = d > 0 if keep is None else (d > 0) & keep
+    on = d > 0 if keep is None else keep
     return origins.reshape(-1, 3)[on] + d[on, None] * dirs.reshape(-1, 3)[on]
 
 

@@ -11,13 +11,11 @@ import math
 from pathlib import Path
 
 from h3o.core.doc_blocks import rewrite_blocks
-from h3o.sweeps.plan import Finding, Sweep
+from h3o.sweeps.plan import FINDING_METRICS, Finding, Sweep
 from h3o.sweeps.records import records_dir
 from h3o.sweeps.stats import mean_std
 
 KIND = "findings"
-
-_TITLES = {"miou": "mIoU", "rayiou": "RayIoU", "fscore": "F-score", "precision": "precision", "recall": "recall"}
 
 
 def read_scores(folder: Path) -> dict[tuple[str, int], dict]:
@@ -39,7 +37,7 @@ def metric_value(results: dict, metric: str):
 
     Raises ValueError for ``iou_<class>`` of a run whose per-class IoUs do not name that class (a typo would
     otherwise leave the comparison empty)."""
-    if metric.startswith("iou_") and metric not in results:
+    if metric.startswith("iou_"):
         per_class = results.get("per_class_iou")
         if not isinstance(per_class, dict):
             return None
@@ -65,7 +63,7 @@ def paired_values(f: Finding, scores: dict[tuple[str, int], dict], seeds: list[i
 
 
 def _title(metric: str) -> str:
-    return _TITLES.get(metric, f"{metric[4:]} IoU" if metric.startswith("iou_") else metric)
+    return FINDING_METRICS.get(metric, f"{metric[4:]} IoU" if metric.startswith("iou_") else metric)
 
 
 def _fmt(kind: str, v: float) -> str:

@@ -59,8 +59,8 @@ class Sweep:
 
 
 FINDING_KINDS = ("gain", "share")
-FINDING_METRICS = ("miou", "fscore", "precision", "recall", "rayiou")
-"""The results.json scores a finding may compare, besides ``iou_<class>`` (a class's IoU)."""
+FINDING_METRICS = {"miou": "mIoU", "rayiou": "RayIoU", "fscore": "F-score", "precision": "precision", "recall": "recall"}
+"""The results.json scores a finding may compare, besides ``iou_<class>`` (a class's IoU), and their titles."""
 
 
 @dataclass
