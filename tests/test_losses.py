@@ -90,3 +90,25 @@ def test_class_weights_count_the_3d_labels_that_train_and_none_without(tmp_path)
         data = cfg
 
     assert apply_class_weights(C) is not None and C.model.class_weights is None
+
+
+def test_class_weight_power_tempers_the_weights(tmp_path):
+    """``model.class_weight_power`` raises each ENet weight to its power: 0.5 gives their square roots, 0 no
+    weighting; a negative or NaN power is refused by name when the config is checked."""
+    from h3o.eval.label_stats import apply_class_weights
+    from h3o.model.net import ModelConfig
+
+    tiny_dataset(tmp_path)
+    enet = [1 / math.log(1.02 + f) for f in [16 / 46, 22 / 46, 0.0, 8 / 46]]
+    for power, want in ((0.5, [math.sqrt(w) for w in enet]), (0.0, [1.0] * 4), (1.0, enet)):
+        class C:
+            model = ModelConfig(num_classes=4, class_weighting="log_inverse", class_weight_power=power)
+            data = DataConfig(root=str(tmp_path))
+
+        assert apply_class_weights(C) is not None
+        assert C.model.class_weights == pytest.approx(want)
+        if power == 0.5:
+            assert C.model.class_weights[2] == pytest.approx(7.1063, abs=1e-4)  # the absent class: 50.4983 ** 0.5
+    for bad in (-0.5, float("nan")):
+        with pytest.raises(ValueError, match="class_weight_power"):
+            ModelConfig(num_classes=4, class_weight_power=bad).check()

@@ -4,14 +4,16 @@
 # (optim.ema_decay 0.99: about the last 100 updates), a shorter warm-up (10 updates against 40), a higher peak
 # rate (4e-3 against 2e-3), batch 4 (the same samples in half the updates), no class weighting (the demo
 # over-predicts occupied space: precision about 78 % against recall 96 %), and image features at stride 4
-# (24x44 cells of the 96x176 images) instead of 8.
+# (24x44 cells of the 96x176 images) instead of 8; on top of stride 4, the class weights tempered to their square
+# root (model.class_weight_power 0.5: the occupied classes' lead over free about 4-7x instead of 16-50x) and the
+# higher peak rate.
 #   python -m h3o.sweep conf/sweeps/demo_recipe.yaml [--dry-run] [--seeds 0] [--publish]
 # About 7 minutes a run on 2 idle AMD EPYC cores in fp32 (the demo's training and its evaluation).
 name: demo_recipe
 description: >
   The CPU demo's recipe at stride-8 features against one change each: weight average, shorter warm-up,
-  higher peak rate, batch 4, no class weighting, stride-4 features (the demo as it ships); the demo's own
-  length on each CPU.
+  higher peak rate, batch 4, no class weighting, stride-4 features (the demo as it ships); on stride 4,
+  tempered class weights and the higher peak rate; the demo's own length on each CPU.
 base: [conf/synthetic.yaml]
 overrides:
   - model.backbone.stride=8  # the base recipe reads stride-8 features; the stride4 arm is the demo as it ships
@@ -26,6 +28,8 @@ variants:
   batch4: [data.batch_size=4]
   no_class_weights: [model.class_weighting=none]
   stride4: [model.backbone.stride=4]
+  stride4_cw0.5: [model.backbone.stride=4, model.class_weight_power=0.5]
+  stride4_lr4e-3: [model.backbone.stride=4, optim.lr=4.0e-3]
 findings:
   - {gain: ema0.99, over: base, label: "a weight average (decay 0.99) for evaluation"}
   - {gain: warmup10, over: base, label: "a warm-up of 10 updates instead of 40"}
@@ -37,3 +41,6 @@ findings:
   - {gain: stride4, over: base, label: "image features at stride 4 instead of 8"}
   - {gain: stride4, over: base, metric: iou_car, label: "stride 4: car IoU"}
   - {gain: stride4, over: base, metric: rayiou, label: "stride 4: RayIoU"}
+  - {gain: stride4_cw0.5, over: stride4, label: "at stride 4: class weights tempered to their square root"}
+  - {gain: stride4_cw0.5, over: stride4, metric: precision, label: "at stride 4, tempered class weights: occupancy precision"}
+  - {gain: stride4_lr4e-3, over: stride4, label: "at stride 4: peak learning rate 4e-3 instead of 2e-3"}

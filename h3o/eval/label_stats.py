@@ -55,9 +55,10 @@ def class_frequencies(data_cfg, limit: int = 200) -> torch.Tensor:
     return counts / counts.sum().clamp(min=1.0)
 
 
-def log_inverse_weights(freq: torch.Tensor, c: float = 1.02) -> list[float]:
-    """ENet's class weights ``1 / ln(c + f)`` for frequencies ``f`` (K,)."""
-    return (1.0 / torch.log(c + freq)).tolist()
+def log_inverse_weights(freq: torch.Tensor, c: float = 1.02, power: float = 1.0) -> list[float]:
+    """ENet's class weights ``1 / ln(c + f)`` for frequencies ``f`` (K,), each raised to ``power``
+    (``model.class_weight_power``)."""
+    return (1.0 / torch.log(c + freq)).pow(power).tolist()
 
 
 def train_label_counts(data_cfg) -> dict[str, int]:
@@ -71,7 +72,7 @@ def train_label_counts(data_cfg) -> dict[str, int]:
     return {"samples": len(tokens), "with_3d_labels": labelled}
 
 
-def log_inverse_class_weights(data_cfg) -> tuple[list[float] | None, str]:
+def log_inverse_class_weights(data_cfg, power: float = 1.0) -> tuple[list[float] | None, str]:
     """``model.class_weighting: log_inverse``'s weights, counted on the classes of the 3D labels that train
     (inside mask_camera, the training samples as ``data.limit_train`` and ``data.occ_label_fraction``
     leave them), and what they were counted on; None when no training sample keeps 3D labels: no 3D
@@ -79,7 +80,7 @@ def log_inverse_class_weights(data_cfg) -> tuple[list[float] | None, str]:
     (``density_from: occupancy``'s logit adjustment) and the 2D losses by an arbitrary prior."""
     if not train_label_counts(data_cfg)["with_3d_labels"]:
         return None, "nothing: no training sample keeps 3D labels, so the model trains unweighted"
-    return log_inverse_weights(class_frequencies(data_cfg)), "the training samples' 3D labels"
+    return log_inverse_weights(class_frequencies(data_cfg), power=power), "the training samples' 3D labels"
 
 
 def apply_class_weights(cfg) -> str | None:
@@ -89,6 +90,6 @@ def apply_class_weights(cfg) -> str | None:
     weights were counted on, or None when nothing was filled."""
     if cfg.model.class_weighting != "log_inverse" or cfg.model.class_weights:
         return None
-    weights, source = log_inverse_class_weights(cfg.data)
+    weights, source = log_inverse_class_weights(cfg.data, power=float(cfg.model.class_weight_power))
     cfg.model.class_weights = weights
     return source

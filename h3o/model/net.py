@@ -37,6 +37,9 @@ class ModelConfig:
     class_weighting: str = "none"
     """'none', or 'log_inverse': w_c = 1 / ln(1.02 + f_c) from the class frequencies f_c inside
     mask_camera of (up to 200) training samples, as ENet; counters the dominance of free space."""
+    class_weight_power: float = 1.0
+    """Tempering of ``class_weighting``'s weights: each becomes w_c ** power (1 = ENet's weights, 0 = no
+    weighting; between, the occupied classes' lead over free shrinks geometrically)."""
     decision: DecisionConfig = field(default_factory=DecisionConfig)
     """How a voxel's class is chosen from its logits in every score, prediction and picture."""
     lovasz_weight: float = 0.0
@@ -50,6 +53,8 @@ class ModelConfig:
             raise ValueError(f"occ_mask must be 'camera', 'lidar' or 'none', got {self.occ_mask!r}")
         if self.class_weighting not in ("none", "log_inverse"):
             raise ValueError(f"class_weighting must be 'none' or 'log_inverse', got {self.class_weighting!r}")
+        if not self.class_weight_power >= 0:  # NaN fails too
+            raise ValueError(f"class_weight_power must be >= 0, got {self.class_weight_power}")
         if self.lovasz_weight < 0:
             raise ValueError(f"lovasz_weight must be >= 0, got {self.lovasz_weight}")
         if self.num_classes < 2:
