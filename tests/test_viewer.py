@@ -8,7 +8,6 @@ import base64
 import html.parser
 import io
 import json
-import shutil
 import time
 from pathlib import Path
 
@@ -323,29 +322,16 @@ def test_checkpoint_mode_runs_the_model_on_the_validation_split(tmp_path):
 # ------------------------------------------------------------------------------------ in a real browser
 
 
-def _browser_paths():
-    chrome = next((shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome") if shutil.which(n)), None)
-    return chrome, shutil.which("chromedriver")
-
-
 @pytest.fixture(scope="module")
 def browser():
-    chrome, driver_path = _browser_paths()
-    if chrome is None or driver_path is None:
-        pytest.skip("no headless browser: install chromium and chromium-driver (apt-get install -y chromium chromium-driver, "
-                    "as .ci/run does) to test the viewer page in a browser")
-    webdriver = pytest.importorskip("selenium.webdriver", reason="selenium is not installed (pip install -e '.[dev]')")
-    from selenium.webdriver.chrome.service import Service
+    """The headless chromium of ``python -m h3o.viz.viewer_shot``, its page area 900 x 600."""
+    pytest.importorskip("selenium.webdriver", reason="selenium is not installed (pip install -e '.[dev]')")
+    from h3o.viz.viewer_shot import ShotError, open_browser
 
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = chrome
-    # software WebGL (SwiftShader), so every machine draws the same pixels, GPU or not
-    for a in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--window-size=900,600", "--use-angle=swiftshader",
-              "--enable-unsafe-swiftshader", "--disable-extensions", "--mute-audio"):
-        opts.add_argument(a)
-    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    d = webdriver.Chrome(options=opts, service=Service(driver_path))
-    d.set_script_timeout(60)
+    try:
+        d = open_browser((900, 600))
+    except ShotError as e:
+        pytest.skip(f"no headless browser ({e}; .ci/run installs them) to test the viewer page in a browser")
     yield d
     d.quit()
 
@@ -452,3 +438,25 @@ def test_orbit_and_reset_view(page):
     assert (np.abs(moved.astype(int) - home).sum(-1) > 30).mean() > 0.05
     click(page, "reset-view")
     np.testing.assert_array_equal(shot(page), home)
+
+
+def test_viewer_shot_command_writes_the_layer_asked_for(browser, tmp_path, capsys):
+    """``python -m h3o.viz.viewer_shot``: a PNG of exactly the size asked for, showing the layer asked for (the
+    error layer's missed and false-occupied colours, the ground-truth layer its road), and clear errors for a
+    missing page."""
+    from h3o.viz.viewer_shot import main as shot_main
+
+    _, _, _, payload = small_scene()
+    page_path = write_viewer(tmp_path / "tiny.html", payload)
+    for layer in ("err", "gt"):
+        assert shot_main([str(page_path), "--out", str(tmp_path / f"{layer}.png"), "--layer", layer, "--size", "640", "400"]) == 0
+    err = np.asarray(Image.open(tmp_path / "err.png").convert("RGB"))
+    gt = np.asarray(Image.open(tmp_path / "gt.png").convert("RGB"))
+    assert err.shape == gt.shape == (400, 640, 3)
+    assert share(err, ERROR_RGB[3]) > 0.002 and share(err, ERROR_RGB[2]) > 0.002
+    # the ground truth: its road, and of the missed colour only the legend's swatch
+    assert share(gt, ERROR_RGB[3]) < share(err, ERROR_RGB[3]) / 10 and share(gt, OCC3D_PALETTE[ROAD]) > 0.05
+    with pytest.raises(SystemExit):
+        shot_main([str(tmp_path / "absent.html"), "--out", str(tmp_path / "x.png")])
+    assert "absent.html: no such page" in capsys.readouterr().err
+    assert not (tmp_path / "x.png").exists()
