@@ -160,6 +160,20 @@ def test_a_finding_on_one_class_reads_its_iou():
         paired_values(Finding("gain", "a", "b", "l", "iou_cat"), scores, [0])
 
 
+def test_a_finding_over_the_shared_classes_leaves_out_a_class_one_run_does_not_score():
+    """``miou_shared``: seed 0, a scores car 40, bus NaN (none predicted, none in the GT), road 80; b car 34, bus 0,
+    road 82: over car and road a 60 against b 58, +2 (the plain mIoU says 60 against 38.67); seed 1 shares no class."""
+    from h3o.sweeps.findings import paired_values, shared_mious
+    from h3o.sweeps.plan import Finding
+
+    a0 = {"miou": 60.0, "per_class_iou": {"car": 40.0, "bus": float("nan"), "road": 80.0}}
+    b0 = {"miou": 116 / 3, "per_class_iou": {"car": 34.0, "bus": 0.0, "road": 82.0}}
+    assert shared_mious(a0, b0) == (60.0, 58.0)
+    scores = {("a", 0): a0, ("b", 0): b0, ("a", 1): {"per_class_iou": {"car": float("nan")}}, ("b", 1): {"per_class_iou": {"car": 3.0}}}
+    assert paired_values(Finding("gain", "a", "b", "l", "miou_shared"), scores, [0, 1, 2]) == [(0, 2.0)]
+    assert paired_values(Finding("gain", "a", "b", "l", "miou"), scores, [0]) == [(0, pytest.approx(60 - 116 / 3))]
+
+
 def test_docs_findings_blocks_equal_the_generator_output():
     from h3o.sweeps.findings import KIND, findings_block, read_scores
     from h3o.sweeps.plan import load_sweep

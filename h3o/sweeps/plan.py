@@ -59,8 +59,12 @@ class Sweep:
 
 
 FINDING_KINDS = ("gain", "share")
-FINDING_METRICS = {"miou": "mIoU", "rayiou": "RayIoU", "fscore": "F-score", "precision": "precision", "recall": "recall"}
-"""The results.json scores a finding may compare, besides ``iou_<class>`` (a class's IoU), and their titles."""
+FINDING_METRICS = {"miou": "mIoU", "rayiou": "RayIoU", "fscore": "F-score", "precision": "precision", "recall": "recall",
+                   "miou_shared": "mIoU over shared classes"}
+"""The scores a finding may compare, besides ``iou_<class>`` (a class's IoU), and their titles: results.json's
+own, and ``miou_shared``, each run's mean IoU over the classes whose IoU both runs of the pair define
+(``h3o.sweeps.findings.shared_mious``): a class one run leaves out of its mIoU (no voxel of it predicted nor in
+the ground truth) then does not move the comparison."""
 
 
 @dataclass
