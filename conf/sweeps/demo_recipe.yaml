@@ -45,4 +45,8 @@ findings:
   - {gain: stride4_cw0.5, over: stride4, metric: precision, label: "at stride 4, tempered class weights: occupancy precision"}
   - {gain: stride4_cw0.5, over: stride4, metric: iou_car, label: "at stride 4, tempered class weights: car IoU"}
   - {gain: stride4_cw0.5, over: stride4, metric: miou_shared, label: "at stride 4, tempered class weights: mIoU over the classes both runs score"}
+  - {gain: stride4_cw0.5, over: stride4, metric: rayiou, label: "at stride 4, tempered class weights: RayIoU"}
+  - {gain: stride4_cw0.5, over: stride4, metric: fscore, label: "at stride 4, tempered class weights: F-score"}
   - {gain: stride4_lr4e-3, over: stride4, label: "at stride 4: peak learning rate 4e-3 instead of 2e-3"}
+  - {gain: stride4_lr4e-3, over: stride4, metric: iou_car, label: "at stride 4, peak rate 4e-3: car IoU"}
+  - {gain: stride4_lr4e-3, over: stride4, metric: rayiou, label: "at stride 4, peak rate 4e-3: RayIoU"}
