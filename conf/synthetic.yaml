@@ -43,7 +43,8 @@ model:
     semantics: {weight: 0.05, from_occupancy: true}
     normals: {weight: 0.05}
 optim:
-  lr: 2.0e-3
+  # peak rate 4e-3: above 2e-3 in mIoU at stride 4 on each of 3 seeds (conf/sweeps/demo_recipe.yaml, docs/SWEEPS.md)
+  lr: 4.0e-3
   weight_decay: 0.01
   warmup_steps: 40
 trainer:

@@ -1,5 +1,5 @@
-# The CPU demo's recipe, one change at a time: the base is conf/synthetic.yaml with stride-8 image features,
-# the stride4 arm the demo as it ships; its length follows the CPU (trainer.by_precision: 7 epochs = 448
+# The CPU demo's recipe, one change at a time: the base is conf/synthetic.yaml with stride-8 image features and
+# peak rate 2e-3, the stride4_lr4e-3 arm the demo as it ships; its length follows the CPU (trainer.by_precision: 7 epochs = 448
 # updates in fp32, 16 epochs = 1024 in bf16-mixed), 3 seeds: a weight average for evaluation
 # (optim.ema_decay 0.99: about the last 100 updates), a shorter warm-up (10 updates against 40), a higher peak
 # rate (4e-3 against 2e-3), batch 4 (the same samples in half the updates), no class weighting (the demo
@@ -12,11 +12,12 @@
 name: demo_recipe
 description: >
   The CPU demo's recipe at stride-8 features against one change each: weight average, shorter warm-up,
-  higher peak rate, batch 4, no class weighting, stride-4 features (the demo as it ships); on stride 4,
-  tempered class weights and the higher peak rate; the demo's own length on each CPU.
+  higher peak rate, batch 4, no class weighting, stride-4 features; on stride 4, tempered class weights and
+  the higher peak rate (the demo as it ships); the demo's own length on each CPU.
 base: [conf/synthetic.yaml]
 overrides:
-  - model.backbone.stride=8  # the base recipe reads stride-8 features; the stride4 arm is the demo as it ships
+  - model.backbone.stride=8  # the base recipe: stride-8 features and peak rate 2e-3; stride4_lr4e-3 is the demo as it ships
+  - optim.lr=2.0e-3
   - trainer.progress_bar=false
 seeds: [0, 1, 2]
 out_dir: runs/sweeps/demo_recipe
