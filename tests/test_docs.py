@@ -136,11 +136,15 @@ QUOTES = {
              "driveable_surface", "other_flat", "sidewalk", "terrain", "manmade", "vegetation", "car", "truck",
              "construction_vehicle", "motorcycle", "barrier", "others", "pedestrian", "bicycle", "traffic_cone", "bus")]),
         (r"peak memory N GB", ["results.peak_mem_bytes/1e9"]),
+        (r"fp32, 7 epochs:\nN mIoU, the README's demo", ["results.miou"], "docs/SWEEPS.md"),
         (r"\| trivial baseline: one class per height, fitted on the training labels \| N \|", ["results.baseline.miou"]),
         (r"Precision N, recall N", ["results.precision", "results.recall"]),
         (r"depth AbsRel N, RMSE N m, δ<1.25 N %; 2D semantic mIoU N; normals\s+N° mean angle, N % within 30°",
          [f"results.reconstruction.{k}" for k in ("depth_abs_rel", "depth_rmse", "depth_delta1", "semantics_miou",
                                                   "normals_mean_angle_deg", "normals_within_30deg")]),
+    ],
+    "docs/results/bench/amd_epyc_demo_step_after_demo.json": [
+        (r"timed the demo's step with its heads at N s", ["train.train_step_s_aux"]),
     ],
     "docs/results/runs/synthetic_demo_evaluate.json": [
         (r"N correct,\n  N of another occupied class, N false occupied and N missed",
@@ -173,6 +177,7 @@ QUOTES = {
         (r"\| 3D loss only \| N s \| N s \|\n", ["train_baseline.train_step_s_3d", "train.train_step_s_3d"], "docs/EFFICIENCY.md"),
         (r"\| with the three heads, 1024 rays a sample \| N s \| N s \|\n",
          ["train_baseline.train_step_s_aux", "train.train_step_s_aux"], "docs/EFFICIENCY.md"),
+        (r"where the same command on the same kind of VM had timed\n  N s", ["train.train_step_s_aux"]),
     ],
     "docs/results/bench/amd_epyc_demo_step_rall.json": [
         (r"renders N\nrays for the batch and took N s against N s for the 3D-only step: N×",
