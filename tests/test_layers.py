@@ -24,7 +24,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "h3o"
 COMMANDS = {
     "h3o.bench.__main__", "h3o.bench.gpu_check", "h3o.bench.ort_session", "h3o.bench.worker", "h3o.data.nuscenes.__main__", "h3o.data.semantickitti",
     "h3o.data.synthetic.__main__", "h3o.diagnostics", "h3o.evaluate", "h3o.export", "h3o.fit", "h3o.predict",
-    "h3o.label_efficiency", "h3o.oracle", "h3o.publish", "h3o.sweep", "h3o.view",
+    "h3o.label_efficiency", "h3o.oracle", "h3o.publish", "h3o.sweep", "h3o.view", "h3o.viz.viewer_shot",
 }
 """The command modules (``python -m <module>``); each parses arguments and calls library modules."""
 
@@ -40,6 +40,8 @@ DEFERRED = {
     ("h3o.eval.validate", "h3o.viz.model_figures"): "matplotlib, only for evaluate --viz",
     ("h3o.viz.curves", "matplotlib"): "only to draw",
     ("h3o.viz.curves", "matplotlib.pyplot"): "only to draw (after matplotlib.use('Agg'))",
+    ("h3o.viz.viewer_shot", "selenium"): "the browser driver, a dev extra, only to take a picture",
+    ("h3o.viz.viewer_shot", "selenium.webdriver.chrome.service"): "the browser driver, only to take a picture",
     ("h3o.train.compile", "torch._dynamo"): "the compiler stack, only when trainer.compile names a stage",
 }
 """(module, imported module) -> why the import waits until a function runs."""

@@ -37,7 +37,10 @@ def find_browser() -> tuple[str, str]:
 def open_browser(size: tuple[int, int] = (1200, 720)):
     """A headless chromium WebDriver whose page area is ``size`` (width, height) pixels, with software WebGL."""
     try:
+        # deferred: the browser driver (a dev extra) loads only to take a picture
         from selenium import webdriver
+
+        # deferred: the same driver's service, only to take a picture
         from selenium.webdriver.chrome.service import Service
     except ImportError as e:
         raise ShotError("selenium is not installed (pip install -e '.[dev]')") from e
