@@ -350,7 +350,9 @@ def page(browser, tmp_path_factory):
 
 def settle(d):
     """Wait until the frame of the last change has been drawn."""
-    d.execute_async_script("const done = arguments[arguments.length - 1]; requestAnimationFrame(() => requestAnimationFrame(() => done()));")
+    from h3o.viz.viewer_shot import next_frame
+
+    next_frame(d)
 
 
 def shot(d) -> np.ndarray:

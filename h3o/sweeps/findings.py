@@ -47,14 +47,17 @@ def metric_value(results: dict, metric: str):
     return results.get(metric)
 
 
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and math.isfinite(v)
+
+
 def shared_mious(a: dict, b: dict) -> tuple[float | None, float | None]:
     """Each run's mean IoU over the classes that both runs' ``per_class_iou`` hold as finite numbers
     (``miou_shared``); (None, None) when a run has no per-class IoUs or they share no class."""
     pa, pb = a.get("per_class_iou"), b.get("per_class_iou")
     if not isinstance(pa, dict) or not isinstance(pb, dict):
         return None, None
-    finite = lambda v: isinstance(v, (int, float)) and math.isfinite(v)  # noqa: E731
-    shared = [c for c in pa if c in pb and finite(pa[c]) and finite(pb[c])]
+    shared = [c for c in pa if c in pb and _finite(pa[c]) and _finite(pb[c])]
     if not shared:
         return None, None
     return sum(pa[c] for c in shared) / len(shared), sum(pb[c] for c in shared) / len(shared)
@@ -68,7 +71,7 @@ def paired_values(f: Finding, scores: dict[tuple[str, int], dict], seeds: list[i
     for seed in seeds:
         ra, rb = scores.get((f.a, seed), {}), scores.get((f.b, seed), {})
         a, b = shared_mious(ra, rb) if f.metric == "miou_shared" else (metric_value(r, f.metric) for r in (ra, rb))
-        if not all(isinstance(x, (int, float)) and math.isfinite(x) for x in (a, b)):
+        if not (_finite(a) and _finite(b)):
             continue
         if f.kind == "gain":
             out.append((seed, float(a) - float(b)))

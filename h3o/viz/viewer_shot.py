@@ -59,8 +59,8 @@ def open_browser(size: tuple[int, int] = (1200, 720)):
     return d
 
 
-def wait_drawn(d, timeout_s: float = 60.0) -> None:
-    """Wait until the page reports it is ready, then for the frame after the last change."""
+def wait_ready(d, timeout_s: float = 60.0) -> None:
+    """Wait until the page reports it is ready; raises ShotError on a timeout or on errors the page reported."""
     deadline = time.time() + timeout_s
     while not d.execute_script("return document.documentElement.dataset.h3oReady"):
         if time.time() > deadline:
@@ -69,7 +69,17 @@ def wait_drawn(d, timeout_s: float = 60.0) -> None:
     errors = d.execute_script("return window.h3oErrors || []")
     if errors:
         raise ShotError(f"the page reported errors: {errors}")
+
+
+def next_frame(d) -> None:
+    """Wait until the frame of the last change has been drawn."""
     d.execute_async_script("const done = arguments[arguments.length - 1]; requestAnimationFrame(() => requestAnimationFrame(() => done()));")
+
+
+def wait_drawn(d, timeout_s: float = 60.0) -> None:
+    """Wait until the page reports it is ready, then for the frame after the last change."""
+    wait_ready(d, timeout_s)
+    next_frame(d)
 
 
 def shoot(d, page: Path, layer: str = "err") -> bytes:
