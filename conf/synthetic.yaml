@@ -32,6 +32,9 @@ model:
   backbone: {name: resnet18, out_indices: [1, 2, 3], channels: 32, stride: 4}
   occ_head: {channels: 32, num_blocks: 1, coarse_blocks: 2}
   class_weighting: log_inverse
+  # the log-inverse weights to the power 0.75: car IoU up by about 4 and a third fewer false-occupied voxels on
+  # each of 3 seeds, mIoU unchanged, RayIoU down by about 1 (conf/sweeps/demo_recipe.yaml, docs/SWEEPS.md)
+  class_weight_power: 0.75
   lovasz_weight: 1.0
   lifter: {append_coords: true}
   # initial_density 0.3 /m: the start that left the fog in every seed without 3D labels and

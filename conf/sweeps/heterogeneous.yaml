@@ -18,6 +18,7 @@ base: [conf/synthetic.yaml]
 overrides:
   - model.backbone.stride=8  # every run of this sweep read stride-8 image features
   - optim.lr=2.0e-3  # and trained at peak rate 2e-3
+  - model.class_weight_power=1.0  # with the class weights at full strength
   - trainer.max_epochs=8
   - trainer.check_val_every_n_epoch=8
   - trainer.log_every_n_steps=8
