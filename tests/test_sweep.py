@@ -46,6 +46,27 @@ def test_every_shipped_sweep_file_validates(tmp_path):
         assert len(runs) == len(sweep.variants) >= 2 and len({r.run_dir for r in runs}) == len(runs)
 
 
+def test_every_published_record_matches_its_sweeps_config_now(tmp_path):
+    """A change to a shared config (``conf/synthetic.yaml``, a schema default) must leave every published run
+    record describing the run its sweep file plans now; otherwise ``--publish`` silently drops it and the next
+    sweep trains it again. Each sweep pins what its records trained with where the demo moved on."""
+    from h3o.sweeps.records import config_stale
+
+    checked = 0
+    for f in sorted((REPO / "conf/sweeps").glob("*.yaml")):
+        sweep = load_sweep(f)
+        records = records_dir(REPO, sweep.name)
+        if not records.is_dir():
+            continue
+        for run in plan_runs(sweep, tmp_path / f.stem):
+            path = records / f"{run.run_dir.name}.json"
+            if path.is_file():
+                stale = config_stale(json.loads(path.read_text())["config"], run.cfg)
+                assert not stale, f"{path.relative_to(REPO)} no longer matches {f.name}: {stale[:5]}"
+                checked += 1
+    assert checked >= 100  # the four published sweeps hold over 150 records
+
+
 def test_runs_are_planned_seed_major(tmp_path):
     """Every variant at the first seed before any at the next: a sweep stopped part-way has compared
     all variants at the same seeds."""
