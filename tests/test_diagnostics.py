@@ -99,8 +99,9 @@ def test_a_checkpoint_is_diagnosed_under_the_commands_loss_weights(tmp_path):
 
 
 def test_the_command_diagnoses_the_objective_fit_trains(tmp_path, monkeypatch, capsys):
-    """``model.class_weighting: log_inverse``: the module diagnosed carries the class weights fit computes
-    (it was built without them, so its 3D loss was not the trained one)."""
+    """``model.class_weighting: log_inverse``: the module diagnosed carries the class weights fit computes,
+    tempered by the config's ``model.class_weight_power`` (it was built without them, so its 3D loss was not
+    the trained one)."""
     from pathlib import Path
 
     from test_trust import make_dataset, overrides
@@ -116,7 +117,8 @@ def test_the_command_diagnoses_the_objective_fit_trains(tmp_path, monkeypatch, c
     seen, shares = [], diagnostics.feature_gradient_shares
     monkeypatch.setattr(diagnostics, "feature_gradient_shares", lambda module, batch: (seen.append(module), shares(module, batch))[1])
     assert diagnostics.main(argv) == 0
-    expected, _ = log_inverse_class_weights(to_object(load_config(["conf/synthetic.yaml"], argv[2:-2])).data)
+    cfg = to_object(load_config(["conf/synthetic.yaml"], argv[2:-2]))
+    expected, _ = log_inverse_class_weights(cfg.data, power=float(cfg.model.class_weight_power))
     assert len(seen) == 1 and seen[0].class_weights is not None
     assert seen[0].class_weights.tolist() == pytest.approx(expected) and len(set(expected)) > 1
     out = capsys.readouterr().out
