@@ -35,36 +35,34 @@ def tiny_sweep(root, variants: dict, seeds=(0,)) -> Sweep:
 
 
 def test_every_shipped_sweep_file_validates(tmp_path):
-    """Every variant's config loads (at the file's first seed: the seeds differ in ``seed`` only)."""
+    """Every variant's config loads (at the file's first seed: the seeds differ in ``seed`` only), and every
+    published run record still describes the run its sweep file plans now: a change to a shared config
+    (``conf/synthetic.yaml``, a schema default) would otherwise drop records from ``--publish`` silently, and
+    the next sweep would train them again. Each sweep pins what its records trained with where the demo moved on."""
     from dataclasses import replace
+
+    from omegaconf import OmegaConf
+
+    from h3o.sweeps.records import config_stale
 
     files = sorted((REPO / "conf/sweeps").glob("*.yaml"))
     assert {f.stem for f in files} >= {"aux_ablation", "step_ablation", "heterogeneous", "label_efficiency"}
+    checked = 0
     for f in files:
         sweep = load_sweep(f)
         runs = plan_runs(replace(sweep, seeds=sweep.seeds[:1]), tmp_path / f.stem)
         assert len(runs) == len(sweep.variants) >= 2 and len({r.run_dir for r in runs}) == len(runs)
-
-
-def test_every_published_record_matches_its_sweeps_config_now(tmp_path):
-    """A change to a shared config (``conf/synthetic.yaml``, a schema default) must leave every published run
-    record describing the run its sweep file plans now; otherwise ``--publish`` silently drops it and the next
-    sweep trains it again. Each sweep pins what its records trained with where the demo moved on."""
-    from h3o.sweeps.records import config_stale
-
-    checked = 0
-    for f in sorted((REPO / "conf/sweeps").glob("*.yaml")):
-        sweep = load_sweep(f)
         records = records_dir(REPO, sweep.name)
-        if not records.is_dir():
-            continue
-        for run in plan_runs(sweep, tmp_path / f.stem):
-            path = records / f"{run.run_dir.name}.json"
-            if path.is_file():
-                stale = config_stale(json.loads(path.read_text())["config"], run.cfg)
-                assert not stale, f"{path.relative_to(REPO)} no longer matches {f.name}: {stale[:5]}"
-                checked += 1
-    assert checked >= 100  # the four published sweeps hold over 150 records
+        for run in runs:
+            plain = OmegaConf.to_container(run.cfg, resolve=True)
+            for seed in sweep.seeds:
+                path = records / f"{run.variant}-seed{seed}.json"
+                if path.is_file():
+                    planned = {**plain, "seed": seed}
+                    stale = config_stale(json.loads(path.read_text())["config"], planned)
+                    assert not stale, f"{path.relative_to(REPO)} no longer matches {f.name}: {stale[:5]}"
+                    checked += 1
+    assert checked >= 150  # the published sweeps hold 183 records
 
 
 def test_runs_are_planned_seed_major(tmp_path):
