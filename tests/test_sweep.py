@@ -9,7 +9,7 @@ import pytest
 
 from h3o.sweep import main
 from h3o.sweeps.execute import run_sweep, stale_keys
-from h3o.sweeps.plan import Run, Sweep, SweepError, load_sweep, parse_sweep, plan_runs
+from h3o.sweeps.plan import Run, Sweep, SweepError, load_sweep, parse_sweep, plan_runs, run_name
 from h3o.sweeps.records import find_any_record, find_record, make_record, records_dir, write_records
 from h3o.sweeps.stats import aggregate, mean_std
 from h3o.sweeps.tables import markdown_table
@@ -56,7 +56,7 @@ def test_every_shipped_sweep_file_validates(tmp_path):
         for run in runs:
             plain = OmegaConf.to_container(run.cfg, resolve=True)
             for seed in sweep.seeds:
-                path = records / f"{run.variant}-seed{seed}.json"
+                path = records / f"{run_name(run.variant, seed)}.json"
                 if path.is_file():
                     planned = {**plain, "seed": seed}
                     stale = config_stale(json.loads(path.read_text())["config"], planned)
@@ -334,7 +334,7 @@ def _fake_run(variant, seed, miou, car, status="done", error=""):
         "train_time_s": 10.0 * (seed + 1), "peak_mem_bytes": 2**20 * 100, "baseline": {"miou": 5.0},
         "skipped_steps": 3 * seed,
     }
-    return Run(variant, seed, Path(f"/x/{variant}-seed{seed}"), None, status=status, error=error, results=res)
+    return Run(variant, seed, Path("/x") / run_name(variant, seed), None, status=status, error=error, results=res)
 
 
 def test_mean_std_known_numbers():

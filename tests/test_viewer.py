@@ -348,15 +348,10 @@ def page(browser, tmp_path_factory):
     return browser
 
 
-def settle(d):
-    """Wait until the frame of the last change has been drawn."""
+def shot(d) -> np.ndarray:
     from h3o.viz.viewer_shot import next_frame
 
-    next_frame(d)
-
-
-def shot(d) -> np.ndarray:
-    settle(d)
+    next_frame(d)  # the frame of the last change drawn
     png = d.find_element("css selector", "#view canvas").screenshot_as_png
     return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
 

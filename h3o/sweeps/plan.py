@@ -216,6 +216,11 @@ def load_sweep(path: str | Path) -> Sweep:
     return parse_sweep(data, default_name=p.stem)
 
 
+def run_name(variant: str, seed: int) -> str:
+    """The name of a sweep run: its folder under ``<out_dir>/runs`` and its record ``<name>.json``."""
+    return f"{variant}-seed{seed}"
+
+
 def plan_runs(sweep: Sweep, out_dir: str | Path | None = None) -> list[Run]:
     """Every (variant, seed) run with its validated config, in seed-major order (every variant at
     the first seed, then at the next, ...): a sweep stopped part-way has compared every variant at
@@ -230,7 +235,7 @@ def plan_runs(sweep: Sweep, out_dir: str | Path | None = None) -> list[Run]:
     runs, problems = [], []
     for v in sweep.variants:
         for seed in sweep.seeds:
-            name = f"{v.name}-seed{seed}"
+            name = run_name(v.name, seed)
             extra = [f"out_dir={out / 'runs'}", f"name={name}", f"seed={seed}"]
             try:
                 cfg = load_config(sweep.base + v.conf, sweep.overrides + v.overrides + extra)
