@@ -7,6 +7,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from h3o.model.conv3d import WEIGHT_GRADS, Conv3d
+
 
 @dataclass
 class OccHeadConfig:
@@ -23,14 +25,24 @@ class OccHeadConfig:
     tells where along a camera ray the surface is. Needs even grid dimensions."""
     channels_last: bool = True
     """Run the 3D convolutions in channels_last_3d (faster on CPU and on tensor cores)."""
+    weight_grad: str = "auto"
+    """How training computes the weight gradient of the 3x3x3 convolutions (``h3o.model.conv3d``): 'auto'
+    (as 2D weight gradients over depth slices where that is measured faster: fp32 on CPU, where oneDNN
+    computes a 3D weight gradient as im2col and a GEMM; PyTorch's own elsewhere), 'onednn' (PyTorch's own
+    everywhere), 'depth_slices' (everywhere). The values are the same up to float rounding."""
+
+    def check(self) -> None:
+        """Value checks run when the config is loaded (``h3o.core.structured.check_values``)."""
+        if self.weight_grad not in WEIGHT_GRADS:
+            raise ValueError(f"weight_grad must be one of {WEIGHT_GRADS}, got {self.weight_grad!r}")
 
 
 class ResBlock3d(nn.Module):
-    def __init__(self, c: int):
+    def __init__(self, c: int, weight_grad: str = "auto"):
         super().__init__()
-        self.conv1 = nn.Conv3d(c, c, 3, padding=1, bias=False)
+        self.conv1 = Conv3d(c, c, 3, padding=1, bias=False, weight_grad=weight_grad)
         self.bn1 = nn.BatchNorm3d(c)
-        self.conv2 = nn.Conv3d(c, c, 3, padding=1, bias=False)
+        self.conv2 = Conv3d(c, c, 3, padding=1, bias=False, weight_grad=weight_grad)
         self.bn2 = nn.BatchNorm3d(c)
         self.act = nn.ReLU(inplace=True)
 
@@ -45,14 +57,14 @@ class OccHead(nn.Module):
     def __init__(self, cfg: OccHeadConfig, in_channels: int, num_classes: int):
         super().__init__()
         self.cfg = cfg
-        c = cfg.channels
+        c, wg = cfg.channels, cfg.weight_grad
         self.stem = nn.Sequential(nn.Conv3d(in_channels, c, 1, bias=False), nn.BatchNorm3d(c), nn.ReLU(inplace=True))
-        self.blocks = nn.Sequential(*[ResBlock3d(c) for _ in range(cfg.num_blocks)])
+        self.blocks = nn.Sequential(*[ResBlock3d(c, wg) for _ in range(cfg.num_blocks)])
         self.coarse = None
         if cfg.coarse_blocks > 0:
             self.coarse = nn.Sequential(
-                nn.Conv3d(c, 2 * c, 3, stride=2, padding=1, bias=False), nn.BatchNorm3d(2 * c), nn.ReLU(inplace=True),
-                *[ResBlock3d(2 * c) for _ in range(cfg.coarse_blocks)],
+                Conv3d(c, 2 * c, 3, stride=2, padding=1, bias=False, weight_grad=wg), nn.BatchNorm3d(2 * c), nn.ReLU(inplace=True),
+                *[ResBlock3d(2 * c, wg) for _ in range(cfg.coarse_blocks)],
                 nn.ConvTranspose3d(2 * c, c, 2, stride=2, bias=False), nn.BatchNorm3d(c),
             )
         self.classifier = nn.Conv3d(c, num_classes, 1)
