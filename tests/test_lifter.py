@@ -5,6 +5,10 @@ import torch
 from h3o.core.geometry import project_points, scale_intrinsics
 from h3o.model.lifter import Lifter, LifterConfig, lift_features, masked_view_mean
 
+# the three ways lift_features reads the features: every camera for every point, the visible pairs
+# through grid_sample, the visible pairs as one sparse matrix product
+MODES = {"dense": {"sparse": False}, "pairs_grid_sample": {"sparse": True}, "pairs_stencil": {"sparse": True, "stencil": True}}
+
 CAMS = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"]
 
 
@@ -17,7 +21,8 @@ def rig(meta, n, h, w):
 
 @pytest.mark.parametrize("n", [1, 6])
 @pytest.mark.parametrize("b", [1, 2])
-def test_constant_features_give_mean_over_seeing_cameras(nusc_sample, n, b):
+@pytest.mark.parametrize("mode", MODES)
+def test_constant_features_give_mean_over_seeing_cameras(nusc_sample, n, b, mode):
     meta, _ = nusc_sample
     h, w, C = 9, 16, 3
     T, K = rig(meta, n, h, w)
@@ -25,7 +30,7 @@ def test_constant_features_give_mean_over_seeing_cameras(nusc_sample, n, b):
     vals = torch.tensor([[10.0 * j + i + 1 for i in range(n)] for j in range(b)])
     feats = vals.view(b, n, 1, 1, 1).expand(b, n, C, h, w).contiguous()
     pts = torch.rand(3000, 3) * torch.tensor([80.0, 80.0, 6.4]) - torch.tensor([40.0, 40.0, 1.0])
-    vol, count = lift_features(feats, T.expand(b, n, 4, 4), K.expand(b, n, 3, 3), pts, chunk=1000)
+    vol, count = lift_features(feats, T.expand(b, n, 4, 4), K.expand(b, n, 3, 3), pts, chunk=1000, **MODES[mode])
     assert vol.shape == (b, C, 3000) and count.shape == (b, 3000)
     # reference: loop over cameras and points
     for j in range(b):
@@ -42,8 +47,10 @@ def test_constant_features_give_mean_over_seeing_cameras(nusc_sample, n, b):
         assert (count >= 2).any() and (count == 0).any()
 
 
-def test_bilinear_sampling_known_value():
-    """A feature map equal to its column index u samples to exactly the projected u."""
+@pytest.mark.parametrize("mode", MODES)
+def test_bilinear_sampling_known_value(mode):
+    """A feature map equal to its column index u samples to exactly the projected u, one equal to its row
+    index v to the projected v."""
     h, w = 8, 12
     T = torch.eye(4)
     T[:3, :3] = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -51,14 +58,16 @@ def test_bilinear_sampling_known_value():
     u = torch.arange(w, dtype=torch.float32).view(1, 1, 1, 1, w).expand(1, 1, 1, h, w)
     pts = torch.tensor([[10.0, 0.3, 0.1], [5.0, -2.0, 0.5], [8.0, 4.0, -1.0]])
     uv, valid = project_points(pts, T[None], K[None], (h, w))
-    vol, count = lift_features(u.contiguous(), T.view(1, 1, 4, 4), K.view(1, 1, 3, 3), pts)
+    v = torch.arange(h, dtype=torch.float32).view(1, 1, 1, h, 1).expand(1, 1, 1, h, w)
+    vol, count = lift_features(torch.cat([u, v], 2).contiguous(), T.view(1, 1, 4, 4), K.view(1, 1, 3, 3), pts, **MODES[mode])
     assert valid.all()
     assert torch.allclose(vol[0, 0], uv[0, :, 0].clamp(0, w - 1), atol=1e-4)
+    assert torch.allclose(vol[0, 1], uv[0, :, 1].clamp(0, h - 1), atol=1e-4)
 
 
-@pytest.mark.parametrize("sparse,chunk", [(True, 0), (False, 0), (False, 1000)])
+@pytest.mark.parametrize("mode,chunk", [("pairs_grid_sample", 0), ("pairs_stencil", 0), ("dense", 0), ("dense", 1000)])
 @pytest.mark.parametrize("autocast", [True, False])
-def test_bf16_features_are_sampled_at_fp32_positions(nusc_sample, sparse, chunk, autocast):
+def test_bf16_features_are_sampled_at_fp32_positions(nusc_sample, mode, chunk, autocast):
     """bf16 features (the backbone's output under bf16 autocast) are read at the projection's fp32
     pixel positions: a feature map equal to its column index u lifts to the projected u. The sparse
     path tiles B*N maps side by side (x up to 264 here), where bf16 positions were off by 1-2 pixels;
@@ -70,7 +79,7 @@ def test_bf16_features_are_sampled_at_fp32_positions(nusc_sample, sparse, chunk,
     u = torch.arange(w, dtype=torch.bfloat16).view(1, 1, 1, 1, w).expand(b, n, 1, h, w).contiguous()  # exact in bf16
     pts = torch.rand(3000, 3) * torch.tensor([80.0, 80.0, 6.4]) - torch.tensor([40.0, 40.0, 1.0])
     with torch.autocast("cpu", torch.bfloat16, enabled=autocast):
-        vol, count = lift_features(u, T, K, pts, chunk=chunk, sparse=sparse)
+        vol, count = lift_features(u, T, K, pts, chunk=chunk, **MODES[mode])
     uv, valid = project_points(pts.expand(b, -1, -1), T, K, (h, w))  # (B, N, P, 2), (B, N, P)
     ucl = uv[..., 0].clamp(0, w - 1)
     expect = (ucl * valid).sum(1) / valid.sum(1).clamp(min=1)  # mean over the seeing cameras: (B, P)
@@ -80,14 +89,14 @@ def test_bf16_features_are_sampled_at_fp32_positions(nusc_sample, sparse, chunk,
     assert (vol[:, 0][seen] - expect[seen]).abs().max() < 1e-3
 
 
-@pytest.mark.parametrize("sparse", [True, False])
-def test_float64_features_stay_float64_with_float32_cameras(nusc_sample, sparse):
+@pytest.mark.parametrize("mode", MODES)
+def test_float64_features_stay_float64_with_float32_cameras(nusc_sample, mode):
     meta, _ = nusc_sample
     T, K = rig(meta, 6, 9, 16)
     feats = torch.randn(1, 6, 3, 9, 16, dtype=torch.float64)
     pts = torch.rand(2000, 3) * torch.tensor([80.0, 80.0, 6.4]) - torch.tensor([40.0, 40.0, 1.0])
-    vol, _ = lift_features(feats, T[None], K[None], pts, chunk=700, sparse=sparse)
-    ref, _ = lift_features(feats.float(), T[None], K[None], pts, chunk=700, sparse=sparse)
+    vol, _ = lift_features(feats, T[None], K[None], pts, chunk=700, **MODES[mode])
+    ref, _ = lift_features(feats.float(), T[None], K[None], pts, chunk=700, **MODES[mode])
     assert vol.dtype == torch.float64 and torch.allclose(vol.float(), ref, atol=1e-4)  # ref: fp32 rounding
 
 
@@ -130,24 +139,53 @@ def test_lifter_module_shapes_and_errors(nusc_sample):
 
 
 @pytest.mark.parametrize("b", [1, 2])
-def test_sparse_pairs_equal_dense(nusc_sample, b):
+@pytest.mark.parametrize("mode", ["pairs_grid_sample", "pairs_stencil"])
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_sparse_pairs_equal_dense(nusc_sample, b, mode, channels_last):
+    """Values and feature gradients of the visible-pair paths against every camera for every point, in
+    float64 (so only a wrong term can differ), with the backbone's channels-last maps too."""
     meta, _ = nusc_sample
     T, K = rig(meta, 6, 9, 16)
-    feats = torch.randn(b, 6, 5, 9, 16)
-    pts = torch.rand(4000, 3) * torch.tensor([80.0, 80.0, 6.4]) - torch.tensor([40.0, 40.0, 1.0])
-    args = (feats, T.expand(b, 6, 4, 4), K.expand(b, 6, 3, 3), pts)
+    feats = torch.randn(b * 6, 5, 9, 16, dtype=torch.float64)
+    if channels_last:
+        feats = feats.contiguous(memory_format=torch.channels_last)
+    feats = feats.view(b, 6, 5, 9, 16).requires_grad_()
+    pts = (torch.rand(4000, 3) * torch.tensor([80.0, 80.0, 6.4]) - torch.tensor([40.0, 40.0, 1.0])).double()
+    args = (feats, T.double().expand(b, 6, 4, 4), K.double().expand(b, 6, 3, 3), pts)
     dense = lift_features(*args, chunk=1500, sparse=False)
-    sparse = lift_features(*args, chunk=1500, sparse=True)
-    assert torch.allclose(dense[0], sparse[0], atol=1e-4) and torch.equal(dense[1], sparse[1])
+    pairs = lift_features(*args, chunk=1500, **MODES[mode])
+    assert (dense[1] >= 2).any() and (dense[1] == 0).any()
+    assert torch.allclose(dense[0], pairs[0], atol=1e-10) and torch.equal(dense[1], pairs[1])
+    up = torch.randn(dense[0].shape, dtype=torch.float64)
+    g_dense, g_pairs = (torch.autograd.grad(out[0], feats, up)[0] for out in (dense, pairs))
+    assert g_dense.abs().max() > 1 and torch.allclose(g_dense, g_pairs, atol=1e-10)
 
 
-def test_sparse_lifter_gradcheck(nusc_sample):
+@pytest.mark.parametrize("mode", ["pairs_grid_sample", "pairs_stencil"])
+def test_sparse_lifter_gradcheck(nusc_sample, mode):
     meta, _ = nusc_sample
     T, K = rig(meta, 2, 5, 7)
     feats = torch.randn(1, 2, 2, 5, 7, dtype=torch.float64, requires_grad=True)
     pts = torch.tensor([[8.0, 0.5, 0.5], [6.0, -3.0, 1.0], [10.0, -6.0, 0.0], [-9.0, 0.0, 0.0]], dtype=torch.float64)
-    f = lambda x: lift_features(x, T.double()[None], K.double()[None], pts, sparse=True)[0]
+    f = lambda x: lift_features(x, T.double()[None], K.double()[None], pts, **MODES[mode])[0]
     assert torch.autograd.gradcheck(f, (feats,))
+
+
+def test_the_lifters_sampler_setting(nusc_sample, monkeypatch):
+    """'auto' reads through the sparse product on CPU, 'grid_sample' never; a typo names the key."""
+    import h3o.model.lifter as lifter_mod
+    from h3o.config.load import ConfigError, load_config
+
+    calls = []
+    real = lifter_mod.sample_visible_pairs_stencil
+    monkeypatch.setattr(lifter_mod, "sample_visible_pairs_stencil", lambda *a: calls.append(1) or real(*a))
+    meta, _ = nusc_sample
+    T, K = rig(meta, 6, 9, 16)
+    for sampler, expect in (("auto", [1]), ("grid_sample", [1]), ("stencil", [1, 1])):
+        Lifter(LifterConfig(sampler=sampler), [-4.0, -4.0, -1.0], 0.8, (10, 10, 8))(torch.randn(1, 6, 5, 9, 16), T[None], K[None])
+        assert calls == expect, sampler
+    with pytest.raises(ConfigError, match=r"model\.lifter\.sampler must be one of"):
+        load_config(["conf/synthetic.yaml"], ["model.lifter.sampler=stencl"])
 
 
 def test_append_count_is_the_fraction_of_cameras_seeing_each_voxel():

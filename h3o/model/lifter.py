@@ -9,6 +9,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from h3o.core.geometry import full_precision, pixel_to_grid_sample, project_points, voxel_centres
+from h3o.model.sampling import sparse_rows_product
+
+SAMPLERS = ("auto", "stencil", "grid_sample")
 
 
 def masked_view_mean(samples: Tensor, valid: Tensor):
@@ -33,6 +36,7 @@ def lift_features(
     points: Tensor,
     chunk: int = 0,
     sparse: bool = False,
+    stencil: bool = False,
 ):
     """Lift multi-camera features onto 3D points by projection and a masked mean over cameras.
 
@@ -43,6 +47,8 @@ def lift_features(
         chunk: points per chunk (0 = all at once); bounds the (B, N, C, chunk) temporary.
         sparse: sample only the (camera, point) pairs where the point is visible (see
             ``sample_visible_pairs``) instead of every camera for every point; same result.
+        stencil: with ``sparse``, compute the visible pairs' bilinear reads and the view mean as one sparse
+            matrix product (``sample_visible_pairs_stencil``) instead of ``F.grid_sample``; same result.
         Under autocast the projection runs in the points' precision (fp32 at least, via the Lifter).
     Returns:
         volume: (B, C, P) averaged features; count: (B, P) cameras that see each point.
@@ -59,7 +65,8 @@ def lift_features(
     if sparse and features.device.type != "meta":  # (the visible pairs depend on the data)
         pairs = [visible_pairs(points[s : s + step], cam2ego, intrinsics, (h, w), offset=s) for s in range(0, P, step)]
         b, n, p, pix = (torch.cat(x) for x in zip(*pairs))
-        return sample_visible_pairs(features, b, n, p, pix, P)
+        sample = sample_visible_pairs_stencil if stencil else sample_visible_pairs
+        return sample(features, b, n, p, pix, P)
     # dense: (B, P, C) buffers written chunk by chunk (no concatenation), returned as (B, C, P) views.
     # Positions, features and buffers in the wider of the features' and the points' precision (fp32
     # for bf16 features: in bf16 a normalised coordinate is only good to 1/512 of the half-width);
@@ -134,6 +141,40 @@ def sample_visible_pairs(features: Tensor, b: Tensor, n: Tensor, p: Tensor, pix:
     return mean.view(B, num_points, C).transpose(1, 2), count.view(B, num_points)
 
 
+def sample_visible_pairs_stencil(features: Tensor, b: Tensor, n: Tensor, p: Tensor, pix: Tensor, num_points: int):
+    """``sample_visible_pairs`` as one sparse matrix product: the lifted volume is linear in the features,
+    ``(B*P, C) = A @ (B*N*h*w, C)``, where a voxel's row of A holds the 4 bilinear weights of each camera that
+    sees it, divided by that number of cameras. Forward, a sparse x dense product; backward, its transpose
+    (``h3o.model.sampling.sparse_rows_product``), instead of ``grid_sample``'s backward, a scalar loop on one
+    CPU thread. The pixel clamp and the weights are those of ``grid_sample(bilinear, border,
+    align_corners=False)`` at the same positions, so the values are equal up to float rounding. The
+    positions carry no gradient (the cameras are inputs, not parameters).
+
+    Args and returns: as ``sample_visible_pairs``.
+    """
+    B, N, C, h, w = features.shape
+    dt = torch.promote_types(pix.dtype, features.dtype)  # at least the projection's precision, as there
+    pix = pix.detach().to(dt)
+    u, v = pix[:, 0].clamp(0, w - 1), pix[:, 1].clamp(0, h - 1)
+    x0, y0 = u.floor(), v.floor()
+    fx, fy = u - x0, v - y0
+    x0i, y0i = x0.long().clamp_(0, w - 1), y0.long().clamp_(0, h - 1)  # clamped again: NaN still reads inside
+    x1i, y1i = (x0i + 1).clamp_(max=w - 1), (y0i + 1).clamp_(max=h - 1)
+    top, bottom = ((b * N + n) * h + y0i) * w, ((b * N + n) * h + y1i) * w
+    col = torch.stack([top + x0i, top + x1i, bottom + x0i, bottom + x1i], 1)  # (Q, 4) rows of the feature table
+    weight = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
+    target = b * num_points + p
+    count = torch.bincount(target, minlength=B * num_points)
+    order = torch.argsort(target, stable=True)  # CSR rows in voxel order
+    crow = torch.zeros(B * num_points + 1, dtype=torch.int64, device=pix.device)
+    torch.cumsum(4 * count, 0, out=crow[1:])
+    val = (weight[order] / count[target[order]].to(dt).unsqueeze(1)).reshape(-1)
+    # (B, N, C, h, w) -> (B*N*h*w, C) rows: a view of a channels-last backbone output
+    table = features.permute(0, 1, 3, 4, 2).reshape(-1, C).to(dt)
+    mean = sparse_rows_product(table, crow, col[order].reshape(-1), val, B * num_points)
+    return mean.view(B, num_points, C).transpose(1, 2), count.view(B, num_points).to(dt)
+
+
 @dataclass
 class LifterConfig:
     """Projection-and-average 2D->3D lifting."""
@@ -150,6 +191,18 @@ class LifterConfig:
     sparse: bool = True
     """Sample only visible (camera, voxel) pairs (faster; same values). The ONNX export uses the
     dense path, whose shapes do not depend on the data."""
+    sampler: str = "auto"
+    """How the sparse path reads the features: 'stencil' (the bilinear reads and the view mean as one
+    sparse matrix product, ``sample_visible_pairs_stencil``; on CPU its forward and backward take less
+    than half the time of grid_sample's, whose backward is a scalar loop on one thread), 'grid_sample'
+    (``F.grid_sample``), 'auto' (stencil on CPU, grid_sample elsewhere). The same values up to float
+    rounding. A traced graph (the ONNX export, a compiled lifter) reads through grid_sample whatever
+    this says."""
+
+    def check(self) -> None:
+        """Value checks run when the config is loaded (``h3o.core.structured.check_values``)."""
+        if self.sampler not in SAMPLERS:
+            raise ValueError(f"sampler must be one of {SAMPLERS}, got {self.sampler!r}")
 
 
 class Lifter(nn.Module):
@@ -175,7 +228,12 @@ class Lifter(nn.Module):
         """features (B, N, C, h, w), cam2ego (B, N, 4, 4), intrinsics at feature scale (B, N, 3, 3)
         -> volume (B, C [+1 count] [+3 coords], X, Y, Z)."""
         B, N, C = features.shape[:3]
-        vol, count = lift_features(features, cam2ego, intrinsics, self.points.to(torch.promote_types(features.dtype, torch.float32)), self.cfg.chunk, self.cfg.sparse)
+        # a traced graph (ONNX export, torch.compile) reads through grid_sample: a sparse CSR matrix is not
+        # an op the exporters or inductor take
+        traced = torch.compiler.is_compiling() or torch.jit.is_tracing()
+        stencil = not traced and (self.cfg.sampler == "stencil" or (self.cfg.sampler == "auto" and features.device.type == "cpu"))
+        points = self.points.to(torch.promote_types(features.dtype, torch.float32))
+        vol, count = lift_features(features, cam2ego, intrinsics, points, self.cfg.chunk, self.cfg.sparse, stencil)
         rows = vol.transpose(1, 2)  # (B, P, C), a view of lift_features' (B, P, C) memory
         extra = []
         if self.cfg.append_count:

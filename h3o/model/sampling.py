@@ -165,6 +165,47 @@ def _stencil_transpose_product(index: Tensor, weight: Tensor, grad: Tensor, rows
     return grad.new_zeros(rows, C).index_add_(0, index.view(-1), src)
 
 
+class _SparseRowsProduct(torch.autograd.Function):
+    """``A @ table`` for a constant CSR matrix A (rows x T) of (crow, col, val): (T, C) -> (rows, C). Backward
+    ``A^T grad``: scipy's CSR-transpose product on CPU (fp32 / fp64: one pass over the non-zeros, no sort),
+    elsewhere ``index_add_``. No gradient to A. Autocast is off inside (the table's dtype is the product's)."""
+
+    @staticmethod
+    def forward(ctx, table: Tensor, crow: Tensor, col: Tensor, val: Tensor, rows: int) -> Tensor:
+        val = val.detach().to(table.dtype)
+        ctx.save_for_backward(crow, col, val)
+        ctx.table_rows = table.shape[0]
+        with torch.autocast(table.device.type, enabled=False), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "sparse CSR support is in beta"
+            a = torch.sparse_csr_tensor(crow, col, val, (rows, table.shape[0]), check_invariants=False)
+            return a @ table
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        crow, col, val = ctx.saved_tensors
+        if not ctx.needs_input_grad[0]:
+            return None, None, None, None, None
+        grad = grad.contiguous().to(val.dtype)
+        T = ctx.table_rows
+        if grad.device.type == "cpu" and grad.dtype in (torch.float32, torch.float64):
+            # deferred: scipy, only for the CPU backward of the sparse products
+            import scipy.sparse
+
+            a = scipy.sparse.csr_matrix((val.numpy(), col.numpy(), crow.numpy()), shape=(grad.shape[0], T))
+            return torch.from_numpy(np.ascontiguousarray(a.T @ grad.numpy())), None, None, None, None
+        row = torch.repeat_interleave(torch.arange(grad.shape[0], device=grad.device), crow.diff())
+        out = grad.new_zeros(T, grad.shape[1]).index_add_(0, col, val.unsqueeze(1) * grad[row])
+        return out, None, None, None, None
+
+
+def sparse_rows_product(table: Tensor, crow: Tensor, col: Tensor, val: Tensor, rows: int) -> Tensor:
+    """``A @ table`` for the (rows x T) CSR matrix A of ``crow`` (rows + 1,), ``col`` (nnz,) and ``val`` (nnz,)
+    (int64 indices), differentiable in ``table`` (T, C) -> (rows, C)."""
+    if crow.shape != (rows + 1,) or col.shape != val.shape:
+        raise ValueError(f"sparse_rows_product: crow {tuple(crow.shape)} for {rows} rows, col {tuple(col.shape)}, val {tuple(val.shape)}")
+    return _SparseRowsProduct.apply(table, crow, col, val, rows)
+
+
 class _BatchEntries(torch.autograd.Function):
     """``x.unbind(0)`` as (1, ...) views whose backward pass writes the entries' gradients into one
     tensor laid out like ``x``: autograd's own slice / select backward zero-fills a full-batch
