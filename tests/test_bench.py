@@ -9,7 +9,7 @@ import torch
 from omegaconf import OmegaConf
 from torch import nn
 
-from h3o.bench.counting import count_macs, model_macs
+from h3o.bench.counting import count_macs, count_train_macs, model_macs, train_step_macs
 from h3o.bench.inputs import label_stats, synthetic_inputs, synthetic_train_batch
 from h3o.bench.measure import autocast_ctx, build_net, run_job, spec_for
 from h3o.model.net import H3ONet, ModelConfig
@@ -33,6 +33,20 @@ def test_lone_conv3d_and_linear_macs_by_hand():
     assert count_macs(lambda: conv(x))["macs_conv"] == 8 * 4 * 27 * 10 * 10 * 6
     lin = nn.Linear(16, 5).to("meta")
     assert count_macs(lambda: lin(torch.zeros(7, 16, device="meta")))["macs_conv"] == 7 * 16 * 5
+
+
+def test_training_macs_by_hand():
+    """A convolution's backward costs its forward once per gradient: the weight's, and the input's where
+    the input needs one (not for the images). The step count is of the training-mode network, so it
+    contains the forward count of the same batch."""
+    conv = nn.Conv3d(4, 8, 3, padding=1, bias=False).to("meta")
+    fwd = 8 * 4 * 27 * 10 * 10 * 6
+    x = torch.zeros(1, 4, 10, 10, 6, device="meta")
+    assert count_train_macs(lambda: conv(x)) == 2 * fwd
+    assert count_train_macs(lambda: conv(x.requires_grad_())) == 3 * fwd
+    cfg = tiny_cfg()
+    step, fwd2 = train_step_macs(cfg, 2, 2, (32, 64)), model_macs(cfg, 2, (32, 64))["macs_conv"]
+    assert 2 * 2 * fwd2 < step < 3 * 2 * fwd2
 
 
 def test_model_macs_are_backbone_plus_hand_counted_3d_part():

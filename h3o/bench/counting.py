@@ -73,5 +73,28 @@ def model_macs(model_cfg, n_cams: int, image_size: tuple[int, int]) -> dict:
     return count_macs(lambda: net.features(images, K, T))
 
 
+def train_step_macs(model_cfg, batch: int, n_cams: int, image_size: tuple[int, int]) -> int:
+    """Convolution and matrix-product MACs of one training step's network at ``batch`` samples of ``n_cams``
+    images of ``image_size``: the forward pass in training mode and the backward pass of its logits (input
+    and weight gradients, as ``FlopCounterMode`` counts ``convolution_backward``), counted on the meta
+    device. The renderer and the losses (no convolutions) are not counted. A floor for the step's time is
+    this over the machine's matmul rate."""
+    H, W = image_size
+    with torch.device("meta"):
+        net = H3ONet(model_cfg).train()
+        images = torch.zeros(batch, n_cams, 3, H, W)
+        K = torch.eye(3).expand(batch, n_cams, 3, 3)
+        T = torch.eye(4).expand(batch, n_cams, 4, 4)
+    return count_train_macs(lambda: net.features(images, K, T)[1])
+
+
+def count_train_macs(fn: Callable[[], torch.Tensor]) -> int:
+    """Convolution and matrix-product MACs of ``fn()`` (normally on meta tensors) and of the backward pass
+    of its sum: the gradients of whatever requires one (FlopCounterMode / 2)."""
+    with FlopCounterMode(display=False) as fc:
+        fn().sum().backward()
+    return int(fc.get_total_flops() // 2)
+
+
 def count_params(module: nn.Module) -> int:
     return int(sum(p.numel() for p in module.parameters()))

@@ -82,6 +82,10 @@ def markdown(res: dict) -> str:
                 f"{tr['label_size'][0]}x{tr['label_size'][1]} per camera, labelled pixels: "
                 + ", ".join(f"{k.removesuffix('_fraction')} {100 * v:.1f}%" for k, v in lab.items()) + ".",
             ]
+        if tr.get("train_macs_conv"):
+            lines += ["", f"The network's convolutions and matrix products in that step (forward and backward, renderer "
+                      f"and losses not counted): {tr['train_macs_conv'] / 1e9:.1f} GMAC, {tr['train_step_floor_s']:.2f} s at "
+                      f"this run's matmul rate; the 3D-only step runs at **{100 * tr['train_3d_fraction_of_matmul']:.0f}%** of it."]
         base = res.get("train_baseline")
         if base:
             speed = res.get("train_speedup", {})

@@ -10,7 +10,7 @@ from dataclasses import asdict
 
 import torch
 
-from h3o.bench.counting import count_params, model_macs
+from h3o.bench.counting import count_params, model_macs, train_step_macs
 from h3o.bench.markdown import bf16_summary
 from h3o.bench.measure import amp_dtype, device_info, matmul_rate, run_job, spec_for
 from h3o.core.hardware import Machine, amp_of_precision, choose_precision, describe_machine, emulated_bf16_warning
@@ -211,6 +211,10 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
                                         lidar_fraction=0.07, data=data, rays_per_sample=rays, **common), isolate)
         res["train"] = tr
         res["train_step_ratio_aux_vs_3d"] = tr["train_step_ratio_aux_vs_3d"]
+        # the network's convolution arithmetic at the step's batch, and the time it needs at the matmul rate
+        tr["train_macs_conv"] = train_step_macs(model, tr["batch_size"], n_cams, image_size)
+        tr["train_step_floor_s"] = tr["train_macs_conv"] / peak_mm
+        tr["train_3d_fraction_of_matmul"] = tr["train_step_floor_s"] / tr["train_step_s_3d"]
         res["train_peak_mem_bytes_aux"] = tr.get("train_peak_mem_bytes_aux")
         if train_baseline is not None:
             overrides, base_model = train_baseline
