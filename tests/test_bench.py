@@ -410,7 +410,7 @@ def test_bench_onnxruntime_job_reports_the_sessions_peak():
 
 def test_bench_times_a_baseline_step_in_the_same_run(tmp_path, capsys):
     """--train-baseline times a second training step on the same batch under the overrides given (here one
-    that drops a head, visible in what that step reports) and divides: speed-up = baseline / configured."""
+    that drops a head, visible in what that step reports) and divides: speed-up = the median over the repeats of baseline / configured, each pair timed side by side."""
     from h3o.bench.__main__ import main
 
     conf = tmp_path / "tiny.yaml"
@@ -421,7 +421,8 @@ def test_bench_times_a_baseline_step_in_the_same_run(tmp_path, capsys):
     assert base["overrides"] == ["model.aux.normals=null", "model.aux.depth=null"]  # both values after the one flag
     assert base["heads"] == ["semantics"] and cur["heads"] == ["depth", "semantics", "normals"]
     for m in ("3d", "aux"):
-        assert res["train_speedup"][m] == pytest.approx(base[f"train_step_s_{m}"] / cur[f"train_step_s_{m}"])
+        pairs = [b / c for b, c in zip(base[f"train_step_runs_s_{m}"], cur[f"train_step_runs_s_{m}"])]
+        assert len(pairs) == 1 and res["train_speedup"][m] == pytest.approx(pairs[0])
     assert json.loads((tmp_path / "b.json").read_text())["train_speedup"] == pytest.approx(res["train_speedup"])
     assert "Against the baseline `model.aux.normals=null model.aux.depth=null`" in capsys.readouterr().out
 

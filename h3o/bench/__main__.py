@@ -72,7 +72,8 @@ def main(argv=None) -> dict:
                    help="also time the training step of the model under these overrides (model.* keys, every KEY=VALUE up "
                         "to the next option, e.g. --train-baseline model.renderer.sampler=grid_sample "
                         "model.renderer.geometry_cache=0; give the run's own overrides before it): both steps on the same "
-                        "batch and ray count in the same run, with the speed-up of the configured one over it")
+                        "batch and ray count in the same worker, their timed steps interleaved, with the speed-up of "
+                        "the configured one over it")
     p.add_argument("--no-fold-bn", action="store_true",
                    help="time PyTorch inference with its batch norms unfolded (default: folded into the convolutions)")
     args, dcfg = parse_config_args(p, argv)

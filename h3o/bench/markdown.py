@@ -89,8 +89,8 @@ def markdown(res: dict) -> str:
         base = res.get("train_baseline")
         if base:
             speed = res.get("train_speedup", {})
-            lines += ["", f"Against the baseline `{' '.join(base['overrides'])}` (same run, same batch):", "",
-                      "| Training step | Baseline (s) | Configured (s) | Speed-up |", "|---|---|---|---|"]
+            lines += ["", f"Against the baseline `{' '.join(base['overrides'])}` (same run, same batch, the two models' steps interleaved):", "",
+                      "| Training step | Baseline (s) | Configured (s) | Speed-up (median over the step pairs) |", "|---|---|---|---|"]
             for m, name in (("3d", "3D loss only"), ("aux", "with the rendered heads")):
                 if m in speed:
                     lines.append(f"| {name} | {base[f'train_step_s_{m}']:.2f} | {tr[f'train_step_s_{m}']:.2f} | **{speed[m]:.2f}x** |")

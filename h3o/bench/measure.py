@@ -243,18 +243,9 @@ def batch_source(spec: dict) -> str:
     return f"a synthetic batch of 1 ({100 * spec.get('lidar_fraction', 0.07):.0f}% LiDAR pixels)"
 
 
-def train_job(spec: dict) -> dict:
-    """One training step (losses + backward) with the auxiliary heads at ``spec["rays_per_sample"]`` rays per
-    sample (0: every labelled pixel), against one with the 3D loss only, same module and batch; medians over
-    ``repeats`` after one warm-up each (which also fills the renderer's per-sample label-geometry cache, as an
-    epoch of training does).
-
-    spec: model (dict), n_cams, image_size, label_size, lidar_fraction, data (or None), rays_per_sample,
-    device, amp, repeats.
-    """
-    module, batch = _training_setup(spec)
-    device, amp = spec["device"], spec.get("amp", "none")
-    has_aux = module.renderer is not None
+def _step_timer(module, batch, device: str, amp: str):
+    """The bench's training step of ``module`` on ``batch``: ``step(render, counts=None)`` runs compute_losses
+    (the 3D loss only, or with the rendered heads) and the backward pass."""
 
     def step(render: bool, counts: dict | None = None):
         module.zero_grad(set_to_none=True)
@@ -263,39 +254,77 @@ def train_job(spec: dict) -> dict:
         terms["total"].backward()
         sync(device)
 
-    modes = {"3d": False} | ({"aux": True} if has_aux else {})
-    counts: dict = {}
-    for render in modes.values():
-        step(render, counts)  # warm-up; counts: what reached each loss
-    rays = int(counts.get("num_rays", 0))
-    out = {"num_rays": rays, "neighbour_rays": int(counts.get("rays/neighbour", 0)), "rays_per_sample": module.model_cfg.renderer.rays_per_sample,
+    return step
+
+
+def _train_summary(module, batch, spec: dict, counts: dict) -> dict:
+    """What a timed training step was given: rays, batch, heads and their labels."""
+    has_aux = module.renderer is not None
+    out = {"num_rays": int(counts.get("num_rays", 0)), "neighbour_rays": int(counts.get("rays/neighbour", 0)),
+           "rays_per_sample": module.model_cfg.renderer.rays_per_sample,
            "batch_size": int(batch["images"].shape[0]), "batch_from": batch_source(spec),
            "heads": list(module.renderer.heads) if has_aux else [],
            "labels": label_stats(batch, module.label_specs()), "label_size": list(spec["label_size"])}
     if has_aux:  # the batch's own label maps (a dataset's, or the synthetic ones at spec["label_size"])
         first = next(iter(module.renderer.heads.values())).label_key
         out["label_size"] = [int(v) for v in batch[first].shape[-2:]]
-    times = {m: [] for m in modes}
-    for _ in range(max(1, spec["repeats"])):
-        for m, render in modes.items():
-            t = time.perf_counter()
-            step(render)
-            times[m].append(time.perf_counter() - t)
+    return out
+
+
+def train_job(spec: dict) -> dict:
+    """One training step (losses + backward) with the auxiliary heads at ``spec["rays_per_sample"]`` rays per
+    sample (0: every labelled pixel), against one with the 3D loss only, same module and batch; medians over
+    ``repeats`` after one warm-up each (which also fills the renderer's per-sample label-geometry cache, as an
+    epoch of training does).
+
+    With ``spec["baseline_model"]`` (a second model config) the same steps of that model, on its own module
+    and the same batch, are timed in the same process, interleaved with the configured model's (in the order
+    configured, baseline, then baseline, configured, and so on), so that a drift of the machine's speed during
+    the run reaches both alike; returned under ``"baseline"``.
+
+    spec: model (dict), n_cams, image_size, label_size, lidar_fraction, data (or None), rays_per_sample,
+    device, amp, repeats, baseline_model (dict, optional).
+    """
+    device, amp = spec["device"], spec.get("amp", "none")
+    models = {"configured": spec} | ({"baseline": spec | {"model": spec["baseline_model"]}} if spec.get("baseline_model") else {})
+    setups = {name: _training_setup(sp) for name, sp in models.items()}
+    steps = {name: _step_timer(module, batch, device, amp) for name, (module, batch) in setups.items()}
+    outs, modes = {}, {}
+    for name, (module, batch) in setups.items():
+        modes[name] = {"3d": False} | ({"aux": True} if module.renderer is not None else {})
+        counts: dict = {}
+        for render in modes[name].values():
+            steps[name](render, counts)  # warm-up; counts: what reached each loss
+        outs[name] = _train_summary(module, batch, models[name], counts)
+    times = {name: {m: [] for m in modes[name]} for name in setups}
+    order = list(setups)
+    for r in range(max(1, spec["repeats"])):
+        for name in (order if r % 2 == 0 else order[::-1]):
+            for m, render in modes[name].items():
+                t = time.perf_counter()
+                steps[name](render)
+                times[name][m].append(time.perf_counter() - t)
     if not device.startswith("cuda"):
         release_cpu_heap()
-    for m, render in modes.items():
-        module.zero_grad(set_to_none=True)
-        if not device.startswith("cuda"):
-            # what the previous step freed goes back to the system first; else the second step's
-            # increase starts from a resident heap and reads low (at the paper setting the all-heads
-            # step read 5.4 GB against 6.8 GB for the 3D-only step it contains)
-            trim_cpu_heap()
-        with PeakMemory(device) as pm:
-            step(render)
-        out[f"train_peak_mem_bytes_{m}"] = pm.peak_bytes
-    for m in modes:
-        out[f"train_step_s_{m}"] = statistics.median(times[m])
-    out["train_step_ratio_aux_vs_3d"] = out["train_step_s_aux"] / out["train_step_s_3d"] if has_aux else None
+    for name, (module, _) in setups.items():
+        for m, render in modes[name].items():
+            module.zero_grad(set_to_none=True)
+            if not device.startswith("cuda"):
+                # what the previous step freed goes back to the system first; else the second step's
+                # increase starts from a resident heap and reads low (at the paper setting the all-heads
+                # step read 5.4 GB against 6.8 GB for the 3D-only step it contains)
+                trim_cpu_heap()
+            with PeakMemory(device) as pm:
+                steps[name](render)
+            outs[name][f"train_peak_mem_bytes_{m}"] = pm.peak_bytes
+        for m in modes[name]:
+            outs[name][f"train_step_s_{m}"] = statistics.median(times[name][m])
+            outs[name][f"train_step_runs_s_{m}"] = times[name][m]
+        o = outs[name]
+        o["train_step_ratio_aux_vs_3d"] = o["train_step_s_aux"] / o["train_step_s_3d"] if "aux" in modes[name] else None
+    out = outs["configured"]
+    if "baseline" in outs:
+        out["baseline"] = outs["baseline"]
     return out
 
 

@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import copy
+import statistics
 from dataclasses import asdict
 
 import torch
@@ -134,8 +135,9 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
     training renders; 0 = every labelled pixel). train_data: time the training step on the first batch
     of the prepared dataset at ``cfg.data.root`` (its real label density) where it holds ``model``'s
     grid (``training_data``), else on the synthetic batch. train_baseline: (overrides, model config) of
-    a second training step timed in the same run on the same batch (``res["train_baseline"]``, and
-    ``res["train_speedup"]``: its step times over the configured model's, 3D-only and with the heads).
+    a second training step timed on the same batch in the same worker, its steps interleaved with the
+    configured model's (``res["train_baseline"]``, and ``res["train_speedup"]``: its step times over the
+    configured model's, 3D-only and with the heads).
     """
     machine = describe_machine("cuda" if device.startswith("cuda") else "cpu")
     amp, side_by_side, bf16_note = bench_amp(amp, machine, side_by_side, log)
@@ -207,8 +209,14 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
         data = training_data(cfg, model) if train_data else None
         log(f"[bench] training steps (aux at {rays or 'every labelled pixel'} rays per sample vs 3D only), "
             + (f"batch from {data['root']}" if data else f"synthetic labels {label_size}"))
+        extra = {}
+        if train_baseline is not None:
+            overrides, base_model = train_baseline
+            log(f"[bench] the baseline's training steps interleaved with them: {' '.join(overrides)}")
+            extra["baseline_model"] = asdict(base_model)
         tr = run_job("train", spec_for(model, image_size=list(image_size), label_size=list(label_size),
-                                        lidar_fraction=0.07, data=data, rays_per_sample=rays, **common), isolate)
+                                        lidar_fraction=0.07, data=data, rays_per_sample=rays, **common, **extra), isolate)
+        bt = tr.pop("baseline", None)
         res["train"] = tr
         res["train_step_ratio_aux_vs_3d"] = tr["train_step_ratio_aux_vs_3d"]
         # the network's convolution arithmetic at the step's batch, and the time it needs at the matmul rate
@@ -216,13 +224,11 @@ def run_bench(cfg, device: str = "cpu", repeats: int = 3, quick: bool = False, a
         tr["train_step_floor_s"] = tr["train_macs_conv"] / peak_mm
         tr["train_3d_fraction_of_matmul"] = tr["train_step_floor_s"] / tr["train_step_s_3d"]
         res["train_peak_mem_bytes_aux"] = tr.get("train_peak_mem_bytes_aux")
-        if train_baseline is not None:
-            overrides, base_model = train_baseline
-            log(f"[bench] training steps of the baseline: {' '.join(overrides)}")
-            bt = run_job("train", spec_for(base_model, image_size=list(image_size), label_size=list(label_size),
-                                            lidar_fraction=0.07, data=data, rays_per_sample=rays, **common), isolate)
-            res["train_baseline"] = bt | {"overrides": list(overrides)}
-            res["train_speedup"] = {m: bt[f"train_step_s_{m}"] / tr[f"train_step_s_{m}"]
+        if bt is not None:
+            res["train_baseline"] = bt | {"overrides": list(train_baseline[0])}
+            # per repeat, the two models' steps ran next to each other: the median of those ratios, so that a
+            # slow spell of the machine (a shared VM) in part of the run reaches the two sides of each ratio alike
+            res["train_speedup"] = {m: statistics.median(b / c for b, c in zip(bt[f"train_step_runs_s_{m}"], tr[f"train_step_runs_s_{m}"]))
                                     for m in ("3d", "aux") if f"train_step_s_{m}" in tr and f"train_step_s_{m}" in bt}
     res["scaling"] = scaling_rows(model, image_size, n_cams, inf, common, isolate, quick, log) if scaling else []
     return res
