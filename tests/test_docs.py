@@ -143,8 +143,19 @@ QUOTES = {
          [f"results.reconstruction.{k}" for k in ("depth_abs_rel", "depth_rmse", "depth_delta1", "semantics_miou",
                                                   "normals_mean_angle_deg", "normals_within_30deg")]),
     ],
-    "docs/results/bench/amd_epyc_demo_step_after_demo.json": [
-        (r"timed the demo's step with its heads at N s", ["train.train_step_s_aux"]),
+    "docs/results/bench/amd_epyc_demo_step_speedups.json": [
+        (r"timed the demo's step with its heads at N s, and N s without the three CPU speed-ups",
+         ["train.train_step_s_aux", "train_baseline.train_step_s_aux"]),
+        (r"\| 3D loss only \| N s \| N s \| N× \|\n\| with the three heads, 1024 rays a sample \| N s \| N s \| N× \|\n\nTwo other",
+         ["train_baseline.train_step_s_3d", "train.train_step_s_3d", "train_speedup.3d",
+          "train_baseline.train_step_s_aux", "train.train_step_s_aux", "train_speedup.aux"], "docs/EFFICIENCY.md"),
+        (r"are N GMAC: N s at the run's fp32 matmul rate \(N GMAC/s\), so the 3D-only step\nruns at N % of that rate",
+         ["train.train_macs_conv/1e9", "train.train_step_floor_s", "peak_matmul_macs_per_s/1e9", "train.train_3d_fraction_of_matmul/0.01"],
+         "docs/EFFICIENCY.md"),
+        (r"With the heads the step is N× faster than the\nsame code with its three speed-ups off, the 3D-only step N×",
+         ["train_speedup.aux", "train_speedup.3d"], "docs/EFFICIENCY.md"),
+        (r"would take N s, against N s for\nthe baseline's 3D-only step", ["train.train_step_floor_s", "train_baseline.train_step_s_3d"],
+         "docs/EFFICIENCY.md"),
     ],
     "docs/results/runs/synthetic_demo_evaluate.json": [
         (r"N correct,\n  N of another occupied class, N false occupied and N missed",
@@ -177,7 +188,6 @@ QUOTES = {
         (r"\| 3D loss only \| N s \| N s \|\n", ["train_baseline.train_step_s_3d", "train.train_step_s_3d"], "docs/EFFICIENCY.md"),
         (r"\| with the three heads, 1024 rays a sample \| N s \| N s \|\n",
          ["train_baseline.train_step_s_aux", "train.train_step_s_aux"], "docs/EFFICIENCY.md"),
-        (r"where the same command on the same kind of VM had timed\n  N s", ["train.train_step_s_aux"]),
     ],
     "docs/results/bench/amd_epyc_demo_step_rall.json": [
         (r"renders N\nrays for the batch and took N s against N s for the 3D-only step: N×",
