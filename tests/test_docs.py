@@ -146,6 +146,9 @@ QUOTES = {
     "docs/results/bench/amd_epyc_demo_step_speedups.json": [
         (r"timed the demo's step with its heads at N s, and N s without the three CPU speed-ups",
          ["train.train_step_s_aux", "train_baseline.train_step_s_aux"]),
+        (r"as one sparse product\), N s without them in the same run: N× \(1.5× was the target\). Its\n  convolutions alone need N s",
+         ["train_baseline.train_step_s_aux", "train_speedup.aux", "train.train_step_floor_s"]),
+        (r"idle, the bench of the demo above\): N s with its", ["train.train_step_s_aux"]),
         (r"\| 3D loss only \| N s \| N s \| N× \|\n\| with the three heads, 1024 rays a sample \| N s \| N s \| N× \|\n\nTwo other",
          ["train_baseline.train_step_s_3d", "train.train_step_s_3d", "train_speedup.3d",
           "train_baseline.train_step_s_aux", "train.train_step_s_aux", "train_speedup.aux"], "docs/EFFICIENCY.md"),
