@@ -53,6 +53,7 @@ def test_a_hand_computed_weight_gradient():
 
 
 def test_auto_takes_the_depth_slices_only_in_fp32_cpu_training(monkeypatch):
+    monkeypatch.setattr(conv3d_mod, "avx2_or_below", lambda: True)  # the CPU kind where they are measured faster
     calls = []
     real = conv3d_mod.depth_sliced_weight_grad
     monkeypatch.setattr(conv3d_mod, "depth_sliced_weight_grad", lambda *a: calls.append(1) or real(*a))
@@ -67,8 +68,24 @@ def test_auto_takes_the_depth_slices_only_in_fp32_cpu_training(monkeypatch):
     with torch.autocast("cpu", dtype=torch.bfloat16):
         conv(x).float().sum().backward()
     Conv3d(4, 4, 3, padding=1, weight_grad="onednn")(x).sum().backward()
+    monkeypatch.setattr(conv3d_mod, "avx2_or_below", lambda: False)  # an AVX-512 CPU: oneDNN's own under auto
+    conv(x).sum().backward()
     Conv3d(4, 4, (1, 3, 3), padding=(0, 1, 1), weight_grad="depth_slices")(x).sum().backward()  # depth 1: PyTorch's
     assert calls == [1]
+
+
+@pytest.mark.parametrize("isa_cap, capability, expect", [
+    ("", "AVX2", True), ("", "AVX512", False), ("AVX2", "AVX512", True), ("avx512_core_amx", "AVX2", False),
+    ("DEFAULT", "AVX512", False), ("AVX10_1_512", "AVX2", False),
+])
+def test_the_vector_level_rule(monkeypatch, isa_cap, capability, expect):
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", isa_cap)
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: capability)
+    conv3d_mod.avx2_or_below.cache_clear()
+    try:
+        assert conv3d_mod.avx2_or_below() is expect
+    finally:
+        conv3d_mod.avx2_or_below.cache_clear()
 
 
 def test_the_heads_gradients_equal_pytorchs():

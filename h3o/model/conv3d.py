@@ -14,6 +14,9 @@ is the slice being shorter. Forward and input gradient are oneDNN's own (direct 
 
 from __future__ import annotations
 
+import functools
+import os
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -88,11 +91,22 @@ def conv3d_depth_sliced(x: Tensor, weight: Tensor, bias: Tensor | None = None, s
     return _Conv3dDepthSliced.apply(x, weight, bias, tuple(stride), tuple(padding))
 
 
+@functools.cache
+def avx2_or_below() -> bool:
+    """Whether oneDNN computes at a vector level of AVX2 or below here: ``ONEDNN_MAX_CPU_ISA`` where it caps
+    oneDNN, else ATen's CPU capability (the machines measured: AMD EPYC Zen 3, AVX2)."""
+    cap = os.environ.get("ONEDNN_MAX_CPU_ISA", "").strip().upper()
+    if cap and cap not in ("DEFAULT", "ALL"):
+        return not cap.startswith(("AVX512", "AVX10"))
+    return not str(torch.backends.cpu.get_cpu_capability()).upper().startswith("AVX512")
+
+
 def depth_slices_pay(x: Tensor) -> bool:
-    """Where the depth-sliced weight gradient is measured faster (``weight_grad: auto``): fp32 on CPU with
-    gradients on and autocast off; under bf16 autocast (an AMX CPU) oneDNN's own path is kept, unmeasured there."""
+    """Where the depth-sliced weight gradient is measured faster (``weight_grad: auto``): fp32 on a CPU whose
+    vector level is AVX2 or below (``avx2_or_below``), with gradients on and autocast off. oneDNN's own path is
+    kept on AVX-512 CPUs, whose oneDNN may have a direct 3D kernel, and under bf16 autocast: both unmeasured."""
     return (x.device.type == "cpu" and x.dtype == torch.float32 and torch.is_grad_enabled()
-            and not torch.is_autocast_enabled("cpu"))
+            and not torch.is_autocast_enabled("cpu") and avx2_or_below())
 
 
 class Conv3d(nn.Conv3d):

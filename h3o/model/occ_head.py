@@ -27,9 +27,10 @@ class OccHeadConfig:
     """Run the 3D convolutions in channels_last_3d (faster on CPU and on tensor cores)."""
     weight_grad: str = "auto"
     """How training computes the weight gradient of the 3x3x3 convolutions (``h3o.model.conv3d``): 'auto'
-    (as 2D weight gradients over depth slices where that is measured faster: fp32 on CPU, where oneDNN
-    computes a 3D weight gradient as im2col and a GEMM; PyTorch's own elsewhere), 'onednn' (PyTorch's own
-    everywhere), 'depth_slices' (everywhere). The values are the same up to float rounding."""
+    (as 2D weight gradients over depth slices where that is measured faster: fp32 on a CPU of vector level
+    AVX2 or below, where oneDNN computes a 3D weight gradient as im2col and a GEMM; PyTorch's own on AVX-512
+    CPUs, under bf16 autocast and on GPUs), 'onednn' (PyTorch's own everywhere), 'depth_slices'
+    (everywhere). The values are the same up to float rounding."""
 
     def check(self) -> None:
         """Value checks run when the config is loaded (``h3o.core.structured.check_values``)."""
