@@ -193,8 +193,8 @@ class LifterConfig:
     dense path, whose shapes do not depend on the data."""
     sampler: str = "auto"
     """How the sparse path reads the features: 'stencil' (the bilinear reads and the view mean as one
-    sparse matrix product, ``sample_visible_pairs_stencil``; on CPU its forward and backward take less
-    than half the time of grid_sample's, whose backward is a scalar loop on one thread), 'grid_sample'
+    sparse matrix product, ``sample_visible_pairs_stencil``; on the AVX2 CPU measured its forward and
+    backward take less than half the time of grid_sample's, whose backward is a scalar loop on one thread), 'grid_sample'
     (``F.grid_sample``), 'auto' (stencil on CPU, grid_sample elsewhere). The same values up to float
     rounding. A traced graph (the ONNX export, a compiled lifter) reads through grid_sample whatever
     this says."""
