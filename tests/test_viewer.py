@@ -8,7 +8,6 @@ import base64
 import html.parser
 import io
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -338,13 +337,14 @@ def browser():
 
 @pytest.fixture(scope="module")
 def page(browser, tmp_path_factory):
-    """The small scene's page, loaded once; each test leaves the panel as it found it."""
+    """The small scene's page, loaded once (``viewer_shot.wait_ready``: a page that does not load, or reports
+    errors, fails here); each test leaves the panel as it found it."""
+    from h3o.viz.viewer_shot import wait_ready
+
     _, _, _, payload = small_scene()
     path = write_viewer(tmp_path_factory.mktemp("viewer") / "tiny.html", payload)
     browser.get(path.as_uri())
-    deadline = time.time() + 30
-    while not browser.execute_script("return document.documentElement.dataset.h3oReady") and time.time() < deadline:
-        time.sleep(0.05)
+    wait_ready(browser, 30)
     return browser
 
 
