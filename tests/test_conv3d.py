@@ -69,7 +69,7 @@ def test_auto_takes_the_depth_slices_only_in_fp32_cpu_training(monkeypatch):
         conv(x).float().sum().backward()
     Conv3d(4, 4, 3, padding=1, weight_grad="onednn")(x).sum().backward()
     monkeypatch.setattr(conv3d_mod, "avx2_or_below", lambda: False)  # an AVX-512 CPU: oneDNN's own under auto
-    conv(x).sum().backward()
+    Conv3d(4, 4, 3, padding=1, bias=False)(x).sum().backward()
     Conv3d(4, 4, (1, 3, 3), padding=(0, 1, 1), weight_grad="depth_slices")(x).sum().backward()  # depth 1: PyTorch's
     assert calls == [1]
 

@@ -101,12 +101,13 @@ def avx2_or_below() -> bool:
     return not str(torch.backends.cpu.get_cpu_capability()).upper().startswith("AVX512")
 
 
-def depth_slices_pay(x: Tensor) -> bool:
+def depth_slices_pay(x: Tensor, avx2_cpu: bool) -> bool:
     """Where the depth-sliced weight gradient is measured faster (``weight_grad: auto``): fp32 on a CPU whose
-    vector level is AVX2 or below (``avx2_or_below``), with gradients on and autocast off. oneDNN's own path is
-    kept on AVX-512 CPUs, whose oneDNN may have a direct 3D kernel, and under bf16 autocast: both unmeasured."""
-    return (x.device.type == "cpu" and x.dtype == torch.float32 and torch.is_grad_enabled()
-            and not torch.is_autocast_enabled("cpu") and avx2_or_below())
+    vector level is AVX2 or below (``avx2_cpu``: ``avx2_or_below()``), with gradients on and autocast off.
+    oneDNN's own path is kept on AVX-512 CPUs, whose oneDNN may have a direct 3D kernel, and under bf16
+    autocast: both unmeasured."""
+    return (avx2_cpu and x.device.type == "cpu" and x.dtype == torch.float32 and torch.is_grad_enabled()
+            and not torch.is_autocast_enabled("cpu"))
 
 
 class Conv3d(nn.Conv3d):
@@ -122,10 +123,11 @@ class Conv3d(nn.Conv3d):
         self.weight_grad = weight_grad
         self._sliceable = (self.kernel_size[0] > 1 and self.groups == 1 and self.dilation == (1, 1, 1)
                            and self.padding_mode == "zeros" and not isinstance(self.padding, str))
+        self._avx2_cpu = avx2_or_below()  # read once: the process's CPU and oneDNN cap do not change
 
     def _conv_forward(self, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
         use = self._sliceable and self.weight_grad != "onednn" and weight.requires_grad and (
-            self.weight_grad == "depth_slices" or depth_slices_pay(x))
+            self.weight_grad == "depth_slices" or depth_slices_pay(x, self._avx2_cpu))
         if use:
             return conv3d_depth_sliced(x, weight, bias, self.stride, self.padding)
         return super()._conv_forward(x, weight, bias)
