@@ -6,6 +6,7 @@ import torch.nn.functional as F
 
 import h3o.model.conv3d as conv3d_mod
 from h3o.config.load import ConfigError, load_config
+from h3o.core.hardware import avx2_or_below
 from h3o.model.conv3d import Conv3d, conv3d_depth_sliced, depth_sliced_weight_grad
 from h3o.model.occ_head import OccHead, OccHeadConfig
 
@@ -81,11 +82,11 @@ def test_auto_takes_the_depth_slices_only_in_fp32_cpu_training(monkeypatch):
 def test_the_vector_level_rule(monkeypatch, isa_cap, capability, expect):
     monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", isa_cap)
     monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: capability)
-    conv3d_mod.avx2_or_below.cache_clear()
+    avx2_or_below.cache_clear()
     try:
-        assert conv3d_mod.avx2_or_below() is expect
+        assert avx2_or_below() is expect
     finally:
-        conv3d_mod.avx2_or_below.cache_clear()
+        avx2_or_below.cache_clear()
 
 
 def test_the_heads_gradients_equal_pytorchs():

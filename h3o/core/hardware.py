@@ -91,6 +91,16 @@ def _cores() -> int:
         return os.cpu_count() or 1
 
 
+@functools.cache
+def avx2_or_below() -> bool:
+    """Whether oneDNN computes at a vector level of AVX2 or below here: ``ONEDNN_MAX_CPU_ISA`` where it caps
+    oneDNN, else ATen's CPU capability (the machines measured: AMD EPYC Zen 3, AVX2)."""
+    cap = os.environ.get("ONEDNN_MAX_CPU_ISA", "").strip().upper()
+    if cap and cap not in ("DEFAULT", "ALL"):
+        return not cap.startswith(("AVX512", "AVX10"))
+    return not str(torch.backends.cpu.get_cpu_capability()).upper().startswith("AVX512")
+
+
 def describe_cpu() -> Machine:
     """This process's CPU: model name, vector level, cores, threads and whether bf16 is native."""
     ext = cpu_bf16_extensions()

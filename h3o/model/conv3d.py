@@ -14,13 +14,12 @@ is the slice being shorter. Forward and input gradient are oneDNN's own (direct 
 
 from __future__ import annotations
 
-import functools
-import os
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
+
+from h3o.core.hardware import avx2_or_below
 
 WEIGHT_GRADS = ("auto", "onednn", "depth_slices")
 
@@ -89,16 +88,6 @@ def conv3d_depth_sliced(x: Tensor, weight: Tensor, bias: Tensor | None = None, s
         raise ValueError(f"conv3d_depth_sliced: expected x (N, I, D, H, W) and weight (O, I, kd, kh, kw), got "
                          f"{tuple(x.shape)} and {tuple(weight.shape)}")
     return _Conv3dDepthSliced.apply(x, weight, bias, tuple(stride), tuple(padding))
-
-
-@functools.cache
-def avx2_or_below() -> bool:
-    """Whether oneDNN computes at a vector level of AVX2 or below here: ``ONEDNN_MAX_CPU_ISA`` where it caps
-    oneDNN, else ATen's CPU capability (the machines measured: AMD EPYC Zen 3, AVX2)."""
-    cap = os.environ.get("ONEDNN_MAX_CPU_ISA", "").strip().upper()
-    if cap and cap not in ("DEFAULT", "ALL"):
-        return not cap.startswith(("AVX512", "AVX10"))
-    return not str(torch.backends.cpu.get_cpu_capability()).upper().startswith("AVX512")
 
 
 def depth_slices_pay(x: Tensor, avx2_cpu: bool) -> bool:

@@ -138,47 +138,61 @@ class _StencilGather(torch.autograd.Function):
         return grad_table, None, grad_weight
 
 
-def _stencil_matrix(index: Tensor, weight: Tensor, rows: int) -> Tensor:
-    """The (P, rows) sparse CSR matrix with ``weight[p, k]`` at column ``index[p, k]`` of row p."""
-    P = index.shape[0]
-    crow = torch.arange(0, 8 * P + 1, 8, dtype=index.dtype, device=index.device)
+def _csr_matrix(crow: Tensor, col: Tensor, val: Tensor, shape: tuple[int, int]) -> Tensor:
+    """The sparse CSR matrix of ``crow`` (R + 1,), ``col`` (nnz,) and ``val`` (nnz,) of ``shape`` (R, cols)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "sparse CSR support is in beta"
-        return torch.sparse_csr_tensor(crow, index.view(-1), weight.view(-1), (P, rows), check_invariants=False)
+        return torch.sparse_csr_tensor(crow, col, val, shape, check_invariants=False)
 
 
-def _stencil_transpose_product(index: Tensor, weight: Tensor, grad: Tensor, rows: int, use_scipy: bool | None = None) -> Tensor:
-    """``A^T grad`` for the stencil matrix A (P x rows) of (P, 8) ``index`` / ``weight``: (P, C) -> (rows, C).
+def _csr_transpose_product(crow: Tensor, col: Tensor, val: Tensor, grad: Tensor, cols: int, use_scipy: bool | None = None) -> Tensor:
+    """``A^T grad`` for the CSR matrix A (R x cols) of ``crow`` / ``col`` / ``val``: (R, C) -> (cols, C). PyTorch
+    has no fast CPU kernel for it (its sparse CSR transpose sorts; ``index_add_`` of rows costs ~50 ns a row):
+    on CPU scipy's CSR-transpose product (one pass over the non-zeros, no sort), elsewhere ``index_add_``.
 
     use_scipy: None = on CPU for fp32 / fp64 (else ``index_add_``)."""
-    P, C = grad.shape
+    R, C = grad.shape
     if use_scipy is None:
         use_scipy = grad.device.type == "cpu" and grad.dtype in (torch.float32, torch.float64)
     if use_scipy:
-        # deferred: scipy, only for the CPU backward of the stencil sampler
+        # deferred: scipy, only for the CPU backward of the sparse products
         import scipy.sparse
 
-        crow = np.arange(0, 8 * P + 1, 8, dtype=np.int32)
-        a = scipy.sparse.csr_matrix((weight.view(-1).numpy(), index.view(-1).numpy(), crow), shape=(P, rows))
+        a = scipy.sparse.csr_matrix((val.numpy(), col.numpy(), crow.numpy()), shape=(R, cols))
         return torch.from_numpy(np.ascontiguousarray(a.T @ grad.numpy()))
-    src = (weight[:, :, None] * grad[:, None, :]).reshape(-1, C)
-    return grad.new_zeros(rows, C).index_add_(0, index.view(-1), src)
+    row = torch.repeat_interleave(torch.arange(R, device=grad.device), crow.diff().long())
+    return grad.new_zeros(cols, C).index_add_(0, col, val.unsqueeze(1) * grad[row])
+
+
+def _stencil_crow(index: Tensor) -> Tensor:
+    """The CSR row offsets of a stencil matrix: 8 non-zeros in each of the P rows of ``index`` (P, 8)."""
+    P = index.shape[0]
+    return torch.arange(0, 8 * P + 1, 8, dtype=index.dtype, device=index.device)
+
+
+def _stencil_matrix(index: Tensor, weight: Tensor, rows: int) -> Tensor:
+    """The (P, rows) sparse CSR matrix with ``weight[p, k]`` at column ``index[p, k]`` of row p."""
+    return _csr_matrix(_stencil_crow(index), index.view(-1), weight.view(-1), (index.shape[0], rows))
+
+
+def _stencil_transpose_product(index: Tensor, weight: Tensor, grad: Tensor, rows: int, use_scipy: bool | None = None) -> Tensor:
+    """``A^T grad`` for the stencil matrix A (P x rows) of (P, 8) ``index`` / ``weight``: (P, C) -> (rows, C)
+    (``_csr_transpose_product``)."""
+    return _csr_transpose_product(_stencil_crow(index), index.view(-1), weight.view(-1), grad, rows, use_scipy)
 
 
 class _SparseRowsProduct(torch.autograd.Function):
-    """``A @ table`` for a constant CSR matrix A (rows x T) of (crow, col, val): (T, C) -> (rows, C). Backward
-    ``A^T grad``: scipy's CSR-transpose product on CPU (fp32 / fp64: one pass over the non-zeros, no sort),
-    elsewhere ``index_add_``. No gradient to A. Autocast is off inside (the table's dtype is the product's)."""
+    """``A @ table`` for a constant CSR matrix A (rows x T) of (crow, col, val): (T, C) -> (rows, C); backward
+    ``A^T grad`` (``_csr_transpose_product``). No gradient to A. Autocast is off inside (the table's dtype is
+    the product's)."""
 
     @staticmethod
     def forward(ctx, table: Tensor, crow: Tensor, col: Tensor, val: Tensor, rows: int) -> Tensor:
         val = val.detach().to(table.dtype)
         ctx.save_for_backward(crow, col, val)
         ctx.table_rows = table.shape[0]
-        with torch.autocast(table.device.type, enabled=False), warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # "sparse CSR support is in beta"
-            a = torch.sparse_csr_tensor(crow, col, val, (rows, table.shape[0]), check_invariants=False)
-            return a @ table
+        with torch.autocast(table.device.type, enabled=False):
+            return _csr_matrix(crow, col, val, (rows, table.shape[0])) @ table
 
     @staticmethod
     def backward(ctx, grad: Tensor):
@@ -186,16 +200,7 @@ class _SparseRowsProduct(torch.autograd.Function):
         if not ctx.needs_input_grad[0]:
             return None, None, None, None, None
         grad = grad.contiguous().to(val.dtype)
-        T = ctx.table_rows
-        if grad.device.type == "cpu" and grad.dtype in (torch.float32, torch.float64):
-            # deferred: scipy, only for the CPU backward of the sparse products
-            import scipy.sparse
-
-            a = scipy.sparse.csr_matrix((val.numpy(), col.numpy(), crow.numpy()), shape=(grad.shape[0], T))
-            return torch.from_numpy(np.ascontiguousarray(a.T @ grad.numpy())), None, None, None, None
-        row = torch.repeat_interleave(torch.arange(grad.shape[0], device=grad.device), crow.diff())
-        out = grad.new_zeros(T, grad.shape[1]).index_add_(0, col, val.unsqueeze(1) * grad[row])
-        return out, None, None, None, None
+        return _csr_transpose_product(crow, col, val, grad, ctx.table_rows), None, None, None, None
 
 
 def sparse_rows_product(table: Tensor, crow: Tensor, col: Tensor, val: Tensor, rows: int) -> Tensor:
