@@ -20,11 +20,15 @@ from h3o.core.structured import MISSING, added_keys, config_differences, schema_
 SAFE_GLOBALS: list = []
 """Classes allowed in checkpoints beyond torch's weights-only defaults (none needed with Lightning 2.6)."""
 
-# training-only settings (losses, rendering, initial weights) may differ from the checkpoint's; the network may not
 TRAINING_ONLY_KEYS = (
-    "model.renderer", "model.aux", "model.class_weight", "model.occ_mask", "model.backbone.weights",
-    "model.backbone.frozen_stages", "model.lifter.chunk", "model.lifter.sparse", "model.decision",
+    "model.renderer", "model.aux", "model.class_weight", "model.occ_mask", "model.lovasz_weight", "model.decision",
+    "model.backbone.weights", "model.backbone.frozen_stages", "model.backbone.channels_last",
+    "model.lifter.chunk", "model.lifter.sparse", "model.lifter.sampler",
+    "model.occ_head.channels_last", "model.occ_head.weight_grad",
 )
+"""Model settings a checkpoint may differ in from the command's config: they change no weight of the
+network (losses, rendering, initial weights, the decision rule, and speed-only choices of memory layout,
+sampler and gradient kernel); every other model key shapes the network and must match. Prefixes of keys."""
 
 
 class CheckpointError(ValueError):
