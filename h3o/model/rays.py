@@ -18,18 +18,37 @@ BALANCE_STRENGTH = 0.005
 """lambda of the class-balanced draw's weight exp(lambda (max_c N_c / N_c - 1)) (RenderOcc's value)."""
 
 
-def class_balanced_weights(classes: Tensor, candidates: Tensor, strength: float = BALANCE_STRENGTH) -> Tensor:
-    """(P,) float draw weights of the ``candidates`` (P,) bool pixels from their classes (P,) int64 (255 = none):
-    ``exp(strength x (max_c N_c / N_c - 1))`` with N_c the candidates of class c, so the most frequent class
-    weighs 1 and a class k times rarer ``exp(strength (k - 1))``; a pixel without a class weighs 1, one
-    outside the candidates 0."""
+def class_balanced_log_weights(classes: Tensor, candidates: Tensor, strength: float = BALANCE_STRENGTH) -> Tensor:
+    """(P,) float64 log draw weights of the ``candidates`` (P,) bool pixels from their classes (P,) int64 (255 =
+    none): ``strength x (max_c N_c / N_c - 1)`` with N_c the candidates of class c, so the most frequent class
+    has 0 and a class k times rarer ``strength (k - 1)``; a pixel without a class has 0, one outside the
+    candidates -inf. Kept as logarithms: a class a million times rarer than the road weighs e^5000, beyond float64."""
     labelled = candidates & (classes != 255)
-    w = candidates.to(torch.float64)
+    logw = torch.where(candidates, 0.0, float("-inf")).to(torch.float64)
     if labelled.any():
         counts = torch.bincount(classes[labelled], minlength=int(classes[labelled].max()) + 1).to(torch.float64)
         ratio = counts.max() / counts.clamp_min(1.0)
-        w[labelled] = torch.exp(strength * (ratio[classes[labelled]] - 1.0))
-    return w
+        logw[labelled] = strength * (ratio[classes[labelled]] - 1.0)
+    return logw
+
+
+def class_balanced_weights(classes: Tensor, candidates: Tensor, strength: float = BALANCE_STRENGTH) -> Tensor:
+    """(P,) float64 draw weights ``exp(class_balanced_log_weights)``: ``exp(strength x (max_c N_c / N_c - 1))``,
+    1 for the most frequent class and for a pixel without a class, 0 outside the ``candidates``."""
+    return class_balanced_log_weights(classes, candidates, strength).exp()
+
+
+def weighted_draw(log_weights: Tensor, k: int, generator: torch.Generator | None = None) -> Tensor:
+    """(min(k, P),) int64 indices drawn without replacement from P items, each next one with probability
+    proportional to its weight among those left, from their (P,) ``log_weights`` (-inf = never drawn).
+
+    The Gumbel top-k draw: the k largest of log w_i + G_i with G_i = -log(-log u_i) independent Gumbel
+    noise has exactly that law (the k largest of Efraimidis and Spirakis' keys u_i^(1/w_i)). Unlike
+    ``torch.multinomial`` it has no limit of 2^24 items and takes weights as logarithms, so none overflows.
+    """
+    u = torch.rand(log_weights.shape, dtype=torch.float64, device=log_weights.device, generator=generator)
+    keys = log_weights.to(torch.float64) - torch.log(-torch.log(u))
+    return keys.topk(min(k, keys.numel())).indices
 
 
 def draw_rays(usable: Tensor, k: int, mode: str = "per_head", generator: torch.Generator | None = None,
@@ -62,8 +81,8 @@ def draw_rays(usable: Tensor, k: int, mode: str = "per_head", generator: torch.G
     if mode == "balanced":
         if classes is None:
             raise ValueError("model.renderer.ray_draw=balanced needs a semantic label map (semantics or semantics_dense)")
-        w = class_balanced_weights(classes.reshape(-1), any_usable)
-        return torch.multinomial(w, k, replacement=False, generator=generator).sort().values
+        logw = class_balanced_log_weights(classes.reshape(-1), any_usable)
+        return idx[weighted_draw(logw[idx], k, generator)].sort().values
     if mode == "most_labelled":
         count = usable.sum(0)
         order = (key[idx] - count[idx].to(key.dtype)).argsort()  # a larger count always sorts first; ties at random
