@@ -161,7 +161,9 @@ def scene_payload(gt, pred, *, class_names, free_id: int, range_min, voxel_size:
     """Everything the page needs for one sample, JSON-able.
 
     Args:
-        gt, pred: (X, Y, Z) class ids (ground truth and prediction).
+        gt, pred: (X, Y, Z) class ids (ground truth and prediction). ``gt`` None: a sample without ground
+            truth (``h3o.predict --frames``): the page shows the prediction only, with no error layer, mask
+            switch or IoU (``has_gt`` False).
         class_names: all class names by id, free included.
         range_min: (3,) grid corner in metres; voxel ``[i, j, k]`` has its centre at
             ``range_min + ([i, j, k] + 0.5) * voxel_size``.
@@ -175,8 +177,11 @@ def scene_payload(gt, pred, *, class_names, free_id: int, range_min, voxel_size:
     names = list(class_names)
     if not 0 <= free_id < len(names):
         raise ValueError(f"scene_payload: free_id {free_id} is not a class id of {len(names)} classes")
+    has_gt = gt is not None
+    if not has_gt:
+        gt, mask = np.full(as_numpy(pred).shape, free_id, np.uint8), None
     vox = union_voxels(gt, pred, free_id, mask)
-    miou, per_class = sample_iou(gt, pred, len(names), free_id, mask)
+    miou, per_class = sample_iou(gt, pred, len(names), free_id, mask) if has_gt else (float("nan"), [None] * len(names))
     shape = as_numpy(gt).shape
     return {
         "format_version": FORMAT_VERSION,
@@ -186,6 +191,7 @@ def scene_payload(gt, pred, *, class_names, free_id: int, range_min, voxel_size:
         "classes": {"names": names, "colours": palette(len(names)).tolist(), "free_id": int(free_id)},
         "errors": {"codes": [1, 2, 3, 4], "names": [ERROR_NAMES[c] for c in (1, 2, 3, 4)],
                    "colours": [ERROR_RGB[c].tolist() for c in (1, 2, 3, 4)]},
+        "has_gt": has_gt,
         "has_mask": mask is not None or bool((as_numpy(gt) == IGNORE_INDEX).any()),
         "voxels": {"count": int(len(vox["index"])), **{k: b64(v) for k, v in vox.items()}},
         "miou": None if np.isnan(miou) else miou,

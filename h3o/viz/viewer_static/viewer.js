@@ -229,7 +229,7 @@
   scene.add(frustums, images);
 
   // ---------------------------------------------------------------- state and panel
-  const state = { layer: "gt", maskOnly: S.has_mask, classOn: new Array(256).fill(true), codeOn: { 1: true, 2: true, 3: true, 4: true } };
+  const state = { layer: S.has_gt === false ? "pred" : "gt", maskOnly: S.has_mask, classOn: new Array(256).fill(true), codeOn: { 1: true, 2: true, 3: true, 4: true } };
   const classRows = new Map(), codeRows = new Map();
   const fmt = (v) => v.toLocaleString("en-US");
   const shown = (g) => g.layer === state.layer && (g.inside || !state.maskOnly);
@@ -318,9 +318,9 @@
   window.addEventListener("keydown", (e) => {
     if (e.ctrlKey || e.metaKey || e.altKey) return;
     const key = e.key.toLowerCase();
-    if (key === "1") setLayer("gt");
+    if (key === "1" && S.has_gt !== false) setLayer("gt");
     else if (key === "2") setLayer("pred");
-    else if (key === "3") setLayer("err");
+    else if (key === "3" && S.has_gt !== false) setLayer("err");
     else if (key === "m") setMask(!state.maskOnly);
     else if (key === "r") resetView();
   });
@@ -329,6 +329,11 @@
   const where = S.has_mask ? "inside mask_camera" : "whole grid";
   const miou = S.miou === null ? "n/a" : S.miou.toFixed(1);
   $("summary").textContent = `mIoU of this sample (${where}): ${miou} · ${fmt(n)} voxels occupied in GT or prediction · grid ${X}×${Y}×${Z} at ${vs} m`;
+  if (S.has_gt === false) {  // a prediction without ground truth: its layer only
+    for (const l of ["gt", "err"]) $(`layer-${l}`).parentElement.hidden = true;
+    $(`layer-${state.layer}`).checked = true;
+    $("summary").textContent = `prediction without ground truth · ${fmt(n)} voxels occupied · grid ${X}×${Y}×${Z} at ${vs} m`;
+  }
   $("source").textContent = S.source;
   update();
 
