@@ -67,7 +67,8 @@ class DataConfig:
     (``model.renderer.neighbour_weight``). 0 = the current cameras only."""
     neighbour_drop_dynamic: bool = True
     """In the neighbour views, clear the labels of pixels whose 2D semantics name a movable class (car,
-    pedestrian, ...): such an object may have moved between the frames."""
+    pedestrian, ...): such an object may have moved between the frames. The LiDAR semantics decide even
+    when no semantic head is on (they are then read for this rule only)."""
 
     def check(self) -> None:
         """Value checks run when the config is loaded (``h3o.config.load.load_config``)."""

@@ -10,7 +10,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from h3o.data.aux_labels import DEFAULT_LABELS, label_keys
+from h3o.data.aux_labels import DEFAULT_LABELS, SEMANTIC_LABELS, label_keys
 from h3o.data.classes import movable_ids
 from h3o.data.contract import to_contract
 from h3o.data.prepared import load_raw_sample, read_meta, read_split
@@ -44,6 +44,13 @@ def drop_neighbour_pixels(sample: dict, labels, class_ids: torch.Tensor) -> dict
     return out
 
 
+def movable_rule_labels(labels) -> tuple:
+    """The label maps the neighbour views' movable-class rule reads beyond ``labels`` (the heads'): the LiDAR
+    semantics when ``labels`` hold no semantic map, so that a run without a semantic head (depth only) drops
+    the moving objects' pixels too. Read for the decision only, never handed to the heads."""
+    return () if any(s.key in ("semantics", "semantics_dense") for s in labels) else (SEMANTIC_LABELS,)
+
+
 class PreparedDataset(torch.utils.data.Dataset):
     """Reads a prepared dataset split and returns samples in the sample contract.
 
@@ -62,7 +69,9 @@ class PreparedDataset(torch.utils.data.Dataset):
         neighbours: also read the labels of this many neighbouring poses per sample (``load_neighbours``;
             the sample contract's ``nb_*`` keys).
         drop_dynamic: in the neighbour views, clear every label of a pixel whose 2D semantics (LiDAR or
-            dense) name a movable class (``h3o.data.classes.movable_ids``): the object may have moved.
+            dense) name a movable class (``h3o.data.classes.movable_ids``): the object may have moved. When
+            ``labels`` hold no semantic map, the neighbours' LiDAR semantics are read for this decision only
+            (``movable_rule_labels``).
         cache_mib: keep decoded samples in memory, up to this many MiB (0 = read every sample from disk
             each time). Only where ``transform`` draws no randomness (``Transform.is_random``): an
             augmented sample differs at each read. Each DataLoader worker holds its own cache.
@@ -90,6 +99,8 @@ class PreparedDataset(torch.utils.data.Dataset):
         label_keys(self.labels)
         self.neighbours = int(neighbours)
         self.dynamic_ids = torch.tensor(movable_ids(self.meta.class_names) if drop_dynamic else [], dtype=torch.int64)
+        self.rule_labels = movable_rule_labels(self.labels) if self.neighbours and len(self.dynamic_ids) else ()
+        """Label maps of the neighbour views read for the movable-class rule only (dropped from the sample)."""
         random = transform is not None and getattr(transform, "is_random", lambda: True)()
         self.cache_bytes = 0 if random else int(cache_mib * 2**20)
         self.cache: dict[int, dict] = {}
@@ -102,7 +113,8 @@ class PreparedDataset(torch.utils.data.Dataset):
     def raw(self, index: int) -> dict:
         token = self.tokens[index]
         drop = self.occ_tokens is not None and token not in self.occ_tokens
-        raw = load_raw_sample(self.root, token, self.meta, drop_occ=drop, labels=self.labels, neighbours=self.neighbours)
+        raw = load_raw_sample(self.root, token, self.meta, drop_occ=drop, labels=self.labels, neighbours=self.neighbours,
+                              neighbour_labels=self.labels + self.rule_labels)
         if self.require_occ and not raw["has_occ"]:
             raise ValueError(
                 f"sample {token} of split '{self.split}' has no 3D labels (sample.json \"occ\" is null); "
@@ -116,9 +128,11 @@ class PreparedDataset(torch.utils.data.Dataset):
         raw = self.raw(index)
         if self.transform is not None:
             raw = self.transform(raw, index)
-        sample = to_contract(raw, self.labels)
+        sample = to_contract(raw, self.labels + self.rule_labels)
         if self.neighbours and len(self.dynamic_ids):
-            sample = drop_neighbour_pixels(sample, self.labels, self.dynamic_ids)
+            sample = drop_neighbour_pixels(sample, self.labels + self.rule_labels, self.dynamic_ids)
+            for spec in self.rule_labels:
+                sample.pop(f"nb_{spec.key}", None)
         if self.cache_bytes:
             size = sum(v.nbytes for v in sample.values() if isinstance(v, torch.Tensor))
             if self._cached_bytes + size <= self.cache_bytes:

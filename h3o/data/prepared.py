@@ -325,7 +325,7 @@ def _check_calibration(cams: list[dict], token: str) -> None:
 
 
 def load_raw_sample(root: str | Path, token: str, meta: DatasetMeta, drop_occ: bool = False,
-                    labels=DEFAULT_LABELS, neighbours: int = 0) -> dict:
+                    labels=DEFAULT_LABELS, neighbours: int = 0, neighbour_labels=None) -> dict:
     """Read one sample as stored, before any resizing or normalisation.
 
     Returns a dict with ``images`` uint8 (N, H, W, 3) numpy, ``intrinsics`` (N, 3, 3),
@@ -334,7 +334,8 @@ def load_raw_sample(root: str | Path, token: str, meta: DatasetMeta, drop_occ: b
     ``normals``, and ``label_intrinsics``; none when ``labels`` is empty) and ``token``.
     A sample without 3D labels (sample.json "occ" null), or any sample when ``drop_occ`` (a
     3D-label budget), gets ``unlabelled_occ`` and ``has_occ = False``. With ``neighbours`` > 0 it also
-    holds ``neighbours``: the labels of that many neighbouring poses (``load_neighbours``).
+    holds ``neighbours``: the labels of that many neighbouring poses (``load_neighbours``), the maps of
+    ``neighbour_labels`` (None = ``labels``).
     """
     sdir, sj = _sample_json(root, token)
     cams = sj["cameras"]
@@ -374,6 +375,6 @@ def load_raw_sample(root: str | Path, token: str, meta: DatasetMeta, drop_occ: b
             raise ValueError(f"sample {token}: {l2path}: 2D label maps of different sizes {sizes}")
         out.update(l2)
     if neighbours:
-        out["neighbours"] = load_neighbours(root, token, neighbours, labels)
+        out["neighbours"] = load_neighbours(root, token, neighbours, labels if neighbour_labels is None else neighbour_labels)
     return out
 
