@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 from PIL import Image
 
 from h3o.core.geometry import check_cam2ego
@@ -179,12 +180,10 @@ def read_calibration(path: str | Path) -> list[Camera]:
         if path.suffix == ".json":
             doc = json.loads(text)
         else:
-            import yaml  # only for a YAML calibration
-
             doc = yaml.safe_load(text)
     except (OSError, UnicodeDecodeError, ValueError) as e:
         raise FramesError(f"{path}: unreadable ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
-    except Exception as e:  # yaml.YAMLError
+    except yaml.YAMLError as e:
         raise FramesError(f"{path}: not valid YAML ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
     if not isinstance(doc, dict) or "cameras" not in doc:
         raise FramesError(f"{path}: missing key 'cameras' (a list of cameras, each with {', '.join(CAMERA_KEYS)})")
