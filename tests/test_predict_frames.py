@@ -257,6 +257,15 @@ CASES = {
     "zero quaternion": (lambda f: _edit_calibration(f, _set(4, "cam2ego", {"rotation": [0, 0, 0, 0], "translation": [0, 0, 1]})),
                         "camera CAM_BACK_LEFT: rotation [w, x, y, z] = [0.0, 0.0, 0.0, 0.0] is not a unit quaternion"),
     "bad image size": (lambda f: _edit_calibration(f, _set(5, "image_size", [48])), "camera CAM_BACK_RIGHT: image_size must be [H, W]"),
+    "repeated camera": (lambda f: _edit_calibration(f, _set(1, "name", "CAM_FRONT")), "camera CAM_FRONT is listed more than once"),
+    "negative focal": (lambda f: _edit_calibration(f, lambda d: d["cameras"][2]["intrinsics"][1].__setitem__(1, -5.0)),
+                       "camera CAM_FRONT_LEFT: intrinsics: focal lengths must be > 0"),
+    "scaled quaternion": (lambda f: _edit_calibration(f, _set(0, "cam2ego", {"rotation": [2, 0, 0, 0], "translation": [0, 0, 1]})),
+                          "camera CAM_FRONT: rotation [w, x, y, z] = [2.0, 0.0, 0.0, 0.0] is not a unit quaternion (norm 2)"),
+    "two calibrations": (lambda f: (f / "calibration.yaml").write_text("cameras: []"),
+                         "several calibration files (calibration.json, calibration.yaml)"),
+    "two images of a camera": (lambda f: shutil.copy(f / "syn_val_000000" / "CAM_BACK.png", f / "syn_val_000000" / "CAM_BACK.jpg"),
+                               "frame syn_val_000000: camera CAM_BACK has several images (CAM_BACK.jpg, CAM_BACK.png)"),
     "corrupt json": (lambda f: (f / "calibration.json").write_text("{cameras: ["), "calibration.json: unreadable"),
     "no calibration": (lambda f: (f / "calibration.json").unlink(), "no calibration file (calibration.json or"),
     "empty folder": (_no_frames, "no frame folders"),
@@ -280,6 +289,39 @@ def test_a_calibration_error_names_the_file(tmp_path):
     (tmp_path / "calibration.yaml").write_text("cameras: [{name: front, image_size: [4, 4], intrinsics: {fx: 1}, cam2ego: []}]")
     with pytest.raises(FramesError, match=r"calibration.yaml: camera front: intrinsics lacks \['fy', 'cx', 'cy'\]"):
         read_calibration(tmp_path / "calibration.yaml")
+
+
+def test_a_yaml_calibration_that_does_not_parse_names_the_file(tmp_path):
+    (tmp_path / "calibration.yaml").write_text("cameras: [{name: front\n")
+    with pytest.raises(FramesError, match=r"calibration.yaml: not valid YAML"):
+        read_calibration(tmp_path / "calibration.yaml")
+
+
+def test_the_page_of_a_frame_opens_on_the_prediction(world, tmp_path):
+    """In a real browser: the page of a frame shows the prediction layer, without the ground-truth and error
+    layers (hidden, and their keys do nothing)."""
+    pytest.importorskip("selenium.webdriver", reason="selenium is not installed (pip install -e '.[dev]')")
+    from h3o.viz.viewer_shot import ShotError, open_browser, wait_ready
+
+    _, data, _, _ = world
+    tokens = write_synthetic_frames(data, tmp_path / "frames")
+    assert run(world, tmp_path / "frames", tmp_path / "out") == 0
+    try:
+        d = open_browser((900, 600))
+    except ShotError as e:
+        pytest.skip(f"no headless browser ({e}; .ci/run installs them) to test the viewer page in a browser")
+    try:
+        d.get((tmp_path / "out" / f"{tokens[0]}.html").as_uri())
+        wait_ready(d, 30)
+        state = "return [document.documentElement.dataset.h3oLayer, document.getElementById('layer-pred').checked, " \
+                "document.getElementById('layer-gt').parentElement.hidden, document.getElementById('layer-err').parentElement.hidden, " \
+                "[...window.h3oViewer.groups.values()].filter((g) => g.mesh.visible).length]"
+        layer, checked, gt_hidden, err_hidden, visible = d.execute_script(state)
+        assert (layer, checked, gt_hidden, err_hidden) == ("pred", True, True, True) and visible > 0
+        d.find_element("tag name", "body").send_keys("1")
+        assert d.execute_script(state)[0] == "pred"
+    finally:
+        d.quit()
 
 
 def test_frames_and_split_exclude_each_other(world, tmp_path, capsys):
