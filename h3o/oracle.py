@@ -72,7 +72,7 @@ def main(argv=None) -> int:
     p.add_argument("--placement", action="store_true", help="place the LiDAR 2D labels in the voxels their points lie in "
                    "instead of fitting a volume (no renderer; --steps and --lr do not apply)")
     p.add_argument("--json", help="write the per-scene results and their mean here (after every scene; resumes from it)")
-    p.add_argument("--publish", action="store_true", help="afterwards rewrite the oracle table in README.md and docs/SWEEPS.md "
+    p.add_argument("--publish", action="store_true", help="afterwards rewrite the oracle table in docs/SWEEPS.md "
                    "from docs/results/oracle/*.json (h3o.eval.oracle_report); alone, without --conf: only that")
     args, dcfg = parse_config_args(p, argv)
     if args.publish and not args.conf:

@@ -1,8 +1,9 @@
 """The user documentation holds current facts a reader can check: no history of how the project was built
 (sessions, helpers, issue numbers; README.md, docs/, notebooks/), while saying what is not measured, not
 supported or below a goal stays allowed; every number README.md quotes from a results file equals that file;
-the test count it gives is the suite's; every relative link and image of README.md and docs/*.md resolves
-(anchors included), every ``python -m h3o.X`` command shown in README.md accepts ``--help``, and every
+the test count it gives is the suite's; README.md is a short front page (a line budget and a budget of generated
+finding lines); every relative link and image of README.md and docs/*.md resolves (anchors included; README's
+into the repository), every ``python -m h3o.X`` command shown in README.md accepts ``--help``, and every
 config file named in README.md and docs/ exists."""
 
 import json
@@ -129,26 +130,26 @@ NUMBER = r"(-?\d+(?:\.\d+)?)"
 QUOTES = {
     # record of a run -> [(README text holding the numbers, one (group) each, the keys of the record they quote)]
     "docs/results/runs/synthetic_demo.json": [
-        (r"\| default: 7 epochs, N steps \|[^|\n]*\|[^|\n]*\| N s \| \*\*N\*\* \| N \| N \| N \|",
+        (r"\| AVX2 only: AMD EPYC, 2 cores [^|\n]*\| 32-true \| 7 epochs, N steps \| [^|\n]* \| N s \| \*\*N\*\* \| N \| N \| N \|",
          ["results.train_steps", "results.train_time_s", "results.miou", "results.per_class_iou.car", "results.fscore", "results.rayiou"]),
+        (r"\| default: 7 epochs, N steps \|[^|\n]*\|[^|\n]*\| N s \| \*\*N\*\* \| N \| N \| N \|",
+         ["results.train_steps", "results.train_time_s", "results.miou", "results.per_class_iou.car", "results.fscore", "results.rayiou"],
+         "docs/DEMO.md"),
         (r"\| H3O, CPU demo [^|\n]*\| \*\*N\*\* \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \| N \|",
          ["results.miou"] + [f"results.per_class_iou.{c}" for c in (
              "driveable_surface", "other_flat", "sidewalk", "terrain", "manmade", "vegetation", "car", "truck",
-             "construction_vehicle", "motorcycle", "barrier", "others", "pedestrian", "bicycle", "traffic_cone", "bus")]),
-        (r"peak memory N GB", ["results.peak_mem_bytes/1e9"]),
+             "construction_vehicle", "motorcycle", "barrier", "others", "pedestrian", "bicycle", "traffic_cone", "bus")], "docs/DEMO.md"),
+        (r"peak memory N GB", ["results.peak_mem_bytes/1e9"], "docs/DEMO.md"),
         (r"fp32, 7 epochs:\nN mIoU, the README's demo", ["results.miou"], "docs/SWEEPS.md"),
-        (r"\| trivial baseline: one class per height, fitted on the training labels \| N \|", ["results.baseline.miou"]),
-        (r"Precision N, recall N", ["results.precision", "results.recall"]),
+        (r"\| trivial baseline: one class per height, fitted on the training labels \| N \|", ["results.baseline.miou"], "docs/DEMO.md"),
+        (r"Precision N, recall N", ["results.precision", "results.recall"], "docs/DEMO.md"),
         (r"depth AbsRel N, RMSE N m, δ<1.25 N %; 2D semantic mIoU N; normals\s+N° mean angle, N % within 30°",
          [f"results.reconstruction.{k}" for k in ("depth_abs_rel", "depth_rmse", "depth_delta1", "semantics_miou",
-                                                  "normals_mean_angle_deg", "normals_within_30deg")]),
+                                                  "normals_mean_angle_deg", "normals_within_30deg")], "docs/DEMO.md"),
     ],
     "docs/results/bench/amd_epyc_demo_step_speedups.json": [
         (r"timed the demo's step with its heads at N s, and N s without the three CPU speed-ups",
-         ["train.train_step_s_aux", "train_baseline.train_step_s_aux"]),
-        (r"as one sparse product\), N s without them in the same run: N× \(1.5× was the target\). Its\n  convolutions alone need N s",
-         ["train_baseline.train_step_s_aux", "train_speedup.aux", "train.train_step_floor_s"]),
-        (r"idle, the bench of the demo above\): N s with its", ["train.train_step_s_aux"]),
+         ["train.train_step_s_aux", "train_baseline.train_step_s_aux"], "docs/DEMO.md"),
         (r"\| 3D loss only \| N s \| N s \| N× \|\n\| with the three heads, 1024 rays a sample \| N s \| N s \| N× \|\n\nTwo other",
          ["train_baseline.train_step_s_3d", "train.train_step_s_3d", "train_speedup.3d",
           "train_baseline.train_step_s_aux", "train.train_step_s_aux", "train_speedup.aux"], "docs/EFFICIENCY.md"),
@@ -162,18 +163,19 @@ QUOTES = {
     ],
     "docs/results/runs/synthetic_demo_evaluate.json": [
         (r"N correct,\n  N of another occupied class, N false occupied and N missed",
-         ["voxel_errors.correct", "voxel_errors.wrong_class", "voxel_errors.false_occupied", "voxel_errors.missed"]),
+         ["voxel_errors.correct", "voxel_errors.wrong_class", "voxel_errors.false_occupied", "voxel_errors.missed"], "docs/DEMO.md"),
         (r"\| H3O, CPU demo [^|\n]*\| \*\*N\*\* \| N \| N \| N \| N \| N \| N \| N \|", ["miou"] + [f"per_class_iou.{c}" for c in (
-            "driveable_surface", "other_flat", "sidewalk", "terrain", "manmade", "vegetation", "car")]),
+            "driveable_surface", "other_flat", "sidewalk", "terrain", "manmade", "vegetation", "car")], "docs/DEMO.md"),
     ],
-    # the efficiency section's paper-setting bench on the AMD EPYC (``--json`` of the command the README shows)
+    # the paper-setting bench on the AMD EPYC (``--json`` of the command docs/EFFICIENCY.md shows)
     "docs/results/bench/amd_epyc_fp32.json": [
-        (r"Cost: N TMACs \(conv \+\nmatmul\), N G sampling MACs, N M parameters",
-         ["macs_conv/1e12", "macs_sampling/1e9", "params/1e6"]),
-        (r"AMD EPYC, idle, fp32[^\n]*\n`python -m h3o.bench [^`\n]*`\n\n\|[^\n]*\n\|[^\n]*\n"
+        (r"inference in fp32 on the AMD EPYC takes N s and N GB peak memory a sample", ["latency_s", "peak_mem_bytes/1e9"]),
+        (r"Cost: N TMACs \(conv \+ matmul\), N G sampling MACs, N M parameters", ["macs_conv/1e12", "macs_sampling/1e9", "params/1e6"],
+         "docs/EFFICIENCY.md"),
+        (r"--json docs/results/bench/amd_epyc_fp32.json`\n\n\|[^\n]*\n\|[^\n]*\n"
          r"\| PyTorch fp32 \(channels-last, norms folded\) \| N s \| N GB \| N % / N % / N % \| N GMAC/s = N % of the peak \| N GMAC/s \|",
          ["latency_s", "peak_mem_bytes/1e9", "stage_share.backbone/0.01", "stage_share.lifter/0.01", "stage_share.occ_head/0.01",
-          "achieved_macs_per_s/1e9", "achieved_fraction_of_matmul/0.01", "peak_matmul_macs_per_s/1e9"]),
+          "achieved_macs_per_s/1e9", "achieved_fraction_of_matmul/0.01", "peak_matmul_macs_per_s/1e9"], "docs/EFFICIENCY.md"),
     ],
     # the demo-scale training step, against the renderer without its geometry cache, in the same run
     "docs/results/bench/amd_epyc_demo_step.json": [
@@ -196,22 +198,22 @@ QUOTES = {
         (r"renders N\nrays for the batch and took N s against N s for the 3D-only step: N×",
          ["train.num_rays", "train.train_step_s_aux", "train.train_step_s_3d", "train.train_step_ratio_aux_vs_3d"], "docs/EFFICIENCY.md"),
     ],
-    "docs/results/oracle/placed.json": [(r"lie\nin score N mIoU", ["miou_mean"])],
-    "docs/results/oracle/placed_nb6.json": [(r"mIoU \(N with six neighbouring poses\)", ["miou_mean"])],
-    "docs/results/oracle/lidar_r1024.json": [(r"through the renderer and its losses scores N\nwith trilinear volume reads", ["miou_mean"])],
-    "docs/results/oracle/lidar_r1024_nearest.json": [(r"with trilinear volume reads and N read voxel by voxel", ["miou_mean"])],
+    "docs/results/oracle/placed.json": [(r"LiDAR 2D labels score N mIoU on these 4 scenes", ["miou_mean"], "docs/SWEEPS.md")],
+    "docs/results/oracle/placed_nb6.json": [(r"and N with the six neighbouring poses", ["miou_mean"], "docs/SWEEPS.md")],
+    "docs/results/oracle/lidar_r1024.json": [(r"through the renderer reaches N \(`lidar_r1024`\)", ["miou_mean"], "docs/SWEEPS.md")],
+    "docs/results/oracle/lidar_r1024_nearest.json": [(r"Read voxel by voxel, the fit reaches\n  N with the LiDAR labels", ["miou_mean"],
+                                                      "docs/SWEEPS.md")],
     # trained models on the oracle's scenes (python -m h3o.evaluate ... data.limit_val=4 --json FILE)
-    "docs/results/oracle/trained/f0_r1024-seed0.json": [(r"ray-budget sweep \(trilinear\) N and", ["miou"])],
-    "docs/results/oracle/trained/f0_r1024-seed1.json": [(r"\(trilinear\) [\d.]+ and N \(seeds 0 and 1;", ["miou"])],
-    "docs/results/oracle/trained/f0_r1024-seed2.json": [(r"which never\nleft the fog, N\)", ["miou"])],
-    "docs/results/oracle/trained/f1_r1024-seed0.json": [(r"about twice the N of the model trained on every", ["miou"])],
+    "docs/results/oracle/trained/f0_r1024-seed0.json": [(r"score N and [\d.]+ mIoU on these 4 scenes \(seeds 0 and 1", ["miou"], "docs/SWEEPS.md")],
+    "docs/results/oracle/trained/f0_r1024-seed1.json": [(r"score [\d.]+ and N mIoU on these 4 scenes \(seeds 0 and 1", ["miou"], "docs/SWEEPS.md")],
+    "docs/results/oracle/trained/f0_r1024-seed2.json": [(r"2, which never left the fog, N\)", ["miou"], "docs/SWEEPS.md")],
+    "docs/results/oracle/trained/f1_r1024-seed0.json": [(r"about twice the N of the model trained", ["miou"], "docs/SWEEPS.md")],
     "docs/results/bench/amd_epyc_demo_step_nb6.json": [
         (r"The step with K = 6 took N s against N s without the neighbour rays: N× \(N of its N rays",
          ["train.train_step_s_aux", "train_baseline.train_step_s_aux", "1/train_speedup.aux", "train.neighbour_rays", "train.num_rays"],
          "docs/EFFICIENCY.md"),
         (r"its two 3D-only steps, which should\nbe equal, read N and N s", ["train.train_step_s_3d", "train_baseline.train_step_s_3d"],
          "docs/EFFICIENCY.md"),
-        (r"step with K = 6 at the demo scale \(stride-8 features\) costs N× the step without them", ["1/train_speedup.aux"]),
     ],
 }
 """Where README.md (or the page a quote names) quotes a run: its record, kept in the repository (``python -m h3o.publish RUN_DIR`` writes a
@@ -310,6 +312,64 @@ def test_relative_links_and_images_resolve(page):
         elif anchor and dest.suffix == ".md" and anchor.lower() not in anchors(dest):
             bad.append(f"{target}: no heading with anchor #{anchor} in {rel(dest)}")
     assert not bad, f"{rel(page)}:\n" + "\n".join(bad)
+
+
+README_MAX_LINES = 250
+README_MAX_FINDING_LINES = 12
+GENERATED = re.compile(r"^<!-- ([\w-]+):([\w.-]+) begin -->\n(.*?)^<!-- \1:\2 end -->$", re.MULTILINE | re.DOTALL)
+TABLE_RULE = re.compile(r"^\|(\s*:?-+:?\s*\|)+$")
+
+
+def generated_finding_lines(text: str) -> list[str]:
+    """The finding lines of ``text``'s generated blocks (between ``<!-- KIND:NAME begin -->`` and
+    ``<!-- KIND:NAME end -->``, what a command wrote): each bullet (a line starting with ``- `` or ``* ``) and each
+    table row below a table's rule line (``|---|``); the block's prose, the header row and the rule are not findings."""
+    out = []
+    for block in GENERATED.finditer(text):
+        in_table = False
+        for line in block.group(3).splitlines():
+            line = line.strip()
+            if TABLE_RULE.match(line):
+                in_table = True
+            elif line.startswith("|") and in_table:
+                out.append(line)
+            else:
+                in_table = False
+                if line.startswith(("- ", "* ")):
+                    out.append(line)
+    return out
+
+
+def test_generated_finding_lines_known_answer():
+    text = ("- typed, not generated\n<!-- findings:x begin -->\nGenerated by ...\n\n- **a**: +1\n* **b**: -1\n<!-- findings:x end -->\n"
+            "<!-- headline:y begin -->\n| comparison | mean |\n|---|:---:|\n| a | +1 |\n| b | -1 |\n\nnote\n<!-- headline:y end -->\n"
+            "| typed | 2 |\n<!-- sweep:z begin -->\n| v |\n|---|\n| c |\n<!-- sweep:w end -->\n")
+    assert generated_finding_lines(text) == ["- **a**: +1", "* **b**: -1", "| a | +1 |", "| b | -1 |"]
+
+
+def test_readme_is_a_short_front_page():
+    """README.md holds at most README_MAX_LINES lines and, in its generated blocks, at most README_MAX_FINDING_LINES
+    finding lines (``generated_finding_lines``); every begin marker has its end marker, so no block goes uncounted.
+    The full findings live in docs/SWEEPS.md."""
+    text = README.read_text(encoding="utf-8")
+    assert len(text.splitlines()) <= README_MAX_LINES, f"README.md has {len(text.splitlines())} lines, at most {README_MAX_LINES} allowed"
+    begins = re.findall(r"^<!-- [\w-]+:[\w.-]+ begin -->$", text, re.MULTILINE)
+    assert len(begins) == len(GENERATED.findall(text)), "README.md has a generated block without its end marker"
+    found = generated_finding_lines(text)
+    assert len(found) <= README_MAX_FINDING_LINES, (
+        f"README.md shows {len(found)} generated finding lines, at most {README_MAX_FINDING_LINES}:\n" + "\n".join(found))
+
+
+def test_readme_relative_links_point_into_the_repository():
+    """Every relative link and image of README.md names a file or folder of the repository that a clone has:
+    inside the repository root, present, and not git-ignored (no run folder, no downloaded data)."""
+    targets = sorted({t.partition("#")[0] for t in links(README) if not re.match(r"^[a-z][a-z0-9+.-]*:", t, re.IGNORECASE)} - {""})
+    assert targets, "no relative links found in README.md"
+    bad = [t for t in targets if not (ROOT / t).resolve().is_relative_to(ROOT) or not (ROOT / t).exists()]
+    assert not bad, f"README.md links outside the repository or to nothing: {bad}"
+    if (ROOT / ".git").exists():
+        ignored = subprocess.run(["git", "check-ignore", "--no-index", *targets], cwd=ROOT, capture_output=True, text=True).stdout.split()
+        assert not ignored, f"README.md links to git-ignored paths, which a clone lacks: {ignored}"
 
 
 def test_slug_follows_github():

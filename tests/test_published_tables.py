@@ -1,5 +1,6 @@
-"""The sweep summaries in README.md and docs/ are the generator's output for the checked-in results:
-``h3o.sweeps.publish.summary_block`` of ``docs/results/<name>.csv``, between the ``sweep:<name>`` markers."""
+"""The sweep summaries in docs/ and README.md's short tables are the generator's output for the checked-in results:
+``h3o.sweeps.publish.summary_block`` of ``docs/results/<name>.csv``, between the ``sweep:<name>`` markers, and the
+findings (``findings:<name>``, and README.md's ``headline:<name>``) from the records of ``docs/results/<name>/``."""
 
 import re
 from pathlib import Path
@@ -38,9 +39,11 @@ def test_replace_block_round_trip(tmp_path):
     (tmp_path / "docs" / "SWEEPS.md").write_text(text)
     (tmp_path / "r.csv").write_text(CSV)
     written = publish(tmp_path / "r.csv", "x", tmp_path)
-    assert (tmp_path / "docs" / "results" / "x.csv").read_text() == CSV and len(written) == 3
-    assert blocks_in((tmp_path / "README.md").read_text(), "x") == [summary_block(CSV, "docs/results/x.csv")]
+    assert (tmp_path / "docs" / "results" / "x.csv").read_text() == CSV and len(written) == 2
+    assert (tmp_path / "README.md").read_text() == text  # the README shows no sweep table
     assert blocks_in((tmp_path / "docs" / "SWEEPS.md").read_text(), "x") == [summary_block(CSV, "results/x.csv")]
+    publish(tmp_path / "r.csv", "x", tmp_path, targets=("README.md",))
+    assert blocks_in((tmp_path / "README.md").read_text(), "x") == [summary_block(CSV, "docs/results/x.csv")]
 
 
 def test_docs_blocks_equal_the_generator_output():
@@ -125,9 +128,61 @@ def test_findings_block_known_answer(tmp_path):
     assert lines[3] == "- **c of b** (`c` / `b`, RayIoU): 30 ± 7 %, 2 of 3 seeds (seed 0 25 %, seed 1 35 %); target ≥ 40 %: missed."
     assert lines[4] == "- **c over a** (`c` − `a`, mIoU): no seed has both runs yet (0 of 3)."
     begin, end = markers("x", "findings")
+    (tmp_path / "docs" / "SWEEPS.md").write_text(f"a\n{begin}\nold\n{end}\n")
     (tmp_path / "README.md").write_text(f"a\n{begin}\nold\n{end}\n")
-    assert publish_findings(_findings_sweep(), tmp_path) == [tmp_path / "README.md"]
-    assert blocks_in((tmp_path / "README.md").read_text(), "x", "findings")[0].splitlines()[2] == lines[2]
+    assert publish_findings(_findings_sweep(), tmp_path) == [tmp_path / "docs" / "SWEEPS.md"]  # no HEADLINES for 'x'
+    assert blocks_in((tmp_path / "docs" / "SWEEPS.md").read_text(), "x", "findings")[0].splitlines()[2] == lines[2]
+    assert blocks_in((tmp_path / "README.md").read_text(), "x", "findings") == ["old"]  # README shows no findings block
+
+
+def test_headline_block_known_answer(tmp_path, monkeypatch):
+    """README.md's short table: the findings HEADLINES names, in its order, from the same records; a name that
+    matches no finding is an error."""
+    from h3o.sweeps import findings
+    from h3o.sweeps.findings import HEADLINE_KIND, headline_block, headline_findings, publish_findings, read_scores
+
+    folder = tmp_path / "docs" / "results" / "x"
+    folder.mkdir(parents=True)
+    for name, rec in {"a-seed0": _run_record("a", 0, miou=20.0), "b-seed0": _run_record("b", 0, miou=17.0, rayiou=40.0),
+                      "c-seed0": _run_record("c", 0, rayiou=10.0), "a-seed1": _run_record("a", 1, miou=22.0),
+                      "b-seed1": _run_record("b", 1, miou=21.0, rayiou=40.0), "c-seed1": _run_record("c", 1, rayiou=14.0)}.items():
+        (folder / f"{name}.json").write_text(__import__("json").dumps(rec))
+    sweep = _findings_sweep()
+    monkeypatch.setitem(findings.HEADLINES, "x", [("c", "b", "rayiou"), ("a", "b", "miou"), ("c", "a", "miou")])
+    picked = headline_findings(sweep)
+    assert [f.label for f in picked] == ["c of b", "a over b", "c over a"]
+    lines = headline_block(sweep, picked, read_scores(folder), "docs/results/x").splitlines()
+    assert lines[2:] == ["| comparison | mean ± std | seeds | target |", "|---|---|---|---|",
+                         "| c of b (`c` / `b`, RayIoU) | 30 ± 7 % | 2 of 3 | ≥ 40 %: missed |",
+                         "| a over b (`a` − `b`, mIoU) | +2.00 ± 1.41 | 2 of 3 | ≥ +2.00: met |",
+                         "| c over a (`c` − `a`, mIoU) | - | 0 of 3 | - |"]
+    begin, end = markers("x", HEADLINE_KIND)
+    (tmp_path / "README.md").write_text(f"a\n{begin}\nold\n{end}\n")
+    assert publish_findings(sweep, tmp_path) == [tmp_path / "README.md"]
+    assert blocks_in((tmp_path / "README.md").read_text(), "x", HEADLINE_KIND) == [
+        headline_block(sweep, picked, read_scores(folder), "docs/results/x")]
+    monkeypatch.setitem(findings.HEADLINES, "x", [("a", "c", "miou")])
+    with pytest.raises(ValueError, match=r"HEADLINES names \(a, c, miou\), which matches 0"):
+        headline_findings(sweep)
+
+
+def test_readme_headline_blocks_equal_the_generator_output():
+    """Each sweep HEADLINES names has its one block in README.md, the generator's output for its checked-in
+    records, and no other page holds one."""
+    from h3o.sweeps.findings import HEADLINE_KIND, HEADLINES, headline_block, headline_findings, read_scores
+    from h3o.sweeps.plan import load_sweep
+
+    readme = (ROOT / "README.md").read_text()
+    shown = set(re.findall(rf"<!-- {HEADLINE_KIND}:([\w.-]+) begin -->", readme))
+    assert shown == set(HEADLINES), f"README.md shows headline blocks {sorted(shown)}, HEADLINES names {sorted(HEADLINES)}"
+    for name in HEADLINES:
+        sweep = load_sweep(ROOT / "conf" / "sweeps" / f"{name}.yaml")
+        block = headline_block(sweep, headline_findings(sweep), read_scores(ROOT / "docs" / "results" / name), f"docs/results/{name}")
+        assert blocks_in(readme, name, HEADLINE_KIND) == [block], (
+            f"README.md: the headline:{name} block is not the generator's output; rerun python -m h3o.sweep conf/sweeps/{name}.yaml --dry-run --publish")
+    for f in DOCS[1:]:
+        assert not re.search(rf"^<!-- {HEADLINE_KIND}:[\w.-]+ begin -->", f.read_text(), re.MULTILINE), (
+            f"{f.name} holds a headline block, which only README.md shows")
 
 
 def test_findings_name_variants_of_the_sweep():

@@ -1,6 +1,6 @@
 """Generated blocks in the docs: a command that measures something writes its table between the markers
-``<!-- <kind>:<name> begin -->`` and ``<!-- <kind>:<name> end -->`` of README.md or a page of docs/, and
-a test reads the block back against the file it says it comes from."""
+``<!-- <kind>:<name> begin -->`` and ``<!-- <kind>:<name> end -->`` of a page of docs/ (README.md holds only
+short ones), and a test reads the block back against the file it says it comes from."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """The oracle's table in the user docs, written from its records: ``python -m h3o.oracle --publish`` reads every
 ``docs/results/oracle/*.json`` (what ``--json`` wrote) and rewrites the blocks between ``<!-- oracle:table
-begin -->`` and ``<!-- oracle:table end -->`` wherever README.md or docs/SWEEPS.md holds them (docs/SWEEPS.md
-does); a test checks each block against the checked-in records."""
+begin -->`` and ``<!-- oracle:table end -->`` of docs/SWEEPS.md; a test checks each block against the checked-in
+records."""
 
 from __future__ import annotations
 
@@ -59,7 +59,7 @@ def read_records(folder: Path) -> list[tuple[str, dict]]:
     return out
 
 
-def publish_oracle(repo: Path, targets=("README.md", "docs/SWEEPS.md")) -> list[Path]:
+def publish_oracle(repo: Path, targets=("docs/SWEEPS.md",)) -> list[Path]:
     """Rewrite the oracle blocks of ``targets`` (under ``repo``) from ``repo/docs/results/oracle``; returns the files rewritten."""
     records = read_records(repo / RECORDS)
     if not records:

@@ -1,8 +1,10 @@
 """A sweep's findings in the docs: the paired, seed-by-seed comparisons its file names (``findings:``,
 ``h3o.sweeps.plan.Finding``), computed from its published run records (``docs/results/<sweep>/*.json``,
 ``h3o.sweeps.records``) and written by ``python -m h3o.sweep FILE --publish`` between the markers
-``<!-- findings:<name> begin -->`` and ``<!-- findings:<name> end -->``. A target's verdict is the
-generator's too, so no difference, share or "met" in such a block is typed by hand."""
+``<!-- findings:<name> begin -->`` and ``<!-- findings:<name> end -->`` of docs/SWEEPS.md. README.md shows a
+few of them (``HEADLINES``) as one short table between ``<!-- headline:<name> begin -->`` and its end marker,
+written by the same command. A target's verdict is the generator's too, so no difference, share or "met" in
+such a block is typed by hand."""
 
 from __future__ import annotations
 
@@ -16,6 +18,17 @@ from h3o.sweeps.records import records_dir
 from h3o.sweeps.stats import mean_std
 
 KIND = "findings"
+HEADLINE_KIND = "headline"
+HEADLINES = {
+    "label_efficiency": [("f0.05_lidar2d", "f0.05_3d_only", "miou"), ("f0.2_lidar2d", "f0.2_3d_only", "miou"),
+                         ("f1_lidar2d", "f1_3d_only", "miou"), ("f1_lidar2d", "f1_3d_only", "rayiou")],
+    "neighbour_views": [("f0_sem_depth", "f0_sem_depth_trilinear", "miou"), ("f0_sem_depth_nb6", "f0_sem_depth", "miou"),
+                        ("f0_sem_depth_nb6_vox", "f1_nb0", "miou")],
+    "demo_recipe": [("stride4", "base", "miou"), ("stride4_lr4e-3", "stride4", "miou"),
+                    ("stride4_lr4e-3_cw0.75", "stride4_lr4e-3", "iou_car")],
+}
+"""The findings README.md shows of a sweep, each named by its two variants and its metric (a, b, metric);
+docs/SWEEPS.md shows every finding of the file."""
 
 
 def read_scores(folder: Path) -> dict[tuple[str, int], dict]:
@@ -88,16 +101,20 @@ def _fmt(kind: str, v: float) -> str:
     return f"{v:+.2f}" if kind == "gain" else f"{v:.0f} %"
 
 
+def _mean_text(kind: str, m: float, s: float, n: int) -> str:
+    """A gain's mean ± std in points (``+1.25 ± 0.22``), a share's in percent (``46 ± 2 %``); no std for one seed."""
+    if kind == "gain":
+        return f"{m:+.2f}" + ("" if n < 2 else f" ± {s:.2f}")
+    return f"{m:.0f}" + ("" if n < 2 else f" ± {s:.0f}") + " %"
+
+
 def finding_line(f: Finding, values: list[tuple[int, float]], seeds_total: int) -> str:
     """One markdown bullet: the mean ± std over the paired seeds, each seed's value, the target's verdict."""
     head = f"- **{f.label}** (`{f.a}` {'−' if f.kind == 'gain' else '/'} `{f.b}`, {_title(f.metric)})"
     if not values:
         return head + f": no seed has both runs yet (0 of {seeds_total})" + (f"; target {_target(f)}: not measured." if f.target is not None else ".")
     m, s, n = mean_std(v for _, v in values)
-    if f.kind == "gain":
-        value = f"{m:+.2f}" + ("" if n < 2 else f" ± {s:.2f}") + " points"
-    else:
-        value = f"{m:.0f}" + ("" if n < 2 else f" ± {s:.0f}") + " %"
+    value = _mean_text(f.kind, m, s, n) + (" points" if f.kind == "gain" else "")
     per_seed = ", ".join(f"seed {seed} {_fmt(f.kind, v)}" for seed, v in values)
     line = f"{head}: {value}, {n} of {seeds_total} seeds ({per_seed})"
     if f.target is not None:
@@ -119,13 +136,51 @@ def findings_block(sweep: Sweep, scores: dict[tuple[str, int], dict], source: st
     return "\n".join(lines)
 
 
-def publish_findings(sweep: Sweep, repo: Path, targets=("README.md", "docs/SWEEPS.md")) -> list[Path]:
-    """Rewrite ``sweep``'s findings blocks in ``targets`` (files under ``repo``) from its records there;
-    returns the files rewritten (none when the sweep names no findings)."""
+def headline_findings(sweep: Sweep) -> list[Finding]:
+    """The findings of ``sweep`` that ``HEADLINES`` names, in that order (none for a sweep it does not name).
+    Raises ValueError where a name matches no finding of the file, or more than one."""
+    out = []
+    for a, b, metric in HEADLINES.get(sweep.name, []):
+        found = [f for f in sweep.findings if (f.a, f.b, f.metric) == (a, b, metric)]
+        if len(found) != 1:
+            raise ValueError(f"sweep {sweep.name}: HEADLINES names ({a}, {b}, {metric}), which matches {len(found)} of its findings")
+        out += found
+    return out
+
+
+def headline_row(f: Finding, values: list[tuple[int, float]], seeds_total: int) -> str:
+    """One table row: the finding, its mean ± std over the paired seeds, how many seeds, the target's verdict."""
+    what = f"{f.label} (`{f.a}` {'−' if f.kind == 'gain' else '/'} `{f.b}`, {_title(f.metric)})"
+    if not values:
+        return f"| {what} | - | 0 of {seeds_total} | " + (f"{_target(f)}: not measured |" if f.target is not None else "- |")
+    m, s, n = mean_std(v for _, v in values)
+    value = _mean_text(f.kind, m, s, n)
+    verdict = f"{_target(f)}: {'met' if m >= f.target else 'missed'}" if f.target is not None else "-"
+    return f"| {what} | {value} | {n} of {seeds_total} | {verdict} |"
+
+
+def headline_block(sweep: Sweep, picked: list[Finding], scores: dict[tuple[str, int], dict], source: str) -> str:
+    """README.md's table of ``picked`` (``headline_findings``) from ``scores``; ``source`` names the records' folder."""
+    lines = [f"Generated by `python -m h3o.sweep conf/sweeps/{sweep.name}.yaml --publish` from the run records in "
+             f"[{source}]({source}): mean ± sample std over the seeds where both runs finished, in points (a share: "
+             "percent of the second run's score).", "",
+             "| comparison | mean ± std | seeds | target |", "|---|---|---|---|"]
+    lines += [headline_row(f, paired_values(f, scores, sweep.seeds), len(sweep.seeds)) for f in picked]
+    return "\n".join(lines)
+
+
+def publish_findings(sweep: Sweep, repo: Path, targets=("docs/SWEEPS.md",)) -> list[Path]:
+    """Rewrite ``sweep``'s findings blocks in ``targets`` (files under ``repo``) and its headline block in
+    README.md from its records there; returns the files rewritten (none when the sweep names no findings)."""
     if not sweep.findings:
         return []
     folder = records_dir(repo, sweep.name)
     scores = read_scores(folder)
     written, _ = rewrite_blocks(repo, targets, sweep.name, KIND, folder.relative_to(repo),
                                 lambda link: findings_block(sweep, scores, link))
+    picked = headline_findings(sweep)
+    if picked:
+        front, _ = rewrite_blocks(repo, ("README.md",), sweep.name, HEADLINE_KIND, folder.relative_to(repo),
+                                  lambda link: headline_block(sweep, picked, scores, link))
+        written += front
     return written

@@ -1,6 +1,6 @@
 """A sweep's summary in the user docs, written by the sweep command: ``python -m h3o.sweep FILE --publish``
-copies the sweep's ``results.csv`` to ``docs/results/<name>.csv`` and rewrites, in README.md and the docs,
-every block between the markers ``<!-- sweep:<name> begin -->`` and ``<!-- sweep:<name> end -->`` with
+copies the sweep's ``results.csv`` to ``docs/results/<name>.csv`` and rewrites, in docs/SWEEPS.md (README.md
+shows no sweep table, only a few findings: ``h3o.sweeps.findings.HEADLINES``), every block between the markers ``<!-- sweep:<name> begin -->`` and ``<!-- sweep:<name> end -->`` with
 ``summary_block`` of that file. No number in such a block is typed by hand, and a test checks each block
 against the checked-in csv it says it comes from."""
 
@@ -47,7 +47,7 @@ def summary_block(csv_text: str, source: str) -> str:
     return "\n".join(lines)
 
 
-def publish(results_csv: Path, name: str, repo: Path, targets=("README.md", "docs/SWEEPS.md")) -> list[Path]:
+def publish(results_csv: Path, name: str, repo: Path, targets=("docs/SWEEPS.md",)) -> list[Path]:
     """Copy ``results_csv`` to ``repo/docs/results/<name>.csv`` and rewrite ``name``'s blocks in ``targets``
     (files under ``repo``); returns the files rewritten."""
     text = Path(results_csv).read_text()
