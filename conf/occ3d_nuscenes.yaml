@@ -22,9 +22,14 @@ model:
   backbone: {name: resnet101, out_indices: [2, 3, 4], channels: 64, stride: 16, weights: null}
   occ_head: {channels: 64, num_blocks: 3}
   # geometry_cache 0: 28k training samples never fit a cache, whose least-recently-used entry is always the next one
-  renderer: {step_ratio: 0.5, distortion_weight: 0.005, rays_per_sample: 0, ray_chunk: 16384, checkpoint: false, geometry_cache: 0}
+  # initial_density 0.3 /m: the synthetic recipe's start, out of the untrained fog (0.69 /m), for every arm
+  # alike; measured there (conf/sweeps/initial_density.yaml), not on nuScenes
+  renderer: {step_ratio: 0.5, distortion_weight: 0.005, rays_per_sample: 0, ray_chunk: 16384, checkpoint: false, geometry_cache: 0,
+             initial_density: 0.3}
   aux:
-    depth: {weight: 0.05}
+    # free rays: the LiDAR points beyond the grid (the sensor reaches past its 40 m); the converter marks no
+    # sky (a pixel without a return is 0, no label), so no sky pixel is a free ray here (docs/DATASETS.md)
+    depth: {weight: 0.05, free_rays: true}
     semantics: {weight: 0.05}
     normals: {weight: 0.05}
   occ_mask: camera

@@ -19,9 +19,13 @@ model:
   backbone: {name: resnet101, out_indices: [2, 3, 4], channels: 64, stride: 16}
   occ_head: {channels: 64, num_blocks: 2}
   # geometry_cache 0: the training scans do not fit a cache, whose least-recently-used entry is always the next one
-  renderer: {step_ratio: 0.5, distortion_weight: 0.005, geometry_cache: 0}
+  # initial_density 0.3 /m: the synthetic recipe's start, out of the untrained fog (0.69 /m), for every arm
+  # alike; measured there (conf/sweeps/initial_density.yaml), not on SemanticKITTI
+  renderer: {step_ratio: 0.5, distortion_weight: 0.005, geometry_cache: 0, initial_density: 0.3}
   aux:
-    depth: {weight: 0.05}
+    # free rays: the velodyne points beyond the grid (51.2 m ahead, 25.6 m aside); the converter marks no sky
+    # (a pixel without a return is 0, no label), so no sky pixel is a free ray here (docs/DATASETS.md)
+    depth: {weight: 0.05, free_rays: true}
     semantics: {weight: 0.05}
     normals: {weight: 0.05}
   occ_mask: camera
