@@ -36,7 +36,8 @@ from h3o.core.structured import dataclass_from_dict
 from h3o.eval.onnx import export_onnx
 from h3o.lit.optim import OptimConfig
 from h3o.model.fold import fold_batchnorm
-from h3o.model.net import STAGES, H3ONet, ModelConfig, check_stages
+from h3o.model.net import H3ONet, ModelConfig
+from h3o.model.stages import STAGES, check_stages
 
 
 # ---------------------------------------------------------------- the machine

@@ -10,7 +10,8 @@ from omegaconf import DictConfig, OmegaConf
 from h3o.core.hardware import PRECISIONS, resolve_and_report
 from h3o.data.datamodule import DataConfig
 from h3o.lit.optim import OptimConfig
-from h3o.model.net import ModelConfig, check_stages
+from h3o.model.net import ModelConfig
+from h3o.model.stages import check_stages
 
 
 @dataclass

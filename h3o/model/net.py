@@ -74,18 +74,6 @@ def check_inputs(images: Tensor, intrinsics: Tensor, cam2ego: Tensor) -> None:
         raise ValueError(f"cam2ego: expected {(B, N, 4, 4)} for images {tuple(images.shape)}, got {tuple(cam2ego.shape)}")
 
 
-STAGES = ("backbone", "lifter", "occ_head")
-"""The stages of ``H3ONet`` (its submodules, in forward order), which the bench times and
-``trainer.compile`` compiles one by one."""
-
-
-def check_stages(stages, key: str) -> None:
-    """A ValueError naming ``key`` when ``stages`` names a stage that is not one of ``STAGES``."""
-    unknown = sorted(set(stages) - set(STAGES))
-    if unknown:
-        raise ValueError(f"{key}: unknown stage(s) {unknown}; the stages are {list(STAGES)}")
-
-
 class H3ONet(nn.Module):
     """Backbone + FPN -> lifter (projection + view average) -> 3D conv occupancy head."""
 

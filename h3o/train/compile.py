@@ -8,7 +8,8 @@ import warnings
 
 import lightning as L
 
-from h3o.model.net import STAGES, H3ONet, check_stages
+from h3o.model.net import H3ONet
+from h3o.model.stages import STAGES, check_stages
 
 
 def compile_stages(net: H3ONet, stages: list[str], backend: str = "inductor") -> list[str]:
