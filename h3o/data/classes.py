@@ -1,4 +1,4 @@
-"""Class sets of the supported benchmarks."""
+"""Class sets of the supported benchmarks, and Occ3D's grid."""
 
 OCC3D_CLASSES: list[str] = [
     "others", "barrier", "bicycle", "bus", "car", "construction_vehicle", "motorcycle",
@@ -7,6 +7,11 @@ OCC3D_CLASSES: list[str] = [
 ]
 """Occ3D-nuScenes: 18 ids, 17 = free."""
 OCC3D_FREE = 17
+
+OCC3D_RANGE_MIN = (-40.0, -40.0, -1.0)
+OCC3D_RANGE_MAX = (40.0, 40.0, 5.4)
+OCC3D_VOXEL_SIZE = 0.4
+"""Occ3D-nuScenes' grid (metres): its lower and upper corners and its voxel edge, 200 x 200 x 16 voxels."""
 
 SEMANTICKITTI_CLASSES: list[str] = [
     "empty", "car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist",

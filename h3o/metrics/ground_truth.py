@@ -16,13 +16,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from h3o.core.geometry import grid_shape
-from h3o.data.classes import OCC3D_CLASSES, OCC3D_FREE
+from h3o.data.classes import OCC3D_CLASSES, OCC3D_FREE, OCC3D_RANGE_MAX, OCC3D_RANGE_MIN, OCC3D_VOXEL_SIZE
 from h3o.data.nuscenes.splits import SCENE_SPLITS
 from h3o.data.prepared import occ_labels_path, read_meta, read_split, sample_dir
-
-OCC3D_RANGE_MIN = (-40.0, -40.0, -1.0)
-OCC3D_RANGE_MAX = (40.0, 40.0, 5.4)
-OCC3D_VOXEL_SIZE = 0.4
 
 DEFAULT_SPLIT = "val"
 """The split scored when none is named and the layout names splits (what the official Occ3D script scores)."""
