@@ -77,7 +77,8 @@ class RendererConfig:
     depth 1.4 m against labels of 10.8 m on average. A negative shift starts it nearly empty, as
     RenderOcc does (-5: 0.0067/m, a 25 m ray keeps 85% of its light) but also scales the density's
     gradient by sigmoid(shift) (0.0067 at -5). On the demo recipe, -5
-    with the other fixes learned worse depth and normals by step 96 than 0, at equal mIoU."""
+    with the other fixes learned worse depth and normals by step 96 than 0, at equal mIoU. Refused
+    together with a non-zero ``initial_density``, which sets the same start through the bias."""
     density_from: str = "features"
     """Where the density comes from: 'features' (its own 1x1x1 convolution of the occupancy
     features, as the paper: the rendered losses reach the 3D prediction only through the shared
@@ -122,7 +123,7 @@ class RendererConfig:
     0.3-0.4 m for all 256 updates, and with 3D labels (fractions 1 and 0.05) it scored as 0 did. A nearly empty start (0.01/m: a ray
     keeps 78 % of its light over 25 m) made the 2D-only runs predict almost every voxel free: at p_free
     near 1 the density's gradient with respect to the logits vanishes (d tau / d logit ~ 1 - p_free).
-    The 'features' mode's start is not measured."""
+    The 'features' mode's start is not measured. Refused together with a non-zero ``density_shift``."""
     neighbour_weight: float = 0.3
     """Loss weight of a ray from a neighbouring pose (``data.neighbour_views``: the batch's ``nb_*`` label
     maps and poses, cast through the current volume like the current cameras' rays and drawn from the
@@ -171,6 +172,9 @@ class RendererConfig:
             raise ValueError(f"surface_closing and initial_density must be >= 0, got {self.surface_closing}, {self.initial_density}")
         if self.density_from == "occupancy" and self.density_shift != 0:
             raise ValueError("density_shift acts on density_from=features only; under density_from=occupancy use initial_density")
+        if self.density_shift != 0 and self.initial_density != 0:
+            raise ValueError(f"density_shift ({self.density_shift}) and initial_density ({self.initial_density}) both set the "
+                             "untrained density of density_from=features and would stack; set one of them to 0")
         if self.beyond_grid not in ("ignore", "supervise"):
             raise ValueError(f"beyond_grid must be 'ignore' or 'supervise', got {self.beyond_grid!r}")
         if self.density_from not in ("features", "occupancy"):
