@@ -25,24 +25,8 @@ import argparse
 import sys
 from pathlib import Path
 
-import torch.distributed as dist
-
 from h3o.config.cli import add_grid_args, load_run_config, user_errors
-from h3o.config.dataset_match import check_against_dataset
-from h3o.core.geometry import grid_shape
-from h3o.eval.loading import load_module, prepare_for_inference, training_data_of
-from h3o.eval.validate import evaluate_module_on_split, write_viz
-from h3o.lit.checkpoints import read_compatible
-from h3o.metrics.ground_truth import OCC3D_RANGE_MAX, OCC3D_RANGE_MIN, OCC3D_VOXEL_SIZE, choose_tokens, read_ground_truth
-from h3o.metrics.report import print_report, write_json
-from h3o.metrics.saved import (
-    EvaluationInputError,
-    baseline_from_ground_truth,
-    keyframe_ray_origins,
-    load_pred_dir_samples,
-    scan_pred_dir,
-    score_samples,
-)
+from h3o.data.classes import OCC3D_RANGE_MAX, OCC3D_RANGE_MIN, OCC3D_VOXEL_SIZE
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -86,6 +70,19 @@ def main(argv=None) -> dict:
         parser.error("--limit must be >= 1")
     if args.split is not None and args.tokens is not None:
         parser.error("give --split or --tokens, not both")
+    # deferred: torch and the metrics, once the arguments are read
+    from h3o.core.geometry import grid_shape
+    from h3o.metrics.ground_truth import choose_tokens, read_ground_truth
+    from h3o.metrics.report import print_report, write_json
+    from h3o.metrics.saved import (
+        EvaluationInputError,
+        baseline_from_ground_truth,
+        keyframe_ray_origins,
+        load_pred_dir_samples,
+        scan_pred_dir,
+        score_samples,
+    )
+
     if args.range_min is not None or args.range_max is not None or args.voxel_size is not None:
         try:
             grid_shape(args.range_min or OCC3D_RANGE_MIN, args.range_max or OCC3D_RANGE_MAX, args.voxel_size or OCC3D_VOXEL_SIZE)
@@ -141,6 +138,15 @@ def evaluate_checkpoint_cli(parser, args, overrides) -> dict:
     if args.nusc_root is not None or args.nusc_version is not None:
         parser.error("--nusc-root and --nusc-version give saved predictions' ray origins; the model-based mode casts "
                      "RayIoU as validation does")
+    # deferred: Lightning and the model, once the arguments are read
+    import torch.distributed as dist
+
+    from h3o.config.dataset_match import check_against_dataset
+    from h3o.eval.loading import load_module, prepare_for_inference, training_data_of
+    from h3o.eval.validate import evaluate_module_on_split, write_viz
+    from h3o.lit.checkpoints import read_compatible
+    from h3o.metrics.report import write_json
+
     cfg, precision = load_run_config(parser, args.conf, overrides)
     cfg.trainer.precision = precision
     with user_errors(parser, args.debug):

@@ -16,19 +16,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-import torch
-
-from h3o.bench.inputs import synthetic_inputs
-from h3o.bench.run import camera_count, input_size
 from h3o.config.cli import add_config_args, parse_config_args, user_errors
-from h3o.config.schema import to_object
-from h3o.data.prepared import read_meta
-from h3o.eval.loading import load_module
-from h3o.eval.onnx import OccupancyGraph, check_onnx, export_onnx
-from h3o.model.net import H3ONet
 
 
-def main(argv=None) -> dict:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m h3o.export", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_config_args(p)
@@ -38,9 +29,25 @@ def main(argv=None) -> dict:
     p.add_argument("--exporter", choices=["auto", "dynamo", "legacy"], default="auto")
     p.add_argument("--cams", type=int, help="cameras of the exported graph (default: those of the prepared dataset at data.root, else 6)")
     p.add_argument("--tol", type=float, default=1e-4, help="max abs logit difference accepted")
+    return p
+
+
+def main(argv=None) -> dict:
+    p = build_parser()
     args, dcfg = parse_config_args(p, argv)
     if not args.conf and not args.ckpt:
         p.error("give --conf FILE (and --ckpt CKPT for trained weights)")
+    # deferred: torch, Lightning and the exporter, once the arguments are read
+    import torch
+
+    from h3o.bench.inputs import synthetic_inputs
+    from h3o.bench.run import camera_count, input_size
+    from h3o.config.schema import to_object
+    from h3o.data.prepared import read_meta
+    from h3o.eval.loading import load_module
+    from h3o.eval.onnx import OccupancyGraph, check_onnx, export_onnx
+    from h3o.model.net import H3ONet
+
     cfg = to_object(dcfg)
     decision = cfg.model.decision  # the command's rule, as h3o.predict applies it
     if args.ckpt:

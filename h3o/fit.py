@@ -14,19 +14,26 @@ from __future__ import annotations
 import argparse
 import sys
 
-from omegaconf import OmegaConf
-
 from h3o.config.cli import add_config_args, parse_config_args, user_errors
-from h3o.train.run import Preempted, fit
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m h3o.fit", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_config_args(parser)
     parser.add_argument("--resume", action="store_true", help="continue the run from its checkpoints/last.ckpt")
     parser.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
     parser.add_argument("--debug", action="store_true", help="show the full traceback of an error")
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
     args, dcfg = parse_config_args(parser, argv)
+    # deferred: Lightning and the model, once the arguments are read
+    from omegaconf import OmegaConf
+
+    from h3o.train.run import Preempted, fit
+
     print(OmegaConf.to_yaml(dcfg), flush=True)
     with user_errors(parser, args.debug):
         try:

@@ -22,24 +22,21 @@ import json
 import sys
 from dataclasses import asdict
 from pathlib import Path
-
-from omegaconf import OmegaConf
+from typing import TYPE_CHECKING
 
 from h3o.config.cli import add_config_args, parse_config_args, user_errors
-from h3o.config.schema import to_object
-from h3o.core.io import atomic_write_json
-from h3o.data.aux_labels import DEPTH_LABELS, SEMANTIC_LABELS
-from h3o.data.dataset import PreparedDataset
-from h3o.data.prepared import read_meta
-from h3o.eval.oracle import OracleResult, fit_oracle, placement_ceiling
-from h3o.eval.oracle_report import publish_oracle
-from h3o.model.heads import data_label_specs, label_specs, wants_entry_classes
+
+if TYPE_CHECKING:
+    from h3o.eval.oracle import OracleResult
 
 
 def finished_scenes(path: str | None, settings: dict) -> dict[str, OracleResult]:
     """The scenes a previous run with the same ``settings`` (resolved config, steps, lr) wrote to ``path``:
     token -> result; none where the file is absent. A file of other settings is refused (naming what
     differs), never overwritten."""
+    # deferred: torch and the renderer, once the arguments are read
+    from h3o.eval.oracle import OracleResult
+
     if not path or not Path(path).is_file():
         return {}
     try:
@@ -58,12 +55,15 @@ def finished_scenes(path: str | None, settings: dict) -> dict[str, OracleResult]
 
 def _publish(p: argparse.ArgumentParser) -> None:
     """Rewrite the oracle table of the docs under the working folder from its records (``--publish``)."""
+    # deferred: the docs' writer, only for --publish
+    from h3o.eval.oracle_report import publish_oracle
+
     with user_errors(p):
         for path in publish_oracle(Path.cwd()):
             print(f"published: {path}")
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m h3o.oracle", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_config_args(p)
     p.add_argument("--scenes", type=int, default=4, help="validation scenes to fit (the first N)")
@@ -74,10 +74,26 @@ def main(argv=None) -> int:
     p.add_argument("--json", help="write the per-scene results and their mean here (after every scene; resumes from it)")
     p.add_argument("--publish", action="store_true", help="afterwards rewrite the oracle table in docs/SWEEPS.md "
                    "from docs/results/oracle/*.json (h3o.eval.oracle_report); alone, without --conf: only that")
+    return p
+
+
+def main(argv=None) -> int:
+    p = build_parser()
     args, dcfg = parse_config_args(p, argv)
     if args.publish and not args.conf:
         _publish(p)
         return 0
+    # deferred: torch, the datasets and the renderer, once the arguments are read
+    from omegaconf import OmegaConf
+
+    from h3o.config.schema import to_object
+    from h3o.core.io import atomic_write_json
+    from h3o.data.aux_labels import DEPTH_LABELS, SEMANTIC_LABELS
+    from h3o.data.dataset import PreparedDataset
+    from h3o.data.prepared import read_meta
+    from h3o.eval.oracle import fit_oracle, placement_ceiling
+    from h3o.model.heads import data_label_specs, label_specs, wants_entry_classes
+
     cfg = to_object(dcfg)
     with user_errors(p):
         meta = read_meta(cfg.data.root)

@@ -12,6 +12,11 @@ over seeds per variant; ``<out>/runs.csv`` one row per run.
 
 By default each run trains in a fresh child process, so that its peak memory is its own (a process'
 peak RSS never goes down) and a hard crash (out of memory, a segfault) only fails that run.
+
+``--shard K/N`` trains only the K-th of N disjoint parts of the run list (``h3o.sweeps.plan.in_shard``), so N
+machines share a sweep; the tables and ``--publish`` show every run found, from its folder or its record.
+``--executor submitit`` (or ``executor: submitit`` in the file) submits the runs as cluster jobs instead
+(``h3o.sweeps.cluster``; needs the ``cluster`` extra).
 """
 
 from __future__ import annotations
@@ -21,17 +26,14 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from h3o.sweeps.execute import check_variants, load_run, run_sweep
-from h3o.sweeps.findings import publish_findings
-from h3o.sweeps.plan import SweepError, load_sweep, plan_runs
-from h3o.sweeps.publish import publish
-from h3o.sweeps.records import records_dir, write_records
-from h3o.sweeps.stats import aggregate
-from h3o.sweeps.tables import markdown_table, write_tables
-from h3o.viz.curves import bars
-
 
 def _publish(out: Path, sweep, runs) -> None:
+    # deferred: the docs' writers, only for --publish
+    from h3o.sweeps.findings import publish_findings
+    from h3o.sweeps.publish import publish
+    from h3o.sweeps.records import write_records
+    from h3o.viz.curves import bars
+
     repo = Path.cwd()
     written = publish(out / "results.csv", sweep.name, repo) + write_records(runs, sweep.name, repo)
     if sweep.plot:
@@ -40,7 +42,7 @@ def _publish(out: Path, sweep, runs) -> None:
         print(f"published: {path}")
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m h3o.sweep", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("sweep", type=Path, help="sweep YAML file (conf/sweeps/*.yaml)")
     p.add_argument("--out", type=Path, help="sweep folder (default: the file's out_dir, else runs/sweeps/<name>)")
@@ -49,6 +51,10 @@ def main(argv=None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra override of every run, after the file's common ones (repeatable)")
     p.add_argument("--only", nargs="+", metavar="VARIANT", help="train only these variants' runs; the tables "
                    "still show the others from their folders or records")
+    p.add_argument("--shard", metavar="K/N", help="train only the K-th of N disjoint parts of the run list (runs K, "
+                   "K+N, K+2N, ... in seed-major order), so N machines share the sweep; the tables still show the others")
+    p.add_argument("--executor", choices=["local", "submitit"], help="replace the file's executor: train here, or submit "
+                   "every run as a job of submitit.AutoExecutor with the file's submitit: settings")
     p.add_argument("--in-process", action="store_true", help="train in this process (peak memory then accumulates over runs)")
     p.add_argument("--publish", action="store_true", help="afterwards copy results.csv to docs/results/<name>.csv, rewrite the "
                    "sweep's marker blocks in README.md and docs/SWEEPS.md (h3o.sweeps.publish), write each finished run's "
@@ -56,28 +62,45 @@ def main(argv=None) -> int:
                    "(h3o.sweeps.findings); with --dry-run: from the results so far")
     p.add_argument("--no-records", action="store_true", help="train every run that has no folder here, even where "
                    "docs/results/<name>/ holds a record of the same run")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    # deferred: the runs' training (Lightning, torch), once the arguments are read
+    from h3o.sweeps.execute import check_variants, load_run, run_sweep
+    from h3o.sweeps.plan import SweepError, in_shard, load_sweep, parse_shard, plan_runs
+    from h3o.sweeps.records import records_dir
+    from h3o.sweeps.stats import aggregate
+    from h3o.sweeps.tables import markdown_table, write_tables
+
     try:
         sweep = load_sweep(args.sweep)
         if args.seeds:
             sweep = replace(sweep, seeds=list(dict.fromkeys(args.seeds)))
         sweep = replace(sweep, overrides=sweep.overrides + args.set)
+        if args.executor:
+            sweep = replace(sweep, executor=args.executor)
+        shard = parse_shard(args.shard) if args.shard else None
         records = None if args.no_records else records_dir(Path.cwd(), sweep.name)
         if args.dry_run:
             check_variants(sweep, args.only)  # run_sweep checks them otherwise
             runs = plan_runs(sweep, args.out)
-            for r in runs:
+            for i, r in enumerate(runs):
                 load_run(r, records)
+                if not in_shard(i, shard):
+                    continue
                 state = ("stale" if r.status == "failed" else "published" if r.record else "finished" if r.results else
                          "resume" if (r.run_dir / "checkpoints" / "last.ckpt").is_file() else "new")
                 print(f"{r.variant:<20} seed {r.seed:<4} {state:<9} {r.run_dir}" + (f"  ({r.error})" if r.error else ""))
-            print(f"{len(runs)} runs, all configs valid")
+            mine = f"{sum(in_shard(i, shard) for i in range(len(runs)))} of them in shard {shard}, " if shard else ""
+            print(f"{len(runs)} runs, {mine}all configs valid")
             if args.publish:
                 out = Path(args.out or sweep.out_dir)
                 write_tables(sweep, runs, out)
                 _publish(out, sweep, runs)
             return 0
-        runs = run_sweep(sweep, args.out, isolate=not args.in_process, records=records, only=args.only)
+        runs = run_sweep(sweep, args.out, isolate=not args.in_process, records=records, only=args.only, shard=shard)
     except SweepError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -15,8 +15,6 @@ import time
 from pathlib import Path
 
 from h3o.config.cli import add_grid_args, load_run_config, user_errors
-from h3o.eval.viewer_sources import checkpoint_payloads, folder_payloads
-from h3o.viz.viewer_page import write_viewer
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,6 +44,10 @@ def main(argv=None) -> list[Path]:
         parser.error(f"unrecognised arguments: {' '.join(bad)}")
     if args.limit < 1:
         parser.error("--limit must be >= 1")
+    # deferred: torch and the model, once the arguments are read
+    from h3o.eval.viewer_sources import checkpoint_payloads, folder_payloads
+    from h3o.viz.viewer_page import write_viewer
+
     folder_mode = args.pred_dir is not None or args.gt_dir is not None
     if folder_mode == bool(args.conf or args.ckpt):
         parser.error("give --conf FILE --ckpt CKPT (checkpoint mode), or --pred-dir P --gt-dir G (folder mode)")

@@ -9,9 +9,11 @@ those inside functions included. The rules (docs/MODEL.md, "Layers"):
 - no module of h3o imports a command (commands included: two commands share code through a
   library module);
 - the import graph has no cycle;
-- an import inside a function is allowed only where listed in ``DEFERRED`` below, each to keep a heavy
-  dependency out of the modules that do not need it, and each with a ``# deferred: <why>`` comment
-  on the line above it or on its own line.
+- a command imports its library inside its functions, once its arguments are parsed, so that ``--help``
+  and a wrong flag answer without loading torch or Lightning (``tests/test_cli_imports.py`` runs them);
+- in a library module, an import inside a function is allowed only where listed in ``DEFERRED`` below,
+  each to keep a heavy dependency out of the modules that do not need it, and each with a
+  ``# deferred: <why>`` comment on its own line or above the run of imports it belongs to.
 """
 
 from __future__ import annotations
@@ -40,9 +42,14 @@ DEFERRED = {
     ("h3o.eval.validate", "h3o.viz.model_figures"): "matplotlib, only for evaluate --viz",
     ("h3o.viz.curves", "matplotlib"): "only to draw",
     ("h3o.viz.curves", "matplotlib.pyplot"): "only to draw (after matplotlib.use('Agg'))",
-    ("h3o.viz.viewer_shot", "selenium"): "the browser driver, a dev extra, only to take a picture",
-    ("h3o.viz.viewer_shot", "selenium.webdriver.chrome.service"): "the browser driver, only to take a picture",
     ("h3o.train.compile", "torch._dynamo"): "the compiler stack, only when trainer.compile names a stage",
+    ("h3o.config.cli", "h3o.config.load"): "torch and Lightning, only once a command's arguments are parsed",
+    ("h3o.config.cli", "h3o.config.schema"): "torch and Lightning, only once a command's arguments are parsed",
+    ("h3o.config.cli", "h3o.core.hardware"): "torch, only once a command's arguments are parsed",
+    ("h3o.config.cli", "h3o.core.structured"): "omegaconf, only once a command's arguments are parsed",
+    ("h3o.config.cli", "h3o.data.prepared"): "torch, only once a command's arguments are parsed",
+    ("h3o.config.cli", "torch"): "only once a command's arguments are parsed",
+    ("h3o.bench.options", "torch"): "only once the bench's arguments are parsed",
 }
 """(module, imported module) -> why the import waits until a function runs."""
 
@@ -185,16 +192,32 @@ def test_no_module_imports_a_command():
     assert bad == [], "library code belongs in a library module that the command imports: " + ", ".join(bad)
 
 
+def _import_lines(path: Path) -> set[int]:
+    """The lines (1-based) that the import statements of a file span."""
+    nodes = [n for n in ast.walk(ast.parse(path.read_text(), str(path))) if isinstance(n, (ast.Import, ast.ImportFrom))]
+    return {i for n in nodes for i in range(n.lineno, n.end_lineno + 1)}
+
+
+def _comment_above(lines: list[str], line: int, import_lines: set[int]) -> str:
+    """The line above the run of import lines that holds ``line`` (1-based), or '' at the top of the file."""
+    above = line - 1
+    while above in import_lines or (above >= 1 and not lines[above - 1].strip() and above - 1 in import_lines):
+        above -= 1
+    return lines[above - 1] if above >= 1 else ""
+
+
 def test_function_level_imports_are_only_the_listed_deferrals():
     mods = _modules()
     found, uncommented = set(), []
     for m, f in mods.items():
-        lines = f.read_text().splitlines()
+        if m in COMMANDS:
+            continue
+        lines, import_lines = f.read_text().splitlines(), _import_lines(f)
         for name, module, in_function, line in _imports(m, f):
             if not in_function:
                 continue
             found.add((m, _resolve(name, mods) or module))
-            if "# deferred:" not in lines[line - 1] and "# deferred:" not in lines[line - 2]:
+            if "# deferred:" not in lines[line - 1] and "# deferred:" not in _comment_above(lines, line, import_lines):
                 uncommented.append(f"{f.name}:{line}")
     assert found == set(DEFERRED), f"unlisted: {sorted(found - set(DEFERRED))}; listed but gone: {sorted(set(DEFERRED) - found)}"
     assert uncommented == [], f"deferred imports without a '# deferred: <why>' comment: {uncommented}"

@@ -137,11 +137,12 @@ def test_oracle_resumes_from_its_json_and_refuses_other_settings(tiny, tmp_path,
     """The JSON is written after each scene: a run stopped in its second scene resumes with that scene only;
     a file of other settings, or holding more scenes than asked, is refused and left as it was; a
     corrupt one is named."""
+    import h3o.eval.oracle as library
     import h3o.oracle as oracle
 
     out = tmp_path / "o.json"
     args = ["--conf", "conf/synthetic.yaml", f"data.root={tiny}", "data.synthetic=null", "--steps", "2", "--json", str(out)]
-    real, calls = oracle.fit_oracle, []
+    real, calls = library.fit_oracle, []
 
     def stop_at_second(*a, **k):
         calls.append(1)
@@ -149,11 +150,11 @@ def test_oracle_resumes_from_its_json_and_refuses_other_settings(tiny, tmp_path,
             raise KeyboardInterrupt  # stopped in the middle of the second scene
         return real(*a, **k)
 
-    monkeypatch.setattr(oracle, "fit_oracle", stop_at_second)
+    monkeypatch.setattr(library, "fit_oracle", stop_at_second)
     with pytest.raises(KeyboardInterrupt):
         oracle.main(args + ["--scenes", "2"])
     assert [s["token"] for s in json.loads(out.read_text())["scenes"]] == ["syn_val_000000"]
-    monkeypatch.setattr(oracle, "fit_oracle", lambda *a, **k: calls.append(1) or real(*a, **k))
+    monkeypatch.setattr(library, "fit_oracle", lambda *a, **k: calls.append(1) or real(*a, **k))
     calls.clear()
     assert oracle.main(args + ["--scenes", "2"]) == 0 and len(calls) == 1  # the first scene from the file
     both = out.read_text()

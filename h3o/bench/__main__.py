@@ -10,16 +10,12 @@ everything (for tests and smoke runs).
 
 from __future__ import annotations
 
+import argparse
 import sys
 
-from h3o.bench.markdown import markdown, plot_scaling
-from h3o.bench.measure import STAGES
 from h3o.bench.options import check_measurement_args, measurement_parser
-from h3o.bench.run import run_bench
 from h3o.config.cli import parse_config_args
-from h3o.config.load import ConfigError, load_config
-from h3o.config.schema import to_object
-from h3o.core.io import atomic_write_json, atomic_write_text
+from h3o.model.stages import STAGES
 
 
 def baseline_model(p, args) -> tuple[list[str], object] | None:
@@ -28,6 +24,10 @@ def baseline_model(p, args) -> tuple[list[str], object] | None:
     extra = list(args.train_baseline)
     if not extra:
         return None
+    # deferred: the config schema imports torch and Lightning
+    from h3o.config.load import ConfigError, load_config
+    from h3o.config.schema import to_object
+
     for kv in extra:
         key = kv.split("=", 1)[0]
         if "=" not in kv or not key.startswith("model."):
@@ -44,7 +44,7 @@ def baseline_model(p, args) -> tuple[list[str], object] | None:
         p.exit(2, f"error: --train-baseline: {e}\n")
 
 
-def main(argv=None) -> dict:
+def build_parser() -> argparse.ArgumentParser:
     p = measurement_parser("python -m h3o.bench", __doc__, "cpu", "cpu or cuda[:i]", 3, "timed runs after one warm-up (median reported)",
                            "1 repeat, small matmul, 3-point scaling sweep", "measure in this process (faster; peak memory less reliable)")
     p.add_argument("--md", metavar="OUT", help="write the markdown report")
@@ -76,10 +76,21 @@ def main(argv=None) -> dict:
                         "the configured one over it")
     p.add_argument("--no-fold-bn", action="store_true",
                    help="time PyTorch inference with its batch norms unfolded (default: folded into the convolutions)")
+    return p
+
+
+def main(argv=None) -> dict:
+    p = build_parser()
     args, dcfg = parse_config_args(p, argv)
     if not args.conf:
         p.error("give at least one --conf FILE")
     check_measurement_args(p, args)
+    # deferred: torch and the model, once the arguments are read
+    from h3o.bench.markdown import markdown, plot_scaling
+    from h3o.bench.run import run_bench
+    from h3o.config.schema import to_object
+    from h3o.core.io import atomic_write_json, atomic_write_text
+
     cfg = to_object(dcfg)
     baseline = baseline_model(p, args)
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731

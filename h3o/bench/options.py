@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import argparse
 
-import torch
-
 from h3o.config.cli import add_config_args
 
 
@@ -28,6 +26,9 @@ def measurement_parser(prog: str, description: str, device: str, device_help: st
 
 def check_measurement_args(p: argparse.ArgumentParser, args: argparse.Namespace, no_gpu_hint: str = "") -> None:
     """Exit with a one-line error for a CUDA ``--device`` without a GPU (code 2) or ``--repeats`` < 1."""
+    # deferred: torch, once the arguments are read (the parser above builds without it)
+    import torch
+
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         p.exit(2, f"error: --device {args.device} but torch sees no GPU{no_gpu_hint}\n")
     if args.label_size is not None and min(args.label_size) < 1:

@@ -4,15 +4,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+from typing import TYPE_CHECKING
 
-import torch
+from h3o.data.classes import OCC3D_RANGE_MAX, OCC3D_RANGE_MIN, OCC3D_VOXEL_SIZE
 
-from h3o.config.load import load_config
-from h3o.config.schema import Config, to_object
-from h3o.core.hardware import accelerator_of, resolve_and_report
-from h3o.core.structured import ConfigError
-from h3o.data.prepared import read_meta
-from h3o.metrics.ground_truth import OCC3D_RANGE_MAX, OCC3D_RANGE_MIN, OCC3D_VOXEL_SIZE
+if TYPE_CHECKING:
+    from h3o.config.schema import Config
 
 
 @contextlib.contextmanager
@@ -52,6 +49,10 @@ def parse_config_args(parser: argparse.ArgumentParser, argv=None):
     unknown_flags = [r for r in rest if r.startswith("-")]
     if unknown_flags:
         parser.error(f"unrecognised arguments: {' '.join(unknown_flags)}")
+    # deferred: the schema imports torch and Lightning; --help and a wrong flag answer without them
+    from h3o.config.load import load_config
+    from h3o.core.structured import ConfigError
+
     try:
         cfg = load_config(args.conf, rest)
     except ConfigError as e:
@@ -82,6 +83,15 @@ def load_run_config(parser: argparse.ArgumentParser, conf: list[str], overrides:
     where a Lightning Trainer does. Returns (config, resolved precision). A bad config, a missing dataset or a CUDA device without
     a GPU exits with status 2 and one line naming the key.
     """
+    # deferred: torch, Lightning and the dataset reader, only once the command's arguments are read
+    import torch
+
+    from h3o.config.load import load_config
+    from h3o.config.schema import to_object
+    from h3o.core.hardware import accelerator_of, resolve_and_report
+    from h3o.core.structured import ConfigError
+    from h3o.data.prepared import read_meta
+
     try:
         cfg = to_object(load_config(conf, overrides))
     except ConfigError as e:
