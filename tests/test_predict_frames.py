@@ -151,6 +151,31 @@ def test_every_calibration_form_reads_as_the_matrices(world, tmp_path, form, fmt
         np.testing.assert_allclose(c.cam2ego, s["cam2ego"], atol=1e-6)
 
 
+def test_cameras_of_other_image_sizes_are_resized_each_to_the_model_input(world, tmp_path):
+    """CAM_BACK given at half size (its intrinsics halved, pixel-centre convention): it reaches the model at the
+    input size with the intrinsics of the full-size camera, the other cameras as before."""
+    _, data, _, cfg = world
+    tokens = write_synthetic_frames(data, tmp_path / "frames")
+    cal = tmp_path / "frames" / "calibration.json"
+    doc = json.loads(cal.read_text())
+    back = next(c for c in doc["cameras"] if c["name"] == "CAM_BACK")
+    K = np.asarray(back["intrinsics"])
+    K[:2, :2] *= 0.5
+    K[:2, 2] = (K[:2, 2] + 0.5) * 0.5 - 0.5
+    back["intrinsics"], back["image_size"] = K.tolist(), [SIZE[0] // 2, SIZE[1] // 2]
+    cal.write_text(json.dumps(doc))
+    for t in tokens:
+        im = tmp_path / "frames" / t / "CAM_BACK.png"
+        Image.open(im).resize((SIZE[1] // 2, SIZE[0] // 2), Image.BILINEAR).save(im)
+    assert run(world, tmp_path / "frames", tmp_path / "out") == 0
+    s, full = frames_dataset(cfg, tmp_path / "frames")[0], dataset_for(cfg.data)[0]
+    assert s["images"].shape == full["images"].shape == (6, 3, *SIZE)
+    torch.testing.assert_close(s["intrinsics"], full["intrinsics"], rtol=0, atol=1e-4)
+    i = [c["name"] for c in sample_json(data, tokens[0])["cameras"]].index("CAM_BACK")
+    others = [j for j in range(6) if j != i]
+    assert torch.equal(s["images"][others], full["images"][others]) and not torch.equal(s["images"][i], full["images"][i])
+
+
 def test_quaternion_and_intrinsics_known_answers():
     h = np.sqrt(0.5)
     np.testing.assert_allclose(quaternion_matrix([h, 0, 0, h]), [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)  # 90 deg about z
