@@ -131,6 +131,11 @@ def test_by_precision_sizes_the_recipe_for_the_machine_and_overrides_win(monkeyp
     assert tc.max_epochs == 16  # an explicit precision takes the files' recipe
     monkeypatch.setattr(config, "describe_machine", lambda accelerator: AMX)
     assert to_object(load_config([str(conf)])).trainer.max_epochs == 16  # bf16-mixed has no entry
+    # another machine's recipe, planned here: auto_precision stands in for what auto resolves to
+    assert to_object(load_config([str(conf)], auto_precision="32-true")).trainer.max_epochs == 5
+    monkeypatch.setattr(config, "describe_machine", lambda accelerator: AVX2)
+    tc = to_object(load_config([str(conf)], auto_precision="bf16-mixed")).trainer
+    assert (tc.max_epochs, tc.precision) == (16, "auto")
 
 
 def test_by_precision_keys_are_checked(monkeypatch):

@@ -50,18 +50,24 @@ def test_every_shipped_sweep_file_validates(tmp_path):
     checked = 0
     for f in files:
         sweep = load_sweep(f)
-        runs = plan_runs(replace(sweep, seeds=sweep.seeds[:1]), tmp_path / f.stem)
-        assert len(runs) == len(sweep.variants) >= 2 and len({r.run_dir for r in runs}) == len(runs)
         records = records_dir(REPO, sweep.name)
-        for run in runs:
-            plain = OmegaConf.to_container(run.cfg, resolve=True)
-            for seed in sweep.seeds:
-                path = records / f"{run_name(run.variant, seed)}.json"
-                if path.is_file():
-                    planned = {**plain, "seed": seed}
-                    stale = config_stale(json.loads(path.read_text())["config"], planned)
-                    assert not stale, f"{path.relative_to(REPO)} no longer matches {f.name}: {stale[:5]}"
-                    checked += 1
+        # A record is checked against the plan of the precision it trained in (a sweep's trainer.by_precision
+        # sizes its runs per CPU kind), whatever this machine's own precision is.
+        trained_in = {}
+        for path in sorted(records.glob("*.json")) if records.is_dir() else []:
+            trained_in.setdefault(json.loads(path.read_text()).get("precision"), set()).add(path.name)
+        for precision in sorted(trained_in.keys() - {None}) or ["32-true"]:
+            runs = plan_runs(replace(sweep, seeds=sweep.seeds[:1]), tmp_path / f.stem, auto_precision=precision)
+            assert len(runs) == len(sweep.variants) >= 2 and len({r.run_dir for r in runs}) == len(runs)
+            for run in runs:
+                plain = OmegaConf.to_container(run.cfg, resolve=True)
+                for seed in sweep.seeds:
+                    path = records / f"{run_name(run.variant, seed)}.json"
+                    if path.name in trained_in.get(precision, ()):
+                        planned = {**plain, "seed": seed}
+                        stale = config_stale(json.loads(path.read_text())["config"], planned)
+                        assert not stale, f"{path.relative_to(REPO)} ({precision}) no longer matches {f.name}: {stale[:5]}"
+                        checked += 1
     assert checked >= 150  # the published sweeps hold 183 records
 
 
@@ -223,7 +229,8 @@ def test_sweep_records_failure_goes_on_skips_finished_and_resumes(tmp_path, tiny
         f"record {records / 'ok-seed0.json'} has another config (trainer.max_steps")
     ok_cfg = [r for r in plan_runs(sweep, out) if r.variant == "ok"][0].cfg
     assert find_record(records / "ok-seed0.json", ok_cfg, precision)[0] == status["ok"].results
-    assert find_record(records / "ok-seed0.json", ok_cfg, "bf16-mixed")[0] is None
+    other = "bf16-mixed" if precision != "bf16-mixed" else "32-true"  # not this machine's: the test holds on any CPU
+    assert find_record(records / "ok-seed0.json", ok_cfg, other)[0] is None
     assert find_record(records / "none.json", ok_cfg, precision) == (None, "")
     (records / "bad.json").write_text("{not json")
     assert "unreadable" in find_record(records / "bad.json", ok_cfg, precision)[1]

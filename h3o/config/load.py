@@ -12,8 +12,13 @@ from h3o.core.hardware import choose_precision, describe_machine
 from h3o.core.structured import ConfigError, check_values, describe_config_error
 
 
-def load_config(conf_files: list[str] | None = None, overrides: list[str] | None = None) -> DictConfig:
+def load_config(conf_files: list[str] | None = None, overrides: list[str] | None = None,
+                auto_precision: str | None = None) -> DictConfig:
     """Merge the schema, YAML files (in order) and ``key=value`` overrides; validate types and keys.
+
+    ``auto_precision``: the precision ``trainer.precision: auto`` stands for when the files'
+    ``trainer.by_precision`` recipe is chosen (None: what this machine resolves it to), e.g. to plan the
+    run another machine trained; the loaded config keeps ``auto``.
 
     Raises:
         ConfigError naming the offending file, key or value.
@@ -37,7 +42,7 @@ def load_config(conf_files: list[str] | None = None, overrides: list[str] | None
     try:
         dotlist = OmegaConf.from_dotlist(list(overrides or []))
         full = OmegaConf.merge(cfg, dotlist)
-        sized = _by_precision(full)
+        sized = _by_precision(full, auto_precision)
         if sized is not None:  # the files, then the machine's trainer settings, then the overrides
             full = OmegaConf.merge(cfg, {"trainer": sized}, dotlist)
         cfg = full
@@ -51,11 +56,12 @@ def load_config(conf_files: list[str] | None = None, overrides: list[str] | None
     return cfg
 
 
-def _by_precision(cfg: DictConfig) -> dict | None:
-    """The ``trainer.by_precision`` entry of the precision ``auto`` picks on this machine, if any."""
+def _by_precision(cfg: DictConfig, auto_precision: str | None = None) -> dict | None:
+    """The ``trainer.by_precision`` entry of the precision ``auto`` picks on this machine (or of
+    ``auto_precision``), if any."""
     tc = cfg.trainer
     if tc.precision != "auto" or not tc.by_precision:
         return None
-    chosen = choose_precision(describe_machine(tc.accelerator))
+    chosen = auto_precision or choose_precision(describe_machine(tc.accelerator))
     entry = tc.by_precision.get(chosen)
     return None if entry is None else OmegaConf.to_container(entry)

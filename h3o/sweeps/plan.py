@@ -221,10 +221,11 @@ def run_name(variant: str, seed: int) -> str:
     return f"{variant}-seed{seed}"
 
 
-def plan_runs(sweep: Sweep, out_dir: str | Path | None = None) -> list[Run]:
+def plan_runs(sweep: Sweep, out_dir: str | Path | None = None, auto_precision: str | None = None) -> list[Run]:
     """Every (variant, seed) run with its validated config, in seed-major order (every variant at
     the first seed, then at the next, ...): a sweep stopped part-way has compared every variant at
-    the same seeds.
+    the same seeds. ``auto_precision``: the precision ``trainer.precision: auto`` stands for
+    (``load_config``; None: this machine's), to plan the runs of a machine of another CPU kind.
 
     Every config is loaded before any run starts; all problems are reported together.
 
@@ -238,7 +239,7 @@ def plan_runs(sweep: Sweep, out_dir: str | Path | None = None) -> list[Run]:
             name = run_name(v.name, seed)
             extra = [f"out_dir={out / 'runs'}", f"name={name}", f"seed={seed}"]
             try:
-                cfg = load_config(sweep.base + v.conf, sweep.overrides + v.overrides + extra)
+                cfg = load_config(sweep.base + v.conf, sweep.overrides + v.overrides + extra, auto_precision)
             except ConfigError as e:
                 problems.append(f"variant '{v.name}': {e}")
                 break  # the other seeds of this variant fail the same way
