@@ -176,6 +176,22 @@ def test_cameras_of_other_image_sizes_are_resized_each_to_the_model_input(world,
     assert torch.equal(s["images"][others], full["images"][others]) and not torch.equal(s["images"][i], full["images"][i])
 
 
+@pytest.mark.parametrize("transform", [["data.transform.image_size=[32,64]"],
+                                       ["data.transform.image_size=[40,64]", "data.transform.keep_aspect=true"]])
+def test_a_configured_input_size_resizes_as_validation_does(world, tmp_path, transform):
+    """With data.transform.image_size (stretched, or scaled and cropped) the frames reach the model as the
+    validation split's same images do: identical images and intrinsics."""
+    _, data, _, _ = world
+    write_synthetic_frames(data, tmp_path / "frames")
+    cfg = to_object(load_config([CONF], [*overrides(data), *transform]))
+    frames, split = frames_dataset(cfg, tmp_path / "frames"), dataset_for(cfg.data)
+    h, w = (int(v) for v in transform[0].split("=")[1].strip("[]").split(","))
+    for i in range(len(split)):
+        a, b = frames[i], split[i]
+        assert a["images"].shape == (6, 3, h, w) and torch.equal(a["images"], b["images"])
+        assert torch.equal(a["intrinsics"], b["intrinsics"])
+
+
 def test_quaternion_and_intrinsics_known_answers():
     h = np.sqrt(0.5)
     np.testing.assert_allclose(quaternion_matrix([h, 0, 0, h]), [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)  # 90 deg about z
