@@ -128,7 +128,7 @@ def test_depth_inside_grid_only_uses_t_far():
     m = build_reconstruction_metrics(heads, 4, 3)
     update_from_maps(m, maps, batch, heads)
     assert m["depth"].compute()["count"] == 1  # the label at 20 m lies beyond the grid (t_far 8 m)
-    outside = heads_of("depth", inside_grid_only=False)
+    outside = heads_of("depth", inside_grid_only=False, free_rays=False)
     m2 = build_reconstruction_metrics(outside, 4, 3)
     update_from_maps(m2, maps, batch, outside)
     assert m2["depth"].compute()["count"] == 2

@@ -24,7 +24,9 @@ class DepthHeadConfig:
     weight: float = 0.05
     """Loss weight lambda_d (paper: 0.05)."""
     inside_grid_only: bool = True
-    """Supervise only labels whose point lies inside the grid (the volume cannot explain the rest)."""
+    """Without ``free_rays``: supervise (and score) only labels whose point lies inside the grid (the volume
+    cannot explain the rest); false supervises every LiDAR depth. Under ``free_rays`` a point beyond the
+    grid is always a free-space ray, so false is refused there."""
     target: str = "lidar"
     """What the rendered depth is pulled to: 'lidar' (the LiDAR point's depth, the paper's) or
     'voxel_entry' (where the ray first enters a voxel holding one of the sample's LiDAR points, all
@@ -49,6 +51,9 @@ class DepthHeadConfig:
         """Value checks run when the config is loaded (``h3o.config.load.load_config``)."""
         if self.target not in ("lidar", "voxel_entry"):
             raise ValueError(f"target must be 'lidar' or 'voxel_entry', got {self.target!r}")
+        if self.free_rays and not self.inside_grid_only:
+            raise ValueError("inside_grid_only=false acts only without free_rays: under free_rays a LiDAR point beyond "
+                             "the grid is a free-space ray, never a depth target; set free_rays=false to supervise it at its depth")
 
     def build(self, feat_channels: int, num_classes: int) -> "DepthHead":
         return DepthHead(self)
