@@ -9,7 +9,7 @@ those inside functions included. The rules (docs/MODEL.md, "Layers"):
 - no module of h3o imports a command (commands included: two commands share code through a
   library module);
 - the import graph has no cycle;
-- a command imports its library inside its functions, once its arguments are parsed, so that ``--help``
+- a command may import its library inside its functions, once its arguments are parsed, so that ``--help``
   and a wrong flag answer without loading torch or Lightning (``tests/test_cli_imports.py`` runs them);
 - in a library module, an import inside a function is allowed only where listed in ``DEFERRED`` below,
   each to keep a heavy dependency out of the modules that do not need it, and each with a
