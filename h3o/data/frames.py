@@ -52,25 +52,6 @@ class Camera:
     """(4, 4) float64, ``p_ego = cam2ego @ p_cam``; camera x right, y down, z forward; ego x forward, y left, z up."""
 
 
-def quaternion_matrix(q) -> np.ndarray:
-    """(3, 3) float64 rotation of a unit Hamilton quaternion ``q`` = [w, x, y, z] (nuScenes' order).
-
-    Raises ValueError for a quaternion that is not 4 finite numbers of norm 1 (to ``QUATERNION_TOL``).
-    """
-    q = np.asarray(q, np.float64)
-    if q.shape != (4,) or not np.isfinite(q).all():
-        raise ValueError(f"rotation must be 4 finite numbers [w, x, y, z], got {q.tolist()}")
-    norm = float(np.linalg.norm(q))
-    if abs(norm - 1.0) > QUATERNION_TOL:
-        raise ValueError(f"rotation [w, x, y, z] = {q.tolist()} is not a unit quaternion (norm {norm:.6g}): no rotation")
-    w, x, y, z = q / norm
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def _numbers(value, shape: tuple[int, ...], what: str) -> np.ndarray:
     """``value`` as a finite float64 array of ``shape``; ValueError saying what came otherwise."""
     try:
@@ -82,6 +63,23 @@ def _numbers(value, shape: tuple[int, ...], what: str) -> np.ndarray:
     if not np.isfinite(a).all():
         raise ValueError(f"{what} holds a non-finite value: {a.tolist()}")
     return a
+
+
+def quaternion_matrix(q) -> np.ndarray:
+    """(3, 3) float64 rotation of a unit Hamilton quaternion ``q`` = [w, x, y, z] (nuScenes' order).
+
+    Raises ValueError for a quaternion that is not 4 finite numbers of norm 1 (to ``QUATERNION_TOL``).
+    """
+    q = _numbers(q, (4,), "rotation [w, x, y, z]")
+    norm = float(np.linalg.norm(q))
+    if abs(norm - 1.0) > QUATERNION_TOL:
+        raise ValueError(f"rotation [w, x, y, z] = {q.tolist()} is not a unit quaternion (norm {norm:.6g}): no rotation")
+    w, x, y, z = q / norm
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
 
 
 def parse_intrinsics(value) -> np.ndarray:
