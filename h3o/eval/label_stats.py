@@ -19,8 +19,10 @@ from h3o.metrics.baseline import height_baseline_from_histograms, layer_histogra
 def _train_histograms(root: str, split: str, limit: int, occ_fraction: float = 1.0, occ_seed: int = 0, limit_train: int = 0) -> torch.Tensor:
     meta = read_meta(root)
     tokens = read_split(root, split)
+    if limit_train:  # the samples that train (data.limit_train), as the datamodule cuts the split
+        tokens = tokens[:limit_train]
     if occ_fraction < 1.0:  # a 3D-label budget: only the kept samples' labels may be read
-        kept = occ_budget_tokens(tokens[:limit_train] if limit_train else tokens, occ_fraction, occ_seed)
+        kept = occ_budget_tokens(tokens, occ_fraction, occ_seed)
         tokens = [t for t in tokens if t in kept]
     tokens = list(itertools.islice((t for t in tokens if has_occ_labels(root, t)), limit))
 
@@ -34,7 +36,7 @@ def _train_histograms(root: str, split: str, limit: int, occ_fraction: float = 1
 
 def train_histograms(data_cfg, limit: int = 200) -> torch.Tensor:
     """(Z, K) class counts per z layer inside mask_camera over up to ``limit`` training samples that
-    have 3D labels (under a 3D-label budget, only the kept ones).
+    have 3D labels, among the first ``data.limit_train`` of the split (under a 3D-label budget, only the kept ones).
 
     Read once per process: the class weights at the start of training and the height baseline at the
     end share it (a copy is returned, so callers may modify theirs)."""
