@@ -60,6 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "sweep's marker blocks in README.md and docs/SWEEPS.md (h3o.sweeps.publish), write each finished run's "
                    "record to docs/results/<name>/<run>.json (h3o.sweeps.records) and the file's findings from those records "
                    "(h3o.sweeps.findings); with --dry-run: from the results so far")
+    p.add_argument("--publish-findings", action="store_true", help="only rewrite the file's findings blocks in README.md and "
+                   "docs/SWEEPS.md from the records in docs/results/<name>/ (h3o.sweeps.findings); no run is read or trained")
     p.add_argument("--no-records", action="store_true", help="train every run that has no folder here, even where "
                    "docs/results/<name>/ holds a record of the same run")
     return p
@@ -82,6 +84,12 @@ def main(argv=None) -> int:
         if args.executor:
             sweep = replace(sweep, executor=args.executor)
         shard = parse_shard(args.shard) if args.shard else None
+        if args.publish_findings:
+            from h3o.sweeps.findings import publish_findings
+
+            for path in publish_findings(sweep, Path.cwd()):
+                print(f"published: {path}")
+            return 0
         records = None if args.no_records else records_dir(Path.cwd(), sweep.name)
         if args.dry_run:
             check_variants(sweep, args.only)  # run_sweep checks them otherwise

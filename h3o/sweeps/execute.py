@@ -15,7 +15,8 @@ from omegaconf import DictConfig, OmegaConf
 from h3o.config.schema import Config
 from h3o.core.hardware import describe_machine, resolve_precision
 from h3o.core.io import atomic_write_text, make_dir
-from h3o.sweeps.plan import Run, Sweep, SweepError, plan_runs
+from h3o.sweeps.cluster import import_submitit, make_executor
+from h3o.sweeps.plan import Run, Shard, Sweep, SweepError, in_shard, plan_runs
 from h3o.sweeps.records import config_stale, find_any_record
 from h3o.sweeps.tables import write_tables
 from h3o.train.folder import code_version
@@ -113,12 +114,62 @@ def execute_run(run: Run, isolate: bool = True, records: Path | None = None) -> 
             error = _describe_error(e)
             make_dir(run.run_dir)
             atomic_write_text(error_file, error + "\n\n" + traceback.format_exc())
+    return finish_run(run, error, why)
+
+
+def finish_run(run: Run, error: str, why: str = "") -> Run:
+    """Set ``run``'s status from its folder after training: 'done' with its ``results.json`` (``error``: ``why``,
+    the note on its record), else 'failed' with ``error`` (or the missing file)."""
     run.results = read_results(run.run_dir)
     if run.results is None:
         run.status, run.error = "failed", error or "no results.json was written"
     else:
         run.status, run.error = "done", why
     return run
+
+
+def train_job(cfg_yaml: str, resume: bool) -> None:
+    """The job a cluster executor runs for one run (``h3o.sweeps.cluster``): one fit of the config in
+    ``cfg_yaml``, resumed from its ``last.ckpt`` when ``resume``; a failure propagates to the job's result."""
+    fit(OmegaConf.merge(OmegaConf.structured(Config), OmegaConf.create(cfg_yaml)), resume=resume, evaluate=True)
+
+
+def execute_on_cluster(runs: list[Run], sweep: Sweep, out: Path, records: Path | None = None, log=print,
+                       on_finish=lambda run: None) -> list[Run]:
+    """Submit every one of ``runs`` that has to train (``load_run``: no finished folder nor usable record) as a
+    job of ``sweep.submitit``'s executor, all at once, then wait for them in order, setting each run's status
+    as its job ends and calling ``on_finish(run)``. Returns the runs submitted. A job that fails (or the
+    executor's error for it) marks its run failed; KeyboardInterrupt cancels the jobs still queued."""
+    todo = []
+    for run in runs:
+        load_run(run, records)
+        if run.status == "pending":
+            todo.append((run, run.error, (run.run_dir / "checkpoints" / "last.ckpt").is_file()))
+        else:
+            on_finish(run)
+    if not todo:
+        return []
+    executor = make_executor(sweep.submitit, out, f"h3o-{sweep.name}")
+    with executor.batch():  # one job array on SLURM
+        jobs = [executor.submit(train_job, OmegaConf.to_yaml(run.cfg), resume) for run, _, resume in todo]
+    log(f"[sweep {sweep.name}] submitted {len(jobs)} job(s) to submitit ({executor.cluster})")
+    try:
+        for (run, why, _), job in zip(todo, jobs):
+            error = ""
+            try:
+                job.result()
+            except KeyboardInterrupt:
+                raise
+            except BaseException as e:  # the job's exception, or submitit's for a job that died
+                error = _describe_error(e)
+            finish_run(run, error, why)
+            log(f"[sweep {sweep.name}] {run.variant} seed {run.seed}: {run.status} (job {job.job_id})" + (f" ({run.error})" if run.error else ""))
+            on_finish(run)
+    except KeyboardInterrupt:
+        for job in jobs:
+            job.cancel(check=False)
+        raise
+    return [run for run, _, _ in todo]
 
 
 def load_run(run: Run, records: Path | None = None) -> Run:
@@ -155,25 +206,36 @@ def check_variants(sweep: Sweep, names: list[str] | None) -> None:
 
 
 def run_sweep(sweep: Sweep, out_dir: str | Path | None = None, isolate: bool = True, log=print,
-              records: Path | None = None, only: list[str] | None = None) -> list[Run]:
+              records: Path | None = None, only: list[str] | None = None, shard: Shard | None = None) -> list[Run]:
     """Validate every run, then execute them in order, rewriting the tables after each run. With ``records``
     (the sweep's folder of published records, ``h3o.sweeps.records.records_dir``), a run without a folder
-    here reuses its record when that is one of the same run. With ``only`` (variant names), the other
-    variants' runs are not trained; the tables still show them from their folders or records."""
+    here reuses its record when that is one of the same run. With ``only`` (variant names) or ``shard``
+    (``h3o.sweeps.plan.in_shard``), the other runs are not trained; the tables still show them from their
+    folders or records. ``sweep.executor`` 'submitit' trains the runs as cluster jobs (``execute_on_cluster``);
+    ``isolate`` applies to the local executor."""
     out = Path(out_dir or sweep.out_dir)
     runs = plan_runs(sweep, out)
     check_variants(sweep, only)
+    if sweep.executor == "submitit":
+        try:
+            import_submitit()
+        except ImportError as e:
+            raise SweepError(str(e)) from None
     make_dir(out)
-    for run in runs:
-        if only and run.variant not in only:
+    mine = [in_shard(i, shard) and not (only and run.variant not in only) for i, run in enumerate(runs)]
+    for run, train in zip(runs, mine):
+        if not train:
             load_run(run, records)
-    for i, run in enumerate(runs):
-        if only and run.variant not in only:
-            continue
+    todo = [(i, run) for i, (run, train) in enumerate(zip(runs, mine)) if train]
+    if sweep.executor == "submitit":
+        execute_on_cluster([run for _, run in todo], sweep, out, records, log, on_finish=lambda _: write_tables(sweep, runs, out))
+        write_tables(sweep, runs, out)
+        return runs
+    for i, run in todo:
         log(f"[sweep {sweep.name}] run {i + 1}/{len(runs)}: {run.variant} seed {run.seed} -> {run.run_dir}")
         execute_run(run, isolate=isolate, records=records)
         log(f"[sweep {sweep.name}] {run.variant} seed {run.seed}: {run.status}" + (f" ({run.error})" if run.error else ""))
         write_tables(sweep, runs, out)
+    if not todo:
+        write_tables(sweep, runs, out)
     return runs
-
-

@@ -10,8 +10,9 @@ from omegaconf import DictConfig, OmegaConf
 
 from h3o.config.load import load_config
 from h3o.core.structured import ConfigError
+from h3o.sweeps.cluster import EXECUTORS, SubmititConfig, parse_submitit
 
-SWEEP_KEYS = {"name", "description", "base", "overrides", "seeds", "out_dir", "variants", "findings", "plot"}
+SWEEP_KEYS = {"name", "description", "base", "overrides", "seeds", "out_dir", "variants", "findings", "plot", "executor", "submitit"}
 
 
 VARIANT_KEYS = {"conf", "overrides"}
@@ -56,6 +57,10 @@ class Sweep:
     plot: bool = False
     """Whether ``--publish`` also draws ``docs/img/<name>.png``: mIoU and RayIoU of every variant, mean ± std
     over its finished seeds (``h3o.viz.curves.bars``)."""
+    executor: str = "local"
+    """How the runs train: 'local' (here, one after another) or 'submitit' (cluster jobs, ``h3o.sweeps.cluster``)."""
+    submitit: SubmititConfig = field(default_factory=SubmititConfig)
+    """The jobs' cluster settings, for ``executor: submitit``."""
 
 
 FINDING_KINDS = ("gain", "share")
@@ -154,6 +159,13 @@ def parse_sweep(data: dict, default_name: str = "sweep", base_dir: Path | None =
     plot = data.get("plot", False)
     if not isinstance(plot, bool):
         raise SweepError(f"plot: expected true or false, got {plot!r}")
+    executor = data.get("executor", "local")
+    if executor not in EXECUTORS:
+        raise SweepError(f"executor: expected one of {list(EXECUTORS)}, got {executor!r}")
+    try:
+        submitit = parse_submitit(data.get("submitit"))
+    except ValueError as e:
+        raise SweepError(str(e)) from None
     return Sweep(
         name=name,
         base=_str_list(data.get("base"), "base"),
@@ -164,6 +176,8 @@ def parse_sweep(data: dict, default_name: str = "sweep", base_dir: Path | None =
         description=str(data.get("description") or ""),
         findings=findings,
         plot=plot,
+        executor=executor,
+        submitit=submitit,
     )
 
 
@@ -247,5 +261,42 @@ def plan_runs(sweep: Sweep, out_dir: str | Path | None = None, auto_precision: s
     if problems:
         raise SweepError("invalid sweep, no run started:\n  " + "\n  ".join(problems))
     return sorted(runs, key=lambda r: sweep.seeds.index(r.seed))  # stable: variants keep their order
+
+
+@dataclass(frozen=True)
+class Shard:
+    """The ``index``-th (1-based) of ``count`` disjoint parts of a sweep's run list (``--shard K/N``)."""
+
+    index: int
+    """K, from 1 to ``count``."""
+    count: int
+    """N, the number of parts (machines) the runs are shared among."""
+
+    def __str__(self) -> str:
+        return f"{self.index}/{self.count}"
+
+
+def parse_shard(text: str) -> Shard:
+    """``"K/N"`` as a ``Shard``. Raises SweepError unless K and N are integers with 1 <= K <= N."""
+    parts = str(text).strip().split("/")
+    try:
+        index, count = (int(p) for p in parts)
+    except ValueError:
+        raise SweepError(f"--shard: expected K/N with integers K and N (e.g. 1/4), got {text!r}") from None
+    if count < 1 or not 1 <= index <= count:
+        raise SweepError(f"--shard {text}: expected 1 <= K <= N (part K of N), got K={index}, N={count}")
+    return Shard(index, count)
+
+
+def in_shard(position: int, shard: Shard | None) -> bool:
+    """Whether the run at ``position`` (0-based) of the planned, seed-major run list belongs to ``shard``
+    (every run does when ``shard`` is None). The runs are dealt out in turn: run i to part ``i mod N + 1``, so
+    each part keeps the seed-major order and all parts work through the first seed before the next."""
+    return shard is None or position % shard.count == shard.index - 1
+
+
+def shard_runs(runs: list[Run], shard: Shard | None) -> list[Run]:
+    """The runs of ``runs`` (``plan_runs``' list) that ``shard`` trains, in their order."""
+    return [r for i, r in enumerate(runs) if in_shard(i, shard)]
 
 
