@@ -1,5 +1,7 @@
 """The depth-sliced weight gradient of the 3D convolution (h3o.model.conv3d) against PyTorch's own."""
 
+import platform
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -80,6 +82,25 @@ def test_auto_takes_the_depth_slices_only_in_fp32_cpu_training(monkeypatch):
     ("DEFAULT", "AVX512", False), ("AVX10_1_512", "AVX2", False),
 ])
 def test_the_vector_level_rule(monkeypatch, isa_cap, capability, expect):
+    monkeypatch.setattr(platform, "machine", lambda: "x86_64")
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", isa_cap)
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: capability)
+    avx2_or_below.cache_clear()
+    try:
+        assert avx2_or_below() is expect
+    finally:
+        avx2_or_below.cache_clear()
+
+
+@pytest.mark.parametrize("machine, isa_cap, capability, expect", [
+    ("aarch64", "", "DEFAULT", False), ("arm64", "", "DEFAULT", False), ("aarch64", "", "SVE256", False),
+    ("aarch64", "SVE_256", "SVE256", False), ("ppc64le", "", "VSX", False), ("riscv64", "", "DEFAULT", False),
+    ("x86_64", "", "DEFAULT", True), ("AMD64", "", "AVX2", True), ("i686", "", "DEFAULT", True),
+])
+def test_the_vector_level_rule_is_false_off_x86(monkeypatch, machine, isa_cap, capability, expect):
+    """AVX2 and AVX-512 are x86 levels: an ARM, POWER or RISC-V CPU (whose ATen capability reads 'DEFAULT' or
+    'SVE256', never 'AVX512') is not a CPU of AVX2 or below, so the measured x86 rule does not apply there."""
+    monkeypatch.setattr(platform, "machine", lambda: machine)
     monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", isa_cap)
     monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: capability)
     avx2_or_below.cache_clear()

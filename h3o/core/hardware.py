@@ -91,10 +91,18 @@ def _cores() -> int:
         return os.cpu_count() or 1
 
 
+X86_MACHINES = ("x86_64", "amd64", "i386", "i486", "i586", "i686", "x86")
+"""``platform.machine()`` names (lower case) of x86 CPUs, the only ones with AVX vector levels."""
+
+
 @functools.cache
 def avx2_or_below() -> bool:
-    """Whether oneDNN computes at a vector level of AVX2 or below here: ``ONEDNN_MAX_CPU_ISA`` where it caps
-    oneDNN, else ATen's CPU capability (the machines measured: AMD EPYC Zen 3, AVX2)."""
+    """Whether oneDNN computes at an x86 vector level of AVX2 or below here: ``ONEDNN_MAX_CPU_ISA`` where it
+    caps oneDNN, else ATen's CPU capability (the machines measured: AMD EPYC Zen 3, AVX2). False on a CPU
+    that is not x86 (ARM, POWER, RISC-V: their capability reads 'DEFAULT' or 'SVE256', not an AVX level,
+    and the rule measured on x86 does not carry over)."""
+    if platform.machine().lower() not in X86_MACHINES:
+        return False
     cap = os.environ.get("ONEDNN_MAX_CPU_ISA", "").strip().upper()
     if cap and cap not in ("DEFAULT", "ALL"):
         return not cap.startswith(("AVX512", "AVX10"))
