@@ -6,7 +6,8 @@ import torch
 from omegaconf import OmegaConf
 
 from h3o.bench.inputs import synthetic_inputs
-from h3o.export import check_onnx, export_onnx, main
+from h3o.eval.onnx import check_onnx, export_onnx
+from h3o.export import main
 from h3o.model.net import H3ONet, ModelConfig
 
 TINY = {
