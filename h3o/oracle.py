@@ -2,7 +2,9 @@
 
 Fits a free per-voxel logit volume to each of the first validation scenes' 2D labels through the config's
 renderer and rendered losses (no network, no 3D label; ``h3o.eval.oracle``) and prints the mIoU inside
-mask_camera that the fitted volume reaches, per scene and on average. ``--json`` is written after every
+mask_camera that the fitted volume reaches, per scene, on average and pooled over the scenes (one confusion
+matrix), with the geometry (occupied versus free: IoU, precision, recall inside mask_camera) and the class
+accuracy on the geometric hits apart: where the labels' information is lost, in where matter is or in what it is. ``--json`` is written after every
 scene, and a run with the same config, steps and lr resumes from it (the fits are seeded). The config's ray budget
 (``model.renderer.rays_per_sample``), label sources (``model.aux``) and free-space rules apply, so
 ``model.renderer.rays_per_sample=0`` or ``--conf conf/experiments/dense_semantics.yaml`` measure the
@@ -91,7 +93,7 @@ def main(argv=None) -> int:
     from h3o.data.aux_labels import DEPTH_LABELS, SEMANTIC_LABELS
     from h3o.data.dataset import PreparedDataset
     from h3o.data.prepared import read_meta
-    from h3o.eval.oracle import fit_oracle, placement_ceiling
+    from h3o.eval.oracle import fit_oracle, placement_ceiling, pooled_summary
     from h3o.model.heads import data_label_specs, label_specs, wants_entry_classes
 
     cfg = to_object(dcfg)
@@ -127,11 +129,17 @@ def main(argv=None) -> int:
             if args.json:  # after every scene: a stopped run resumes from here
                 atomic_write_json(args.json, {
                     "scenes": [asdict(x) for x in results], "miou_mean": sum(x.miou for x in results) / len(results),
+                    "pooled": pooled_summary(results, meta.free_id),
                     "steps": steps, "lr": lr, **({"method": "placement"} if args.placement else {}),
                     "rays_per_sample": 0 if args.placement else cfg.model.renderer.rays_per_sample,
                     "neighbour_views": cfg.data.neighbour_views, "scenes_asked": args.scenes,
                     "command": "python -m h3o.oracle " + " ".join(sys.argv[1:] if argv is None else argv), "settings": settings})
     mean = sum(r.miou for r in results) / len(results)
+    pooled = pooled_summary(results, meta.free_id)
+    if pooled:
+        print(f"pooled over {len(results)} scenes: mIoU {pooled['miou']:.2f}; geometry inside mask_camera IoU {pooled['geo_iou']:.1f} "
+              f"(precision {pooled['geo_precision']:.1f}, recall {pooled['geo_recall']:.1f}); class accuracy on the geometric hits "
+              f"{pooled['class_acc_hits']:.1f} %")
     if args.placement:
         print(f"placed-label mIoU over {len(results)} scenes: {mean:.2f} (neighbour_views={cfg.data.neighbour_views})")
     else:

@@ -228,3 +228,23 @@ def test_voxel_errors_by_hand_and_in_the_report():
     out = io.StringIO()
     print_report(res, ["car", "road", "free"], file=out)
     assert "voxels occupied in GT or prediction: 2 correct, 1 wrong class, 2 false occupied, 1 missed" in out.getvalue()
+
+
+def test_geometry_scores_and_pooled_miou_by_hand():
+    """Three classes, free = 2. Confusion C[true, pred]:
+    true 0: 6 right, 2 called 1, 2 called free; true 1: 1 called 0, 3 right, 4 called free; true free: 3 called 0, 9 right.
+    Occupied (0 or 1): true 18, predicted 15, both 12 -> IoU 12 / 21, precision 12 / 15, recall 12 / 18; of the 12
+    hits, 9 of the right class. Pooling two scenes sums their matrices: class 0 over both 7 / (11 + 11 - 7)."""
+    import math
+
+    from h3o.metrics.occ3d import geometry_scores, pooled_miou
+
+    c = torch.tensor([[6, 2, 2], [1, 3, 4], [3, 0, 9]])
+    g = geometry_scores(c, free_id=2)
+    assert g["geo_iou"] == pytest.approx(100 * 12 / 21) and g["geo_precision"] == pytest.approx(100 * 12 / 15)
+    assert g["geo_recall"] == pytest.approx(100 * 12 / 18) and g["class_acc_hits"] == pytest.approx(100 * 9 / 12)
+    # one scene: class 0 IoU 6 / (10 + 10 - 6), class 1 3 / (8 + 5 - 3)
+    assert pooled_miou([c], 2) == pytest.approx(100 * (6 / 14 + 3 / 10) / 2)
+    other = torch.tensor([[1, 0, 0], [0, 0, 0], [0, 0, 5]])  # a scene with one voxel of class 0, found
+    assert pooled_miou([c, other], 2) == pytest.approx(100 * (7 / 15 + 3 / 10) / 2)
+    assert math.isnan(geometry_scores(torch.tensor([[0, 0, 0], [0, 0, 0], [0, 0, 4]]), 2)["geo_iou"])

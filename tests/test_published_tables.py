@@ -72,11 +72,15 @@ def test_oracle_table_known_answer(tmp_path):
 
     lines = oracle_table([("b_dense", _oracle_record([5.0, 7.0, 6.0, 4.0], dense=True, reads="nearest")),
                           ("a_all", _oracle_record([9.5, 3.25], rays=0, nb=6)),
-                          ("c_placed", _oracle_record([40.0, 30.0, 20.0, 10.0], nb=6, placed=True))], "results/oracle").splitlines()
-    assert lines[4] == "| a_all | depth, LiDAR 2D semantics, normals | every labelled pixel | trilinear | 6 | 300 × 1 | 2 of 4 | 6.38 | 9.50 / 3.25 |"
-    assert lines[5] == "| b_dense | depth, dense 2D semantics, normals | 1024 | nearest | 0 | 300 × 1 | 4 | 5.50 | 5.00 / 7.00 / 6.00 / 4.00 |"
-    assert lines[6] == ("| c_placed | none: LiDAR 2D labels placed in their voxels | every LiDAR label pixel | - | 6 | placed | 4 | 25.00 | "
-                        "40.00 / 30.00 / 20.00 / 10.00 |")
+                          ("c_placed", {**_oracle_record([40.0, 30.0, 20.0, 10.0], nb=6, placed=True),
+                                        "pooled": {"miou": 27.5, "geo_iou": 41.84, "geo_precision": 98.0, "geo_recall": 42.25,
+                                                   "class_acc_hits": 96.04, "scenes": 4}})], "results/oracle").splitlines()
+    assert lines[6] == ("| a_all | depth, LiDAR 2D semantics, normals | every labelled pixel | trilinear | 6 | 300 × 1 | 2 of 4 | 6.38 | "
+                        "- | - | - | 9.50 / 3.25 |")
+    assert lines[7] == ("| b_dense | depth, dense 2D semantics, normals | 1024 | nearest | 0 | 300 × 1 | 4 | 5.50 | - | - | - | "
+                        "5.00 / 7.00 / 6.00 / 4.00 |")
+    assert lines[8] == ("| c_placed | none: LiDAR 2D labels placed in their voxels | every LiDAR label pixel | - | 6 | placed | 4 | 25.00 | "
+                        "27.50 | 41.8 (98.0 / 42.2) | 96.0 % | 40.00 / 30.00 / 20.00 / 10.00 |")
     begin, end = markers(NAME, KIND)
     (tmp_path / "docs" / "results" / "oracle").mkdir(parents=True)
     (tmp_path / "docs" / "results" / "oracle" / "x.json").write_text(__import__("json").dumps(_oracle_record([1.0])))

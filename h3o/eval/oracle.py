@@ -22,7 +22,7 @@ import torch
 
 from h3o.core.geometry import grid_shape
 from h3o.data.contract import collate
-from h3o.metrics.suite import OccupancySuite
+from h3o.metrics.occ3d import Occ3DMIoU, geometry_scores, pooled_miou
 from h3o.model.density import start_nearly_empty
 from h3o.model.net import ModelConfig, build_renderer
 from h3o.model.raymarch import majority_classes
@@ -41,6 +41,17 @@ class OracleResult:
     """Rays rendered per step (mean): what the ray budget let through."""
     neighbour_rays_per_step: float = 0.0
     """Of those, rays of neighbouring poses (the sample's ``nb_*`` labels, ``data.neighbour_views``)."""
+    confusion: list | None = None
+    """(K, K) confusion matrix inside mask_camera, rows true, columns predicted (``Occ3DMIoU``): the scenes'
+    matrices summed give the pooled mIoU and geometry (``h3o.metrics.occ3d.pooled_miou``, ``geometry_scores``)."""
+    geo_iou: float = float("nan")
+    """Occupied-versus-free IoU inside mask_camera (percent; ``geometry_scores``)."""
+    geo_precision: float = float("nan")
+    geo_recall: float = float("nan")
+    class_acc_hits: float = float("nan")
+    """Share of the geometric hits (true and predicted occupied) given their true class (percent)."""
+    counts: dict | None = None
+    """What reached each loss, summed over the fit's steps (the renderer's ``rays/*`` counts)."""
 
 
 def oracle_model_config(model: ModelConfig) -> ModelConfig:
@@ -79,7 +90,7 @@ def fit_oracle(sample: dict, model: ModelConfig, free_id: int, steps: int = 300,
     params = [volume] + list(renderer.parameters())
     opt = torch.optim.Adam(params, lr=lr)
     weights = renderer.loss_weights()
-    losses_seen, rays, nb_rays = [], [], []
+    losses_seen, rays, nb_rays, counts = [], [], [], {}
     for _ in range(steps):
         losses, info = renderer(volume, batch, logits=volume)
         total = sum(weights[k] * v for k, v in losses.items())
@@ -89,13 +100,23 @@ def fit_oracle(sample: dict, model: ModelConfig, free_id: int, steps: int = 300,
         losses_seen.append(float(total.detach()))
         rays.append(info["num_rays"])
         nb_rays.append(info.get("rays/neighbour", 0))
-    with torch.no_grad():
-        suite = OccupancySuite(m.num_classes, free_id, g.voxel_size, g.range_min, full=False)
-        suite.update(volume.argmax(1), batch["occ"], batch["mask_camera"])
-        miou = float(suite.miou.compute()["miou"]) * 100.0
+        for k, v in info.items():
+            if k.startswith("rays/") or k == "num_rays":
+                counts[k] = counts.get(k, 0) + int(v)
     n = max(1, len(rays))
-    return volume.detach(), OracleResult(str(sample.get("token", "")), miou, losses_seen[0], losses_seen[-1], sum(rays) / n,
-                                         sum(nb_rays) / n)
+    return volume.detach(), scored(str(sample.get("token", "")), volume.detach().argmax(1), batch, m.num_classes, free_id,
+                                   losses_seen[0], losses_seen[-1], sum(rays) / n, sum(nb_rays) / n, counts)
+
+
+def scored(token: str, pred: torch.Tensor, batch: dict, num_classes: int, free_id: int, first_loss: float, last_loss: float,
+           rays: float, nb_rays: float, counts: dict | None = None) -> OracleResult:
+    """An ``OracleResult`` of the (1, X, Y, Z) int64 volume ``pred`` against the batch's ``occ`` inside its
+    ``mask_camera``: its mIoU, confusion matrix and geometry scores."""
+    metric = Occ3DMIoU(num_classes, free_id)
+    metric.update(pred, batch["occ"], batch["mask_camera"])
+    out = metric.compute()
+    return OracleResult(token, float(out["miou"]) * 100.0, first_loss, last_loss, rays, nb_rays,
+                        out["confusion"].tolist(), **geometry_scores(out["confusion"], free_id), counts=counts)
 
 
 def placeable_pixels(depth: torch.Tensor, semantics: torch.Tensor, num_classes: int, free_id: int,
@@ -137,8 +158,16 @@ def placement_ceiling(sample: dict, model: ModelConfig, free_id: int) -> OracleR
     views = append_neighbour_views(batch, ["depth", "semantics"]) if "nb_cam2ego" in batch else batch
     cams, K, depth, sem = (views[k][0] for k in ("cam2ego", "label_intrinsics", "depth", "semantics"))
     labels = place_labels(cams, K, depth, sem, g.range_min, g.range_max, g.voxel_size, model.num_classes, free_id)
-    suite = OccupancySuite(model.num_classes, free_id, g.voxel_size, g.range_min, full=False)
-    suite.update(labels[None], batch["occ"], batch["mask_camera"])
     placed = placeable_pixels(depth, sem, model.num_classes, free_id).flatten(1).sum(1).double()
-    return OracleResult(str(sample.get("token", "")), float(suite.miou.compute()["miou"]) * 100.0, 0.0, 0.0,
-                        float(placed.sum()), float(placed[n_cur:].sum()))
+    return scored(str(sample.get("token", "")), labels[None], batch, model.num_classes, free_id, 0.0, 0.0,
+                  float(placed.sum()), float(placed[n_cur:].sum()))
+
+
+def pooled_summary(results: list[OracleResult], free_id: int) -> dict[str, float]:
+    """The pooled scores of scene results that carry a confusion matrix (one matrix summed over the scenes):
+    {'miou', 'geo_iou', 'geo_precision', 'geo_recall', 'class_acc_hits', 'scenes'}; {} when none does."""
+    mats = [torch.as_tensor(r.confusion, dtype=torch.long) for r in results if r.confusion is not None]
+    if not mats:
+        return {}
+    total = torch.stack(mats).sum(0)
+    return {"miou": pooled_miou([total], free_id), **geometry_scores(total, free_id), "scenes": len(mats)}

@@ -110,3 +110,37 @@ class Occ3DMIoU(ConfusionMIoU):
     def compute(self) -> dict[str, Tensor]:
         per_class = self.per_class_iou()
         return {"per_class_iou": per_class, "miou": per_class.nanmean(), "confusion": self.confusion.clone()}
+
+
+def geometry_scores(confmat: Tensor, free_id: int) -> dict[str, float]:
+    """Occupied-versus-free geometry and class-on-geometry scores of a confusion matrix ``C[true, predicted]``
+    (K, K) (e.g. ``Occ3DMIoU``'s over the voxels inside mask_camera), in percent:
+
+    - ``geo_iou``, ``geo_precision``, ``geo_recall``: of the binary occupancy (any class but ``free_id``),
+      ``TP / (TP + FP + FN)``, ``TP / predicted occupied``, ``TP / true occupied``;
+    - ``class_acc_hits``: of the geometric hits (true and predicted occupied), the share given the true class.
+
+    A score whose denominator is 0 is NaN. mIoU mixes the two: a volume with every surface voxel found but
+    half of them of the wrong class and one with half the surface found and every class right can score alike.
+    """
+    c = confmat.double()
+    occ = torch.ones(c.shape[0], dtype=torch.bool, device=c.device)
+    occ[free_id] = False
+    tp = c[occ][:, occ].sum()
+    pred, true = c[:, occ].sum(), c[occ].sum()
+    right = c.diagonal()[occ].sum()
+
+    def pct(num, den):
+        return float(num / den * 100.0) if den > 0 else float("nan")
+
+    return {"geo_iou": pct(tp, pred + true - tp), "geo_precision": pct(tp, pred), "geo_recall": pct(tp, true),
+            "class_acc_hits": pct(right, tp)}
+
+
+def pooled_miou(confmats, free_id: int) -> float:
+    """mIoU (percent) of the summed confusion matrices ``[(K, K), ...]`` (rows true, columns predicted), over the
+    classes but ``free_id`` as ``Occ3DMIoU``: one score over every voxel of every scene, where the mean of the
+    scenes' mIoUs weights a class seen in a few voxels of one scene like a whole scene's road."""
+    total = torch.stack([torch.as_tensor(c, dtype=torch.long) for c in confmats]).sum(0)
+    iou = iou_from_confusion(total)
+    return float(iou[[c for c in range(iou.numel()) if c != free_id]].nanmean() * 100.0)
