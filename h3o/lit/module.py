@@ -111,7 +111,7 @@ class H3OModule(L.LightningModule):
     def data_label_specs(self) -> list:
         """The 2D label maps its datamodule must read (``H3ODataModule(data, labels=module.data_label_specs())``):
         the heads' (``label_specs``) and what the renderer's rules need (``h3o.model.heads.data_label_specs``)."""
-        entry = self.renderer is not None and bool(self.renderer.entry_class_heads())
+        entry = self.renderer is not None and self.renderer.needs_lidar_depth()
         return data_label_specs(self.label_specs(), self.model_cfg.renderer, entry_classes=entry)
 
     def enable_full_eval(self, rayiou: bool = True, baseline_layers: torch.Tensor | None = None) -> None:

@@ -259,7 +259,8 @@ class RaySamples:
         t: (R, M) camera-z depth of each sample; delta: (R, M) intervals in t units;
         valid: (R, M); points: (R, M, 3) sample positions in grid_sample coordinates
         (``points_to_grid_coords`` of the ego-frame positions); weights: (R, M) rendering weights;
-        transmittance_end: (R,); t_far: (R,) where each ray leaves the grid.
+        transmittance_end: (R,); t_far: (R,) where each ray leaves the grid; optical: (R, M) each sample's
+        optical depth ``tau_i delta_i`` (metric), whose sum before a sample is ``-ln T`` there (None where not kept).
     """
 
     t: Tensor
@@ -269,3 +270,37 @@ class RaySamples:
     weights: Tensor
     transmittance_end: Tensor
     t_far: Tensor
+    optical: Tensor | None = None
+
+
+def voxel_exit(origins: Tensor, dirs: Tensor, voxel: Tensor, range_min, voxel_size: float, shape) -> Tensor:
+    """(R,) t at which each ray ``o + t d`` (R, 3) leaves the voxel of flat (row-major X, Y, Z) index ``voxel`` (R,)
+    int64 of a grid of ``shape`` starting at ``range_min`` (the slab test against that voxel's box; a ray is
+    assumed to cross it)."""
+    X, Y, Z = shape
+    v = voxel.clamp(min=0)
+    ijk = torch.stack([v // (Y * Z), (v // Z) % Y, v % Z], dim=-1).to(origins.dtype)
+    lo = origins.new_tensor(range_min) + ijk * voxel_size
+    safe = torch.where(dirs.abs() < 1e-12, torch.full_like(dirs, 1e-12), dirs)
+    t0, t1 = (lo - origins) / safe, (lo + voxel_size - origins) / safe
+    return torch.maximum(t0, t1).amin(dim=-1)
+
+
+def label_windows(t_hit: Tensor, hit: Tensor, voxel: Tensor, depth: Tensor, t_far: Tensor, exit_t: Tensor) -> Tensor:
+    """(R, 2) where each label ray's surface lies along it, ``[t_enter, t_exit)`` in units of t, from the walk to the
+    sample's LiDAR surface (``first_entry`` with ``with_voxel``: (R,) ``t_hit``, ``hit``, ``voxel``), the rays' (R,)
+    LiDAR ``depth`` (camera-z metres; < 0 sky, 0 none), where they leave the grid ``t_far`` (R,) and where they leave
+    their entry voxel ``exit_t`` (R,) (``voxel_exit``):
+
+    - a ray whose point lies inside the grid and that enters a surface voxel by its point: that voxel's span
+      (``first_occupied_depth``'s voxel: the surface the Occ3D labels put there); the line of sight before it is free;
+    - a free-space ray (a sky pixel, or a point beyond where the ray leaves the grid): ``[inf, inf)``, every
+      sample before it free;
+    - no label, or a point inside the grid with no surface voxel entered by it: ``[nan, nan)`` (unsupervised).
+    """
+    surface = (depth > 0) & (depth <= t_far) & hit & (t_hit <= depth + 1e-4)
+    free = (depth < 0) | (depth > t_far)
+    nan, inf = torch.full_like(depth, float("nan")), torch.full_like(depth, float("inf"))
+    lo = torch.where(surface, t_hit, torch.where(free, inf, nan))
+    hi = torch.where(surface, exit_t, torch.where(free, inf, nan))
+    return torch.stack([lo, hi], dim=-1)

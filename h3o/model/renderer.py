@@ -19,10 +19,12 @@ from h3o.model.raymarch import (
     distortion_loss,
     first_entry,
     fixed_step_samples,
+    label_windows,
     ray_box_intersect,
     ray_points,
     rays_to_grid_coords,
     render_weights,
+    voxel_exit,
 )
 from h3o.model.rays import (
     DRAW_MODES,
@@ -236,11 +238,12 @@ class VolumeRenderer(nn.Module):
     def _sampler(self, volume: Tensor, grid: Tensor) -> Tensor:
         return sample_stencil(volume, grid) if self._uses_stencil(volume.device) else sample_grid(volume, grid)
 
-    def _render_chunk(self, origins, dirs, cam_rot, jitter, density, *volumes):
+    def _render_chunk(self, origins, dirs, cam_rot, jitter, density, *volumes, window=None):
         """Render one chunk of rays of one batch element.
 
         origins, dirs: (R, 3); cam_rot: (R, 3, 3); jitter: (R,); density: (1, 1, X, Y, Z);
-        volumes: one (1, C, X, Y, Z) or empty tensor per head. Returns per-head (R, D) outputs and
+        volumes: one (1, C, X, Y, Z) or empty tensor per head; window: (R, 2) each ray's label surface span
+        (``label_windows``) or None (no head reads one). Returns per-head (R, D) outputs and
         the per-ray distortion loss (R,).
         """
         dnorm = dirs.norm(dim=-1)
@@ -262,18 +265,22 @@ class VolumeRenderer(nn.Module):
             tau = self._sampler(density, points.reshape(1, -1, 3))
         tau = tau.view(t.shape) * valid
         weights, t_end = render_weights(tau, delta_t * dnorm[:, None])
-        rs = RaySamples(t=t, delta=delta_t, valid=valid, points=points, weights=weights, transmittance_end=t_end, t_far=t_far)
-        fields = RayFields(rs, cam_rot, self._sampler, self.cfg.min_weight, stencil, density.shape[2:])
+        optical = at_least_fp32(tau) * (delta_t * dnorm[:, None]).to(weights.dtype)
+        rs = RaySamples(t=t, delta=delta_t, valid=valid, points=points, weights=weights, transmittance_end=t_end, t_far=t_far,
+                        optical=optical)
+        fields = RayFields(rs, cam_rot, self._sampler, self.cfg.min_weight, stencil, density.shape[2:], window)
         outs = [head.render(fields, vol if vol.numel() else None) for head, vol in zip(self.heads.values(), volumes)]
         return (*outs, distortion_loss(weights, t, delta_t))
 
-    def _render_rays(self, origins, dirs, cam_rot, jitter, density, volumes, use_ckpt: bool):
+    def _render_rays(self, origins, dirs, cam_rot, jitter, density, volumes, use_ckpt: bool, window=None):
         """Yield ``_render_chunk``'s outputs for consecutive chunks of the rays of one batch element,
-        whose (1, ...) density and volumes (or empty tensors) are given."""
+        whose (1, ...) density and volumes (or empty tensors) are given; ``window`` (R, 2) or None (none)."""
         for s in range(0, origins.shape[0], self.cfg.ray_chunk):
             sl = slice(s, s + self.cfg.ray_chunk)
             args = (origins[sl], dirs[sl], cam_rot[sl], jitter[sl], density, *volumes)
-            yield checkpoint(self._render_chunk, *args, use_reentrant=False) if use_ckpt else self._render_chunk(*args)
+            win = None if window is None else window[sl]
+            yield (checkpoint(self._render_chunk, *args, window=win, use_reentrant=False) if use_ckpt
+                   else self._render_chunk(*args, window=win))
 
     def _volumes(self, feats: Tensor, logits: Tensor | None = None, class_weights: Tensor | None = None):
         """Per-forward set-up: for each batch element, its density (1, 1, X, Y, Z) and each head's
@@ -346,13 +353,17 @@ class VolumeRenderer(nn.Module):
         if self.entry_class_heads() and batch.get("depth") is None:
             raise ValueError(f"renderer: model.aux.{self.entry_class_heads()[0]}.target=voxel_entry needs the LiDAR 'depth' labels "
                              "in the batch (H3OModule.data_label_specs() asks the dataset for them)")
+        if self.window_heads() and batch.get("depth") is None:
+            raise ValueError(f"renderer: model.aux.{self.window_heads()[0]} needs the LiDAR 'depth' labels in the batch "
+                             "(H3OModule.data_label_specs() asks the dataset for them)")
         usable = torch.stack([head.supervised(labels[name], kept) for name, head in self.heads.items()])  # (H, B, N, h, w)
         k = self.cfg.rays_per_sample if rays_per_sample is None else rays_per_sample
         outs = {name: [] for name in self.heads}
         targets = {name: [] for name in self.heads}
         used = {name: [] for name in self.heads}
-        entry = []
+        entry, windows = [], []
         wants_entry = self._wants_entry_depth()
+        wants_window = bool(self.window_heads())
         lidar_depth = batch.get("depth")  # (B, N, h, w) camera-z metres, 0 = no label
         entry_class = {name: [] for name in voxel_classes}
         dist = []
@@ -365,12 +376,18 @@ class VolumeRenderer(nn.Module):
                 continue
             idx, origins, dirs, cam_rot, jitter = self._rays(batch["cam2ego"][b], batch["label_intrinsics"][b], (h, w), idx,
                                                         jitter=self.cfg.jitter and self.training)
-            if wants_entry or voxel_classes:  # one voxel walk to the LiDAR surface serves the depth and every class target
+            if wants_entry or voxel_classes or wants_window:  # one voxel walk to the LiDAR surface serves every target
                 d = lidar_depth[b].reshape(-1)[idx].to(dirs.dtype)
                 t_hit, hit, voxel = first_entry(origins, dirs, surface[b], self.range_min, self.range_max, self.voxel_size,
                                                 with_voxel=True)
             if wants_entry:
                 entry.append(depth_at_entry(t_hit, hit, d))
+            window = None
+            if wants_window:
+                t_far = ray_box_intersect(origins, dirs, self.range_min, self.range_max, self.cfg.near)[1]
+                exit_t = voxel_exit(origins, dirs, voxel, self.range_min, self.voxel_size, surface[b].shape)
+                window = label_windows(t_hit, hit, voxel, d, t_far, exit_t)
+                windows.append(window)
             for name, classes in voxel_classes.items():
                 entry_class[name].append(classes_at_entry(t_hit, hit, voxel, d, classes[b]))
             if view_weight is not None:
@@ -381,7 +398,7 @@ class VolumeRenderer(nn.Module):
                 lab = pixels_last(labels[name])[b]
                 targets[name].append(lab.reshape(N * h * w, *lab.shape[3:])[idx])
                 used[name].append(flat[j, idx])
-            for res in self._render_rays(origins, dirs, cam_rot, jitter, *volumes[b], use_ckpt):
+            for res in self._render_rays(origins, dirs, cam_rot, jitter, *volumes[b], use_ckpt, window):
                 for name, r in zip(self.heads, res[:-1]):
                     outs[name].append(r)
                 dist.append(res[-1])
@@ -395,8 +412,10 @@ class VolumeRenderer(nn.Module):
         weight = torch.cat(ray_weight) if ray_weight else None
         if weight is not None:
             info["rays/neighbour"] = neighbour_rays
+        window = torch.cat(windows) if windows else None
         for name, head in self.heads.items():
-            ctx = LossContext(keep=torch.cat(used[name]), class_weights=class_weights, entry_depth=entry_depth, weight=weight)
+            ctx = LossContext(keep=torch.cat(used[name]), class_weights=class_weights, entry_depth=entry_depth, weight=weight,
+                              window=window, free_id=self.free_id)
             rendered, target = at_least_fp32(torch.cat(outs[name])), torch.cat(targets[name])  # losses in fp32: under autocast a head's MLP output is bf16
             if name in entry_class:
                 target, info[f"rays/{name}_entry_class"], info[f"rays/{name}_relabelled"] = with_entry_classes(
@@ -413,13 +432,21 @@ class VolumeRenderer(nn.Module):
         """A head's loss needs the rays' voxel-entry depths (``LossContext.entry_depth``)."""
         return any(getattr(hd, "wants_entry_depth", False) for hd in self.heads.values())
 
+    def window_heads(self) -> list[str]:
+        """The heads whose loss reads where each ray's label surface lies (``LossContext.window``, ``label_windows``)."""
+        return [name for name, hd in self.heads.items() if getattr(hd, "wants_label_window", False)]
+
+    def needs_lidar_depth(self) -> bool:
+        """A head's target needs the batch's LiDAR ``depth`` map whatever heads read it (voxel-entry classes, label windows)."""
+        return bool(self.entry_class_heads() or self.window_heads())
+
     def entry_class_heads(self) -> list[str]:
         """The heads whose semantic target is their entry voxel's class (``target: voxel_entry``)."""
         return [name for name, hd in self.heads.items() if getattr(hd, "wants_entry_class", False)]
 
     def _needs_surface(self) -> bool:
         """The LiDAR surface is walked to by the voxel-entry depth and by the beyond-grid rule of dense labels."""
-        return self._wants_entry_depth() or bool(self.entry_class_heads()) or self.cfg.beyond_grid == "ignore"
+        return self._wants_entry_depth() or self.needs_lidar_depth() or self.cfg.beyond_grid == "ignore"
 
     def _pixel_classes(self, batch: dict, b: int) -> Tensor | None:
         """(N h w,) int64 class of each label pixel of sample ``b`` for the class-balanced draw: the dense 2D
@@ -457,7 +484,7 @@ class VolumeRenderer(nn.Module):
             return None, None, {}
         needs_kept = self.cfg.beyond_grid == "ignore"
         class_heads = self.entry_class_heads() if with_classes else []
-        wants_surface = self._wants_entry_depth() or bool(self.entry_class_heads())
+        wants_surface = self._wants_entry_depth() or self.needs_lidar_depth()
         per_sample, classes = [], {name: [] for name in class_heads}
         for b in range(batch["depth"].shape[0]):
             one = {k: batch[k][b:b + 1] for k in ("depth", "cam2ego", "label_intrinsics")}

@@ -18,7 +18,9 @@ from h3o.data.aux_labels import DEPTH_LABELS, LabelSpec
 from h3o.model.heads.base import AuxHead
 from h3o.model.heads.depth import DepthHead, DepthHeadConfig
 from h3o.model.heads.normals import NormalHead, NormalHeadConfig
+from h3o.model.heads.points import RayPointHead, RayPointHeadConfig
 from h3o.model.heads.semantics import DenseSemanticHeadConfig, SemanticHead, SemanticHeadConfig
+from h3o.model.heads.termination import TerminationHead, TerminationHeadConfig
 
 
 @dataclass
@@ -35,6 +37,12 @@ class AuxConfig:
     """Rendered 2D semantics, cross-entropy against dense segmenter-like labels (``semantics_dense``
     in labels2d.npz: the synthetic benchmark writes them, the nuScenes converter with ``--seg-dir``).
     Off by default; ``{weight: 0.05}`` turns it on."""
+    termination: Optional[TerminationHeadConfig] = None
+    """Ray termination and line of sight on the LiDAR depth labels: ``-ln`` of each ray's weight in its label's
+    surface voxel (the light reaching it, and stopped in it). Off by default; ``{weight: 0.05}`` turns it on."""
+    ray_points: Optional[RayPointHeadConfig] = None
+    """Cross-entropy on the occupancy logits at points along the LiDAR label rays: free before the return, the
+    label's class in its surface voxel. Off by default; ``{weight: 0.05}`` turns it on."""
 
 
 def enabled_heads(aux) -> dict:
@@ -75,8 +83,13 @@ def data_label_specs(specs: list[LabelSpec], renderer_cfg, entry_classes: bool =
 
 
 def wants_entry_classes(aux) -> bool:
-    """Whether an enabled semantic head of ``aux`` is taught its rays' entry-voxel classes (``target: voxel_entry``)."""
-    return any(getattr(cfg, "target", "pixel") == "voxel_entry" for cfg in enabled_heads(aux).values())
+    """Whether an enabled head of ``aux`` needs the LiDAR depth map for its target whatever heads read it: a semantic
+    head taught its rays' entry-voxel classes (``target: voxel_entry``), or a head that reads where each ray's label
+    surface lies (``termination``, ``ray_points``)."""
+    heads = enabled_heads(aux)
+    return any(getattr(cfg, "target", "pixel") == "voxel_entry" for cfg in heads.values()) or any(
+        isinstance(cfg, (TerminationHeadConfig, RayPointHeadConfig)) for cfg in heads.values())
 
 
-__all__ = ["AuxConfig", "AuxHead", "LabelSpec", "build_heads", "enabled_heads", "label_specs", "data_label_specs", "wants_entry_classes", "DepthHead", "SemanticHead", "NormalHead"]
+__all__ = ["AuxConfig", "AuxHead", "LabelSpec", "build_heads", "enabled_heads", "label_specs", "data_label_specs", "wants_entry_classes", "DepthHead", "SemanticHead", "NormalHead",
+           "TerminationHead", "RayPointHead"]

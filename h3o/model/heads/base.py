@@ -21,11 +21,16 @@ class RayFields:
         stencil: optional ``trilinear_stencil`` (index, weight) of every sample of ``samples.points``
             for volumes of spatial size ``stencil_size``: ``sample_at`` and ``composite`` then read
             such volumes through it (the stencil sampler) instead of locating the points again.
+        window: (R, 2) or None: each ray's label surface span ``[t_enter, t_exit)`` in units of t
+            (``h3o.model.raymarch.label_windows``: inf for a free-space ray, NaN for a ray without one),
+            given where a head reads it (``wants_label_window``).
     """
 
     def __init__(self, samples: RaySamples, cam_rot: Tensor, sampler, min_weight: float = 0.0,
-                 stencil: tuple[Tensor, Tensor] | None = None, stencil_size: tuple[int, ...] | None = None):
+                 stencil: tuple[Tensor, Tensor] | None = None, stencil_size: tuple[int, ...] | None = None,
+                 window: Tensor | None = None):
         self.samples = samples
+        self.window = window
         self.cam_rot = cam_rot
         self._sampler = sampler
         self.min_weight = min_weight
@@ -43,9 +48,10 @@ class RayFields:
             values = self._sampler(volume, self.samples.points[r, i].reshape(1, -1, 3))[0]
         return values.view(*r.shape, values.shape[-1])  # (not -1: no sample kept is (0, C))
 
-    def composite(self, volume: Tensor, within: Tensor | None = None) -> Tensor:
+    def composite(self, volume: Tensor, within: Tensor | None = None, detach_weights: bool = False) -> Tensor:
         """``sum_i w_i V(p_i)`` over the valid samples of every ray, or only those of the (R, M) bool
-        mask ``within`` (e.g. each ray's leading samples): (R, C).
+        mask ``within`` (e.g. each ray's leading samples): (R, C). ``detach_weights``: the weights are
+        constants of the gradient, which then reaches ``volume`` at the samples only, not the density.
 
         Only samples with weight >= ``min_weight`` are read from ``volume`` (the weights are
         detached for this choice only): most samples of a ray lie in empty space before the surface
@@ -60,7 +66,8 @@ class RayFields:
         r, i = keep.nonzero(as_tuple=True)
         values = self.sample_at(volume, r, i)  # (Q, C)
         out = values.new_zeros(w.shape[0], values.shape[1])
-        return out.index_add(0, r, w[r, i].unsqueeze(1) * values)
+        wi = w[r, i].detach() if detach_weights else w[r, i]
+        return out.index_add(0, r, wi.unsqueeze(1) * values)
 
 
 @dataclass
@@ -78,12 +85,17 @@ class LossContext:
             surface, ``h3o.model.rays.lidar_surface``).
         weight: (R,) or None: each ray's weight in the loss's mean (a neighbouring pose's rays count
             ``model.renderer.neighbour_weight``, the current cameras' 1); None = all 1.
+        window: (R, 2) or None: each ray's label surface span (``RayFields.window``), for a head with
+            ``wants_label_window``.
+        free_id: the free class of the occupancy logits (None where the renderer was not given it).
     """
 
     keep: Tensor | None = None
     class_weights: Tensor | None = None
     entry_depth: Tensor | None = None
     weight: Tensor | None = None
+    window: Tensor | None = None
+    free_id: int | None = None
 
     def mask(self, valid: Tensor) -> Tensor:
         """``valid`` (R,) bool restricted to the kept rays."""

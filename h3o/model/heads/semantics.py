@@ -45,6 +45,11 @@ class SemanticHeadConfig:
     label. The renderer logs the rays that took their
     voxel's class (``rays/<head>_entry_class``) and those whose class that changed
     (``rays/<head>_relabelled``)."""
+    geometry_grad: bool = True
+    """Let the 2D semantic loss move the density: its gradient reaches the rendering weights (the paper's) as well
+    as the class scores at the samples. False: the weights are constants of this loss (``RayFields.composite``'s
+    ``detach_weights``), so it teaches what the matter the other terms put along the ray is, not where it is: a
+    ray cannot lower its semantic loss by putting matter of the right class in front of the surface."""
     from_occupancy: bool = False
     """Render the occupancy head's own logits instead of a separate per-voxel semantic head's (the
     paper's): the 2D semantic labels then train the 3D classifier directly, also on samples without
@@ -111,7 +116,7 @@ class SemanticHead(AuxHead):
 
     def render(self, fields: RayFields, volume: Tensor | None) -> Tensor:
         """(R, K) class scores composited over each ray's first alpha * (its samples)."""
-        return fields.composite(volume, leading_samples(fields.samples.valid, self.cfg.alpha))
+        return fields.composite(volume, leading_samples(fields.samples.valid, self.cfg.alpha), detach_weights=not self.cfg.geometry_grad)
 
     def loss(self, rendered: Tensor, target: Tensor, ctx: LossContext | None = None) -> Tensor:
         if ctx is None:
