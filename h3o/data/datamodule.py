@@ -70,8 +70,22 @@ class DataConfig:
     pedestrian, ...): such an object may have moved between the frames. The LiDAR semantics decide even
     when no semantic head is on (they are then read for this rule only)."""
 
+    train_occ: str = "exact"
+    """The training samples' 3D labels: 'exact' (as stored) or 'accumulated' (built as Occ3D builds its ground
+    truth, ``h3o.data.accumulate``: the LiDAR 2D labels of the sample's cameras and of ``accumulate_poses``
+    neighbouring poses back-projected and voxelized; a voxel crossed by a ray before its return is free, one
+    holding points takes their majority class, every other is unlabelled: occluded and unscanned space teaches
+    nothing). Validation is scored on the exact labels either way. Needs the dataset's neighbour views."""
+    accumulate_poses: int = 6
+    """Neighbouring poses whose LiDAR labels ``train_occ: accumulated`` adds to the sample's own (0 = its own only);
+    their movable-class pixels are dropped under ``neighbour_drop_dynamic``, else they smear."""
+
     def check(self) -> None:
         """Value checks run when the config is loaded (``h3o.config.load.load_config``)."""
+        if self.train_occ not in ("exact", "accumulated"):
+            raise ValueError(f"train_occ must be 'exact' or 'accumulated', got {self.train_occ!r}")
+        if self.accumulate_poses < 0:
+            raise ValueError(f"accumulate_poses must be >= 0, got {self.accumulate_poses}")
         if self.cache_mib < 0 or self.num_workers < 0 or self.neighbour_views < 0:
             raise ValueError(f"cache_mib, num_workers and neighbour_views must be >= 0, got {self.cache_mib}, {self.num_workers}, "
                              f"{self.neighbour_views}")
@@ -224,7 +238,8 @@ class H3ODataModule(L.LightningDataModule):
             train_tf = Transform(c.transform, train=True, grid_range=grid_range, labels=self.labels)
             self.train_set = PreparedDataset(c.root, c.train_split, train_tf, c.limit_train, occ_tokens=kept, labels=self.labels,
                                              cache_mib=c.cache_mib, neighbours=c.neighbour_views,
-                                             drop_dynamic=c.neighbour_drop_dynamic)
+                                             drop_dynamic=c.neighbour_drop_dynamic,
+                                             accumulate_poses=c.accumulate_poses if c.train_occ == "accumulated" else None)
             if kept is not None:
                 self._record_budget(kept)
             self.train_pool, self.pool_share = None, 1.0

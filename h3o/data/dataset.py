@@ -10,7 +10,8 @@ from typing import Callable
 import numpy as np
 import torch
 
-from h3o.data.aux_labels import DEFAULT_LABELS, SEMANTIC_LABELS, label_keys
+from h3o.data.accumulate import accumulated_sample_labels
+from h3o.data.aux_labels import DEFAULT_LABELS, DEPTH_LABELS, SEMANTIC_LABELS, label_keys
 from h3o.data.classes import movable_ids
 from h3o.data.contract import to_contract
 from h3o.data.prepared import load_raw_sample, read_meta, read_split
@@ -72,6 +73,9 @@ class PreparedDataset(torch.utils.data.Dataset):
             dense) name a movable class (``h3o.data.classes.movable_ids``): the object may have moved. When
             ``labels`` hold no semantic map, the neighbours' LiDAR semantics are read for this decision only
             (``movable_rule_labels``).
+        accumulate_poses: None (the stored 3D labels), or the neighbouring poses whose LiDAR labels a labelled sample's
+            3D labels are rebuilt from, with its own (``h3o.data.accumulate``; ``data.train_occ: accumulated``),
+            once per sample (kept by token).
         cache_mib: keep decoded samples in memory, up to this many MiB (0 = read every sample from disk
             each time). Only where ``transform`` draws no randomness (``Transform.is_random``): an
             augmented sample differs at each read. Each DataLoader worker holds its own cache.
@@ -80,7 +84,7 @@ class PreparedDataset(torch.utils.data.Dataset):
     def __init__(
         self, root: str | Path, split: str, transform: Callable | None = None, limit: int = 0,
         occ_tokens: set[str] | None = None, require_occ: bool = False, labels=DEFAULT_LABELS, cache_mib: float = 0,
-        neighbours: int = 0, drop_dynamic: bool = True,
+        neighbours: int = 0, drop_dynamic: bool = True, accumulate_poses: int | None = None,
     ):
         self.root = Path(root)
         if not self.root.is_dir():
@@ -103,6 +107,9 @@ class PreparedDataset(torch.utils.data.Dataset):
         """Label maps of the neighbour views read for the movable-class rule only (dropped from the sample)."""
         random = transform is not None and getattr(transform, "is_random", lambda: True)()
         self.cache_bytes = 0 if random else int(cache_mib * 2**20)
+        self.accumulate_poses = accumulate_poses
+        self.accumulated: dict[str, object] = {}
+        """Each labelled sample's accumulated 3D labels (token -> (X, Y, Z) uint8), built at its first read."""
         self.cache: dict[int, dict] = {}
         """Decoded samples kept in memory (index -> sample), filled as they are read."""
         self._cached_bytes = 0
@@ -120,7 +127,18 @@ class PreparedDataset(torch.utils.data.Dataset):
                 f"sample {token} of split '{self.split}' has no 3D labels (sample.json \"occ\" is null); "
                 f"the {self.split} split must be fully labelled"
             )
+        if self.accumulate_poses is not None and raw["has_occ"]:
+            raw["occ"] = self._accumulated_occ(token)
         return raw
+
+    def _accumulated_occ(self, token: str):
+        """The sample's 3D labels rebuilt from its and its neighbours' LiDAR labels (``accumulated_sample_labels``)."""
+        if token not in self.accumulated:
+            m = self.meta
+            src = load_raw_sample(self.root, token, m, labels=(DEPTH_LABELS, SEMANTIC_LABELS), neighbours=self.accumulate_poses)
+            self.accumulated[token] = accumulated_sample_labels(src, m.range_min, m.range_max, m.voxel_size, m.num_classes,
+                                                                m.free_id, self.dynamic_ids.tolist())
+        return self.accumulated[token]
 
     def __getitem__(self, index: int) -> dict:
         if index in self.cache:
