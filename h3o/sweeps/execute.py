@@ -155,14 +155,13 @@ def execute_on_cluster(runs: list[Run], sweep: Sweep, out: Path, records: Path |
     log(f"[sweep {sweep.name}] submitted {len(jobs)} job(s) to submitit ({executor.cluster})")
     try:
         for (run, why, _), job in zip(todo, jobs):
-            error = ""
             try:
-                job.result()
+                failure = job.exception()  # waits; unlike result(), the debug cluster's opens no debugger
             except KeyboardInterrupt:
                 raise
-            except BaseException as e:  # the job's exception, or submitit's for a job that died
-                error = _describe_error(e)
-            finish_run(run, error, why)
+            except BaseException as e:  # submitit's, for a job that ended without a result (timeout, killed)
+                failure = e
+            finish_run(run, _describe_error(failure) if failure is not None else "", why)
             log(f"[sweep {sweep.name}] {run.variant} seed {run.seed}: {run.status} (job {job.job_id})" + (f" ({run.error})" if run.error else ""))
             on_finish(run)
     except KeyboardInterrupt:

@@ -28,7 +28,7 @@ from h3o.eval.validate import evaluate_module_on_split
 from h3o.lit.checkpoints import read_compatible
 from h3o.lit.module import H3OModule
 from h3o.train.compile import FirstStepsTimer, compile_stages
-from h3o.train.folder import code_version, drop_untracked_best, run_dir_of
+from h3o.train.folder import code_version, drop_untracked_best, run_dir_of, training_code
 from h3o.train.trainer import LastCheckpoint, build_trainer
 
 
@@ -136,6 +136,7 @@ def fit(dcfg: DictConfig, resume: bool = False, evaluate: bool = True) -> dict:
     results["supervision"] = dict(module.supervision)
     results["peak_mem_bytes"] = _peak_memory_bytes()
     results["code_version"] = code_version()  # of the code that finished it (a resumed run may have started on older code)
+    results["training_code"] = training_code()  # of its part that trains (h3o.train.folder.training_sources)
     if trainer.is_global_zero:
         atomic_write_json(run_dir / "results.json", results)
         if module.skipped_steps:  # the last word of the run, so no sweep or reader misses it
