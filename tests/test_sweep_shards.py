@@ -185,6 +185,22 @@ def test_the_submitit_executor_without_its_package_names_the_extra(tmp_path, mon
     assert not (tmp_path / "out").exists()
 
 
+def test_the_command_takes_the_executor_and_lists_a_shard(tmp_path, capsys, monkeypatch):
+    """``--executor`` replaces the file's (here: asked for without submitit, the command stops with exit status 2
+    naming the extra); ``--dry-run --shard 2/2`` lists only that part's runs and counts them."""
+    import sys
+
+    f = tmp_path / "s.yaml"
+    f.write_text(yaml.safe_dump(sweep_data(tmp_path / "data", {"a": [], "b": [], "c": []})))
+    assert main([str(f), "--dry-run", "--shard", "2/2", "--out", str(tmp_path / "out")]) == 0
+    listed = capsys.readouterr().out.splitlines()
+    assert [line.split()[0] for line in listed[:-1]] == ["b"] and listed[-1] == "3 runs, 1 of them in shard 2/2, all configs valid"
+    monkeypatch.setitem(sys.modules, "submitit", None)
+    assert main([str(f), "--executor", "submitit", "--out", str(tmp_path / "out")]) == 2
+    assert 'the submitit executor needs the submitit package, which is not installed: pip install -e ".[cluster]"' in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
 def test_training_sources_follow_the_imports_of_the_training_path(tmp_path):
     """A fake package: ``train/run.py`` imports ``model.net`` at its top, ``data.reader`` inside a function and
     ``train.folder`` relatively; ``model/net.py`` imports ``core``; ``viz/page.py`` is imported by nothing that
