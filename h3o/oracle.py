@@ -94,7 +94,7 @@ def main(argv=None) -> int:
     from h3o.data.dataset import PreparedDataset
     from h3o.data.prepared import read_meta
     from h3o.eval.oracle import fit_oracle, placement_ceiling, pooled_summary
-    from h3o.model.heads import data_label_specs, label_specs, wants_entry_classes
+    from h3o.model.heads import data_label_specs, enabled_heads, label_specs, wants_entry_classes
 
     cfg = to_object(dcfg)
     with user_errors(p):
@@ -145,7 +145,7 @@ def main(argv=None) -> int:
     else:
         print(f"oracle mIoU over {len(results)} scenes: {mean:.2f} (rays_per_sample={cfg.model.renderer.rays_per_sample}, "
               f"neighbour_views={cfg.data.neighbour_views}, "
-              f"heads {[k for k in ('depth', 'semantics', 'semantics_dense', 'normals') if getattr(cfg.model.aux, k, None) is not None]})")
+              f"heads {list(enabled_heads(cfg.model.aux))})")
     if args.publish:
         _publish(p)
     return 0

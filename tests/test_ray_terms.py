@@ -192,3 +192,20 @@ def test_free_points_drawn_evenly_or_at_random():
     torch.manual_seed(0)
     rand = draw_free_points(before, 3, random=True)
     assert rand.sum(1).tolist() == [3, 2] and not (rand & ~before).any()
+
+
+def test_occupied_voxels_are_never_line_of_sight():
+    """``samples_on_surface``: a sample's voxel read from its grid_sample coordinates ((z, y, x) in [-1, 1]); a sample
+    in a voxel holding a LiDAR point is not ``before`` its ray's window (the return there says occupied)."""
+    from h3o.model.raymarch import points_to_grid_coords
+    from h3o.model.renderer import samples_on_surface
+
+    surface = torch.zeros(SHAPE, dtype=torch.bool)
+    surface[25, 20, 5] = True
+    ego = torch.tensor([[[2.1, 0.2, 0.2], [2.3, 0.2, 0.2], [2.5, 0.2, 0.2], [2.1, 0.6, 0.2]]], dtype=torch.float64)
+    on = samples_on_surface(points_to_grid_coords(ego, RMIN, RMAX), surface)
+    assert on.tolist() == [[True, True, False, False]]
+    t = torch.tensor([[2.1, 2.3, 2.5, 4.1]], dtype=torch.float64)
+    window = torch.tensor([[4.0, 4.4]], dtype=torch.float64)
+    before, within = window_masks(t, torch.ones_like(on), window, on)
+    assert before.tolist() == [[False, False, True, False]] and within.tolist() == [[False, False, False, True]]

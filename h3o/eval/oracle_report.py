@@ -16,7 +16,8 @@ NAME, KIND = "table", "oracle"
 
 def _heads(settings: dict) -> str:
     aux = (settings.get("config") or {}).get("model", {}).get("aux", {}) or {}
-    names = [("depth", "depth"), ("semantics", "LiDAR 2D semantics"), ("semantics_dense", "dense 2D semantics"), ("normals", "normals")]
+    names = [("depth", "depth"), ("semantics", "LiDAR 2D semantics"), ("semantics_dense", "dense 2D semantics"), ("normals", "normals"),
+             ("termination", "termination"), ("ray_points", "ray points")]
     return ", ".join(t for k, t in names if aux.get(k) is not None)
 
 

@@ -32,7 +32,7 @@ from h3o.metrics.reconstruction import build_reconstruction_metrics, reconstruct
 from h3o.metrics.suite import OccupancySuite
 from h3o.model.decision import decide
 from h3o.model.density import start_nearly_empty
-from h3o.model.heads import data_label_specs
+from h3o.model.heads import data_label_specs, unique_specs
 from h3o.model.net import H3ONet, ModelConfig, build_renderer
 
 
@@ -106,7 +106,7 @@ class H3OModule(L.LightningModule):
 
     def label_specs(self) -> list:
         """The ``LabelSpec`` of each auxiliary head, in the renderer's order."""
-        return [] if self.renderer is None else [head.labels for head in self.renderer.heads.values()]
+        return [] if self.renderer is None else unique_specs(head.labels for head in self.renderer.heads.values())
 
     def data_label_specs(self) -> list:
         """The 2D label maps its datamodule must read (``H3ODataModule(data, labels=module.data_label_specs())``):

@@ -189,6 +189,17 @@ class RendererConfig:
             raise ValueError(f"interpolation must be 'trilinear' or 'nearest', got {self.interpolation!r}")
 
 
+def samples_on_surface(points: Tensor, surface: Tensor) -> Tensor:
+    """(R, M) bool: whether each sample (``points`` (R, M, 3) in grid_sample coordinates, (z, y, x) order in [-1, 1])
+    lies in a voxel of ``surface`` (X, Y, Z) bool."""
+    size = points.new_tensor(surface.shape[::-1])  # (Z, Y, X), the coordinates' order
+    idx = torch.floor((points.detach() + 1.0) * 0.5 * size).long()
+    idx = torch.minimum(idx.clamp(min=0), (size - 1).long())
+    X, Y, Z = surface.shape
+    flat = (idx[..., 2] * Y + idx[..., 1]) * Z + idx[..., 0]
+    return surface.reshape(-1)[flat]
+
+
 def with_entry_classes(target: Tensor, entry_class: Tensor, keep: Tensor) -> tuple[Tensor, int, int]:
     """A semantic head's (R,) class targets with each ray's entry-voxel class (``entry_voxel_classes``: >= 0
     where the ray has one) in place of its pixel's class, and two counts over the supervised rays ``keep``
@@ -238,12 +249,13 @@ class VolumeRenderer(nn.Module):
     def _sampler(self, volume: Tensor, grid: Tensor) -> Tensor:
         return sample_stencil(volume, grid) if self._uses_stencil(volume.device) else sample_grid(volume, grid)
 
-    def _render_chunk(self, origins, dirs, cam_rot, jitter, density, *volumes, window=None):
+    def _render_chunk(self, origins, dirs, cam_rot, jitter, density, *volumes, window=None, surface=None):
         """Render one chunk of rays of one batch element.
 
         origins, dirs: (R, 3); cam_rot: (R, 3, 3); jitter: (R,); density: (1, 1, X, Y, Z);
         volumes: one (1, C, X, Y, Z) or empty tensor per head; window: (R, 2) each ray's label surface span
-        (``label_windows``) or None (no head reads one). Returns per-head (R, D) outputs and
+        (``label_windows``) or None (no head reads one); surface: (X, Y, Z) bool, the sample's LiDAR surface
+        (``lidar_surface``), or None: which samples lie in one of its voxels (``RayFields.on_surface``). Returns per-head (R, D) outputs and
         the per-ray distortion loss (R,).
         """
         dnorm = dirs.norm(dim=-1)
@@ -268,19 +280,21 @@ class VolumeRenderer(nn.Module):
         optical = at_least_fp32(tau) * (delta_t * dnorm[:, None]).to(weights.dtype)
         rs = RaySamples(t=t, delta=delta_t, valid=valid, points=points, weights=weights, transmittance_end=t_end, t_far=t_far,
                         optical=optical)
-        fields = RayFields(rs, cam_rot, self._sampler, self.cfg.min_weight, stencil, density.shape[2:], window)
+        on_surface = None if surface is None else samples_on_surface(points, surface)
+        fields = RayFields(rs, cam_rot, self._sampler, self.cfg.min_weight, stencil, density.shape[2:], window, on_surface)
         outs = [head.render(fields, vol if vol.numel() else None) for head, vol in zip(self.heads.values(), volumes)]
         return (*outs, distortion_loss(weights, t, delta_t))
 
-    def _render_rays(self, origins, dirs, cam_rot, jitter, density, volumes, use_ckpt: bool, window=None):
+    def _render_rays(self, origins, dirs, cam_rot, jitter, density, volumes, use_ckpt: bool, window=None, surface=None):
         """Yield ``_render_chunk``'s outputs for consecutive chunks of the rays of one batch element,
-        whose (1, ...) density and volumes (or empty tensors) are given; ``window`` (R, 2) or None (none)."""
+        whose (1, ...) density and volumes (or empty tensors) are given; ``window`` (R, 2) or None (none),
+        ``surface`` (X, Y, Z) bool or None."""
         for s in range(0, origins.shape[0], self.cfg.ray_chunk):
             sl = slice(s, s + self.cfg.ray_chunk)
             args = (origins[sl], dirs[sl], cam_rot[sl], jitter[sl], density, *volumes)
             win = None if window is None else window[sl]
-            yield (checkpoint(self._render_chunk, *args, window=win, use_reentrant=False) if use_ckpt
-                   else self._render_chunk(*args, window=win))
+            yield (checkpoint(self._render_chunk, *args, window=win, surface=surface, use_reentrant=False) if use_ckpt
+                   else self._render_chunk(*args, window=win, surface=surface))
 
     def _volumes(self, feats: Tensor, logits: Tensor | None = None, class_weights: Tensor | None = None):
         """Per-forward set-up: for each batch element, its density (1, 1, X, Y, Z) and each head's
@@ -398,7 +412,8 @@ class VolumeRenderer(nn.Module):
                 lab = pixels_last(labels[name])[b]
                 targets[name].append(lab.reshape(N * h * w, *lab.shape[3:])[idx])
                 used[name].append(flat[j, idx])
-            for res in self._render_rays(origins, dirs, cam_rot, jitter, *volumes[b], use_ckpt, window):
+            for res in self._render_rays(origins, dirs, cam_rot, jitter, *volumes[b], use_ckpt, window,
+                                         surface[b] if wants_window else None):
                 for name, r in zip(self.heads, res[:-1]):
                     outs[name].append(r)
                 dist.append(res[-1])

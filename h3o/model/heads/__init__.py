@@ -64,9 +64,20 @@ def build_heads(aux, feat_channels: int, num_classes: int) -> nn.ModuleDict:
 
 
 def label_specs(aux) -> list[LabelSpec]:
-    """The ``LabelSpec`` of each enabled head, in table order, built without any module: what the
-    datamodule gives the reader and the transforms."""
-    return [cfg.label_spec() for cfg in enabled_heads(aux).values()]
+    """The ``LabelSpec`` of each label map the enabled heads read, in table order, once each (the termination and
+    ray-point heads read the depth and semantic heads' maps), built without any module: what the datamodule gives
+    the reader and the transforms."""
+    return unique_specs(cfg.label_spec() for cfg in enabled_heads(aux).values())
+
+
+def unique_specs(specs) -> list[LabelSpec]:
+    """``specs`` with each label key once, the first of each kept."""
+    out, seen = [], set()
+    for spec in specs:
+        if spec.key not in seen:
+            seen.add(spec.key)
+            out.append(spec)
+    return out
 
 
 def data_label_specs(specs: list[LabelSpec], renderer_cfg, entry_classes: bool = False) -> list[LabelSpec]:

@@ -24,13 +24,16 @@ class RayFields:
         window: (R, 2) or None: each ray's label surface span ``[t_enter, t_exit)`` in units of t
             (``h3o.model.raymarch.label_windows``: inf for a free-space ray, NaN for a ray without one),
             given where a head reads it (``wants_label_window``).
+        on_surface: (R, M) bool or None: the samples lying in a voxel that holds a LiDAR point of the sample
+            (its LiDAR surface), given with ``window``.
     """
 
     def __init__(self, samples: RaySamples, cam_rot: Tensor, sampler, min_weight: float = 0.0,
                  stencil: tuple[Tensor, Tensor] | None = None, stencil_size: tuple[int, ...] | None = None,
-                 window: Tensor | None = None):
+                 window: Tensor | None = None, on_surface: Tensor | None = None):
         self.samples = samples
         self.window = window
+        self.on_surface = on_surface
         self.cam_rot = cam_rot
         self._sampler = sampler
         self.min_weight = min_weight

@@ -37,6 +37,10 @@ class RayPointHeadConfig:
     target: str = "voxel_entry"
     """The class of the surface points: 'pixel' (the ray's LiDAR label) or 'voxel_entry' (the majority class of the
     LiDAR labels in the ray's surface voxel, as ``model.aux.semantics.target``)."""
+    occupied_wins: bool = True
+    """No free point in a voxel that holds a LiDAR point of the sample (its LiDAR surface): a ray crossing the corner
+    of another return's voxel does not teach it free (Occ3D's ray-casting rule). False: any sample before the ray's
+    own surface voxel may be a free point."""
     class_weighted: bool = False
     """Weight the surface points' cross-entropy with the 3D loss's class weights (``model.class_weights``)."""
 
@@ -106,7 +110,7 @@ class RayPointHead(AuxHead):
         s = fields.samples
         if fields.window is None or volume is None:
             raise ValueError("model.aux.ray_points: the renderer gave no label windows or occupancy logits")
-        before, within = window_masks(s.t, s.valid, fields.window)
+        before, within = window_masks(s.t, s.valid, fields.window, fields.on_surface if self.cfg.occupied_wins else None)
         free = draw_free_points(before, self.cfg.free_points, self.training)
         R = s.t.shape[0]
         parts = []

@@ -37,6 +37,10 @@ class TerminationHeadConfig:
     """Weight of the line-of-sight part against 1 for the termination part."""
     free_rays: bool = True
     """Sky pixels and LiDAR points beyond the grid supervise their whole ray in the grid as free."""
+    occupied_wins: bool = True
+    """The line of sight skips the samples in voxels that hold a LiDAR point of the sample (its LiDAR surface): a
+    ray crossing the corner of another return's voxel on its way does not teach that voxel free (Occ3D's
+    ray-casting rule). False: every sample before the ray's own surface voxel is line of sight."""
 
     def check(self) -> None:
         """Value checks run when the config is loaded (``h3o.config.load.load_config``)."""
@@ -51,11 +55,16 @@ class TerminationHeadConfig:
         return TerminationHead.labels
 
 
-def window_masks(t: Tensor, valid: Tensor, window: Tensor) -> tuple[Tensor, Tensor]:
+def window_masks(t: Tensor, valid: Tensor, window: Tensor, occupied: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """(before, within): (R, M) bool, the valid samples ``t`` (R, M) before each ray's label window (R, 2)
-    ``[t_enter, t_exit)`` and inside it (a NaN window has neither; an infinite one every valid sample before)."""
+    ``[t_enter, t_exit)`` and inside it (a NaN window has neither; an infinite one every valid sample before);
+    samples of ``occupied`` (R, M) bool (in a voxel holding some LiDAR point) are never ``before``: the return
+    inside a voxel says it is occupied, a ray that crosses it elsewhere does not make it free (Occ3D's rule)."""
     lo, hi = window[:, :1].to(t.dtype), window[:, 1:].to(t.dtype)
-    return valid & (t < lo), valid & (t >= lo) & (t < hi)
+    before = valid & (t < lo)
+    if occupied is not None:
+        before = before & ~occupied
+    return before, valid & (t >= lo) & (t < hi)
 
 
 def termination_terms(optical: Tensor, before: Tensor, within: Tensor) -> Tensor:
@@ -110,7 +119,7 @@ class TerminationHead(AuxHead):
         s = fields.samples
         if fields.window is None or s.optical is None:
             raise ValueError("model.aux.termination: the renderer gave no label windows or optical depths")
-        before, within = window_masks(s.t, s.valid, fields.window)
+        before, within = window_masks(s.t, s.valid, fields.window, fields.on_surface if self.cfg.occupied_wins else None)
         return termination_terms(s.optical, before, within)
 
     def _loss(self, rendered: Tensor, ctx: LossContext | None):
