@@ -148,17 +148,18 @@ def test_semantics_without_geometry_gradient_leaves_the_density_alone():
 
 
 def test_label_windows_and_voxel_exit_by_hand():
+    """Rays along +x from (0, 0.2, 0.2): a return at 4.2 m whose ray first enters another return's voxel at 2.0 m
+    (voxel 25): its entry span [2.0, 2.4), its point's voxel's [4.0, 4.4); sky, no label, a point beyond the grid."""
     o = torch.tensor([[0.0, 0.2, 0.2]] * 4, dtype=torch.float64)
     d = torch.tensor([[1.0, 0.0, 0.0]] * 4, dtype=torch.float64)
-    voxel = torch.tensor([(30 * 40 + 20) * 10 + 5] * 4)
-    exit_t = voxel_exit(o, d, voxel, RMIN, VOX, SHAPE)
-    assert torch.allclose(exit_t, torch.full((4,), 4.4, dtype=torch.float64))
-    t_hit = torch.tensor([4.0, 4.0, float("inf"), 4.0], dtype=torch.float64)
+    voxel = torch.tensor([(25 * 40 + 20) * 10 + 5] * 4)
+    assert torch.allclose(voxel_exit(o, d, voxel, RMIN, VOX, SHAPE), torch.full((4,), 2.4, dtype=torch.float64))
+    t_hit = torch.tensor([2.0, 2.0, float("inf"), 2.0], dtype=torch.float64)
     hit = torch.tensor([True, True, False, True])
     depth = torch.tensor([4.2, -1.0, 0.0, 9.0], dtype=torch.float64)  # surface, sky, no label, beyond the grid (t_far 8)
-    w = label_windows(t_hit, hit, voxel, depth, torch.full((4,), 8.0, dtype=torch.float64), exit_t)
-    assert w[0].tolist() == [4.0, pytest.approx(4.4)]
-    assert math.isinf(w[1, 0]) and math.isnan(w[2, 0]) and math.isinf(w[3, 0])
+    w = label_windows(o, d, t_hit, hit, voxel, depth, torch.full((4,), 8.0, dtype=torch.float64), RMIN, VOX, SHAPE)
+    assert w[0].tolist() == [2.0, pytest.approx(2.4), pytest.approx(4.0), pytest.approx(4.4)]
+    assert torch.isinf(w[1]).all() and torch.isnan(w[2]).all() and torch.isinf(w[3]).all()
 
 
 def test_termination_terms_gradcheck():
@@ -209,3 +210,25 @@ def test_occupied_voxels_are_never_line_of_sight():
     window = torch.tensor([[4.0, 4.4]], dtype=torch.float64)
     before, within = window_masks(t, torch.ones_like(on), window, on)
     assert before.tolist() == [[False, False, True, False]] and within.tolist() == [[False, False, False, True]]
+
+
+def test_point_window_places_every_return_where_entry_stops_at_the_first():
+    """Two cameras on the axis, at x = 0 and x = -2, each with a return at 4.2 m: in voxels 30 and 25. Camera A's ray
+    enters voxel 25 (B's return) first. A volume with voxel 25 alone occupied satisfies the 'entry' windows (both rays
+    stop at their first surface voxel) but not the 'point' ones, which ask A's return voxel (30) to be occupied too;
+    with both occupied, the 'point' loss is ~0: under ``occupied_wins`` A's line of sight does not cross voxel 25 as free."""
+    T, Kmat = camera()
+    TB = T.clone()
+    TB[0, 0, 0, 3] = -2.0
+    depth = torch.zeros(1, 2, 5, 5)
+    depth[0, :, 2, 2] = 4.2
+    batch = {"cam2ego": torch.cat([T, TB], 1), "label_intrinsics": Kmat.expand(1, 2, 3, 3).clone(), "depth": depth}
+    losses = {}
+    for window in ("entry", "point"):
+        for name, occ in (("front", {25: 0.0}), ("both", {25: 0.0, 30: 0.0})):
+            lg = volume(occ)
+            out, info = toy_renderer(only(termination=TerminationHeadConfig(window=window)))(lg, batch, logits=lg)
+            losses[window, name] = float(out["termination"])
+            assert info["rays/termination_surface"] == 2
+    assert losses["entry", "front"] < 1e-3 and losses["point", "front"] > 10.0
+    assert losses["point", "both"] < 1e-3

@@ -249,34 +249,56 @@ class RaySamples:
     optical: Tensor | None = None
 
 
-def voxel_exit(origins: Tensor, dirs: Tensor, voxel: Tensor, range_min, voxel_size: float, shape) -> Tensor:
-    """(R,) t at which each ray ``o + t d`` (R, 3) leaves the voxel of flat (row-major X, Y, Z) index ``voxel`` (R,)
-    int64 of a grid of ``shape`` starting at ``range_min`` (the slab test against that voxel's box; a ray is
-    assumed to cross it)."""
+def voxel_span(origins: Tensor, dirs: Tensor, voxel: Tensor, range_min, voxel_size: float, shape) -> tuple[Tensor, Tensor]:
+    """(t_in, t_out), each (R,): where each ray ``o + t d`` (R, 3) enters and leaves the voxel of flat (row-major X, Y, Z)
+    index ``voxel`` (R,) int64 of a grid of ``shape`` starting at ``range_min`` (the slab test against that voxel's box;
+    a ray is assumed to cross it)."""
     X, Y, Z = shape
     v = voxel.clamp(min=0)
     ijk = torch.stack([v // (Y * Z), (v // Z) % Y, v % Z], dim=-1).to(origins.dtype)
     lo = origins.new_tensor(range_min) + ijk * voxel_size
     safe = torch.where(dirs.abs() < 1e-12, torch.full_like(dirs, 1e-12), dirs)
     t0, t1 = (lo - origins) / safe, (lo + voxel_size - origins) / safe
-    return torch.maximum(t0, t1).amin(dim=-1)
+    return torch.minimum(t0, t1).amax(dim=-1), torch.maximum(t0, t1).amin(dim=-1)
 
 
-def label_windows(t_hit: Tensor, hit: Tensor, voxel: Tensor, depth: Tensor, t_far: Tensor, exit_t: Tensor) -> Tensor:
-    """(R, 2) where each label ray's surface lies along it, ``[t_enter, t_exit)`` in units of t, from the walk to the
-    sample's LiDAR surface (``first_entry`` with ``with_voxel``: (R,) ``t_hit``, ``hit``, ``voxel``), the rays' (R,)
-    LiDAR ``depth`` (camera-z metres; < 0 sky, 0 none), where they leave the grid ``t_far`` (R,) and where they leave
-    their entry voxel ``exit_t`` (R,) (``voxel_exit``):
+def voxel_exit(origins: Tensor, dirs: Tensor, voxel: Tensor, range_min, voxel_size: float, shape) -> Tensor:
+    """(R,) t at which each ray leaves the voxel ``voxel`` (``voxel_span``'s ``t_out``)."""
+    return voxel_span(origins, dirs, voxel, range_min, voxel_size, shape)[1]
 
-    - a ray whose point lies inside the grid and that enters a surface voxel by its point: that voxel's span
-      (``first_occupied_depth``'s voxel: the surface the Occ3D labels put there); the line of sight before it is free;
-    - a free-space ray (a sky pixel, or a point beyond where the ray leaves the grid): ``[inf, inf)``, every
-      sample before it free;
-    - no label, or a point inside the grid with no surface voxel entered by it: ``[nan, nan)`` (unsupervised).
+
+WINDOWS = ("point", "entry")
+"""Where a label ray's surface lies along it (``label_windows``): 'point', the voxel holding its LiDAR return;
+'entry', the first voxel of the sample's LiDAR surface it enters (``first_occupied_depth``'s)."""
+
+
+def label_windows(origins: Tensor, dirs: Tensor, t_hit: Tensor, hit: Tensor, voxel: Tensor, depth: Tensor, t_far: Tensor,
+                  range_min, voxel_size: float, shape) -> Tensor:
+    """(R, 4) where each label ray's surface lies along it, in units of t: ``[t_in, t_out)`` of its entry voxel
+    (columns 0-1) and of its point's voxel (columns 2-3).
+
+    Args:
+        origins, dirs: (R, 3) the rays; t_hit, hit, voxel: (R,) the walk to the sample's LiDAR surface (``first_entry``
+            with ``with_voxel``); depth: (R,) LiDAR camera-z metres (< 0 sky, 0 none); t_far: (R,) where the rays leave
+            the grid; range_min, voxel_size, shape: the grid.
+    Returns:
+        per ray and kind: a point inside the grid: that voxel's span (the entry kind: where the ray enters a surface
+        voxel by its point; the line of sight before it is free); a free-space ray (a sky pixel, or a point beyond
+        where the ray leaves the grid): ``[inf, inf)``, every sample free; no label, or (entry) no surface voxel entered
+        by the point: ``[nan, nan)``, unsupervised.
     """
-    surface = (depth > 0) & (depth <= t_far) & hit & (t_hit <= depth + 1e-4)
+    inside = (depth > 0) & (depth <= t_far)
     free = (depth < 0) | (depth > t_far)
     nan, inf = torch.full_like(depth, float("nan")), torch.full_like(depth, float("inf"))
-    lo = torch.where(surface, t_hit, torch.where(free, inf, nan))
-    hi = torch.where(surface, exit_t, torch.where(free, inf, nan))
-    return torch.stack([lo, hi], dim=-1)
+    entry = inside & hit & (t_hit <= depth + 1e-4)
+    e_in = torch.where(entry, t_hit, torch.where(free, inf, nan))
+    e_out = torch.where(entry, voxel_exit(origins, dirs, voxel, range_min, voxel_size, shape), e_in)
+    point = origins + depth.clamp(min=0)[:, None] * dirs
+    flat, ok = voxel_index(point, range_min, voxel_size, shape)
+    pvox = torch.full_like(voxel, -1)
+    pvox[ok] = flat
+    p_in, p_out = voxel_span(origins, dirs, pvox, range_min, voxel_size, shape)
+    at = inside & ok
+    p_in = torch.where(at, p_in.clamp(max=depth), torch.where(free, inf, nan))
+    p_out = torch.where(at, torch.maximum(p_out, depth), p_in)
+    return torch.stack([e_in, e_out, p_in, p_out], dim=-1)

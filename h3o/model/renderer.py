@@ -24,7 +24,6 @@ from h3o.model.raymarch import (
     ray_points,
     rays_to_grid_coords,
     render_weights,
-    voxel_exit,
 )
 from h3o.model.rays import (
     DRAW_MODES,
@@ -253,7 +252,7 @@ class VolumeRenderer(nn.Module):
         """Render one chunk of rays of one batch element.
 
         origins, dirs: (R, 3); cam_rot: (R, 3, 3); jitter: (R,); density: (1, 1, X, Y, Z);
-        volumes: one (1, C, X, Y, Z) or empty tensor per head; window: (R, 2) each ray's label surface span
+        volumes: one (1, C, X, Y, Z) or empty tensor per head; window: (R, 4) each ray's label surface spans
         (``label_windows``) or None (no head reads one); surface: (X, Y, Z) bool, the sample's LiDAR surface
         (``lidar_surface``), or None: which samples lie in one of its voxels (``RayFields.on_surface``). Returns per-head (R, D) outputs and
         the per-ray distortion loss (R,).
@@ -287,7 +286,7 @@ class VolumeRenderer(nn.Module):
 
     def _render_rays(self, origins, dirs, cam_rot, jitter, density, volumes, use_ckpt: bool, window=None, surface=None):
         """Yield ``_render_chunk``'s outputs for consecutive chunks of the rays of one batch element,
-        whose (1, ...) density and volumes (or empty tensors) are given; ``window`` (R, 2) or None (none),
+        whose (1, ...) density and volumes (or empty tensors) are given; ``window`` (R, 4) or None (none),
         ``surface`` (X, Y, Z) bool or None."""
         for s in range(0, origins.shape[0], self.cfg.ray_chunk):
             sl = slice(s, s + self.cfg.ray_chunk)
@@ -399,8 +398,7 @@ class VolumeRenderer(nn.Module):
             window = None
             if wants_window:
                 t_far = ray_box_intersect(origins, dirs, self.range_min, self.range_max, self.cfg.near)[1]
-                exit_t = voxel_exit(origins, dirs, voxel, self.range_min, self.voxel_size, surface[b].shape)
-                window = label_windows(t_hit, hit, voxel, d, t_far, exit_t)
+                window = label_windows(origins, dirs, t_hit, hit, voxel, d, t_far, self.range_min, self.voxel_size, surface[b].shape)
                 windows.append(window)
             for name, classes in voxel_classes.items():
                 entry_class[name].append(classes_at_entry(t_hit, hit, voxel, d, classes[b]))

@@ -21,9 +21,9 @@ class RayFields:
         stencil: optional ``trilinear_stencil`` (index, weight) of every sample of ``samples.points``
             for volumes of spatial size ``stencil_size``: ``sample_at`` and ``composite`` then read
             such volumes through it (the stencil sampler) instead of locating the points again.
-        window: (R, 2) or None: each ray's label surface span ``[t_enter, t_exit)`` in units of t
-            (``h3o.model.raymarch.label_windows``: inf for a free-space ray, NaN for a ray without one),
-            given where a head reads it (``wants_label_window``).
+        window: (R, 4) or None: each ray's label surface spans ``[t_in, t_out)`` in units of t, of its entry voxel
+            and of its point's voxel (``h3o.model.raymarch.label_windows``: inf for a free-space ray, NaN for a ray
+            without one), given where a head reads it (``wants_label_window``; ``pick_window`` picks one kind).
         on_surface: (R, M) bool or None: the samples lying in a voxel that holds a LiDAR point of the sample
             (its LiDAR surface), given with ``window``.
     """
@@ -88,7 +88,7 @@ class LossContext:
             surface, ``h3o.model.rays.lidar_surface``).
         weight: (R,) or None: each ray's weight in the loss's mean (a neighbouring pose's rays count
             ``model.renderer.neighbour_weight``, the current cameras' 1); None = all 1.
-        window: (R, 2) or None: each ray's label surface span (``RayFields.window``), for a head with
+        window: (R, 4) or None: each ray's label surface spans (``RayFields.window``), for a head with
             ``wants_label_window``.
         free_id: the free class of the occupancy logits (None where the renderer was not given it).
     """
@@ -171,6 +171,11 @@ class AuxHead(nn.Module):
     def score_results(self, metric) -> dict[str, float]:
         """``metric``'s scores as the flat {key: float} of ``results.json["reconstruction"]``."""
         raise NotImplementedError
+
+
+def pick_window(window: Tensor, kind: str) -> Tensor:
+    """The (R, 2) spans of one kind ('entry' or 'point', ``h3o.model.raymarch.WINDOWS``) of ``label_windows``' (R, 4)."""
+    return window[:, :2] if kind == "entry" else window[:, 2:]
 
 
 def pixels_last(labels: Tensor) -> Tensor:

@@ -17,9 +17,10 @@ from torch import Tensor
 
 from h3o.data.aux_labels import SEMANTIC_LABELS, LabelSpec
 from h3o.data.classes import IGNORE_INDEX
-from h3o.model.heads.base import AuxHead, LossContext, RayFields
+from h3o.model.heads.base import AuxHead, LossContext, RayFields, pick_window
 from h3o.model.heads.semantics import SEMANTIC_TARGETS
 from h3o.model.heads.termination import window_masks
+from h3o.model.raymarch import WINDOWS
 
 
 @dataclass
@@ -34,9 +35,15 @@ class RayPointHeadConfig:
     """Points drawn per ray among its samples before the surface (free); 0 = none."""
     free_weight: float = 1.0
     """Weight of the free points' term against 1 for the surface points' term."""
-    target: str = "voxel_entry"
-    """The class of the surface points: 'pixel' (the ray's LiDAR label) or 'voxel_entry' (the majority class of the
-    LiDAR labels in the ray's surface voxel, as ``model.aux.semantics.target``)."""
+    window: str = "point"
+    """The surface points: in the voxel holding the ray's LiDAR return ('point'; the free points skip other returns'
+    voxels under ``occupied_wins``: the labels placed in the voxels their points lie in) or in the first voxel of the
+    sample's LiDAR surface the ray enters ('entry')."""
+    target: str = "pixel"
+    """The class of the surface points: 'pixel' (the ray's LiDAR label: over the rays ending in a voxel the loss's
+    optimum is the frequency of their classes, whose largest is the voxel's majority class) or 'voxel_entry' (the
+    majority class of the LiDAR labels in the ray's entry voxel, as ``model.aux.semantics.target``; with ``window:
+    entry`` only)."""
     occupied_wins: bool = True
     """No free point in a voxel that holds a LiDAR point of the sample (its LiDAR surface): a ray crossing the corner
     of another return's voxel does not teach it free (Occ3D's ray-casting rule). False: any sample before the ray's
@@ -50,6 +57,10 @@ class RayPointHeadConfig:
             raise ValueError(f"weight, free_weight and free_points must be >= 0, got {self.weight}, {self.free_weight}, {self.free_points}")
         if self.target not in SEMANTIC_TARGETS:
             raise ValueError(f"target must be one of {SEMANTIC_TARGETS}, got {self.target!r}")
+        if self.window not in WINDOWS:
+            raise ValueError(f"window must be one of {WINDOWS}, got {self.window!r}")
+        if self.target == "voxel_entry" and self.window != "entry":
+            raise ValueError("target=voxel_entry names the entry voxel's class: it needs window=entry")
 
     def build(self, feat_channels: int, num_classes: int) -> "RayPointHead":
         return RayPointHead(self, num_classes)
@@ -110,7 +121,8 @@ class RayPointHead(AuxHead):
         s = fields.samples
         if fields.window is None or volume is None:
             raise ValueError("model.aux.ray_points: the renderer gave no label windows or occupancy logits")
-        before, within = window_masks(s.t, s.valid, fields.window, fields.on_surface if self.cfg.occupied_wins else None)
+        window = pick_window(fields.window, self.cfg.window)
+        before, within = window_masks(s.t, s.valid, window, fields.on_surface if self.cfg.occupied_wins else None)
         free = draw_free_points(before, self.cfg.free_points, self.training)
         R = s.t.shape[0]
         parts = []

@@ -22,7 +22,8 @@ import torch
 from torch import Tensor
 
 from h3o.data.aux_labels import DEPTH_LABELS, LabelSpec
-from h3o.model.heads.base import AuxHead, LossContext, RayFields
+from h3o.model.heads.base import AuxHead, LossContext, RayFields, pick_window
+from h3o.model.raymarch import WINDOWS
 
 
 @dataclass
@@ -37,6 +38,11 @@ class TerminationHeadConfig:
     """Weight of the line-of-sight part against 1 for the termination part."""
     free_rays: bool = True
     """Sky pixels and LiDAR points beyond the grid supervise their whole ray in the grid as free."""
+    window: str = "point"
+    """The label's surface voxel along its ray: 'point' (the voxel holding its LiDAR return; with ``occupied_wins``
+    the voxels of other returns the ray crosses first are neither free nor its surface: the labels placed in the
+    voxels their points lie in) or 'entry' (the first voxel of the sample's LiDAR surface the ray enters: where a
+    volume holding exactly those voxels stops it)."""
     occupied_wins: bool = True
     """The line of sight skips the samples in voxels that hold a LiDAR point of the sample (its LiDAR surface): a
     ray crossing the corner of another return's voxel on its way does not teach that voxel free (Occ3D's
@@ -46,6 +52,8 @@ class TerminationHeadConfig:
         """Value checks run when the config is loaded (``h3o.config.load.load_config``)."""
         if self.weight < 0 or self.free_space_weight < 0:
             raise ValueError(f"weight and free_space_weight must be >= 0, got {self.weight}, {self.free_space_weight}")
+        if self.window not in WINDOWS:
+            raise ValueError(f"window must be one of {WINDOWS}, got {self.window!r}")
 
     def build(self, feat_channels: int, num_classes: int) -> "TerminationHead":
         return TerminationHead(self)
@@ -119,14 +127,16 @@ class TerminationHead(AuxHead):
         s = fields.samples
         if fields.window is None or s.optical is None:
             raise ValueError("model.aux.termination: the renderer gave no label windows or optical depths")
-        before, within = window_masks(s.t, s.valid, fields.window, fields.on_surface if self.cfg.occupied_wins else None)
+        window = pick_window(fields.window, self.cfg.window)
+        before, within = window_masks(s.t, s.valid, window, fields.on_surface if self.cfg.occupied_wins else None)
         return termination_terms(s.optical, before, within)
 
     def _loss(self, rendered: Tensor, ctx: LossContext | None):
         if ctx is None or ctx.window is None:
             raise ValueError("model.aux.termination needs the rays' label windows (the renderer's LossContext)")
         keep = torch.ones(rendered.shape[0], dtype=torch.bool, device=rendered.device) if ctx.keep is None else ctx.keep
-        return termination_loss(rendered, ctx.window, keep, self.cfg.free_space_weight, ctx.weight, self.cfg.free_rays)
+        return termination_loss(rendered, pick_window(ctx.window, self.cfg.window), keep, self.cfg.free_space_weight, ctx.weight,
+                                self.cfg.free_rays)
 
     def loss(self, rendered: Tensor, target: Tensor, ctx: LossContext | None = None) -> Tensor:
         return self._loss(rendered, ctx)[0]
