@@ -8,7 +8,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e ".[dev]"
 	touch $(STAMP)
 
-.PHONY: setup demo test bench gpu-check
+.PHONY: setup demo test bench gpu-check notebooks
 setup: $(STAMP)
 
 demo: $(STAMP)
@@ -20,6 +20,10 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m h3o.bench --conf conf/occ3d_nuscenes.yaml
+
+# Run every notebook again and store it with its outputs (h3o/notebooks.py; a few minutes on 2 CPU cores)
+notebooks: $(STAMP)
+	$(PY) -m h3o.notebooks
 
 # One GPU: paper-setting inference (fp32, bf16) and 30 training steps with all heads, one table
 gpu-check: $(STAMP)

@@ -1,4 +1,7 @@
-"""The notebooks execute end to end on tiny settings (given through H3O_NOTEBOOK_PARAMS) and are committed clean."""
+"""The notebooks are stored with their outputs (``python -m h3o.notebooks``), and those outputs still match, in kind,
+what the notebooks' code produces: each is executed end to end on tiny settings (given through H3O_NOTEBOOK_PARAMS)
+and every code cell must give the kinds of output it stored (a figure where it stored a figure, printed text where
+it stored printed text), with nothing new and no error."""
 
 import json
 import os
@@ -20,11 +23,19 @@ TINY_TRAIN = [
 ]
 
 
+STORED_BUDGET = 300_000  # bytes per stored notebook, outputs included
+
+
+def stored(name: str) -> nbformat.NotebookNode:
+    return nbformat.read(NOTEBOOKS / name, as_version=4)
+
+
 def run_notebook(name: str, params: dict, monkeypatch) -> nbformat.NotebookNode:
-    nb = nbformat.read(NOTEBOOKS / name, as_version=4)
+    nb = stored(name)
     monkeypatch.setenv("H3O_NOTEBOOK_PARAMS", json.dumps({"repo_root": str(REPO), **params}))
     monkeypatch.setenv("OMP_NUM_THREADS", os.environ.get("OMP_NUM_THREADS", "2"))
     NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(NOTEBOOKS)}}).execute()
+    assert_outputs_match_stored(name, nb)
     return nb
 
 
@@ -32,13 +43,50 @@ def outputs_text(nb) -> str:
     return "\n".join(o.get("text", "") + json.dumps(o.get("data", {}))[:2000] for c in nb.cells if c.cell_type == "code" for o in c.outputs)
 
 
+def output_kinds(cell) -> list[str]:
+    """What a code cell shows, by kind: ``stdout`` for printed text, an error's name, else each output's MIME types
+    (one entry per output, so that two figures are two ``image/png``). Text on stderr (warnings, progress) is left
+    out: it depends on the settings and is not what the notebook is there to show."""
+    kinds = []
+    for o in cell.outputs:
+        if o.output_type == "stream":
+            kinds += ["stdout"] if o.name == "stdout" and "stdout" not in kinds else []
+        elif o.output_type == "error":
+            kinds.append(f"error {o.ename}")
+        else:
+            kinds += sorted(o.data)
+    return sorted(kinds)
+
+
+def assert_outputs_match_stored(name: str, fresh) -> None:
+    code = [c for c in stored(name).cells if c.cell_type == "code"]
+    ran = [c for c in fresh.cells if c.cell_type == "code"]
+    assert [c.source for c in ran] == [c.source for c in code]
+    assert all(c.execution_count is not None for c in ran), f"{name}: not every cell ran"
+    for i, (old, new) in enumerate(zip(code, ran)):
+        assert output_kinds(new) == output_kinds(old), (
+            f"{name}, code cell {i} ({old.source.splitlines()[0]!r}) now shows {output_kinds(new)} but stored "
+            f"{output_kinds(old)}: store the notebook again with python -m h3o.notebooks {name}")
+
+
 @pytest.mark.parametrize("name", sorted(p.name for p in NOTEBOOKS.glob("*.ipynb")))
-def test_notebooks_are_committed_without_outputs_and_read_their_parameters(name):
-    nb = nbformat.read(NOTEBOOKS / name, as_version=4)
+def test_notebooks_are_stored_with_their_outputs_and_read_their_parameters(name):
+    nb = stored(name)
     code = [c for c in nb.cells if c.cell_type == "code"]
-    assert all(not c.outputs and c.execution_count is None for c in code), f"{name} holds outputs"
     assert "H3O_NOTEBOOK_PARAMS" in code[0].source
     assert all("def " not in c.source and "class " not in c.source for c in code), f"{name} defines logic of its own"
+    # one run from top to bottom, every cell with what it showed, figures among them, and no error
+    assert [c.execution_count for c in code] == list(range(1, len(code) + 1)), f"{name} is not stored from one full run"
+    kinds = [k for c in code for k in output_kinds(c)]
+    assert "image/png" in kinds and not any(k.startswith("error") for k in kinds), (name, kinds)
+    assert (NOTEBOOKS / name).stat().st_size < STORED_BUDGET, f"{name} is {(NOTEBOOKS / name).stat().st_size} bytes"
+    # where the outputs came from: in the metadata and in the note under the title; no execution timestamps
+    meta = nb.metadata["h3o"]
+    assert set(meta) == {"code_version", "machine", "params"} and len(meta["code_version"]) == 12
+    notes = [c for c in nb.cells if "h3o_stored_outputs" in c.metadata]
+    assert len(notes) == 1 and notes[0].cell_type == "markdown" and meta["code_version"] in notes[0].source
+    assert nb.cells.index(notes[0]) == 1 and nb.cells[0].cell_type == "markdown"
+    assert not any("execution" in c.metadata for c in code), f"{name} stores execution timestamps"
 
 
 @pytest.fixture(scope="module")
