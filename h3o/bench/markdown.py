@@ -147,3 +147,93 @@ def plot_scaling(res: dict, path: str | Path) -> None:
     fig.savefig(buf, format="png", dpi=100)
     plt.close(fig)
     atomic_write_bytes(path, buf.getvalue())
+
+
+def _gb(x) -> str:
+    return "n/a" if x is None else f"{x / 1e9:.2f}"
+
+
+PAPER_STAGES = {"backbone": "backbone", "lifter": "lifter", "occ_head": "occupancy head", "renderer": "renderer + heads' losses",
+                "backward": "backward", "other": "other (3D loss, glue)"}
+
+
+def paper_markdown(res: dict, title: bool = True) -> str:
+    """The ``--paper`` result (``h3o.bench.paper.run_paper``) as markdown: the step with and without the rendered
+    heads (and, for a subset of the rays, the step extrapolated to all of them), time and peak memory per stage,
+    the loader's cost per sample and the workers one device needs."""
+    tr, ld = res["train"], res["loader"]
+    h, w = tr["label_size"]
+    k = tr["neighbours"]
+    lines = [f"# H3O paper setting, measured: {res['name']}", ""] if title else []
+    lines += [
+        f"Device: {res['device']}. {res['backbone']}, {res['n_cams']} x {res['image_size'][0]}x{res['image_size'][1]} input, "
+        f"{'x'.join(map(str, res['grid_shape']))} grid, amp={res['amp']}, batch 1, median of {res['repeats']} step(s) after a "
+        f"warm-up. 2D labels {h}x{w} per camera for the sample's pose and {k} neighbouring poses "
+        f"({tr['label_pixels'] / 1e6:.1f} M label pixels): depth and semantics on {100 * tr['lidar_fraction']:.2f} % of the "
+        f"pixels (LiDAR-projected), normals {'dense' if tr['normals'] == 'dense' else 'on the same LiDAR pixels'}; "
+        f"{tr['full_rays']} of the pixels are supervised (one ray each). Rendered: {res['rays_from']}, in chunks of "
+        f"{tr['ray_chunk']} rays with activation checkpointing.",
+        "",
+        "The label geometry depends on the batch only: it is timed once and cached for the timed steps; "
+        + ("the config recomputes it every step (`model.renderer.geometry_cache: 0`), so the full step adds it."
+           if tr["geometry_cache"] == 0 else f"the config caches it too (`model.renderer.geometry_cache: {tr['geometry_cache']}`)."),
+        "",
+        "| Training step (losses + backward) | Rays | Time (s) | Peak memory (GB) |",
+        "|---|---|---|---|",
+        f"| 3D loss only | 0 | {tr['step_s_3d']:.2f} | {_gb(tr['peak_mem_bytes_3d'])} |",
+        f"| + {', '.join(tr['heads'])}, measured | {tr['num_rays']} ({tr['neighbour_rays']} from neighbouring poses) | "
+        f"{tr['step_s']:.2f} | {_gb(tr['peak_mem_bytes'])} |",
+    ]
+    if tr.get("extrapolated"):
+        lines.append(f"| + {', '.join(tr['heads'])}, every supervised pixel, **extrapolated** | {tr['full_rays']} | "
+                     f"{tr['step_s_extrapolated']:.2f} | not extrapolated |")
+    lines += [f"| label geometry of every label pixel (LiDAR surface, beyond-grid mask), once | | {tr['geometry_s']:.2f} | |",
+              f"| **the step at every supervised pixel, its label geometry included**"
+              f"{' (extrapolated)' if tr.get('extrapolated') else ''} | {tr['full_rays']} | **{tr['step_s_full']:.2f}** | |"]
+    if tr.get("extrapolated"):
+        lines += ["", f"Extrapolated: the measured step plus {1e6 * tr['renderer_s_per_ray']:.2f} µs for each ray more, the cost "
+                  f"per ray of the steps at {tr['num_rays']} and at {tr['num_rays_small']} rays ({tr['step_s']:.2f} s against "
+                  f"{tr['step_s_small']:.2f} s: their difference over their rays' difference). The rest of the step does not grow with "
+                  "the rays."]
+    peaks = tr.get("stage_peak_mem_bytes") or {}
+    lines += ["", "| Stage (the step with the heads, measured) | Time (s) | Peak memory over the step's start (GB) |", "|---|---|---|"]
+    for key, name in PAPER_STAGES.items():
+        t = tr["stage_s"].get(key)
+        if key == "other":
+            t = max(0.0, tr["step_s"] - sum(tr["stage_s"].values()))
+        lines.append(f"| {name} | {'n/a' if t is None else f'{t:.2f}'} | {_gb(peaks.get(key))} |")
+    lines += ["", f"Peak memory method: {tr['peak_mem_method']}.", ""]
+    b = ld["bytes_per_sample"]
+    lines += [
+        f"Loader, per sample, as one DataLoader worker (one torch thread) reads the prepared format: six "
+        f"{ld['image_size'][1]}x{ld['image_size'][0]} JPEGs ({ld['images_from']}; {b['jpeg'] / 1e6:.2f} MB), labels2d.npz "
+        f"({b['labels2d'] / 1e6:.1f} MB), neighbours.npz ({b['neighbours'] / 1e6:.1f} MB), labels.npz; median of {ld['reads']} "
+        "reads, files in the page cache.",
+        "",
+        "| Loader, per sample | Time (s) |",
+        "|---|---|",
+        f"| decode the 6 JPEGs | {ld['decode_s']:.3f} |",
+        f"| read the label files (.npz) | {ld['labels_s']:.3f} |",
+        f"| transform (resize to {res['image_size'][0]}x{res['image_size'][1]}, augmentations) | {ld['transform_s']:.3f} |",
+        f"| to tensors (to_contract) | {ld['contract_s']:.3f} |",
+        f"| total (PreparedDataset[i]) | {ld['total_s']:.3f} |",
+        "",
+        f"Loader workers one device needs: ceil({ld['total_s']:.3f} s x batch {res['batch_size']} / "
+        f"{res['workers_step_s']:.2f} s, the full step{' (extrapolated)' if tr.get('extrapolated') else ''}) = **{res['workers_needed']}**.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+PAPER_COMMAND = "python -m h3o.bench --paper --conf conf/occ3d_nuscenes.yaml --publish"
+PAPER_RECORDS = "docs/results/bench/paper"
+"""Where ``--publish`` keeps the ``--paper`` records, one per device kind (``cpu.json``, ``cuda.json``)."""
+
+
+def paper_block(records: list[tuple[str, dict]], source: str) -> str:
+    """The docs' block of the ``--paper`` records [(file stem, record)] in stem order; ``source`` names their folder."""
+    if not records:
+        return f"No record in `{PAPER_RECORDS}/` yet: `{PAPER_COMMAND}` writes one and this block."
+    parts = [f"Generated by `{PAPER_COMMAND}` from [{source}]({source}), one record per device kind."]
+    for stem, r in sorted(records, key=lambda x: x[0]):
+        parts += ["", f"**{stem}** (`{r.get('command', PAPER_COMMAND)}`):", "", paper_markdown(r, title=False).rstrip("\n")]
+    return "\n".join(parts)

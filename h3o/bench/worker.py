@@ -13,7 +13,14 @@ def main(argv=None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     src, dst = argv
     job = json.loads(open(src).read())
-    result = JOBS[job["kind"]](job["spec"])
+    if job["kind"] in JOBS:
+        run = JOBS[job["kind"]]
+    else:
+        # deferred: the paper setting's module reaches Lightning through h3o.bench.run; the other jobs never need it
+        from h3o.bench.paper import PAPER_JOBS
+
+        run = PAPER_JOBS[job["kind"]]
+    result = run(job["spec"])
     atomic_write_json(dst, result)
 
 
