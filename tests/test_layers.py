@@ -50,6 +50,7 @@ DEFERRED = {
     ("h3o.config.cli", "h3o.data.prepared"): "torch, only once a command's arguments are parsed",
     ("h3o.config.cli", "torch"): "only once a command's arguments are parsed",
     ("h3o.bench.options", "torch"): "only once the bench's arguments are parsed",
+    ("h3o.sweeps.cluster", "submitit"): "optional (the cluster extra), only for executor: submitit",
 }
 """(module, imported module) -> why the import waits until a function runs."""
 
