@@ -127,12 +127,41 @@ def test_supervised_pixels_are_the_rays_an_every_pixel_render_casts():
     assert 0 < counts["rays/neighbour"] < n
 
 
+def test_label_geometry_walked_a_few_cameras_at_a_time_equals_the_renderers():
+    """``seed_label_geometry`` stores what the renderer's own call computes, under the key its forward looks up."""
+    from h3o.bench.paper import seed_label_geometry
+    from h3o.lit.module import H3OModule
+    from h3o.lit.optim import OptimConfig
+
+    cfg = tiny_cfg()
+    cfg.renderer.geometry_cache = 4
+    m = H3OModule(cfg, OptimConfig(), free_id=17, class_names=[str(i) for i in range(18)])
+    b = paper_batch(cfg, m.data_label_specs(), 6, (32, 64), (12, 20), neighbours=2, lidar_fraction=0.05)
+    merged, _ = m.renderer.with_neighbours(b)
+    surface, kept, _ = m.renderer.label_geometry(merged, with_classes=False)
+    m.renderer.geometry.store.clear()
+    assert seed_label_geometry(m.renderer, b, cameras=4)
+    misses = m.renderer.geometry.misses
+    surface2, kept2, _ = m.renderer.label_geometry(merged, with_classes=False)
+    assert m.renderer.geometry.misses == misses  # taken from the cache
+    assert torch.equal(kept, kept2) and 0 < int(kept.sum()) < kept.numel()
+    assert (surface is None and surface2 is None) or torch.equal(surface, surface2)  # the surface where a head reads it
+
+
 # ------------------------------------------------------------------ the step and the memory windows
-def test_paper_step_job_subset_and_every_pixel():
+def test_paper_step_job_subset_and_every_pixel(monkeypatch):
+    """Every pixel: no extrapolation; a subset: steps at a quarter of it too. The label geometry's voxel walk runs
+    once a job (timed alone, cached for the steps) and is added back to the full step (geometry_cache 0)."""
+    import h3o.model.renderer as renderer
+
+    walks = []
+    kept = renderer.kept_pixel_mask
+    monkeypatch.setattr(renderer, "kept_pixel_mask", lambda *a, **k: walks.append(1) or kept(*a, **k))
     spec = {"model": json.loads(json.dumps(OmegaConf.to_container(OmegaConf.structured(tiny_cfg())))), "n_cams": 2,
             "image_size": [32, 64], "label_size": [12, 20], "neighbours": 1, "lidar_fraction": 0.05, "normals": "dense",
             "device": "cpu", "amp": "none", "repeats": 1}
     every = paper_step_job(spec | {"rays": 0})
+    assert len(walks) == 1
     assert every["num_rays"] == every["full_rays"] and not every["extrapolated"]
     assert every["label_pixels"] == 2 * 2 * 12 * 20 and every["geometry_cache"] == 0
     assert every["step_s_full"] == pytest.approx(every["step_s"] + every["geometry_s"])
@@ -200,6 +229,8 @@ def run_main(args, capsys):
     (["--paper", "--train-baseline", "model.renderer.jitter=false"], "--train-baseline is an option of the inference bench"),
     (["--paper", "--paper-rays", "-1"], "--paper-rays must be >= 0"),
     (["--paper", "--loader-samples", "0"], "--loader-samples >= 1"),
+    (["--paper-geometry-cameras", "6"], "--paper-geometry-cameras goes with --paper"),
+    (["--paper", "--paper-geometry-cameras", "-2"], "--paper-geometry-cameras must be >= 0"),
 ])
 def test_paper_arguments_refused(args, says, capsys, monkeypatch):
     monkeypatch.chdir(ROOT)
@@ -214,18 +245,20 @@ def test_paper_arguments_reach_the_measurement(monkeypatch, capsys):
 
     seen = {}
 
-    def fake(cfg, device, rays, repeats, quick, isolate, label_size, neighbours, normals, samples, images, amp, cams, log):
+    def fake(cfg, device, rays, repeats, quick, isolate, label_size, neighbours, normals, samples, images, amp, cams, log,
+             geometry_cameras):
         seen.update(device=device, rays=rays, label_size=label_size, neighbours=neighbours, normals=normals, samples=samples,
-                    isolate=isolate, name=cfg.name)
+                    isolate=isolate, name=cfg.name, geometry_cameras=geometry_cameras)
         raise SystemExit(0)
 
     monkeypatch.chdir(ROOT)
     monkeypatch.setattr(paper, "run_paper", fake)
     with pytest.raises(SystemExit):
         main(["--conf", "conf/occ3d_nuscenes.yaml", "--paper", "--paper-rays", "100", "--paper-label-size", "45", "80",
-              "--paper-neighbours", "2", "--paper-normals", "lidar", "--loader-samples", "3", "--no-isolate"])
+              "--paper-neighbours", "2", "--paper-normals", "lidar", "--loader-samples", "3", "--no-isolate",
+              "--paper-geometry-cameras", "4"])
     assert seen == {"device": "cpu", "rays": 100, "label_size": [45, 80], "neighbours": 2, "normals": "lidar", "samples": 3,
-                    "isolate": False, "name": "occ3d_nuscenes"}
+                    "isolate": False, "name": "occ3d_nuscenes", "geometry_cameras": 4}
 
 
 # ------------------------------------------------------------------ the table and the docs block
@@ -234,7 +267,7 @@ def known_result(extrapolated=True) -> dict:
     = 3065.09 s, 3165.09 s with the 100 s label geometry; 2.4 s of loading against it: 1 worker."""
     train = {"label_size": [900, 1600], "neighbours": 6, "label_pixels": 60_480_000, "lidar_fraction": 22152 / 8_640_000,
              "normals": "dense", "full_rays": 30_000_000, "num_rays": 65536, "neighbour_rays": 56000, "heads": ["depth", "semantics", "normals"],
-             "ray_chunk": 16384, "geometry_cache": 0, "geometry_s": 100.0, "step_s": 20.0, "step_s_3d": 12.5,
+             "ray_chunk": 16384, "geometry_cache": 0, "geometry_s": 100.0, "geometry_peak_mem_bytes": 5e9, "geometry_cameras": 6, "step_s": 20.0, "step_s_3d": 12.5,
              "peak_mem_bytes": 9.0e9, "peak_mem_bytes_3d": 6.0e9, "peak_mem_method": "peak RSS (test)",
              "stage_s": {"backbone": 4.0, "lifter": 1.0, "occ_head": 3.0, "renderer": 2.0, "backward": 9.0},
              "stage_peak_mem_bytes": {"backbone": 2e9, "lifter": 3e9, "occ_head": 4e9, "renderer": 5e9, "backward": 9e9, "other": 4.5e9},
@@ -259,7 +292,7 @@ def test_paper_table_known_answer():
         "| 3D loss only | 0 | 12.50 | 6.00 |",
         "| + depth, semantics, normals, measured | 65536 (56000 from neighbouring poses) | 20.00 | 9.00 |",
         "| + depth, semantics, normals, every supervised pixel, **extrapolated** | 30000000 | 3065.09 | not extrapolated |",
-        "| label geometry of every label pixel (LiDAR surface, beyond-grid mask), once | | 100.00 | |",
+        "| label geometry of every label pixel (LiDAR surface, beyond-grid mask), once, 6 cameras at a time | | 100.00 | 5.00 |",
         "| **the step at every supervised pixel, its label geometry included** (extrapolated) | 30000000 | **3165.09** | |",
         "| backbone | 4.00 | 2.00 |",
         "| backward | 9.00 | 9.00 |",

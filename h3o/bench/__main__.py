@@ -21,7 +21,7 @@ import sys
 from pathlib import Path
 
 from h3o.bench.options import check_measurement_args, measurement_parser
-from h3o.bench.paper_setting import CPU_PAPER_RAYS, FIXTURE_IMAGES, PAPER_LABEL_SIZE, PAPER_NEIGHBOURS
+from h3o.bench.paper_setting import CPU_GEOMETRY_CAMERAS, CPU_PAPER_RAYS, FIXTURE_IMAGES, PAPER_LABEL_SIZE, PAPER_NEIGHBOURS
 from h3o.config.cli import parse_config_args
 from h3o.model.stages import STAGES
 
@@ -97,6 +97,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="neighbouring poses whose labels are rendered too (default %(default)s)")
     paper.add_argument("--paper-normals", choices=["dense", "lidar"], default="dense",
                        help="normal labels dense (the paper's foundation-model maps, default) or on the LiDAR pixels only")
+    paper.add_argument("--paper-geometry-cameras", type=int, metavar="N",
+                       help="cameras whose label geometry (a voxel walk of every label pixel) is walked at once, 0 = all "
+                            "(the renderer's own call; default on CUDA); default on a CPU: %d, as all 42 exceed its memory" % CPU_GEOMETRY_CAMERAS)
     paper.add_argument("--loader-samples", type=int, default=2, metavar="N", help="samples the loader measurement writes and reads")
     paper.add_argument("--loader-images", metavar="DIR", default=str(FIXTURE_IMAGES),
                        help="a folder with one nuScenes keyframe's six JPEGs (nuScenes file names) the loader's samples use; "
@@ -106,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-PAPER_ONLY = ("paper_rays", "loader_images", "publish")
+PAPER_ONLY = ("paper_rays", "paper_geometry_cameras", "loader_images", "publish")
 """Options that only --paper reads (beside those with defaults, checked against them)."""
 NOT_WITH_PAPER = {"ckpt": "--ckpt", "train_baseline": "--train-baseline", "side_by_side": "--side-by-side", "compile": "--compile",
                   "compile_stages": "--compile-stages", "md": "--md", "plot": "--plot", "label_size": "--label-size",
@@ -127,6 +130,8 @@ def check_paper_args(p, args) -> None:
     for key, flag in NOT_WITH_PAPER.items():
         if getattr(args, key) not in (None, False, []):
             p.error(f"{flag} is an option of the inference bench; --paper does not read it")
+    if args.paper_geometry_cameras is not None and args.paper_geometry_cameras < 0:
+        p.error(f"--paper-geometry-cameras must be >= 0 (0 = all at once), got {args.paper_geometry_cameras}")
     if args.paper_rays is not None and args.paper_rays < 0:
         p.error(f"--paper-rays must be >= 0 (0 = every supervised pixel), got {args.paper_rays}")
     if min(args.paper_label_size) < 1 or args.paper_neighbours < 0 or args.loader_samples < 1:
@@ -142,7 +147,7 @@ def paper_main(args, cfg, argv, log) -> dict:
 
     res = run_paper(cfg, args.device, args.paper_rays, args.repeats, args.quick, not args.no_isolate, args.paper_label_size,
                     args.paper_neighbours, args.paper_normals, args.loader_samples, Path(args.loader_images), args.amp, args.cams,
-                    log=log)
+                    geometry_cameras=args.paper_geometry_cameras, log=log)
     res["command"] = "python -m h3o.bench " + " ".join(sys.argv[1:] if argv is None else argv)
     print(paper_markdown(res))
     if args.json:

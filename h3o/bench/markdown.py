@@ -187,7 +187,9 @@ def paper_markdown(res: dict, title: bool = True) -> str:
     if tr.get("extrapolated"):
         lines.append(f"| + {', '.join(tr['heads'])}, every supervised pixel, **extrapolated** | {tr['full_rays']} | "
                      f"{tr['step_s_extrapolated']:.2f} | not extrapolated |")
-    lines += [f"| label geometry of every label pixel (LiDAR surface, beyond-grid mask), once | | {tr['geometry_s']:.2f} | |",
+    walked = f", {tr['geometry_cameras']} cameras at a time" if tr.get("geometry_cameras") else ""
+    lines += [f"| label geometry of every label pixel (LiDAR surface, beyond-grid mask), once{walked} | | {tr['geometry_s']:.2f} | "
+              f"{_gb(tr.get('geometry_peak_mem_bytes'))} |",
               f"| **the step at every supervised pixel, its label geometry included**"
               f"{' (extrapolated)' if tr.get('extrapolated') else ''} | {tr['full_rays']} | **{tr['step_s_full']:.2f}** | |"]
     if tr.get("extrapolated"):

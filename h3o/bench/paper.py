@@ -40,8 +40,8 @@ from PIL import Image
 
 from h3o.bench.inputs import label_stats, rig_tensors, scene_view, synthetic_train_batch
 from h3o.bench.markdown import PAPER_RECORDS, paper_block
-from h3o.bench.measure import device_info, model_config_from, run_worker, spec_for, stage_timers, sync
-from h3o.bench.paper_setting import CPU_PAPER_RAYS, FIXTURE_IMAGES, NEIGHBOUR_SPACING_M, PAPER_LABEL_SIZE, PAPER_NEIGHBOURS
+from h3o.bench.measure import PeakMemory, device_info, model_config_from, run_worker, spec_for, stage_timers, sync
+from h3o.bench.paper_setting import CPU_GEOMETRY_CAMERAS, CPU_PAPER_RAYS, FIXTURE_IMAGES, NEIGHBOUR_SPACING_M, PAPER_LABEL_SIZE, PAPER_NEIGHBOURS
 from h3o.bench.paper_setting import lidar_fraction as lidar_fraction_at
 from h3o.bench.peak_rss import proc_status_kib, release_cpu_heap, trim_cpu_heap
 from h3o.bench.run import bench_amp, camera_count, input_size
@@ -70,6 +70,7 @@ from h3o.data.prepared import (
 from h3o.data.rig import nuscenes_rig
 from h3o.data.transforms import Transform, TransformConfig
 from h3o.lit.optim import OptimConfig
+from h3o.model.rays import kept_pixel_mask, label_geometry_key, lidar_surface
 
 
 def neighbour_offsets(k: int) -> list[int]:
@@ -143,6 +144,28 @@ def paper_batch(model_cfg, labels, n_cams: int, image_size, label_size=PAPER_LAB
         batch["nb_offsets"] = torch.tensor(offsets)[None]
         batch |= {f"nb_{s.key}": torch.stack([v[s.key] for v in views])[None] for s in labels}
     return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+def seed_label_geometry(renderer, batch: dict, cameras: int) -> bool:
+    """Compute the label geometry of ``batch`` (its neighbour views merged, ``with_neighbours``) ``cameras`` cameras
+    at a time and store it in ``renderer``'s cache under the key its forward looks it up by: the LiDAR surface
+    of all the sample's points (``lidar_surface``), then the beyond-grid mask (``kept_pixel_mask``), whose voxel
+    walk is one per pixel, so that walking the cameras in turn gives the values of the walk of all of them at
+    once at a fraction of its memory (at 60 M label pixels that walk holds about 0.6 KB a pixel). False, with
+    nothing stored, where the renderer walks no mask (``beyond_grid`` other than 'ignore', no depth map) or
+    keeps no cache."""
+    cfg = renderer.cfg
+    if cfg.beyond_grid != "ignore" or "depth" not in batch or cfg.geometry_cache <= 0:
+        return False
+    merged, _ = renderer.with_neighbours(batch)
+    for b in range(merged["depth"].shape[0]):
+        one = {k: merged[k][b:b + 1] for k in ("depth", "cam2ego", "label_intrinsics")}
+        surface = lidar_surface(one, renderer.range_min, renderer.range_max, renderer.voxel_size, cfg.surface_closing)
+        n = one["depth"].shape[1]
+        kept = torch.cat([kept_pixel_mask({k: v[:, c:c + cameras] for k, v in one.items()}, renderer.range_min, renderer.range_max,
+                                          cfg.near, surface)[0] for c in range(0, n, cameras)])
+        renderer.geometry.get(label_geometry_key(merged, b), lambda surface=surface, kept=kept: (surface[0], kept))
+    return True
 
 
 def supervised_pixels(renderer, batch: dict) -> int:
@@ -272,10 +295,15 @@ def paper_step_job(spec: dict) -> dict:
     batch = paper_batch(cfg, module.data_label_specs(), spec["n_cams"], tuple(spec["image_size"]), tuple(spec["label_size"]),
                         int(spec["neighbours"]), float(spec["lidar_fraction"]), spec.get("normals", "dense"), device)
     batch_s = time.perf_counter() - t
-    t = time.perf_counter()
-    full = supervised_pixels(module.renderer, batch)
-    sync(device)
-    geometry_s = time.perf_counter() - t
+    if not device.startswith("cuda"):
+        release_cpu_heap()
+    cameras = int(spec.get("geometry_cameras", 0))
+    with PeakMemory(device) as geometry_mem:
+        t = time.perf_counter()
+        seeded = cameras > 0 and seed_label_geometry(module.renderer, batch, cameras)
+        full = supervised_pixels(module.renderer, batch)  # the renderer's own label geometry where not seeded
+        sync(device)
+        geometry_s = time.perf_counter() - t
     label_pixels = int(batch["depth"][0].numel() + (batch["nb_depth"][0].numel() if "nb_depth" in batch else 0))
 
     def step(render: bool, counts=None, on_backward=None):
@@ -348,6 +376,7 @@ def paper_step_job(spec: dict) -> dict:
         "full_rays": full, "num_rays": rendered, "neighbour_rays": int(counts.get("rays/neighbour", 0)),
         "rays_per_sample": int(spec["rays"]), "heads": list(module.renderer.heads), "ray_chunk": cfg.renderer.ray_chunk,
         "batch_build_s": batch_s, "geometry_s": geometry_s, "geometry_cache": geometry_cache,
+        "geometry_peak_mem_bytes": geometry_mem.peak_bytes, "geometry_cameras": cameras if seeded else 0,
         "geometry_s_per_step": geometry_s if geometry_cache == 0 else 0.0,
         "step_s": aux, "step_s_3d": d3, "step_runs_s": runs["aux"], "step_runs_s_3d": runs["3d"], "stage_s": stage_s,
         "peak_mem_bytes": memory["aux"].total if memory["aux"].ok else None,
@@ -529,10 +558,19 @@ def paper_rays(device: str, given: int | None) -> tuple[int, str]:
     return CPU_PAPER_RAYS, f"a random {CPU_PAPER_RAYS} of them (the default on a CPU; --paper-rays 0 renders all)"
 
 
+def geometry_cameras_for(device: str, given: int | None) -> int:
+    """Cameras whose label geometry is walked at once (0: all, as the renderer's own call does): ``given``, else all
+    on CUDA (the peak training pays where nothing is cached) and ``CPU_GEOMETRY_CAMERAS`` on a CPU, whose memory
+    the walk of all 42 cameras at 900x1600 exceeds."""
+    if given is not None:
+        return int(given)
+    return 0 if device.startswith("cuda") else CPU_GEOMETRY_CAMERAS
+
+
 def run_paper(cfg, device: str = "cpu", rays: int | None = None, repeats: int = 3, quick: bool = False, isolate: bool = True,
               label_size=PAPER_LABEL_SIZE, neighbours: int = PAPER_NEIGHBOURS, normals: str = "dense", loader_samples: int = 2,
               images: Path | None = FIXTURE_IMAGES, amp: str = "auto", n_cams: int | None = None, loader_root=None,
-              log=print) -> dict:
+              geometry_cameras: int | None = None, log=print) -> dict:
     """The paper-setting measurement of ``cfg`` (see the module docstring): the training step
     (``paper_step_job``), the loader's cost per sample (``loader_job`` on ``write_loader_dataset``'s files,
     written under ``loader_root`` or a temporary folder) and the loader workers one device needs."""
@@ -548,7 +586,8 @@ def run_paper(cfg, device: str = "cpu", rays: int | None = None, repeats: int = 
         f"grid {cfg.model.grid.shape}, labels {label_size[0]}x{label_size[1]} x {1 + neighbours} poses; rays: {rays_from}")
     step = run_paper_job("paper_step", spec_for(cfg.model, n_cams=n_cams, image_size=list(image_size), label_size=list(label_size),
                                                 neighbours=neighbours, lidar_fraction=lidar_fraction_at(label_size), normals=normals,
-                                                rays=rays, device=device, amp=amp, repeats=repeats), isolate)
+                                                rays=rays, device=device, amp=amp, repeats=repeats,
+                                                geometry_cameras=geometry_cameras_for(device, geometry_cameras)), isolate)
     log(f"[bench] step: {step['num_rays']} of {step['full_rays']} rays, {step['step_s']:.2f} s")
     with tempfile.TemporaryDirectory(prefix="h3o_bench_loader_") as tmp:
         root = Path(loader_root or tmp)

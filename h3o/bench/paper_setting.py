@@ -28,5 +28,8 @@ def lidar_fraction(label_size, cameras: int = 6) -> float:
 
 CPU_PAPER_RAYS = 65536
 """Rays rendered on a CPU unless ``--paper-rays`` says otherwise (the full count is extrapolated)."""
+CPU_GEOMETRY_CAMERAS = 6
+"""Cameras whose label geometry a CPU run walks at once (``h3o.bench.paper.seed_label_geometry``): the walk holds
+about 0.6 KB a label pixel, 36 GB for all 42 cameras at 900x1600, 5 GB for six."""
 FIXTURE_IMAGES = Path("/work/shared/fixtures/nuscenes_sample")
 """A folder with one nuScenes keyframe's six 1600x900 JPEGs, used when it exists (else synthetic JPEGs)."""
