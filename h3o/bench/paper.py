@@ -69,6 +69,7 @@ from h3o.data.prepared import (
 )
 from h3o.data.rig import nuscenes_rig
 from h3o.data.transforms import Transform, TransformConfig
+from h3o.lit.module import H3OModule
 from h3o.lit.optim import OptimConfig
 from h3o.model.rays import kept_pixel_mask, label_geometry_key, lidar_surface
 
@@ -274,9 +275,6 @@ def paper_step_job(spec: dict) -> dict:
     memory at the step's start) and of the whole step, for a subset of the rays the cost per ray and the step
     extrapolated to all of them, and ``step_s_full``: the step at every supervised pixel with its label geometry.
     """
-    # deferred: Lightning (seconds to import) only in the job's worker
-    from h3o.lit.module import H3OModule
-
     device, amp = spec["device"], spec.get("amp", "none")
     cfg = model_config_from(spec["model"])
     cfg.renderer.checkpoint = True
