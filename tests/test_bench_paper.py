@@ -210,6 +210,20 @@ def test_loader_cost_on_files_of_the_prepared_format(tmp_path):
     assert r["reads"] == 2 and r["torch_threads"] == 1
     parts = r["decode_s"] + r["labels_s"] + r["transform_s"] + r["contract_s"]
     assert r["decode_s"] > 0 and r["transform_s"] > 0 and 0.3 * parts < r["total_s"] < 3 * parts + 0.05
+    assert r["other_s"] == pytest.approx(max(0.0, r["total_s"] - parts), abs=1e-9)
+
+
+def test_loader_files_hold_predicted_like_normals():
+    """The written normals are unit where the scene gives one, zero elsewhere, and not the scene's exact few values."""
+    from h3o.bench.paper import predicted_normals
+
+    n = torch.zeros(2, 3, 4, 5)
+    n[:, 2, :2] = 1.0  # a flat ground seen by both cameras
+    out = predicted_normals({"normals": n, "depth": torch.ones(2, 4, 5)}, torch.Generator().manual_seed(0))
+    has = n.abs().sum(1) > 0
+    assert torch.allclose(out["normals"].norm(dim=1)[has], torch.ones(int(has.sum())))
+    assert torch.equal(out["normals"].abs().sum(1) > 0, has) and torch.equal(out["depth"], torch.ones(2, 4, 5))
+    assert len(torch.unique(out["normals"][:, 0][has])) == int(has.sum())
 
 
 # ------------------------------------------------------------------ arguments
@@ -276,7 +290,8 @@ def known_result(extrapolated=True) -> dict:
         train |= {"num_rays_small": 16384, "step_s_small": 15.0, "renderer_s_per_ray": 5.0 / 49152,
                   "step_s_extrapolated": 20.0 + 5.0 / 49152 * (30_000_000 - 65536)}
     train["step_s_full"] = train.get("step_s_extrapolated", 20.0) + 100.0
-    loader = {"decode_s": 0.1, "labels_s": 2.0, "transform_s": 0.2, "contract_s": 0.05, "total_s": 2.4, "reads": 6,
+    loader = {"decode_s": 0.1, "labels_s": 2.0, "transform_s": 0.2, "contract_s": 0.05, "other_s": 0.05, "total_s": 2.4, "reads": 6,
+              "peak_mem_bytes": 3.25e9, "peak_mem_method": "peak RSS (test)",
               "images_from": "fixture", "image_size": [900, 1600], "samples": 2,
               "bytes_per_sample": {"jpeg": 900_000, "labels2d": 60_000_000, "neighbours": 360_000_000, "occ": 3000}}
     return {"mode": "paper", "name": "occ3d_nuscenes", "backbone": "resnet101", "n_cams": 6, "image_size": [352, 704],
@@ -298,7 +313,9 @@ def test_paper_table_known_answer():
         "| backward | 9.00 | 9.00 |",
         "| other (3D loss, glue) | 1.00 | 4.50 |",
         "| read the label files (.npz) | 2.000 |",
+        "| the rest of PreparedDataset[i] (neighbour views' movable-class pixels dropped) | 0.050 |",
         "| total (PreparedDataset[i]) | 2.400 |",
+        "A worker's peak memory over one read: 3.25 GB (peak RSS (test)).",
         "Loader workers one device needs: ceil(2.400 s x batch 1 / 3165.09 s, the full step (extrapolated)) = **1**.",
     ]:
         assert "\n" + line + "\n" in md, line

@@ -218,7 +218,10 @@ def paper_markdown(res: dict, title: bool = True) -> str:
         f"| read the label files (.npz) | {ld['labels_s']:.3f} |",
         f"| transform (resize to {res['image_size'][0]}x{res['image_size'][1]}, augmentations) | {ld['transform_s']:.3f} |",
         f"| to tensors (to_contract) | {ld['contract_s']:.3f} |",
+        f"| the rest of PreparedDataset[i] (neighbour views' movable-class pixels dropped) | {ld.get('other_s', 0.0):.3f} |",
         f"| total (PreparedDataset[i]) | {ld['total_s']:.3f} |",
+        "",
+        f"A worker's peak memory over one read: {_gb(ld.get('peak_mem_bytes'))} GB ({ld.get('peak_mem_method', 'not measured')}).",
         "",
         f"Loader workers one device needs: ceil({ld['total_s']:.3f} s x batch {res['batch_size']} / "
         f"{res['workers_step_s']:.2f} s, the full step{' (extrapolated)' if tr.get('extrapolated') else ''}) = **{res['workers_needed']}**.",

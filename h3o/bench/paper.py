@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from PIL import Image
 
 from h3o.bench.inputs import label_stats, rig_tensors, scene_view, synthetic_train_batch
@@ -43,7 +44,7 @@ from h3o.bench.markdown import PAPER_RECORDS, paper_block
 from h3o.bench.measure import PeakMemory, device_info, model_config_from, run_worker, spec_for, stage_timers, sync
 from h3o.bench.paper_setting import CPU_GEOMETRY_CAMERAS, CPU_PAPER_RAYS, FIXTURE_IMAGES, NEIGHBOUR_SPACING_M, PAPER_LABEL_SIZE, PAPER_NEIGHBOURS
 from h3o.bench.paper_setting import lidar_fraction as lidar_fraction_at
-from h3o.bench.peak_rss import proc_status_kib, release_cpu_heap, trim_cpu_heap
+from h3o.bench.peak_rss import PeakRSS, proc_status_kib, release_cpu_heap, trim_cpu_heap
 from h3o.bench.run import bench_amp, camera_count, input_size
 from h3o.core.doc_blocks import markers, rewrite_blocks
 from h3o.core.hardware import autocast_ctx, describe_machine
@@ -416,6 +417,18 @@ def synthetic_jpeg(path: Path, size, seed: int) -> None:
     Image.fromarray(np.clip(img, 0, 255).astype(np.uint8)).save(path, quality=85)
 
 
+def predicted_normals(maps: dict, generator: torch.Generator, noise: float = 0.02) -> dict:
+    """``maps`` with its normals perturbed per pixel by ``noise`` (then unit again): a network's normal maps vary
+    from pixel to pixel, so that their float16 files compress as such maps do, not as the scene's few exact
+    normals would (a hundred times smaller). Pixels without a normal stay without."""
+    n = maps.get("normals")
+    if n is None:
+        return maps
+    has = n.abs().sum(-3, keepdim=True) > 0
+    noisy = F.normalize(n + noise * torch.randn(n.shape, generator=generator), dim=-3) * has
+    return maps | {"normals": noisy}
+
+
 def write_loader_dataset(root, samples: int = 2, label_size=PAPER_LABEL_SIZE, neighbours: int = PAPER_NEIGHBOURS,
                          lidar_fraction: float | None = None, normals: str = "dense", grid=None,
                          images: Path | None = FIXTURE_IMAGES, log=print) -> dict:
@@ -454,14 +467,15 @@ def write_loader_dataset(root, samples: int = 2, label_size=PAPER_LABEL_SIZE, ne
             sizes["jpeg"] += dst.stat().st_size
             cams.append({"name": name, "image": dst.name, "image_size": [H, W], "cam2img": rig.cam2img[c].tolist(),
                          "cam2ego": rig.cam2ego[c].tolist()})
-        maps = pose_labels(T, label_K, label_size, DEFAULT_LABELS, lidar_fraction, normals, g)
+        maps = predicted_normals(pose_labels(T, label_K, label_size, DEFAULT_LABELS, lidar_fraction, normals, g), g)
         save_labels2d(sdir / "labels2d.npz", {k: v.numpy() for k, v in maps.items()}, label_K.numpy())
         sizes["labels2d"] += (sdir / "labels2d.npz").stat().st_size
         nb_path = None
         if neighbours:
             offsets = neighbour_offsets(neighbours)
             poses = neighbour_poses(T, offsets)
-            views = [pose_labels(p, label_K, label_size, DEFAULT_LABELS, lidar_fraction, normals, g) for p in poses]
+            views = [predicted_normals(pose_labels(p, label_K, label_size, DEFAULT_LABELS, lidar_fraction, normals, g), g)
+                     for p in poses]
             save_neighbours(sdir / "neighbours.npz", {"offsets": offsets, "cam2ego": poses.numpy(),
                                                       "label_intrinsics": label_K.expand(neighbours, -1, -1, -1).numpy(),
                                                       **{s.key: np.stack([v[s.key].numpy() for v in views]) for s in DEFAULT_LABELS}})
@@ -485,9 +499,11 @@ def loader_job(spec: dict) -> dict:
     """What one DataLoader worker spends per sample (one torch thread, as PyTorch gives its workers), on the
     dataset at ``spec["root"]``: ``decode_s`` (the six JPEGs, ``load_image``), ``labels_s`` (the rest of
     ``load_raw_sample``: the .npz label files), ``transform_s`` (``Transform`` in training mode: the resize to
-    the input size, its augmentations), ``contract_s`` (``to_contract``: tensors, normalisation) and
-    ``total_s`` (``PreparedDataset[i]``, all of them), medians over ``repeats`` reads of each sample. The files are
-    in the page cache (just written): a cold disk adds its read time. spec: root, transform (a
+    the input size, its augmentations), ``contract_s`` (``to_contract``: tensors, normalisation),
+    ``total_s`` (``PreparedDataset[i]``, all of them) and ``other_s`` (the rest of it: the neighbour views'
+    movable-class pixels dropped), medians over ``repeats`` reads of each sample. The files are
+    in the page cache (just written): a cold disk adds its read time. ``peak_mem_bytes``: the worker's peak RSS
+    increase over one more read. spec: root, transform (a
     ``TransformConfig`` dict), neighbours, repeats."""
     torch.set_num_threads(1)
     root, K = spec["root"], int(spec["neighbours"])
@@ -521,7 +537,13 @@ def loader_job(spec: dict) -> dict:
                     parts[k].append(v)
     med = {k: statistics.median(v) for k, v in parts.items()}
     med["labels_s"] = max(0.0, med.pop("raw_s") - med["decode_s"])
-    return med | {"reads": len(parts["total_s"]), "transform": asdict(tcfg), "torch_threads": 1}
+    # what PreparedDataset does beyond the parts: the neighbour views' movable-class pixels dropped
+    med["other_s"] = max(0.0, med["total_s"] - med["decode_s"] - med["labels_s"] - med["transform_s"] - med["contract_s"])
+    release_cpu_heap()
+    with PeakRSS() as pm:
+        ds[0]
+    return med | {"reads": len(parts["total_s"]), "transform": asdict(tcfg), "torch_threads": 1,
+                  "peak_mem_bytes": pm.peak_bytes, "peak_mem_method": pm.method}
 
 
 def loader_transform(cfg, neighbours: int) -> dict:
