@@ -26,7 +26,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "h3o"
 COMMANDS = {
     "h3o.bench.__main__", "h3o.bench.gpu_check", "h3o.bench.ort_session", "h3o.bench.worker", "h3o.data.nuscenes.__main__", "h3o.data.semantickitti",
     "h3o.data.synthetic.__main__", "h3o.diagnostics", "h3o.evaluate", "h3o.export", "h3o.fit", "h3o.predict",
-    "h3o.label_efficiency", "h3o.oracle", "h3o.publish", "h3o.sweep", "h3o.view", "h3o.viz.viewer_shot",
+    "h3o.label_efficiency", "h3o.notebooks", "h3o.oracle", "h3o.publish", "h3o.sweep", "h3o.view", "h3o.viz.viewer_shot",
 }
 """The command modules (``python -m <module>``); each parses arguments and calls library modules."""
 

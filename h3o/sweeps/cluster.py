@@ -83,6 +83,7 @@ def parse_submitit(raw, where: str = "submitit") -> SubmititConfig:
 def import_submitit():
     """The ``submitit`` module. Raises ImportError naming the extra that installs it."""
     try:
+        # deferred: an optional extra, only for executor: submitit
         import submitit
     except ImportError as e:
         raise ImportError(f"the submitit executor needs the submitit package, which is not installed: {CLUSTER_EXTRA}") from e
