@@ -232,3 +232,15 @@ def test_point_window_places_every_return_where_entry_stops_at_the_first():
             assert info["rays/termination_surface"] == 2
     assert losses["entry", "front"] < 1e-3 and losses["point", "front"] > 10.0
     assert losses["point", "both"] < 1e-3
+
+
+def test_full_maps_render_without_label_windows():
+    """``render_maps`` (validation's reconstruction maps, the pictures) casts every pixel without labels: the terms
+    render zeros there and the other heads their maps."""
+    aux = only(depth=DepthHeadConfig(), termination=TerminationHeadConfig(), ray_points=RayPointHeadConfig())
+    T, Kmat = camera()
+    lg = volume(RIGHT)
+    maps = toy_renderer(aux).eval().render_maps(lg, T, Kmat, (5, 5), logits=lg)
+    assert maps["termination"].shape == (1, 1, 5, 5, 3) and not maps["termination"].any()
+    assert maps["ray_points"].shape == (1, 1, 5, 5, 2 * K + 2) and not maps["ray_points"].any()
+    assert float(maps["depth"][0, 0, 2, 2, 0]) == pytest.approx(4.1, abs=1e-6)

@@ -117,10 +117,10 @@ class RayPointHead(AuxHead):
 
     def render(self, fields: RayFields, volume: Tensor | None) -> Tensor:
         """(R, 2K + 2): the mean log-softmax of the logits over each ray's free points, their count, the mean over
-        its surface points, their count."""
+        its surface points, their count; zeros for rays without label windows (``render_maps``: the term has no map)."""
         s = fields.samples
         if fields.window is None or volume is None:
-            raise ValueError("model.aux.ray_points: the renderer gave no label windows or occupancy logits")
+            return s.t.new_zeros(s.t.shape[0], 2 * self.num_classes + 2)
         window = pick_window(fields.window, self.cfg.window)
         before, within = window_masks(s.t, s.valid, window, fields.on_surface if self.cfg.occupied_wins else None)
         free = draw_free_points(before, self.cfg.free_points, self.training)

@@ -123,10 +123,11 @@ class TerminationHead(AuxHead):
         return labels != 0 if self.cfg.free_rays else labels > 0
 
     def render(self, fields: RayFields, volume: Tensor | None) -> Tensor:
-        """(R, 3) ``termination_terms`` of the chunk's rays (their windows from ``fields.window``)."""
+        """(R, 3) ``termination_terms`` of the chunk's rays (their windows from ``fields.window``); zeros for rays
+        without label windows (``render_maps``: the term has no map to draw or score)."""
         s = fields.samples
         if fields.window is None or s.optical is None:
-            raise ValueError("model.aux.termination: the renderer gave no label windows or optical depths")
+            return s.t.new_zeros(s.t.shape[0], 3)
         window = pick_window(fields.window, self.cfg.window)
         before, within = window_masks(s.t, s.valid, window, fields.on_surface if self.cfg.occupied_wins else None)
         return termination_terms(s.optical, before, within)
