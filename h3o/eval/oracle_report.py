@@ -18,7 +18,15 @@ def _heads(settings: dict) -> str:
     aux = (settings.get("config") or {}).get("model", {}).get("aux", {}) or {}
     names = [("depth", "depth"), ("semantics", "LiDAR 2D semantics"), ("semantics_dense", "dense 2D semantics"), ("normals", "normals"),
              ("termination", "termination"), ("ray_points", "ray points")]
-    return ", ".join(t for k, t in names if aux.get(k) is not None)
+    def named(k, t):
+        head = aux.get(k) or {}
+        notes = [n for n, on in (("no density gradient", head.get("geometry_grad") is False),
+                                 (f"{head.get('window')} window", head.get("window") not in (None, "point")),
+                                 (f"{head.get('target')} class", k == "ray_points" and head.get("target") not in (None, "pixel")))
+                 if on]
+        return t + (f" ({', '.join(notes)})" if notes else "")
+
+    return ", ".join(named(k, t) for k, t in names if aux.get(k) is not None)
 
 
 def _reads(settings: dict) -> str:
